@@ -1,0 +1,1 @@
+"""Registration pipelines: pure functions over SimpleITK images and numpy arrays."""
