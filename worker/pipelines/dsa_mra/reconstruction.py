@@ -1,0 +1,80 @@
+"""Fuzzy-connectedness reconstruction of the extracted vessel into the :class:`VesselModel`.
+
+The extracted voxels (:mod:`~worker.pipelines.dsa_mra.extraction`) seed the fuzzy connectedness
+(:mod:`~worker.pipelines.dsa_mra.fuzzy_connectedness`); the vessel is every voxel whose
+connectedness is at least ``threshold`` and that lies under the MIP selection footprint (dilated
+by ``footprint_margin_px``), so the reconstruction refines the selected vessel's wall instead of
+spreading into the rest of the tree. The threshold is a setting; its default was chosen by the
+Dice against the phantom truth (see the module tests and the job report, which records it).
+The model's points are the voxel centres in MRA LPS mm (``VoxelGrid.index_to_lps``, i.e. ITK's
+``origin + direction @ (spacing * index)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from worker.pipelines.dsa_mra.fuzzy_connectedness import AffinityParameters, estimate_affinity, fuzzy_connectedness
+from worker.pipelines.dsa_mra.mip import VoxelGrid
+from worker.pipelines.dsa_mra.vessel_model import VesselModel
+
+
+@dataclass(frozen=True)
+class ReconstructionSettings:
+    """Connectedness ``threshold`` in [0, 1] and the affinity spread multipliers (dimensionless)."""
+
+    threshold: float = 0.5
+    feature_scale: float = 1.0
+    homogeneity_scale: float = 1.0
+
+    def to_dict(self) -> dict[str, float]:
+        """JSON form for the job report."""
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """The vessel model plus what built it: bool ``mask`` and float32 ``connectedness`` (volume
+    shape), the affinity parameters used."""
+
+    model: VesselModel
+    mask: np.ndarray
+    connectedness: np.ndarray
+    affinity: AffinityParameters
+
+
+def reconstruct_vessel(
+    *,
+    volume: np.ndarray,
+    grid: VoxelGrid,
+    seeds: np.ndarray,
+    domain: np.ndarray,
+    settings: ReconstructionSettings,
+) -> Reconstruction:
+    """Reconstruct the vessel grown from ``seeds`` (bool, volume shape) inside ``domain`` (bool).
+
+    ``volume`` is in array order (z, y, x) on ``grid``. Raises ``ValueError`` when no voxel passes.
+    """
+    if not 0.0 < settings.threshold <= 1.0:
+        msg = f"threshold must be in (0, 1], got {settings.threshold}"
+        raise ValueError(msg)
+    affinity = estimate_affinity(
+        volume=volume,
+        seeds=seeds,
+        feature_scale=settings.feature_scale,
+        homogeneity_scale=settings.homogeneity_scale,
+    )
+    strength = fuzzy_connectedness(volume=volume, seeds=seeds, affinity=affinity, min_strength=settings.threshold)
+    mask = (strength >= settings.threshold) & domain
+    index = np.argwhere(mask)
+    if len(index) == 0:
+        msg = f"no voxel reaches the connectedness threshold {settings.threshold}"
+        raise ValueError(msg)
+    model = VesselModel(
+        points_mm=grid.index_to_lps(index),
+        voxel_size_mm=grid.spacing.copy(),
+        membership=strength[mask],
+    )
+    return Reconstruction(model=model, mask=mask, connectedness=strength, affinity=affinity)

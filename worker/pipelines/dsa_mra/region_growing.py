@@ -1,0 +1,178 @@
+"""Seeded 2D region growing of a bright vessel (MRA MIP, or DSA after polarity normalisation).
+
+The seed paper selects "approximately the same piece of vessel" on the MIP and on the DSA by
+region growing (§2.3) without saying which criterion. Chosen here, with every number a setting:
+
+1. *Background-aware contrast*: the image is smoothed (Gaussian, ``smoothing_px``) and its slowly
+   varying background — the grey-level opening with a ``background_window_px`` square, i.e. the
+   level a structure narrower than the window sits on — is subtracted: ``contrast >= 0``, vessels
+   positive. The noise scale ``sigma`` is the robust (MAD) spread of the contrast image.
+2. *Seed snapping*: a seed moves to the highest-contrast pixel within ``seed_search_px`` (a click
+   on the vessel edge still starts on its axis).
+3. *Criterion relative to the seed*: a pixel joins when its contrast is at least
+   ``max(contrast_fraction · c_seed, noise_floor · sigma)`` — half the seed contrast by default,
+   the half-maximum edge of a blurred vessel profile — and it is 8-connected to the seed. With
+   this fixed per-seed threshold the grown region is exactly the 8-connected component of the
+   thresholded contrast that holds the seed, so it does not depend on visiting order. A list of
+   seeds (a vessel tree) grows each seed with its own threshold and unites the regions.
+4. *Stops*: a seed whose contrast is below ``seed_min_snr · sigma`` is not on a vessel, and a region
+   covering more than ``max_fraction`` of the image has exploded into the background; both raise
+   ``PipelineError("seed-outside-vessel")`` naming the seed and the parameter.
+
+Pixel coordinates here are ``(row, col)``; callers convert DSA ``[u, v]`` (u = column).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from worker.pipelines.base import PipelineError
+
+_EIGHT = np.ones((3, 3), dtype=bool)
+
+
+@dataclass(frozen=True)
+class GrowthSettings:
+    """Region-growing settings (pixels and fractions of the seed contrast)."""
+
+    smoothing_px: float = 1.0
+    background_window_px: int = 41
+    contrast_fraction: float = 0.5
+    noise_floor: float = 3.0
+    seed_min_snr: float = 6.0
+    seed_search_px: int = 3
+    max_fraction: float = 0.25
+    auto_smoothing_px: float = 3.0
+    auto_min_elongation: float = 3.0
+
+    def to_dict(self) -> dict[str, float]:
+        """JSON form for the job report."""
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Contrast:
+    """Background-subtracted, vessel-positive image and its robust noise scale (image units)."""
+
+    image: np.ndarray
+    sigma: float
+
+
+@dataclass(frozen=True)
+class Region:
+    """A grown region: ``mask`` (bool, image shape), the snapped seeds (row, col) and thresholds."""
+
+    mask: np.ndarray
+    seeds: np.ndarray
+    thresholds: np.ndarray
+
+
+def vessel_positive(*, image: np.ndarray, polarity: str) -> np.ndarray:
+    """Float copy of ``image`` with vessels brighter than the background.
+
+    ``polarity`` is ``"dark"`` (a standard subtracted angiogram: contrast-filled vessels darker than
+    the background; the image is negated) or ``"bright"`` (returned as is).
+    """
+    if polarity not in ("dark", "bright"):
+        msg = f"polarity must be 'dark' or 'bright', got {polarity!r}"
+        raise ValueError(msg)
+    values = np.asarray(image, dtype=np.float64)
+    return -values if polarity == "dark" else values.copy()
+
+
+def contrast_image(*, image: np.ndarray, settings: GrowthSettings) -> Contrast:
+    """Background-subtracted contrast (vessels bright, ``>= 0``) of a vessel-positive 2D image."""
+    if image.ndim != 2:
+        msg = f"image must be 2D, got shape {image.shape}"
+        raise ValueError(msg)
+    smooth = ndimage.gaussian_filter(np.asarray(image, dtype=np.float64), settings.smoothing_px)
+    background = ndimage.grey_opening(smooth, size=(settings.background_window_px,) * 2)
+    contrast = smooth - background
+    spread = np.median(np.abs(contrast - np.median(contrast)))
+    sigma = float(1.4826 * spread) if spread > 0 else float(np.std(contrast))
+    return Contrast(image=contrast, sigma=max(sigma, np.finfo(np.float64).tiny))
+
+
+def _snap(contrast: np.ndarray, seed: np.ndarray, radius: int) -> tuple[int, int]:
+    r0, c0 = (int(round(x)) for x in seed)
+    rows = slice(max(r0 - radius, 0), min(r0 + radius + 1, contrast.shape[0]))
+    cols = slice(max(c0 - radius, 0), min(c0 + radius + 1, contrast.shape[1]))
+    window = contrast[rows, cols]
+    r, c = np.unravel_index(int(np.argmax(window)), window.shape)
+    return rows.start + int(r), cols.start + int(c)
+
+
+def grow_region(
+    *,
+    contrast: Contrast,
+    seeds_rc: np.ndarray,
+    settings: GrowthSettings,
+    field: str,
+    seed_labels: list[str] | None = None,
+) -> Region:
+    """Grow the vessel region from ``seeds_rc`` ((n, 2) pixels, row/col) in ``contrast``.
+
+    ``field`` names the parameter the seeds came from (e.g. ``"params.dsa_seed[0]"``) for the
+    ``seed-outside-vessel`` error; ``seed_labels`` are the seeds as the user gave them (for the
+    error detail, default the pixel coordinates).
+    """
+    seeds = np.atleast_2d(np.asarray(seeds_rc, dtype=np.float64))
+    labels = seed_labels or [f"pixel (row, col) {tuple(s)}" for s in seeds.tolist()]
+    shape = contrast.image.shape
+    mask = np.zeros(shape, dtype=bool)
+    snapped, thresholds = [], []
+    for seed, label in zip(seeds, labels, strict=True):
+        if not (0 <= round(seed[0]) < shape[0] and 0 <= round(seed[1]) < shape[1]):
+            detail = f"seed {label} lies outside the image ({shape[0]} rows × {shape[1]} columns)"
+            raise PipelineError("seed-outside-vessel", detail, field=field)
+        r, c = _snap(contrast.image, seed, settings.seed_search_px)
+        level = float(contrast.image[r, c])
+        if level < settings.seed_min_snr * contrast.sigma:
+            detail = (
+                f"seed {label} is not on a vessel: its contrast {level:.4g} is below "
+                f"{settings.seed_min_snr} × the noise level {contrast.sigma:.4g}"
+            )
+            raise PipelineError("seed-outside-vessel", detail, field=field)
+        threshold = max(settings.contrast_fraction * level, settings.noise_floor * contrast.sigma)
+        components, _ = ndimage.label(contrast.image >= threshold, structure=_EIGHT)
+        region = components == components[r, c]
+        if region.mean() > settings.max_fraction:
+            detail = (
+                f"region grown from seed {label} covers {100 * region.mean():.1f}% of the image "
+                f"(limit {100 * settings.max_fraction:.0f}%): the seed is not on a distinct vessel"
+            )
+            raise PipelineError("seed-outside-vessel", detail, field=field)
+        mask |= region
+        snapped.append((r, c))
+        thresholds.append(threshold)
+    return Region(mask=mask, seeds=np.asarray(snapped, dtype=np.int64), thresholds=np.asarray(thresholds))
+
+
+def automatic_seed(*, contrast: Contrast, settings: GrowthSettings) -> tuple[int, int]:
+    """The seed the service chooses without one: on the brightest large elongated structure.
+
+    Candidates are the 8-connected components of the contrast smoothed at ``auto_smoothing_px``
+    above ``noise_floor · sigma``. A component is vessel-like when its elongation — area over the
+    area of its largest inscribed disc, ``area / (π r²)``, about 1 for a blob and ``2L/(πr)`` for a
+    tube — is at least ``auto_min_elongation``; among those (all components when none is) the one
+    with the largest integrated contrast wins and the seed is its highest-contrast pixel.
+    """
+    smooth = ndimage.gaussian_filter(contrast.image, settings.auto_smoothing_px)
+    candidates = smooth >= settings.noise_floor * contrast.sigma
+    components, count = ndimage.label(candidates, structure=_EIGHT)
+    if count == 0:
+        detail = "no vessel-like structure stands out of the background: give the seed explicitly"
+        raise PipelineError("seed-outside-vessel", detail)
+    index = np.arange(1, count + 1)
+    area = ndimage.sum_labels(candidates, components, index)
+    radius = ndimage.maximum(ndimage.distance_transform_edt(candidates), components, index)
+    elongation = area / (np.pi * np.maximum(np.asarray(radius), 1.0) ** 2)
+    weight = ndimage.sum_labels(contrast.image, components, index)
+    eligible = elongation >= settings.auto_min_elongation
+    score = np.where(eligible, weight, -np.inf) if eligible.any() else weight
+    best = int(index[int(np.argmax(score))])
+    r, c = ndimage.maximum_position(contrast.image, components, best)
+    return int(r), int(c)
