@@ -1,0 +1,57 @@
+"""MIP along the axis closest to the view direction, argmax depth and voxel ↔ LPS mapping."""
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+
+from worker.pipelines.dsa_mra.mip import VoxelGrid, closest_axis, maximum_intensity_projection
+
+
+def _image(shape_zyx=(4, 5, 6), spacing=(0.5, 0.8, 1.2), origin=(10.0, -20.0, 30.0), direction=None):
+    image = sitk.Image(shape_zyx[::-1], sitk.sitkFloat32)
+    image.SetSpacing(spacing)
+    image.SetOrigin(origin)
+    if direction is not None:
+        image.SetDirection(direction)
+    return image
+
+
+def test_argmax_and_values_along_each_axis():
+    rng = np.random.default_rng(3)
+    volume = rng.random((4, 5, 6))
+    for axis in range(3):
+        mip = maximum_intensity_projection(volume=volume, axis=axis)
+        np.testing.assert_array_equal(mip.image, volume.max(axis=axis).astype(np.float32))
+        np.testing.assert_array_equal(mip.argmax, volume.argmax(axis=axis))
+        pixels = np.argwhere(np.ones(mip.image.shape, dtype=bool))
+        voxels = mip.voxel_indices(pixels)
+        np.testing.assert_allclose(volume[tuple(voxels.T)], volume.max(axis=axis)[tuple(pixels.T)])
+        np.testing.assert_array_equal(mip.pixel_of_index(voxels), pixels)
+
+
+def test_known_bright_voxel_is_found_at_its_depth():
+    volume = np.zeros((8, 9, 10))
+    volume[5, 2, 7] = 3.0
+    mip = maximum_intensity_projection(volume=volume, axis=0)
+    assert mip.image[2, 7] == 3.0
+    assert mip.argmax[2, 7] == 5
+    np.testing.assert_array_equal(mip.voxel_indices(np.array([[2, 7]])), [[5, 2, 7]])
+
+
+def test_index_lps_round_trip_matches_sitk():
+    c, s = np.cos(0.3), np.sin(0.3)
+    image = _image(direction=(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0))
+    grid = VoxelGrid.from_image(image)
+    index_zyx = np.array([[1, 2, 3], [3, 4, 5], [0, 0, 0]])
+    expected = np.array([image.TransformIndexToPhysicalPoint([int(i) for i in idx[::-1]]) for idx in index_zyx])
+    np.testing.assert_allclose(grid.index_to_lps(index_zyx), expected, atol=1e-12)
+    np.testing.assert_allclose(grid.lps_to_index(expected), index_zyx, atol=1e-12)
+
+
+def test_closest_axis_follows_direction_cosines():
+    grid = VoxelGrid.from_image(_image())
+    assert closest_axis(grid=grid, view_direction_lps=np.array([0.0, -1.0, 0.1])) == 1  # LPS y = array axis 1
+    assert closest_axis(grid=grid, view_direction_lps=np.array([0.9, 0.1, 0.3])) == 2  # LPS x = array axis 2
+    assert closest_axis(grid=grid, view_direction_lps=np.array([0.1, 0.2, -1.0])) == 0
+    with pytest.raises(ValueError, match="non-zero"):
+        closest_axis(grid=grid, view_direction_lps=np.zeros(3))

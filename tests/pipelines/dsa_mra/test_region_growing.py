@@ -1,0 +1,95 @@
+"""Seeded 2D region growing on hand-checkable toy images."""
+
+import numpy as np
+import pytest
+
+from worker.pipelines.base import PipelineError
+from worker.pipelines.dsa_mra.region_growing import (
+    GrowthSettings,
+    automatic_seed,
+    contrast_image,
+    grow_region,
+    vessel_positive,
+)
+
+TOY = GrowthSettings(smoothing_px=0.0, background_window_px=3, max_fraction=0.5)
+
+
+def _noisy(shape, rng, amplitude=0.02):
+    return rng.uniform(-amplitude, amplitude, size=shape)
+
+
+def test_bright_cross_grows_to_exactly_the_cross():
+    rng = np.random.default_rng(0)
+    image = _noisy((7, 7), rng)
+    cross = np.zeros((7, 7), dtype=bool)
+    cross[3, :] = cross[:, 3] = True
+    image[cross] += 1.0
+    region = grow_region(contrast=contrast_image(image=image, settings=TOY), seeds_rc=np.array([[3, 1]]), settings=TOY, field="params.mra_seed")
+    np.testing.assert_array_equal(region.mask, cross)
+
+
+def test_diagonal_pixels_join_by_eight_connectivity_and_separate_objects_do_not():
+    rng = np.random.default_rng(1)
+    image = _noisy((12, 12), rng)
+    diagonal = np.eye(8, dtype=bool)
+    image[2:10, 2:10][diagonal] += 1.0
+    image[1, 10] += 1.0  # an isolated bright pixel, not touching the diagonal
+    region = grow_region(contrast=contrast_image(image=image, settings=TOY), seeds_rc=np.array([[2, 2]]), settings=TOY, field="f")
+    assert region.mask.sum() == 8
+    assert not region.mask[1, 10]
+
+
+def test_seed_snaps_to_the_vessel_and_seed_lists_unite_branches():
+    rng = np.random.default_rng(2)
+    image = _noisy((20, 20), rng)
+    image[5, 2:18] += 1.0
+    image[14, 2:18] += 0.5  # a second, fainter vessel: its own seed, its own threshold
+    settings = GrowthSettings(smoothing_px=0.0, background_window_px=3, seed_search_px=2)
+    contrast = contrast_image(image=image, settings=settings)
+    region = grow_region(contrast=contrast, seeds_rc=np.array([[6, 9], [14, 3]]), settings=settings, field="f")
+    np.testing.assert_array_equal(region.seeds[0], [5, 9])
+    assert region.mask.sum() == 32
+    assert region.mask[5, 2:18].all() and region.mask[14, 2:18].all()
+
+
+def test_dark_polarity_is_negated():
+    image = np.array([[1.0, 0.2], [1.0, 1.0]])
+    np.testing.assert_array_equal(vessel_positive(image=image, polarity="dark"), -image)
+    np.testing.assert_array_equal(vessel_positive(image=image, polarity="bright"), image)
+    with pytest.raises(ValueError, match="polarity"):
+        vessel_positive(image=image, polarity="grey")
+
+
+def test_seed_in_background_is_a_pipeline_error_naming_the_field():
+    rng = np.random.default_rng(3)
+    image = _noisy((30, 30), rng)
+    image[15, 3:27] += 1.0
+    contrast = contrast_image(image=image, settings=TOY)
+    with pytest.raises(PipelineError) as caught:
+        grow_region(contrast=contrast, seeds_rc=np.array([[4, 4]]), settings=TOY, field="params.dsa_seed[0]", seed_labels=["[4, 4]"])
+    assert caught.value.code == "seed-outside-vessel"
+    assert caught.value.field == "params.dsa_seed[0]"
+    assert "[4, 4]" in caught.value.detail
+    with pytest.raises(PipelineError, match="outside the image"):
+        grow_region(contrast=contrast, seeds_rc=np.array([[40, 4]]), settings=TOY, field="f")
+
+
+def test_region_exploding_into_the_background_is_refused():
+    rng = np.random.default_rng(4)
+    image = _noisy((30, 30), rng)
+    image[:, :20] += 1.0  # a plateau over two thirds of the image, not a vessel
+    settings = GrowthSettings(smoothing_px=0.0, background_window_px=61)
+    with pytest.raises(PipelineError, match="covers"):
+        grow_region(contrast=contrast_image(image=image, settings=settings), seeds_rc=np.array([[15, 10]]), settings=settings, field="f")
+
+
+def test_automatic_seed_prefers_a_long_vessel_to_a_brighter_blob():
+    rng = np.random.default_rng(5)
+    image = _noisy((80, 80), rng)
+    rows, cols = np.mgrid[:80, :80]
+    image[(rows - 20) ** 2 + (cols - 20) ** 2 <= 36] += 1.0  # bright compact blob
+    image[60:63, 5:75] += 0.6  # long, fainter tube
+    settings = GrowthSettings(smoothing_px=0.0, background_window_px=21, auto_smoothing_px=1.0)
+    r, c = automatic_seed(contrast=contrast_image(image=image, settings=settings), settings=settings)
+    assert 60 <= r <= 62 and 5 <= c < 75
