@@ -1,1 +1,55 @@
-"""Registration pipelines: pure functions over SimpleITK images and numpy arrays."""
+"""Registration pipelines: pure functions over SimpleITK images and numpy arrays.
+
+``PIPELINES`` names each pipeline's input roles, its parameter model and its ``run`` function, as
+import paths so that the API can validate a job without loading SimpleITK or numba.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class InputRole:
+    """One input of a pipeline: its name, the image kind it takes, and whether it is a list (DSA views)."""
+
+    name: str
+    kind: str  # "volume" | "projection"
+    many: bool = False
+
+
+@dataclass(frozen=True)
+class PipelineSpec:
+    name: str
+    roles: tuple[InputRole, ...]
+    params_model: str  # "module:attribute"
+    run: str  # "module:attribute"
+
+    def load_params_model(self) -> Any:
+        return _load(self.params_model)
+
+    def load_run(self) -> Any:
+        return _load(self.run)
+
+
+def _load(path: str) -> Any:
+    module, _, attribute = path.partition(":")
+    return getattr(importlib.import_module(module), attribute)
+
+
+PIPELINES: dict[str, PipelineSpec] = {
+    "pet-ct": PipelineSpec(
+        name="pet-ct",
+        roles=(InputRole("fixed", "volume"), InputRole("moving", "volume")),
+        params_model="worker.pipelines.pet_ct.params:PetCtParams",
+        run="worker.pipelines.pet_ct.pipeline:run",
+    ),
+    "dsa-mra": PipelineSpec(
+        name="dsa-mra",
+        roles=(InputRole("mra", "volume"), InputRole("dsa", "projection", many=True)),
+        params_model="worker.pipelines.dsa_mra.params:DsaMraParams",
+        run="worker.pipelines.dsa_mra.pipeline:run",
+    ),
+}

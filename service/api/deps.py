@@ -1,0 +1,52 @@
+"""Dependencies: settings, database session, artifact store, the calling tenant."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, Request
+from sqlalchemy.orm import Session
+
+from service.config import Settings
+from service.problems import ProblemError
+from service.store.artifacts import ArtifactStore
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_store(request: Request) -> ArtifactStore:
+    return request.app.state.store
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    session = request.app.state.sessionmaker()
+    try:
+        yield session
+        session.commit()
+    except BaseException:
+        session.rollback()
+        raise
+    finally:
+        session.close()
+
+
+def current_tenant(request: Request) -> str:
+    header = request.headers.get("authorization", "")
+    scheme, _, key = header.partition(" ")
+    if scheme.lower() != "bearer" or not key.strip():
+        raise ProblemError(
+            401, "unauthorized", "send Authorization: Bearer <key>", headers={"WWW-Authenticate": "Bearer"}
+        )
+    tenant = request.app.state.keyring.tenant_for(key.strip())
+    if tenant is None:
+        raise ProblemError(401, "unauthorized", "unknown API key", headers={"WWW-Authenticate": "Bearer"})
+    return tenant
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+SessionDep = Annotated[Session, Depends(get_session)]
+StoreDep = Annotated[ArtifactStore, Depends(get_store)]
+TenantDep = Annotated[str, Depends(current_tenant)]

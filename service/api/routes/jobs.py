@@ -1,0 +1,260 @@
+"""``/v1/jobs``: create (idempotent), list, read, follow (SSE), artifacts, cancel."""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import logging
+import uuid
+from typing import Annotated, Any
+from urllib.parse import urlsplit
+
+from fastapi import APIRouter, Header, Query, Request, Response
+from fastapi.responses import FileResponse, StreamingResponse
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+
+from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
+from service.config import Settings
+from service.problems import ProblemError
+from service.schemas import (
+    ArtifactPublic,
+    ArtifactsPublic,
+    CallbackSecretPublic,
+    JobCreate,
+    JobPublic,
+    JobsPublic,
+    JobStatus,
+    Problem,
+    job_public,
+)
+from service.store import images as image_rows
+from service.store import jobs as job_rows
+from service.store.models import ArtifactRow, Job
+from worker.pipelines import PIPELINES
+
+router = APIRouter(prefix="/v1", tags=["jobs"])
+log = logging.getLogger("registrar.jobs")
+PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}} for code in (400, 401, 404, 409, 422)}
+PER_VIEW_PARAMS = ("geometry", "initial_transform", "dsa_seed")
+
+
+def _invalid(field: str, reason: str, code: str = "invalid-job") -> ProblemError:
+    return ProblemError(422, code, f"{field}: {reason}", errors=[{"field": field, "reason": reason}])
+
+
+def _check_callback(url: str, settings: Settings) -> None:
+    parts = urlsplit(url)
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        raise _invalid("callback_url", "must be an absolute http(s) URL")
+    host = parts.hostname.lower()
+    allowed = settings.allowed_callback_hosts
+    if host not in allowed and f"{host}:{parts.port}" not in allowed:
+        raise _invalid("callback_url", f"host {host!r} is not in REGISTRAR_CALLBACK_ALLOWED_HOSTS", "callback-not-allowed")
+
+
+def _resolve_inputs(body: JobCreate, session, tenant: str) -> tuple[dict[str, Any], dict[str, str]]:
+    """Check roles, ownership and image kinds; returns (inputs as given, role -> image id)."""
+    spec = PIPELINES[body.pipeline]
+    expected = {role.name for role in spec.roles}
+    for extra in sorted(set(body.inputs) - expected):
+        raise _invalid(f"inputs.{extra}", f"{body.pipeline} takes inputs {sorted(expected)}")
+    links: dict[str, str] = {}
+    for role in spec.roles:
+        value = body.inputs.get(role.name)
+        if value is None:
+            raise _invalid(f"inputs.{role.name}", "required")
+        ids = value if isinstance(value, list) else [value]
+        if role.many != isinstance(value, list) or not ids:
+            shape = "a non-empty list of image ids" if role.many else "one image id"
+            raise _invalid(f"inputs.{role.name}", f"must be {shape}")
+        for index, image_id in enumerate(ids):
+            field = f"inputs.{role.name}[{index}]" if role.many else f"inputs.{role.name}"
+            row = image_rows.get(session, tenant, image_id)
+            if row is None:
+                raise _invalid(field, f"no image {image_id}", "unknown-image")
+            if row.kind != role.kind:
+                raise _invalid(field, f"must be a {role.kind} image, got a {row.kind}", "wrong-image-kind")
+            links[f"{role.name}[{index}]" if role.many else role.name] = image_id
+    return dict(body.inputs), links
+
+
+def _validate_params(body: JobCreate) -> dict[str, Any]:
+    model = PIPELINES[body.pipeline].load_params_model()
+    try:
+        params = model.model_validate(body.params)
+    except ValidationError as exc:
+        errors = [
+            {"field": ".".join(["params", *(str(p) for p in err["loc"])]), "reason": err["msg"]} for err in exc.errors()
+        ]
+        raise ProblemError(422, "invalid-params", "; ".join(f"{e['field']}: {e['reason']}" for e in errors),
+                           errors=errors) from exc
+    views = body.inputs.get("dsa")
+    if isinstance(views, list):
+        for name in PER_VIEW_PARAMS:
+            value = body.params.get(name)
+            if isinstance(value, list) and len(value) != len(views):
+                raise _invalid(f"params.{name}", f"needs one entry per DSA view ({len(views)}), got {len(value)}")
+        markers_px = (body.params.get("markers") or {}).get("dsa_px")
+        if isinstance(markers_px, list) and len(markers_px) != len(views):
+            raise _invalid("params.markers.dsa_px", f"needs one list per DSA view ({len(views)}), got {len(markers_px)}")
+    return params.model_dump(mode="json", exclude_unset=True)
+
+
+@router.post("/jobs", status_code=202, response_model=JobPublic, responses=PROBLEMS, operation_id="create_job")
+def create_job(
+    body: JobCreate,
+    request: Request,
+    response: Response,
+    tenant: TenantDep,
+    session: SessionDep,
+    settings: SettingsDep,
+    idempotency_key: Annotated[str | None, Header(max_length=255)] = None,
+) -> JobPublic:
+    """Queue a registration job. The same ``Idempotency-Key`` with the same body returns the same job."""
+    inputs, links = _resolve_inputs(body, session, tenant)
+    params = _validate_params(body)
+    if body.callback_url is not None:
+        _check_callback(body.callback_url, settings)
+    canonical = json.dumps(body.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    new = job_rows.NewJob(
+        tenant=tenant,
+        pipeline=body.pipeline,
+        inputs=inputs,
+        params=params,
+        input_images=links,
+        callback_url=body.callback_url,
+        idempotency_key=idempotency_key,
+        request_hash=hashlib.sha256(canonical.encode()).hexdigest(),
+        max_attempts=settings.job_max_attempts,
+    )
+    try:
+        job, created = job_rows.create(session, str(uuid.uuid4()), new)
+        session.commit()
+    except job_rows.IdempotencyConflict as exc:
+        raise ProblemError(409, "idempotency-conflict", "this Idempotency-Key was used with a different request") from exc
+    if created:
+        try:
+            request.app.state.enqueue(job.id)
+        except Exception:  # noqa: BLE001 - the job stays queued; the reaper enqueues it again
+            log.exception("could not enqueue job %s; the reaper will retry", job.id)
+    response.headers["Location"] = f"/v1/jobs/{job.id}"
+    return job_public(job, job_rows.deliveries(session, job.id))
+
+
+@router.get("/jobs", response_model=JobsPublic, responses=PROBLEMS, operation_id="list_jobs")
+def list_jobs(
+    tenant: TenantDep,
+    session: SessionDep,
+    status: JobStatus | None = None,
+    pipeline: str | None = None,
+    cursor: str | None = None,
+    limit: Annotated[int, Query(ge=1, le=100)] = 20,
+) -> JobsPublic:
+    """The caller's jobs, newest first; pass ``next_cursor`` back as ``cursor`` for the next page."""
+    try:
+        rows, next_cursor = job_rows.list_page(session, tenant, status=status, pipeline=pipeline, cursor=cursor, limit=limit)
+    except ValueError as exc:
+        raise _invalid("cursor", str(exc)) from exc
+    return JobsPublic(data=[job_public(job) for job in rows], next_cursor=next_cursor)
+
+
+def _owned(session, tenant: str, job_id: str) -> Job:
+    job = job_rows.get(session, tenant, job_id)
+    if job is None:
+        raise ProblemError(404, "not-found", f"no job {job_id}")
+    return job
+
+
+@router.get("/jobs/{job_id}", response_model=JobPublic, responses=PROBLEMS, operation_id="get_job")
+def get_job(job_id: str, tenant: TenantDep, session: SessionDep) -> JobPublic:
+    job = _owned(session, tenant, job_id)
+    return job_public(job, job_rows.deliveries(session, job.id))
+
+
+@router.delete("/jobs/{job_id}", status_code=202, response_model=JobPublic, responses=PROBLEMS, operation_id="cancel_job")
+def cancel_job(job_id: str, tenant: TenantDep, session: SessionDep) -> JobPublic:
+    """Cancel a queued job now, or a running one at its next stage boundary."""
+    job = _owned(session, tenant, job_id)
+    if job.status in job_rows.FINAL:
+        raise ProblemError(409, "job-finished", f"job {job_id} already {job.status}")
+    job = job_rows.request_cancel(session, job)
+    session.commit()
+    return job_public(job, job_rows.deliveries(session, job.id))
+
+
+@router.get(
+    "/jobs/{job_id}/events",
+    responses={**PROBLEMS, 200: {"content": {"text/event-stream": {}}, "description": "status/progress events"}},
+    operation_id="job_events",
+    response_class=StreamingResponse,
+)
+async def job_events(job_id: str, request: Request, tenant: TenantDep, session: SessionDep) -> StreamingResponse:
+    """Server-Sent Events: an ``update`` event per status/progress change, ending after a final status."""
+    _owned(session, tenant, job_id)
+    factory = request.app.state.sessionmaker
+    poll = request.app.state.settings.heartbeat_interval_s
+
+    def snapshot() -> JobPublic | None:
+        with factory() as s:
+            job = job_rows.get(s, tenant, job_id)
+            return None if job is None else job_public(job, job_rows.deliveries(s, job_id))
+
+    async def stream():
+        last = None
+        idle = 0.0
+        while True:
+            job = await run_in_threadpool(snapshot)
+            if job is None:
+                return
+            key = (job.status, job.progress.stage, round(job.progress.fraction, 4))
+            if key != last:
+                last = key
+                idle = 0.0
+                yield f"id: {job.status}-{job.progress.fraction:.4f}\nevent: update\ndata: {job.model_dump_json()}\n\n"
+                if job.status in job_rows.FINAL:
+                    return
+            elif idle >= 15.0:
+                idle = 0.0
+                yield ": keep-alive\n\n"
+            if await request.is_disconnected():
+                return
+            await asyncio.sleep(min(0.25, poll))
+            idle += min(0.25, poll)
+
+    return StreamingResponse(stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})
+
+
+@router.get("/jobs/{job_id}/artifacts", response_model=ArtifactsPublic, responses=PROBLEMS, operation_id="list_artifacts")
+def list_artifacts(job_id: str, tenant: TenantDep, session: SessionDep) -> ArtifactsPublic:
+    _owned(session, tenant, job_id)
+    rows = session.query(ArtifactRow).filter(ArtifactRow.job_id == job_id).order_by(ArtifactRow.name).all()
+    return ArtifactsPublic(
+        data=[
+            ArtifactPublic(name=r.name, media_type=r.media_type, size=r.size_bytes, sha256=r.sha256,
+                           url=f"/v1/jobs/{job_id}/artifacts/{r.name}")
+            for r in rows
+        ]
+    )
+
+
+@router.get(
+    "/jobs/{job_id}/artifacts/{name}",
+    responses={**PROBLEMS, 200: {"content": {"application/octet-stream": {}}, "description": "the file"}},
+    response_class=FileResponse,
+    operation_id="get_artifact",
+)
+def get_artifact(job_id: str, name: str, tenant: TenantDep, session: SessionDep, store: StoreDep) -> FileResponse:
+    _owned(session, tenant, job_id)
+    row = session.get(ArtifactRow, (job_id, name))
+    path = store.artifact_path(job_id, name) if row is not None else None
+    if path is None:
+        raise ProblemError(404, "not-found", f"job {job_id} has no artifact {name!r}")
+    return FileResponse(path, media_type=row.media_type, filename=name)
+
+
+@router.get("/callback-secret", response_model=CallbackSecretPublic, responses=PROBLEMS, operation_id="callback_secret")
+def callback_secret(tenant: TenantDep, settings: SettingsDep) -> CallbackSecretPublic:
+    """The secret your callback receiver checks ``X-Registrar-Signature`` with (per tenant)."""
+    return CallbackSecretPublic(secret=settings.callback_secret(tenant))

@@ -1,0 +1,171 @@
+"""``registrar serve | worker | run | openapi``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+
+def _settings():
+    from pydantic import ValidationError
+
+    from service.config import Settings
+
+    try:
+        return Settings()
+    except ValidationError as exc:
+        messages = "; ".join(err["msg"].removeprefix("Value error, ") for err in exc.errors())
+        sys.exit(f"registrar: refusing to start: {messages}")
+
+
+def serve(args: argparse.Namespace) -> None:
+    """The API; with the embedded broker (and no --no-worker) also one real worker process beside it."""
+    import uvicorn
+
+    from service.main import create_app
+
+    settings = _settings()
+    host, port = args.host or settings.host, args.port or settings.port
+    if settings.dev and not settings.api_keys:
+        print(f"registrar: development mode; API key for tenant 'dev': {settings.dev_key}", flush=True)
+    os.environ["REGISTRAR_DEV_KEY"] = settings.dev_key  # the embedded worker signs callbacks with the same secret
+    worker = None
+    if settings.embedded_broker and not args.no_worker:
+        worker = subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=os.environ.copy())
+    try:
+        uvicorn.run(create_app(settings), host=host, port=port, log_level="info", access_log=False)
+    finally:
+        if worker is not None:
+            worker.send_signal(signal.SIGTERM)
+            try:
+                worker.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                worker.kill()
+
+
+def worker(args: argparse.Namespace) -> None:
+    """A Celery worker: ``--concurrency`` processes, each running one registration at a time."""
+    from service.store.db import make_engine, wait_for_schema
+    from worker.celery_app import make_celery
+
+    settings = _settings()
+    concurrency = args.concurrency or settings.worker_concurrency
+    # Thread count is sticky per process in elastix: set it once, for every pool child (HAZARDS.md).
+    os.environ.setdefault("ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS", str(max(1, (os.cpu_count() or 1) // concurrency)))
+    os.environ.setdefault("NUMBA_CACHE_DIR", str((settings.data_dir / "numba-cache").resolve()))
+    settings.ensure_dirs()
+    wait_for_schema(make_engine(settings.resolved_database_url))
+    app = make_celery(settings)
+    app.worker_main(["worker", "--loglevel", args.loglevel, "-Q", "registrar", "--concurrency", str(concurrency),
+                     "--without-gossip", "--without-mingle"])
+
+
+def run(args: argparse.Namespace) -> None:
+    """Run a pipeline locally on files (NIfTI, a DICOM file, folder of a series, or zip) with a progress bar."""
+    from tqdm import tqdm
+
+    from worker.imaging.io import ingest
+    from worker.pipelines import PIPELINES
+    from worker.pipelines.base import PipelineError, PipelineInput, Progress
+
+    spec = PIPELINES[args.pipeline]
+    params = json.loads(Path(args.params).read_text()) if args.params else {}
+    if args.landmarks:
+        params["landmarks"] = json.loads(Path(args.landmarks).read_text())
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix="registrar-run-"))
+
+    def load(path_text: str, index: int) -> PipelineInput:
+        path = Path(path_text)
+        files = sorted(p for p in path.iterdir() if p.is_file()) if path.is_dir() else [path]
+        work = scratch / f"input-{index}"
+        work.mkdir()
+        got = ingest(files, workdir=work)
+        return PipelineInput(image=got.image, meta=got.meta, dicom_files=got.dicom_files)
+
+    if args.pipeline == "pet-ct":
+        if not (args.fixed and args.moving):
+            sys.exit("registrar run pet-ct needs --fixed and --moving")
+        inputs = {"fixed": load(args.fixed, 0), "moving": load(args.moving, 1)}
+    else:
+        if not (args.mra and args.dsa):
+            sys.exit("registrar run dsa-mra needs --mra and at least one --dsa")
+        inputs = {"mra": load(args.mra, 0), "dsa": [load(p, i + 1) for i, p in enumerate(args.dsa)]}
+    bar = tqdm(total=100, unit="%", bar_format="{l_bar}{bar}| {n:.0f}% {postfix}")
+
+    def report(stage: str, fraction: float) -> None:
+        bar.n = round(fraction * 100)
+        bar.set_postfix_str(stage)
+        bar.refresh()
+
+    try:
+        model = spec.load_params_model().model_validate(params)
+        result = spec.load_run()(inputs, model, Progress(report), scratch / "out")
+    except PipelineError as exc:
+        sys.exit(f"registrar: {exc.code}: {exc.detail}")
+    finally:
+        bar.close()
+    for artifact in result.artifacts:
+        shutil.copyfile(artifact.path, out / artifact.name)
+    summary = {**result.summary, "artifacts": [a.name for a in result.artifacts]}
+    (out / "result.json").write_text(json.dumps(summary, indent=2))
+    shutil.rmtree(scratch, ignore_errors=True)
+    print(json.dumps(summary.get("transform", summary.get("views")), indent=2))
+
+
+def openapi_document() -> str:
+    from service.config import Settings
+    from service.main import create_app
+
+    app = create_app(Settings(dev=True, api_keys="", secret_key="openapi"), run_reaper=False)
+    return json.dumps(app.openapi(), indent=2, sort_keys=True) + "\n"
+
+
+def openapi(args: argparse.Namespace) -> None:
+    """Print the OpenAPI document (``--out FILE`` writes it, e.g. openapi/openapi.json)."""
+    text = openapi_document()
+    if args.out:
+        Path(args.out).write_text(text)
+    else:
+        sys.stdout.write(text)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="registrar", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("serve", help="run the API (and an embedded worker with the embedded broker)")
+    p.add_argument("--host")
+    p.add_argument("--port", type=int)
+    p.add_argument("--no-worker", action="store_true", help="do not start the embedded worker process")
+    p.set_defaults(func=serve)
+    p = sub.add_parser("worker", help="run a Celery worker")
+    p.add_argument("--concurrency", type=int)
+    p.add_argument("--loglevel", default="INFO")
+    p.set_defaults(func=worker)
+    p = sub.add_parser("run", help="run a pipeline locally on files")
+    p.add_argument("pipeline", choices=["pet-ct", "dsa-mra"])
+    p.add_argument("--fixed", help="pet-ct: the CT (NIfTI, DICOM file, series folder or zip)")
+    p.add_argument("--moving", help="pet-ct: the PET")
+    p.add_argument("--landmarks", help="pet-ct: JSON {fixed_mm: [[x,y,z],…], moving_mm: […]}")
+    p.add_argument("--mra", help="dsa-mra: the MRA volume")
+    p.add_argument("--dsa", action="append", help="dsa-mra: a DSA view (repeat for several)")
+    p.add_argument("--params", help="JSON file of pipeline params")
+    p.add_argument("--out", required=True, help="folder for the artifacts and result.json")
+    p.set_defaults(func=run)
+    p = sub.add_parser("openapi", help="print the OpenAPI document")
+    p.add_argument("--out", help="write to this file instead of stdout")
+    p.set_defaults(func=openapi)
+    args = parser.parse_args(argv)
+    args.func(args)
+
+
+if __name__ == "__main__":
+    main()

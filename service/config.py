@@ -1,0 +1,135 @@
+"""One ``Settings`` object, read from ``REGISTRAR_*`` environment variables; the Celery config is built from it."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+EMBEDDED_BROKER = "embedded"
+
+
+class Settings(BaseSettings):
+    """Every setting of the service and its workers; all optional for ``make run``.
+
+    Sizes are bytes, durations seconds. ``api_keys`` is ``tenant:key,tenant:key``.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="REGISTRAR_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = 8000
+    data_dir: Path = Path("data")
+    database_url: str | None = None  # default: SQLite (WAL) in data_dir
+    broker_url: str = EMBEDDED_BROKER  # "embedded" = kombu SQLAlchemy transport on SQLite in data_dir
+    api_keys: str = ""
+    dev: bool = False
+    secret_key: str | None = None  # signs callbacks (per-tenant secrets are derived from it)
+
+    max_upload_bytes: int = 2 * 1024**3
+    max_upload_files: int = 4096
+    max_zip_ratio: float = 200.0
+    max_voxels: int = 1024**3
+
+    job_time_limit_s: int = 1800
+    job_max_attempts: int = 3
+    heartbeat_interval_s: float = 5.0
+    heartbeat_timeout_s: float = 60.0
+    requeue_after_s: float = 600.0  # a queued job whose message is this old is enqueued again
+    reaper_interval_s: float = 10.0
+    worker_concurrency: int = 1
+    worker_max_tasks_per_child: int = 20
+
+    callback_allowed_hosts: str = ""  # comma-separated host or host:port; empty = callbacks refused
+    callback_max_attempts: int = 5
+    callback_backoff_s: float = 2.0
+    callback_timeout_s: float = 10.0
+
+    dev_key: str = Field(default_factory=lambda: secrets.token_urlsafe(24), exclude=True)
+
+    @model_validator(mode="after")
+    def _check(self) -> Settings:
+        if not self.dev and not self.tenant_keys:
+            msg = "no API keys configured (REGISTRAR_API_KEYS=tenant:key,…); set REGISTRAR_DEV=1 for development mode"
+            raise ValueError(msg)
+        if not self.dev and not self.secret_key:
+            msg = "REGISTRAR_SECRET_KEY must be set outside development mode (it signs job callbacks)"
+            raise ValueError(msg)
+        if self.job_max_attempts < 1:
+            msg = f"job_max_attempts must be at least 1, got {self.job_max_attempts}"
+            raise ValueError(msg)
+        return self
+
+    @cached_property
+    def tenant_keys(self) -> dict[str, str]:
+        """``{key: tenant}`` as configured (the dev key added in development mode with no keys)."""
+        pairs: dict[str, str] = {}
+        for item in filter(None, (part.strip() for part in self.api_keys.split(","))):
+            tenant, sep, key = item.partition(":")
+            if not sep or not tenant or not key:
+                msg = f"REGISTRAR_API_KEYS entries must be tenant:key, got {item.split(':')[0]!r}:…"
+                raise ValueError(msg)
+            pairs[key] = tenant
+        if not pairs and self.dev:
+            pairs[self.dev_key] = "dev"
+        return pairs
+
+    @property
+    def resolved_database_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'registrar.db').resolve()}"
+
+    @property
+    def embedded_broker(self) -> bool:
+        return self.broker_url == EMBEDDED_BROKER
+
+    @property
+    def resolved_broker_url(self) -> str:
+        if self.embedded_broker:
+            return f"sqla+sqlite:///{(self.data_dir / 'broker.db').resolve()}"
+        return self.broker_url
+
+    @property
+    def allowed_callback_hosts(self) -> frozenset[str]:
+        return frozenset(h.strip().lower() for h in self.callback_allowed_hosts.split(",") if h.strip())
+
+    def callback_secret(self, tenant: str) -> str:
+        """The tenant's callback signing secret: HMAC-SHA256(secret_key, tenant), hex."""
+        key = (self.secret_key or self.dev_key).encode()
+        return hmac.new(key, tenant.encode(), hashlib.sha256).hexdigest()
+
+    def celery_config(self) -> dict[str, Any]:
+        """Celery settings: JSON only, late acks, one task at a time per process, hard limit, recycling."""
+        transport_options: dict[str, Any] = {}
+        if self.resolved_broker_url.startswith(("redis://", "rediss://")):
+            # A task whose worker died is redelivered after visibility_timeout: keep it above the hard limit.
+            transport_options["visibility_timeout"] = self.job_time_limit_s + 600
+        return {
+            "broker_url": self.resolved_broker_url,
+            "broker_transport_options": transport_options,
+            "broker_connection_retry_on_startup": True,
+            "task_serializer": "json",
+            "accept_content": ["json"],
+            "task_ignore_result": True,
+            "task_acks_late": True,
+            "task_reject_on_worker_lost": True,
+            "worker_prefetch_multiplier": 1,
+            "task_time_limit": self.job_time_limit_s,
+            "worker_max_tasks_per_child": self.worker_max_tasks_per_child,
+            "worker_concurrency": self.worker_concurrency,
+            "worker_hijack_root_logger": False,
+            "task_default_queue": "registrar",
+        }
+
+    def ensure_dirs(self) -> None:
+        for sub in ("images", "artifacts", "staging", "work"):
+            (self.data_dir / sub).mkdir(parents=True, exist_ok=True)
+
+
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,62 @@
+"""``create_app(settings)``: the FastAPI application, its routers, problem handlers and lifespan."""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from service.api.routes import health, images, jobs
+from service.auth import KeyRing
+from service.config import Settings
+from service.problems import install_handlers
+from service.reaper import Reaper
+from service.store.artifacts import ArtifactStore
+from service.store.db import make_engine, make_sessionmaker, upgrade
+
+log = logging.getLogger("registrar")
+DESCRIPTION = (
+    "Registers and fuses multimodal medical images: DSA/MRA (hybrid 2D/3D) and PET/CT (mutual information, "
+    "landmarks). Coordinates are LPS mm as ITK reads them; see the contract for the C-arm frame."
+)
+
+
+def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
+    """The API for ``settings``. Database, broker and store are opened in the lifespan, not here."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        from worker.celery_app import make_celery
+        from worker.tasks import enqueue
+
+        settings.ensure_dirs()
+        engine = make_engine(settings.resolved_database_url)
+        upgrade(engine)
+        celery = make_celery(settings)
+        app.state.engine = engine
+        app.state.sessionmaker = make_sessionmaker(engine)
+        app.state.store = ArtifactStore(settings.data_dir)
+        app.state.celery = celery
+        app.state.enqueue = lambda job_id: enqueue(celery, job_id)
+        notify = lambda job_id: celery.send_task(  # noqa: E731
+            "registrar.deliver_callback", kwargs={"job_id": job_id}, queue="registrar"
+        )
+        reaper = Reaper(app.state.sessionmaker, settings, app.state.enqueue, notify) if run_reaper else None
+        if reaper:
+            reaper.start()
+        try:
+            yield
+        finally:
+            if reaper:
+                reaper.stopped.set()
+            engine.dispose()
+
+    app = FastAPI(title="Registrar", version="1.0.0", description=DESCRIPTION, lifespan=lifespan)
+    app.state.settings = settings
+    app.state.keyring = KeyRing(settings.tenant_keys)
+    install_handlers(app)
+    app.include_router(images.router)
+    app.include_router(jobs.router)
+    app.include_router(health.router)
+    return app

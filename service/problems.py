@@ -1,0 +1,90 @@
+"""RFC 9457 problem details: one exception type, one problem per failure, handlers for FastAPI's own errors."""
+
+from __future__ import annotations
+
+import logging
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+PROBLEM_MEDIA_TYPE = "application/problem+json"
+TYPE_PREFIX = "urn:registrar:problem:"
+log = logging.getLogger("registrar.problems")
+
+
+def problem_type(code: str) -> str:
+    return f"{TYPE_PREFIX}{code}"
+
+
+def problem(
+    status: int, code: str, detail: str, *, title: str | None = None, errors: list[dict[str, Any]] | None = None
+) -> dict[str, Any]:
+    """A problem object: ``{type, title, status, detail, errors?}``."""
+    body: dict[str, Any] = {
+        "type": problem_type(code),
+        "title": title or HTTPStatus(status).phrase,
+        "status": status,
+        "detail": detail,
+    }
+    if errors:
+        body["errors"] = errors
+    return body
+
+
+class ProblemError(Exception):
+    """Raised by routes and deps; rendered as ``application/problem+json`` with ``status``."""
+
+    def __init__(
+        self,
+        status: int,
+        code: str,
+        detail: str,
+        *,
+        title: str | None = None,
+        errors: list[dict[str, Any]] | None = None,
+        headers: dict[str, str] | None = None,
+    ) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.body = problem(status, code, detail, title=title, errors=errors)
+        self.headers = headers
+
+
+def problem_response(status: int, body: dict[str, Any], request: Request | None = None, headers=None) -> JSONResponse:
+    if request is not None:
+        body = {**body, "instance": request.url.path}
+    return JSONResponse(body, status_code=status, media_type=PROBLEM_MEDIA_TYPE, headers=headers)
+
+
+_HTTP_CODES = {404: "not-found", 405: "method-not-allowed", 401: "unauthorized", 413: "too-large", 415: "unsupported-media-type"}
+
+
+def install_handlers(app: FastAPI) -> None:
+    """Make every error a problem: ours, FastAPI's validation 422, Starlette's 404/405, and unexpected 500s."""
+
+    @app.exception_handler(ProblemError)
+    async def _problem(request: Request, exc: ProblemError) -> JSONResponse:
+        return problem_response(exc.status, exc.body, request, exc.headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = [
+            {"field": ".".join(str(p) for p in err.get("loc", ())), "reason": err.get("msg", "")} for err in exc.errors()
+        ]
+        detail = "; ".join(f"{e['field']}: {e['reason']}" for e in errors) or "invalid request"
+        return problem_response(422, problem(422, "invalid-request", detail, errors=errors), request)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        code = _HTTP_CODES.get(exc.status_code, f"http-{exc.status_code}")
+        detail = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase
+        return problem_response(exc.status_code, problem(exc.status_code, code, detail), request, getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return problem_response(500, problem(500, "internal-error", "internal error; see the service log"), request)

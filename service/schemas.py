@@ -1,0 +1,157 @@
+"""Request and response models (``…Create``, ``…Public``, ``…sPublic``) and the task payload."""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_serializer
+
+JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+
+
+def rfc3339(value: datetime | None) -> str | None:
+    """RFC 3339 UTC timestamps; SQLite hands back naive datetimes, which are UTC here."""
+    if value is None:
+        return None
+    if value.tzinfo is None:
+        value = value.replace(tzinfo=timezone.utc)
+    return value.astimezone(timezone.utc).isoformat().replace("+00:00", "Z")
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details (``application/problem+json``)."""
+
+    type: str
+    title: str
+    status: int
+    detail: str
+    instance: str | None = None
+    errors: list[dict[str, Any]] | None = None
+
+
+class ImagePublic(BaseModel):
+    """An uploaded image. ``size``/``spacing``/``origin`` in (x, y[, z]) order; mm; LPS as ITK reads it."""
+
+    id: str
+    kind: Literal["volume", "projection"]
+    modality: str
+    size: list[int]
+    spacing: list[float]
+    origin: list[float]
+    direction: list[float]
+    sha256: str
+    series_instance_uid: str | None = None
+    number_of_frames: int = 1
+    created_at: datetime
+
+    @field_serializer("created_at")
+    def _ts(self, value: datetime) -> str | None:
+        return rfc3339(value)
+
+
+class JobCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    pipeline: Literal["pet-ct", "dsa-mra"]
+    inputs: dict[str, str | list[str]] = Field(
+        description="pet-ct: {fixed: CT image id, moving: PET image id}; dsa-mra: {mra: id, dsa: [id, …]}"
+    )
+    params: dict[str, Any] = Field(default_factory=dict, description="pipeline parameters (see the contract)")
+    callback_url: str | None = Field(
+        default=None, description="POSTed the job record, HMAC-signed, on each final status (host must be allowed)"
+    )
+
+
+class JobProgress(BaseModel):
+    stage: str
+    fraction: float
+
+
+class DeliveryPublic(BaseModel):
+    status: str
+    attempt: int
+    response_status: int | None
+    error: str | None
+    delivered: bool
+    sent_at: datetime
+
+    @field_serializer("sent_at")
+    def _ts(self, value: datetime) -> str | None:
+        return rfc3339(value)
+
+
+class JobPublic(BaseModel):
+    id: str
+    pipeline: str
+    status: JobStatus
+    progress: JobProgress
+    inputs: dict[str, Any]
+    params: dict[str, Any]
+    attempts: int
+    created_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    result: dict[str, Any] | None = None
+    error: Problem | None = None
+    callback_url: str | None = None
+    deliveries: list[DeliveryPublic] = Field(default_factory=list)
+
+    @field_serializer("created_at", "started_at", "finished_at")
+    def _ts(self, value: datetime | None) -> str | None:
+        return rfc3339(value)
+
+
+class JobsPublic(BaseModel):
+    data: list[JobPublic]
+    next_cursor: str | None = None
+
+
+class ArtifactPublic(BaseModel):
+    name: str
+    media_type: str
+    size: int
+    sha256: str
+    url: str
+
+
+class ArtifactsPublic(BaseModel):
+    data: list[ArtifactPublic]
+
+
+class CallbackSecretPublic(BaseModel):
+    """The caller's secret for checking ``X-Registrar-Signature`` on callbacks."""
+
+    secret: str
+    algorithm: Literal["HMAC-SHA256"] = "HMAC-SHA256"
+    signed_message: str = "{X-Registrar-Timestamp}.{raw request body}"
+
+
+class RunJob(BaseModel):
+    """The only thing a task message carries: pixels never travel through the broker."""
+
+    job_id: str
+
+
+def job_public(job: Any, deliveries: Any = ()) -> JobPublic:
+    """The public record of a job row (and its callback deliveries)."""
+    return JobPublic(
+        id=job.id,
+        pipeline=job.pipeline,
+        status=job.status,
+        progress=JobProgress(stage=job.progress_stage, fraction=job.progress_fraction),
+        inputs=job.inputs,
+        params=job.params,
+        attempts=job.attempts,
+        created_at=job.created_at,
+        started_at=job.started_at,
+        finished_at=job.finished_at,
+        result=job.result if job.status == "succeeded" else None,
+        error=job.error if job.status == "failed" else None,
+        callback_url=job.callback_url,
+        deliveries=[
+            DeliveryPublic(status=d.status, attempt=d.attempt, response_status=d.response_status, error=d.error,
+                           delivered=d.delivered, sent_at=d.sent_at)
+            for d in deliveries
+        ],
+    )

@@ -1,0 +1,129 @@
+"""The artifact store: a local folder holding uploaded images and job outputs (content hashed).
+
+Layout under ``root``: ``images/<id>/image.mha`` (+ ``dicom/`` originals), ``artifacts/<job id>/<name>``,
+``staging/`` for uploads in flight, ``work/`` for job scratch directories. Writes go to a temporary
+sibling and are renamed into place, so a reader never sees half a file set.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+CHUNK = 1024 * 1024
+
+MEDIA_TYPES = {
+    ".png": "image/png",
+    ".json": "application/json",
+    ".tfm": "text/plain",
+    ".txt": "text/plain",
+    ".log": "text/plain",
+    ".nii": "application/octet-stream",
+    ".gz": "application/gzip",
+    ".dcm": "application/dicom",
+    ".zip": "application/zip",
+    ".mha": "application/octet-stream",
+}
+
+
+def media_type_for(name: str) -> str:
+    return MEDIA_TYPES.get(Path(name).suffix.lower(), "application/octet-stream")
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        while chunk := fh.read(CHUNK):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+@dataclass(frozen=True)
+class StoredFile:
+    name: str
+    media_type: str
+    size_bytes: int
+    sha256: str
+
+
+class ArtifactStore:
+    def __init__(self, root: Path) -> None:
+        self.root = root.resolve()
+
+    # -- images ---------------------------------------------------------------------------------
+    def image_dir(self, image_id: str) -> Path:
+        return self.root / "images" / image_id
+
+    def image_path(self, image_id: str) -> Path:
+        return self.image_dir(image_id) / "image.mha"
+
+    def image_dicom_files(self, image_id: str) -> tuple[Path, ...]:
+        folder = self.image_dir(image_id) / "dicom"
+        return tuple(sorted(folder.iterdir())) if folder.is_dir() else ()
+
+    def new_staging_dir(self) -> Path:
+        path = self.root / "staging" / uuid.uuid4().hex
+        path.mkdir(parents=True)
+        return path
+
+    def commit_image_dir(self, image_id: str, prepared: Path) -> Path:
+        """Move a fully written image folder into place (same filesystem: atomic rename)."""
+        target = self.image_dir(image_id)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(prepared, target)
+        return target
+
+    def delete_image(self, image_id: str) -> None:
+        shutil.rmtree(self.image_dir(image_id), ignore_errors=True)
+
+    # -- job artifacts ------------------------------------------------------------------------------
+    def job_dir(self, job_id: str) -> Path:
+        return self.root / "artifacts" / job_id
+
+    def work_dir(self, job_id: str, attempt: int) -> Path:
+        path = self.root / "work" / job_id / f"attempt-{attempt}"
+        shutil.rmtree(path, ignore_errors=True)
+        path.mkdir(parents=True)
+        return path
+
+    def put_job_artifacts(self, job_id: str, files: list[tuple[str, Path, str]]) -> list[StoredFile]:
+        """Copy ``(name, path, media_type)`` files in as one set, replacing an earlier attempt's set."""
+        final = self.job_dir(job_id)
+        tmp = final.with_name(f".{job_id}.{uuid.uuid4().hex}")
+        tmp.mkdir(parents=True)
+        stored = []
+        try:
+            for name, path, media_type in files:
+                if Path(name).name != name or name.startswith("."):
+                    msg = f"artifact names must be plain file names, got {name!r}"
+                    raise ValueError(msg)
+                shutil.copyfile(path, tmp / name)
+                stored.append(StoredFile(name, media_type, (tmp / name).stat().st_size, sha256_file(tmp / name)))
+            old = final.with_name(f".{job_id}.old.{uuid.uuid4().hex}")
+            if final.exists():
+                os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return stored
+
+    def artifact_path(self, job_id: str, name: str) -> Path | None:
+        if Path(name).name != name or name.startswith("."):
+            return None
+        path = self.job_dir(job_id) / name
+        return path if path.is_file() else None
+
+    def writable(self) -> bool:
+        probe = self.root / "staging" / f".probe-{uuid.uuid4().hex}"
+        try:
+            probe.write_bytes(b"ok")
+            probe.unlink()
+            return True
+        except OSError:
+            return False

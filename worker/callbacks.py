@@ -1,0 +1,75 @@
+"""Signed job callbacks: the final job record POSTed to ``callback_url``, each attempt recorded.
+
+Signature: ``X-Registrar-Signature: sha256=<hex HMAC-SHA256(tenant secret, f"{timestamp}." + body)>``
+with ``X-Registrar-Timestamp`` (Unix seconds). Redirects are not followed and the host must still be
+in ``REGISTRAR_CALLBACK_ALLOWED_HOSTS`` when the callback is sent (no open SSRF).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import time
+from urllib.parse import urlsplit
+
+import httpx
+
+from service.schemas import job_public
+from service.store import jobs as job_rows
+from service.store.db import session_scope
+from service.store.models import Delivery, Job
+from worker.context import WorkerContext
+
+
+def sign(secret: str, timestamp: int, body: bytes) -> str:
+    mac = hmac.new(secret.encode(), f"{timestamp}.".encode() + body, hashlib.sha256)
+    return f"sha256={mac.hexdigest()}"
+
+
+def _host_allowed(url: str, allowed: frozenset[str]) -> bool:
+    parts = urlsplit(url)
+    host = (parts.hostname or "").lower()
+    return parts.scheme in ("http", "https") and (host in allowed or f"{host}:{parts.port}" in allowed)
+
+
+def deliver(ctx: WorkerContext, job_id: str, *, attempt: int) -> str:
+    """One delivery attempt: ``"done"``, ``"retry"`` (transient failure) or ``"skip"`` (nothing to send)."""
+    with session_scope(ctx.sessionmaker) as session:
+        job = session.get(Job, job_id)
+        if job is None or not job.callback_url or job.status not in job_rows.FINAL:
+            return "skip"
+        history = job_rows.deliveries(session, job_id)
+        if any(d.delivered and d.status == job.status for d in history):
+            return "skip"
+        body = job_public(job, history).model_dump_json().encode()
+        url, status, tenant = job.callback_url, job.status, job.tenant
+    record = Delivery(job_id=job_id, status=status, attempt=attempt)
+    outcome = "retry"
+    start = time.perf_counter()
+    if not _host_allowed(url, ctx.settings.allowed_callback_hosts):
+        record.error = "callback host is no longer allowed"
+        outcome = "skip"
+    else:
+        timestamp = int(time.time())
+        headers = {
+            "Content-Type": "application/json",
+            "User-Agent": "registrar-callback/1",
+            "X-Registrar-Timestamp": str(timestamp),
+            "X-Registrar-Signature": sign(ctx.settings.callback_secret(tenant), timestamp, body),
+            "X-Registrar-Job": job_id,
+            "X-Registrar-Attempt": str(attempt),
+        }
+        try:
+            response = httpx.post(url, content=body, headers=headers, timeout=ctx.settings.callback_timeout_s,
+                                  follow_redirects=False)
+            record.response_status = response.status_code
+            if 200 <= response.status_code < 300:
+                record.delivered, outcome = True, "done"
+            else:
+                record.error = f"HTTP {response.status_code}"
+        except httpx.HTTPError as exc:
+            record.error = f"{type(exc).__name__}: {exc}"[:500]
+    record.seconds = time.perf_counter() - start
+    with session_scope(ctx.sessionmaker) as session:
+        job_rows.record_delivery(session, record)
+    return outcome

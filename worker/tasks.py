@@ -1,0 +1,168 @@
+"""Thin Celery tasks: claim the job in the database, run its pipeline in a scratch directory, store outputs.
+
+Every task is idempotent: a redelivered message whose job is already claimed, finished or cancelled
+does nothing. Job state lives in the database; the broker carries only ``{"job_id": …}``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import os
+import shutil
+import threading
+
+import traceback
+from datetime import timedelta
+from typing import Any
+
+from celery import current_app, shared_task
+
+from service.problems import problem
+from service.schemas import RunJob
+from service.store import jobs as job_rows
+from service.store.db import session_scope
+from service.store.models import ArtifactRow, Image, JobInput, utcnow
+from worker.context import WorkerContext, context
+
+log = logging.getLogger("registrar.worker")
+
+
+class _Heartbeat(threading.Thread):
+    """Refreshes the job's heartbeat every ``interval`` seconds while the pipeline runs."""
+
+    def __init__(self, ctx: WorkerContext, job_id: str) -> None:
+        super().__init__(daemon=True, name=f"heartbeat-{job_id}")
+        self.ctx, self.job_id = ctx, job_id
+        self.stopped = threading.Event()
+
+    def run(self) -> None:
+        while not self.stopped.wait(self.ctx.settings.heartbeat_interval_s):
+            try:
+                with session_scope(self.ctx.sessionmaker) as session:
+                    job_rows.heartbeat(session, self.job_id, self.ctx.worker_id)
+            except Exception:  # noqa: BLE001 - a missed beat is retried at the next interval
+                log.warning("heartbeat failed for job %s", self.job_id, exc_info=True)
+
+
+def _reporter(ctx: WorkerContext, job_id: str):
+    from worker.pipelines.base import Cancelled
+
+    def report(stage: str, fraction: float) -> None:
+        with session_scope(ctx.sessionmaker) as session:
+            cancel = job_rows.set_progress(session, job_id, ctx.worker_id, stage, fraction)
+        if cancel is None or cancel:
+            raise Cancelled(stage)
+
+    return report
+
+
+def _load_inputs(ctx: WorkerContext, job_id: str, job_inputs: dict[str, Any]):
+    from worker.imaging.io import load_canonical, meta_from_json
+    from worker.pipelines.base import PipelineInput
+
+    with session_scope(ctx.sessionmaker) as session:
+        links = {link.role: link.image_id for link in session.query(JobInput).filter(JobInput.job_id == job_id)}
+        metas = {row.id: row.meta for row in session.query(Image).filter(Image.id.in_(list(links.values())))}
+
+    def one(role: str) -> PipelineInput:
+        image_id = links.get(role)
+        if image_id is None or image_id not in metas:
+            raise LookupError(role)
+        return PipelineInput(
+            image=load_canonical(ctx.store.image_path(image_id)),
+            meta=meta_from_json(metas[image_id]),
+            dicom_files=ctx.store.image_dicom_files(image_id),
+        )
+
+    inputs: dict[str, Any] = {}
+    for name, value in job_inputs.items():
+        inputs[name] = [one(f"{name}[{i}]") for i in range(len(value))] if isinstance(value, list) else one(name)
+    return inputs
+
+
+def _finish(ctx: WorkerContext, job_id: str, **values: Any) -> None:
+    with session_scope(ctx.sessionmaker) as session:
+        job_rows.finish(session, job_id, ctx.worker_id, **values)
+    deliver_callback.delay(job_id=job_id)
+
+
+@shared_task(name="registrar.run_job", acks_late=True, reject_on_worker_lost=True, ignore_result=True)
+def run_job(**payload: Any) -> None:
+    """Run one job by id (payload: :class:`service.schemas.RunJob`)."""
+    from worker.pipelines import PIPELINES
+    from worker.pipelines.base import Cancelled, PipelineError, Progress
+
+    job_id = RunJob.model_validate(payload).job_id
+    settings = current_app.conf.registrar_settings
+    ctx = context(settings)
+    stale_before = utcnow() - timedelta(seconds=settings.heartbeat_timeout_s)
+    with session_scope(ctx.sessionmaker) as session:
+        job = job_rows.claim(session, job_id, ctx.worker_id, stale_before=stale_before)
+        if job is None:
+            log.info("job %s not claimable (taken, finished, cancelled or out of attempts); message dropped", job_id)
+            return
+        pipeline, inputs_json, params_json, attempt = job.pipeline, job.inputs, job.params, job.attempts
+    log.info("job %s attempt %d: %s", job_id, attempt, pipeline)
+    beat = _Heartbeat(ctx, job_id)
+    beat.start()
+    workdir = ctx.store.work_dir(job_id, attempt)
+    console = io.StringIO()
+    progress = Progress(_reporter(ctx, job_id))
+    cwd = os.getcwd()
+    try:
+        spec = PIPELINES[pipeline]
+        params = spec.load_params_model().model_validate(params_json)
+        progress("loading", 0.0)
+        inputs = _load_inputs(ctx, job_id, inputs_json)
+        os.chdir(workdir)  # anything that writes into the working directory (elastix) writes into scratch
+        with contextlib.redirect_stdout(console):
+            outcome = spec.load_run()(inputs, params, progress, workdir / "out")
+        progress("storing", 0.99)
+        stored = ctx.store.put_job_artifacts(job_id, [(a.name, a.path, a.media_type) for a in outcome.artifacts])
+        with session_scope(ctx.sessionmaker) as session:
+            session.query(ArtifactRow).filter(ArtifactRow.job_id == job_id).delete()
+            session.add_all(
+                ArtifactRow(job_id=job_id, name=f.name, media_type=f.media_type, size_bytes=f.size_bytes, sha256=f.sha256)
+                for f in stored
+            )
+        result = {**outcome.summary, "artifacts": [f.name for f in stored]}
+        _finish(ctx, job_id, status="succeeded", result=result, log=console.getvalue()[-200_000:],
+                stage_seconds=progress.stage_seconds)
+    except Cancelled:
+        _finish(ctx, job_id, status="cancelled", log=console.getvalue()[-200_000:])
+    except PipelineError as exc:
+        errors = [{"field": exc.field, "reason": exc.detail}] if exc.field else []
+        _finish(ctx, job_id, status="failed", error=problem(422, exc.code, exc.detail, errors=errors + exc.errors),
+                log=console.getvalue()[-200_000:])
+    except Exception:  # noqa: BLE001 - an unexpected failure is a bug: record it, do not retry
+        log.exception("job %s failed unexpectedly", job_id)
+        _finish(ctx, job_id, status="failed",
+                error=problem(500, "internal-error", "the pipeline failed unexpectedly; see the job log"),
+                log=(console.getvalue() + "\n" + traceback.format_exc())[-200_000:])
+    finally:
+        os.chdir(cwd)
+        beat.stopped.set()
+        shutil.rmtree(workdir, ignore_errors=True)
+
+
+@shared_task(name="registrar.deliver_callback", bind=True, acks_late=True, ignore_result=True)
+def deliver_callback(self, *, job_id: str, attempt: int = 1) -> None:
+    """POST the final job record to its ``callback_url``, signed; retried with exponential backoff."""
+    from worker.callbacks import deliver
+
+    settings = current_app.conf.registrar_settings
+    ctx = context(settings)
+    outcome = deliver(ctx, job_id, attempt=attempt)
+    if outcome == "retry" and attempt < settings.callback_max_attempts:
+        delay = settings.callback_backoff_s * 2 ** (attempt - 1)
+        deliver_callback.apply_async(kwargs={"job_id": job_id, "attempt": attempt + 1}, countdown=delay)
+
+
+def enqueue(app, job_id: str) -> None:
+    """Send the run message for ``job_id`` (used by the API and the reaper)."""
+    app.send_task("registrar.run_job", kwargs=RunJob(job_id=job_id).model_dump(), queue="registrar")
+
+
+__all__ = ["deliver_callback", "enqueue", "run_job"]
