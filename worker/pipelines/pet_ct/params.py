@@ -1,0 +1,132 @@
+"""Parameters of the ``pet-ct`` pipeline: the contract's ``params`` object as a frozen pydantic model.
+
+All fields are optional (CONTRACT.md, ``pet-ct``). Points are LPS mm in the physical space of the
+uploaded image they belong to (``fixed`` = CT, ``moving`` = PET), as the image records report it.
+Validation errors name the offending field through pydantic's error location (``loc``).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationInfo, field_validator, model_validator
+
+from worker.pipelines.pet_ct.landmarks import degeneracy
+
+Point = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+Intensity = float | Literal["auto"]
+Factor = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+#: Point pairs a landmark registration needs at least (the contract asks for 4 whatever the model).
+MIN_LANDMARKS = 4
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class PointPairs(_Frozen):
+    """Corresponding points: ``fixed_mm[i]`` (CT, LPS mm) corresponds to ``moving_mm[i]`` (PET, LPS mm)."""
+
+    fixed_mm: tuple[Point, ...] = Field(min_length=1)
+    moving_mm: tuple[Point, ...] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _equal_counts(self) -> PointPairs:
+        if len(self.fixed_mm) != len(self.moving_mm):
+            msg = (
+                f"fixed_mm and moving_mm must hold the same number of points, "
+                f"got {len(self.fixed_mm)} and {len(self.moving_mm)}"
+            )
+            raise ValueError(msg)
+        return self
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(fixed, moving)`` as float (n, 3) arrays, LPS mm."""
+        return np.array(self.fixed_mm, dtype=float), np.array(self.moving_mm, dtype=float)
+
+
+class Thresholds(_Frozen):
+    """Binarisation thresholds on the 0–255 rescaled intensity range, or ``"auto"`` (chosen from the image)."""
+
+    ct: Intensity = "auto"
+    pet: Intensity = "auto"
+
+    @field_validator("ct", "pet")
+    @classmethod
+    def _on_byte_range(cls, value: Intensity) -> Intensity:
+        if value != "auto" and not 0 <= value <= 255:
+            msg = f"threshold must be 'auto' or a number in [0, 255], got {value}"
+            raise ValueError(msg)
+        return value
+
+
+class FusionParams(_Frozen):
+    """Alpha-blending weights of the fusion images (thesis eq. 2.3; defaults 0.4 CT, 0.6 PET)."""
+
+    alpha_ct: float = Field(default=0.4, ge=0.0, le=1.0)
+    alpha_pet: float = Field(default=0.6, ge=0.0, le=1.0)
+
+
+class PetCtParams(_Frozen):
+    """Everything a ``pet-ct`` job may set.
+
+    - ``method``: ``"mi-3d"`` (default), ``"mi-slice"`` or ``"landmarks"`` (needs ``landmarks``).
+    - ``scale`` ``[sx, sy, sz]`` > 0 and ``fov_offset_mm`` ``[dx, dy, dz]``: geometry corrections used
+      by the MI methods' pre-alignment. They are refused with ``method: "landmarks"``: landmark
+      coordinates are read in the uploaded images' physical spaces, where an affine fit already
+      absorbs a wrong PET spacing, so applying either would silently change what the points mean.
+    - ``thresholds`` ``{ct, pet}`` (each on 0–255 or ``"auto"``; the whole field may also be
+      ``"auto"``), ``fill_holes``: binarisation of the MI methods.
+    - ``landmarks``: at least 4 point pairs; for ``landmark_transform: "affine"`` (default) neither
+      set may be coplanar, for ``"rigid"`` neither may be collinear.
+    - ``validation_points``: at least 1 pair, for the error report (thesis eqs. 2.4–2.7).
+    - ``fusion``: alpha-blending weights in [0, 1].
+    """
+
+    method: Literal["mi-3d", "mi-slice", "landmarks"] = "mi-3d"
+    # --- landmark method (declared before the fields whose validators read it) ---
+    landmark_transform: Literal["affine", "rigid"] = "affine"
+
+    scale: tuple[Factor, Factor, Factor] | None = None
+    thresholds: Thresholds = Thresholds()
+    fill_holes: bool = True
+    fov_offset_mm: Point | None = None
+    landmarks: PointPairs | None = Field(default=None, validate_default=True)
+    validation_points: PointPairs | None = None
+    fusion: FusionParams = FusionParams()
+
+    # --- mutual-information methods (mi-3d, mi-slice): their fields go here ---
+
+    @field_validator("thresholds", mode="before")
+    @classmethod
+    def _auto_thresholds(cls, value: object) -> object:
+        return {"ct": "auto", "pet": "auto"} if value == "auto" else value
+
+    @field_validator("scale", "fov_offset_mm")
+    @classmethod
+    def _not_for_landmarks(cls, value: tuple[float, float, float] | None, info: ValidationInfo) -> object:
+        if value is not None and info.data.get("method") == "landmarks":
+            msg = f"not used by method 'landmarks' (points are in the uploaded images' spaces), got {list(value)}"
+            raise ValueError(msg)
+        return value
+
+    @field_validator("landmarks")
+    @classmethod
+    def _landmark_method(cls, value: PointPairs | None, info: ValidationInfo) -> PointPairs | None:
+        if info.data.get("method") != "landmarks":
+            return value
+        if value is None:
+            msg = "required when method is 'landmarks', got none"
+            raise ValueError(msg)
+        if len(value.fixed_mm) < MIN_LANDMARKS:
+            msg = f"at least {MIN_LANDMARKS} point pairs are needed, got {len(value.fixed_mm)}"
+            raise ValueError(msg)
+        transform = info.data.get("landmark_transform", "affine")
+        for name, points in zip(("fixed_mm", "moving_mm"), value.arrays(), strict=True):
+            reason = degeneracy(points, transform=transform)
+            if reason is not None:
+                msg = f"{name}: {reason}"
+                raise ValueError(msg)
+        return value
