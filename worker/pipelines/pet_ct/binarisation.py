@@ -1,0 +1,76 @@
+"""Binarisation: min–max rescale to 0–255, then threshold (thesis §2.2.1: 18 CT, 20 PET, or Otsu).
+
+The rescale is the volume's own min–max: v' = 255 (v − min) / (max − min), computed over the
+volume as it is binarised (for the MI methods that is the working-grid volume). A voxel is
+foreground when v' > threshold (strictly, as the thesis' ε). ``"auto"`` takes Otsu's threshold
+on the 256-bin histogram of the rescaled values (the thesis' "future work": a threshold derived
+from the intensity statistics).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import SimpleITK as sitk
+
+from worker.pipelines.base import PipelineError
+
+#: The thesis' thresholds on the 0–255 rescaled range.
+THESIS_THRESHOLDS = {"ct": 18.0, "pet": 20.0}
+
+
+@dataclass(frozen=True)
+class Binarised:
+    """A 0/1 uint8 mask on the input's grid, the threshold used (0–255 scale) and the foreground fraction."""
+
+    mask: sitk.Image
+    threshold: float
+    foreground_fraction: float
+
+
+def rescale_255(values: np.ndarray) -> np.ndarray:
+    """Min–max rescale to [0, 255] as float32 (a constant volume maps to all zeros)."""
+    v = np.asarray(values, dtype=np.float32)
+    lo, hi = float(v.min()), float(v.max())
+    if hi <= lo:
+        return np.zeros_like(v)
+    return (v - np.float32(lo)) * np.float32(255.0 / (hi - lo))
+
+
+def otsu_255(rescaled: np.ndarray) -> float:
+    """Otsu's threshold of values on [0, 255] from a 256-bin histogram (returned as a bin edge)."""
+    hist, edges = np.histogram(rescaled, bins=256, range=(0.0, 255.0))
+    p = hist.astype(float) / max(hist.sum(), 1)
+    omega = np.cumsum(p)
+    centres = (edges[:-1] + edges[1:]) / 2.0
+    mu = np.cumsum(p * centres)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        between = (mu[-1] * omega - mu) ** 2 / (omega * (1.0 - omega))
+    between[~np.isfinite(between)] = -1.0
+    return float(edges[int(np.argmax(between)) + 1])
+
+
+def binarise(*, image: sitk.Image, threshold: float | str, which: str) -> Binarised:
+    """Threshold ``image`` on its 0–255 rescaled range; ``which`` is ``"ct"`` or ``"pet"`` (for messages).
+
+    Raises ``PipelineError("empty-mask" | "full-mask", …, field="params.thresholds")`` when no
+    voxel or every voxel is foreground.
+    """
+    values = rescale_255(sitk.GetArrayViewFromImage(image))
+    used = otsu_255(values) if threshold == "auto" else float(threshold)
+    if not np.isfinite(used) or not 0.0 <= used <= 255.0:
+        msg = f"threshold must be 'auto' or in [0, 255], got {threshold}"
+        raise ValueError(msg)
+    fg = values > np.float32(used)
+    fraction = float(fg.mean())
+    label = f"{which.upper()} threshold {used:.1f}" + (" (auto, Otsu)" if threshold == "auto" else "")
+    if fraction == 0.0:
+        raise PipelineError("empty-mask", f"{label} on the 0-255 rescaled range leaves no foreground voxel",
+                            field="params.thresholds")
+    if fraction == 1.0:
+        raise PipelineError("full-mask", f"{label} on the 0-255 rescaled range makes every voxel foreground",
+                            field="params.thresholds")
+    mask = sitk.GetImageFromArray(fg.astype(np.uint8))
+    mask.CopyInformation(image)
+    return Binarised(mask=mask, threshold=used, foreground_fraction=fraction)

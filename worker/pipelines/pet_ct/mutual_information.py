@@ -1,0 +1,378 @@
+"""Mutual-information registration of binarised CT/PET (thesis methods 1 and 2: ``mi-slice``, ``mi-3d``).
+
+Steps, each recorded in the report with its parameters and wall time:
+
+1. ``prealign`` — initial fixed → moving translation from ``fov_offset_mm`` or the centres of mass
+   of the binarised objects (:mod:`.prealign`);
+2. ``scaling`` — PET header spacing × ``scale`` (centre kept), CT block-averaged to the working grid,
+   PET resampled onto it with a cubic B-spline through the initial translation (:mod:`.scaling`);
+3. ``binarisation`` — min–max rescale to 0–255 and thresholds (:mod:`.binarisation`);
+4. ``hole_filling`` — 3D plus slice-wise 2D fill (:mod:`.hole_filling`), when ``fill_holes``;
+5. ``registration`` — SimpleElastix on the two masks: ``mi-3d`` a 3D transform, ``mi-slice`` a 2D
+   rigid transform on the central axial slice applied to every slice (it cannot correct z);
+   optional ``refine: "intensity"`` (a last rigid pass on the working-grid intensities) and
+   ``nonrigid`` (a B-spline step; the 4×4 is then the linear part and the deformation field is an
+   artifact).
+
+The returned ``matrix`` maps fixed (CT) LPS mm to moving (PET) LPS mm in the UPLOADED PET's header
+space: ``header_from_true · T(t0) · M_elastix`` — so a ``scale`` other than 1 makes it affine.
+The elastix ``TransformParameters.txt`` artifact, by contrast, lives in the pre-aligned working
+space (CT working grid → PET resampled through ``t0``); the report says so.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import SimpleITK as sitk
+
+from worker.imaging.elastix import ElastixRun, final_metric_values, run_elastix, transform_map_to_matrix
+from worker.pipelines.base import Artifact, Progress
+from worker.pipelines.pet_ct.binarisation import binarise
+from worker.pipelines.pet_ct.hole_filling import fill_holes
+from worker.pipelines.pet_ct.prealign import initial_translation
+from worker.pipelines.pet_ct.scaling import apply_scale, header_from_true, resample_into, working_grid
+
+_TRANSFORMS = {"rigid": "EulerTransform", "similarity": "SimilarityTransform", "affine": "AffineTransform"}
+_METRICS = {
+    "mi": "AdvancedMattesMutualInformation",
+    "ncc": "AdvancedNormalizedCorrelation",
+    "msd": "AdvancedMeanSquares",
+}
+#: The part of the job's progress this step reports in (pipeline.py owns the rest).
+_PROGRESS_SPAN = (0.05, 0.6)
+
+
+@dataclass(frozen=True)
+class MiSettings:
+    """Tuning of the elastix runs (chosen by measurement with benchmarks/pet_ct.py; see its docstring).
+
+    ``working_spacing_mm``: target voxel size of the working grid (mm); ``shrink`` the pyramid
+    shrink factor per resolution (coarse first, per axis the same); ``iterations`` per resolution;
+    ``samples`` random coordinates per iteration; ``bins`` Mattes histogram bins;
+    ``interpolation_order`` of the B-spline interpolator used during optimisation.
+    """
+
+    working_spacing_mm: float = 0.25
+    shrink: tuple[int, ...] = (4, 2, 1)
+    iterations: tuple[int, ...] = (200, 200, 200)
+    samples: int = 2000
+    bins: int = 32
+    interpolation_order: int = 1
+    refine_iterations: int = 200
+    nonrigid_grid_spacing_mm: float = 5.0
+    nonrigid_iterations: int = 200
+
+
+@dataclass
+class MiResult:
+    """What :func:`register` gives pipeline.py: 4×4 fixed CT LPS mm → moving PET (header) LPS mm."""
+
+    matrix: np.ndarray
+    transform_type: str
+    report: dict[str, Any]
+    artifacts: list[Artifact] = field(default_factory=list)
+
+
+def parameter_map(
+    *,
+    dimension: int,
+    transform: str,
+    metric: str,
+    settings: MiSettings,
+    shrink: Sequence[int] | None = None,
+    iterations: Sequence[int] | None = None,
+) -> dict[str, Any]:
+    """An elastix parameter map (plain dict) for one linear registration pass.
+
+    Euler/Similarity/Affine transform, AdaptiveStochasticGradientDescent, RandomCoordinate
+    sampling, B-spline interpolation, multi-resolution smoothing pyramids with the given shrink
+    factors (per resolution, coarse first).
+    """
+    if transform not in _TRANSFORMS:
+        msg = f"transform must be one of {sorted(_TRANSFORMS)}, got {transform!r}"
+        raise ValueError(msg)
+    if metric not in _METRICS:
+        msg = f"metric must be one of {sorted(_METRICS)}, got {metric!r}"
+        raise ValueError(msg)
+    shrink = tuple(shrink or settings.shrink)
+    iterations = tuple(iterations or settings.iterations)
+    if len(iterations) != len(shrink):
+        msg = f"one iteration count per resolution is needed, got {len(iterations)} for {len(shrink)}"
+        raise ValueError(msg)
+    return {
+        "Registration": "MultiResolutionRegistration",
+        "FixedImagePyramid": "FixedRecursiveImagePyramid",
+        "MovingImagePyramid": "MovingRecursiveImagePyramid",
+        "NumberOfResolutions": len(shrink),
+        "ImagePyramidSchedule": [s for s in shrink for _ in range(dimension)],
+        "Transform": _TRANSFORMS[transform],
+        "AutomaticScalesEstimation": True,
+        "AutomaticTransformInitialization": False,
+        "HowToCombineTransforms": "Compose",
+        "Metric": _METRICS[metric],
+        "NumberOfHistogramBins": settings.bins,
+        "Optimizer": "AdaptiveStochasticGradientDescent",
+        "AutomaticParameterEstimation": True,
+        "MaximumNumberOfIterations": list(iterations),
+        "ImageSampler": "RandomCoordinate",
+        "NumberOfSpatialSamples": settings.samples,
+        "NewSamplesEveryIteration": True,
+        "CheckNumberOfSamples": True,
+        "MaximumNumberOfSamplingAttempts": 8,
+        "Interpolator": "BSplineInterpolator",
+        "BSplineInterpolationOrder": settings.interpolation_order,
+        "ResampleInterpolator": "FinalBSplineInterpolator",
+        "FinalBSplineInterpolationOrder": 3,
+        "Resampler": "DefaultResampler",
+        "DefaultPixelValue": 0,
+        "FixedInternalImagePixelType": "float",
+        "MovingInternalImagePixelType": "float",
+        "ResultImageFormat": "nii",
+    }
+
+
+def _central_slice(image: sitk.Image, k: int) -> sitk.Image:
+    """Axial slice ``k`` (z index) as a 2D image keeping x/y spacing and origin (LPS mm)."""
+    size = list(image.GetSize())
+    return sitk.Extract(image, [size[0], size[1], 0], [0, 0, k])
+
+
+def _slice_to_3d(m2: np.ndarray) -> np.ndarray:
+    """Embed a 2D (x, y) homogeneous transform as a 3D one that leaves z unchanged."""
+    m = np.eye(4)
+    m[:2, :2] = m2[:2, :2]
+    m[:2, 3] = m2[:2, 2]
+    return m
+
+
+def _linear_matrix(run: ElastixRun, dimension: int) -> np.ndarray:
+    """Compose the linear maps of one run (elastix applies the first map first to a fixed point)."""
+    total = np.eye(dimension + 1)
+    for tmap in run.transform_maps:
+        if tmap["Transform"][0] != "BSplineTransform":
+            total = transform_map_to_matrix(tmap) @ total
+    return total
+
+
+def _save_mask_png(mask: sitk.Image, path: Path) -> Path:
+    from PIL import Image
+
+    arr = sitk.GetArrayViewFromImage(mask)
+    Image.fromarray((arr[arr.shape[0] // 2] > 0).astype(np.uint8) * 255).save(path)
+    return path
+
+
+def _metric_plot(runs: Sequence[tuple[str, ElastixRun]], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    start = 0
+    for name, run in runs:
+        for k, levels in enumerate(run.metric_values):
+            for r, values in enumerate(levels):
+                xs = np.arange(start, start + len(values))
+                ax.plot(xs, values, label=f"{name} map {k} R{r}")
+                start += len(values)
+    ax.set_xlabel("iteration (all resolutions in sequence)")
+    ax.set_ylabel("metric value (elastix minimises)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _deformation_field(
+    *, run: ElastixRun, reference: sitk.Image, outer: np.ndarray, t0: np.ndarray, path: Path
+) -> Path:
+    """Write the displacement field u (mm, LPS) on the CT working grid: p + u(p) is the PET header point."""
+    tfx = sitk.TransformixImageFilter()
+    vec = sitk.VectorOfParameterMap()
+    for tmap in run.transform_maps:
+        m = sitk.ParameterMap()
+        for key, value in tmap.items():
+            m[key] = value
+        vec.append(m)
+    tfx.SetTransformParameterMap(vec)
+    tfx.SetMovingImage(reference)
+    tfx.ComputeDeformationFieldOn()
+    tfx.SetOutputDirectory(str(path.parent))
+    tfx.LogToConsoleOff()
+    tfx.LogToFileOff()
+    tfx.Execute()
+    disp = sitk.GetArrayFromImage(tfx.GetDeformationField()).astype(np.float64)  # (z, y, x, 3)
+    size = reference.GetSize()
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in size[::-1]], indexing="ij")[::-1], axis=-1).astype(float)
+    d = np.asarray(reference.GetDirection()).reshape(3, 3) * np.asarray(reference.GetSpacing())
+    p = idx @ d.T + np.asarray(reference.GetOrigin())
+    q = (p + disp + t0) @ outer[:3, :3].T + outer[:3, 3]
+    field_img = sitk.GetImageFromArray((q - p).astype(np.float32), isVector=True)
+    field_img.CopyInformation(reference)
+    sitk.WriteImage(field_img, str(path))
+    for leftover in path.parent.glob("deformationField.*"):
+        leftover.unlink()
+    return path
+
+
+def register(
+    *,
+    fixed: sitk.Image,
+    moving: sitk.Image,
+    params: Any,
+    progress: Progress | Callable[[str, float], None],
+    workdir: Path,
+    settings: MiSettings | None = None,
+) -> MiResult:
+    """Register PET (``moving``) to CT (``fixed``) by MI on binarised, hole-filled volumes.
+
+    ``params`` is a ``PetCtParams`` (fields read: ``method``, ``scale``, ``thresholds``,
+    ``fill_holes``, ``fov_offset_mm``, ``transform``, ``metric``, ``refine``, ``nonrigid``).
+    Files are written only under ``workdir``. Returns the 4×4 fixed → moving matrix (LPS mm),
+    its type, the step report and the artifacts.
+    """
+    settings = settings or MiSettings()
+    workdir = Path(workdir)
+    method = params.method
+    transform = getattr(params, "transform", "rigid")
+    metric = getattr(params, "metric", "mi")
+    refine = getattr(params, "refine", None)
+    nonrigid = bool(getattr(params, "nonrigid", False))
+    if method == "mi-slice" and transform != "rigid":
+        msg = f"mi-slice registers a 2D rigid transform on the central slice, got transform {transform!r}"
+        raise ValueError(msg)
+    steps: list[dict[str, Any]] = []
+    lo, hi = _PROGRESS_SPAN
+
+    def step(name: str, index: int, start: float, **step_params: Any) -> None:
+        steps.append({"step": name, "params": step_params, "seconds": round(time.perf_counter() - start, 4)})
+        progress(f"register:{name}", lo + (hi - lo) * index / 5.0)
+
+    thresholds = {k: getattr(params.thresholds, k) for k in ("ct", "pet")}
+
+    # 1. pre-alignment (and the CT working grid it needs for centres of mass)
+    t = time.perf_counter()
+    moving_true = apply_scale(image=moving, scale=params.scale)
+    fixed_w = working_grid(image=fixed, spacing_mm=settings.working_spacing_mm)
+    masks = None
+    if params.fov_offset_mm is None:
+        masks = (binarise(image=fixed_w, threshold=thresholds["ct"], which="ct"),
+                 binarise(image=moving_true, threshold=thresholds["pet"], which="pet"))
+    t0, source = initial_translation(
+        fixed=fixed, moving=moving_true, fov_offset_mm=params.fov_offset_mm,
+        fixed_mask=masks[0].mask if masks else None, moving_mask=masks[1].mask if masks else None,
+    )
+    step("prealign", 1, t, source=source, translation_mm=[round(float(v), 4) for v in t0])
+
+    # 2. scaling / resampling onto the working grid
+    t = time.perf_counter()
+    moving_w = resample_into(moving=moving_true, reference=fixed_w, translation_mm=t0)
+    step("scaling", 2, t, scale=list(params.scale) if params.scale else None,
+         pet_spacing_mm=[round(v, 5) for v in moving_true.GetSpacing()],
+         working_spacing_mm=[round(v, 5) for v in fixed_w.GetSpacing()],
+         working_size=list(fixed_w.GetSize()), interpolation="bspline3")
+
+    # 3. binarisation
+    t = time.perf_counter()
+    ct_bin = binarise(image=fixed_w, threshold=thresholds["ct"], which="ct")
+    pet_bin = binarise(image=moving_w, threshold=thresholds["pet"], which="pet")
+    step("binarisation", 3, t, range="min-max to 0-255",
+         thresholds={"ct": round(ct_bin.threshold, 3), "pet": round(pet_bin.threshold, 3)},
+         requested={k: v for k, v in thresholds.items()},
+         foreground_fraction={"ct": round(ct_bin.foreground_fraction, 5), "pet": round(pet_bin.foreground_fraction, 5)})
+
+    # 4. hole filling
+    t = time.perf_counter()
+    ct_mask, pet_mask = ct_bin.mask, pet_bin.mask
+    if params.fill_holes:
+        ct_mask, pet_mask = fill_holes(mask=ct_mask), fill_holes(mask=pet_mask)
+    step("hole_filling", 4, t, enabled=bool(params.fill_holes), mode="3d+axial-2d")
+
+    # 5. registration
+    t = time.perf_counter()
+    runs: list[tuple[str, ElastixRun]] = []
+    fixed_reg = sitk.Cast(ct_mask, sitk.sitkFloat32)
+    moving_reg = sitk.Cast(pet_mask, sitk.sitkFloat32)
+    if method == "mi-slice":
+        k = fixed_w.GetSize()[2] // 2
+        pmap = parameter_map(dimension=2, transform="rigid", metric=metric, settings=settings)
+        run = run_elastix(fixed=_central_slice(fixed_reg, k), moving=_central_slice(moving_reg, k),
+                          parameter_maps=[pmap], output_dir=workdir / "elastix" / "slice")
+        runs.append(("slice", run))
+        inner = _slice_to_3d(_linear_matrix(run, 2))
+        slice_info: dict[str, Any] = {"central_slice_index": k,
+                                      "central_slice_z_mm": round(fixed_w.TransformIndexToPhysicalPoint((0, 0, k))[2], 4)}
+    else:
+        pmap = parameter_map(dimension=3, transform=transform, metric=metric, settings=settings)
+        run = run_elastix(fixed=fixed_reg, moving=moving_reg, parameter_maps=[pmap],
+                          output_dir=workdir / "elastix" / "masks")
+        runs.append(("masks", run))
+        inner = _linear_matrix(run, 3)
+        slice_info = {}
+        if refine == "intensity":
+            rmap = parameter_map(dimension=3, transform="rigid", metric="mi", settings=settings,
+                                 shrink=(1,), iterations=(settings.refine_iterations,))
+            run = run_elastix(fixed=fixed_w, moving=moving_w, parameter_maps=[rmap],
+                              output_dir=workdir / "elastix" / "refine", initial_transform=run.transform_paths[-1])
+            runs.append(("refine", run))
+            inner = _linear_matrix(run, 3) @ inner
+        if nonrigid:
+            bmap = parameter_map(dimension=3, transform="rigid", metric=metric, settings=settings,
+                                 shrink=(2, 1), iterations=(settings.nonrigid_iterations,) * 2)
+            bmap.update({"Transform": "BSplineTransform",
+                         "FinalGridSpacingInPhysicalUnits": settings.nonrigid_grid_spacing_mm})
+            run = run_elastix(fixed=fixed_reg, moving=moving_reg, parameter_maps=[bmap],
+                              output_dir=workdir / "elastix" / "nonrigid", initial_transform=run.transform_paths[-1])
+            runs.append(("nonrigid", run))
+    outer = header_from_true(image=moving, scale=params.scale)
+    pre = np.eye(4)
+    pre[:3, 3] = t0
+    matrix = outer @ pre @ inner
+    iterations = {name: [len(v) for levels in r.metric_values for v in levels] for name, r in runs}
+    finals = {name: [round(v, 6) for v in final_metric_values(r)] for name, r in runs}
+    step("registration", 5, t, method=method, transform=transform if method == "mi-3d" else "rigid-2d",
+         metric=metric, refine=refine, nonrigid=nonrigid, settings=asdict(settings), **slice_info)
+
+    # outputs
+    artifacts = []
+    last = runs[-1][1]
+    shutil.copyfile(last.transform_paths[-1], workdir / "TransformParameters.txt")
+    artifacts.append(Artifact("TransformParameters.txt", workdir / "TransformParameters.txt", "text/plain"))
+    (workdir / "elastix.log").write_text("".join(f"===== {name} =====\n{r.log}\n" for name, r in runs))
+    artifacts.append(Artifact("elastix.log", workdir / "elastix.log", "text/plain"))
+    artifacts.append(Artifact("mask_ct.png", _save_mask_png(ct_mask, workdir / "mask_ct.png"), "image/png"))
+    artifacts.append(Artifact("mask_pet.png", _save_mask_png(pet_mask, workdir / "mask_pet.png"), "image/png"))
+    artifacts.append(Artifact("metric_plot.png", _metric_plot(runs, workdir / "metric_plot.png"), "image/png"))
+    if nonrigid:
+        path = _deformation_field(run=last, reference=fixed_w, outer=outer, t0=t0,
+                                  path=workdir / "deformation_field.nii.gz")
+        artifacts.append(Artifact("deformation_field.nii.gz", path, "application/gzip"))
+
+    linear_type = "rigid" if method == "mi-slice" else transform
+    transform_type = linear_type if params.scale is None or np.allclose(params.scale, 1.0) else "affine"
+    report = {
+        "method": method,
+        "steps": steps,
+        "metric": {"name": _METRICS[metric], "final_value": finals[runs[0][0]][-1] if finals[runs[0][0]] else None,
+                   "final_values_per_pass": finals},
+        "iterations_per_resolution": iterations,
+        "registration_seconds": round(sum(r.seconds for _, r in runs), 4),
+        "elastix_space": "TransformParameters.txt maps the CT working grid to the PET resampled through "
+                         "the pre-alignment translation (and scale correction); result.matrix is in the "
+                         "uploaded images' physical spaces",
+    }
+    if nonrigid:
+        report["nonrigid"] = ("matrix is the LINEAR part only; deformation_field.nii.gz holds the full "
+                              "displacement u (mm, LPS) on the CT working grid: p + u(p) is the PET point")
+    if method == "mi-slice":
+        report["limitation"] = "mi-slice finds a 2D rigid transform on the central axial slice; z is not corrected"
+    return MiResult(matrix=matrix, transform_type=transform_type, report=report, artifacts=artifacts)
