@@ -25,8 +25,8 @@ def _tube_volume():
 def test_extraction_and_reconstruction_recover_a_straight_tube():
     volume, tube = _tube_volume()
     mip = maximum_intensity_projection(volume=volume, axis=0)
-    growth = GrowthSettings(background_window_px=11)
-    region = grow_region(contrast=contrast_image(image=mip.image, settings=growth), seeds_rc=np.array([[9, 15]]), settings=growth, field="f")
+    growth = GrowthSettings(background_window_mm=11)
+    region = grow_region(contrast=contrast_image(image=mip.image, pixel_mm=1.0, settings=growth), seeds_rc=np.array([[9, 15]]), settings=growth, field="f")
     assert region.mask[9, 3:27].all()
     assert not region.mask[20, 15]  # the blob is not selected
     extraction = extract_vessel(volume=volume, mip=mip, selection=region.mask, settings=ExtractionSettings())

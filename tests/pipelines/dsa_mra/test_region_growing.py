@@ -12,7 +12,7 @@ from worker.pipelines.dsa_mra.region_growing import (
     vessel_positive,
 )
 
-TOY = GrowthSettings(smoothing_px=0.0, background_window_px=3, max_fraction=0.5)
+TOY = GrowthSettings(smoothing_px=0.0, background_window_mm=3, max_fraction=0.5)
 
 
 def _noisy(shape, rng, amplitude=0.02):
@@ -25,7 +25,7 @@ def test_bright_cross_grows_to_exactly_the_cross():
     cross = np.zeros((7, 7), dtype=bool)
     cross[3, :] = cross[:, 3] = True
     image[cross] += 1.0
-    region = grow_region(contrast=contrast_image(image=image, settings=TOY), seeds_rc=np.array([[3, 1]]), settings=TOY, field="params.mra_seed")
+    region = grow_region(contrast=contrast_image(image=image, pixel_mm=1.0, settings=TOY), seeds_rc=np.array([[3, 1]]), settings=TOY, field="params.mra_seed")
     np.testing.assert_array_equal(region.mask, cross)
 
 
@@ -35,7 +35,7 @@ def test_diagonal_pixels_join_by_eight_connectivity_and_separate_objects_do_not(
     diagonal = np.eye(8, dtype=bool)
     image[2:10, 2:10][diagonal] += 1.0
     image[1, 10] += 1.0  # an isolated bright pixel, not touching the diagonal
-    region = grow_region(contrast=contrast_image(image=image, settings=TOY), seeds_rc=np.array([[2, 2]]), settings=TOY, field="f")
+    region = grow_region(contrast=contrast_image(image=image, pixel_mm=1.0, settings=TOY), seeds_rc=np.array([[2, 2]]), settings=TOY, field="f")
     assert region.mask.sum() == 8
     assert not region.mask[1, 10]
 
@@ -45,8 +45,8 @@ def test_seed_snaps_to_the_vessel_and_seed_lists_unite_branches():
     image = _noisy((20, 20), rng)
     image[5, 2:18] += 1.0
     image[14, 2:18] += 0.5  # a second, fainter vessel: its own seed, its own threshold
-    settings = GrowthSettings(smoothing_px=0.0, background_window_px=3, seed_search_px=2)
-    contrast = contrast_image(image=image, settings=settings)
+    settings = GrowthSettings(smoothing_px=0.0, background_window_mm=3, seed_search_px=2)
+    contrast = contrast_image(image=image, pixel_mm=1.0, settings=settings)
     region = grow_region(contrast=contrast, seeds_rc=np.array([[6, 9], [14, 3]]), settings=settings, field="f")
     np.testing.assert_array_equal(region.seeds[0], [5, 9])
     assert region.mask.sum() == 32
@@ -65,7 +65,7 @@ def test_seed_in_background_is_a_pipeline_error_naming_the_field():
     rng = np.random.default_rng(3)
     image = _noisy((30, 30), rng)
     image[15, 3:27] += 1.0
-    contrast = contrast_image(image=image, settings=TOY)
+    contrast = contrast_image(image=image, pixel_mm=1.0, settings=TOY)
     with pytest.raises(PipelineError) as caught:
         grow_region(contrast=contrast, seeds_rc=np.array([[4, 4]]), settings=TOY, field="params.dsa_seed[0]", seed_labels=["[4, 4]"])
     assert caught.value.code == "seed-outside-vessel"
@@ -79,17 +79,21 @@ def test_region_exploding_into_the_background_is_refused():
     rng = np.random.default_rng(4)
     image = _noisy((30, 30), rng)
     image[:, :20] += 1.0  # a plateau over two thirds of the image, not a vessel
-    settings = GrowthSettings(smoothing_px=0.0, background_window_px=61)
+    settings = GrowthSettings(smoothing_px=0.0, background_window_mm=61)
     with pytest.raises(PipelineError, match="covers"):
-        grow_region(contrast=contrast_image(image=image, settings=settings), seeds_rc=np.array([[15, 10]]), settings=settings, field="f")
+        grow_region(contrast=contrast_image(image=image, pixel_mm=1.0, settings=settings), seeds_rc=np.array([[15, 10]]), settings=settings, field="f")
 
 
-def test_automatic_seed_prefers_a_long_vessel_to_a_brighter_blob():
+def test_automatic_seed_is_on_the_widest_vessel_not_on_a_brighter_speck():
     rng = np.random.default_rng(5)
     image = _noisy((80, 80), rng)
-    rows, cols = np.mgrid[:80, :80]
-    image[(rows - 20) ** 2 + (cols - 20) ** 2 <= 36] += 1.0  # bright compact blob
-    image[60:63, 5:75] += 0.6  # long, fainter tube
-    settings = GrowthSettings(smoothing_px=0.0, background_window_px=21, auto_smoothing_px=1.0)
-    r, c = automatic_seed(contrast=contrast_image(image=image, settings=settings), settings=settings)
-    assert 60 <= r <= 62 and 5 <= c < 75
+    image[20, 20] += 3.0  # a single very bright pixel (noise spike)
+    image[40:43, 5:75] += 0.4  # a thin vessel
+    image[58:65, 5:75] += 0.6  # the widest vessel
+    settings = GrowthSettings(auto_smoothing_mm=2.0)
+    r, c = automatic_seed(image=image, pixel_mm=1.0, settings=settings)
+    assert 58 <= r <= 64 and 5 <= c < 75
+    volume = np.zeros((20, 20, 20))
+    volume[10, 10, 3:17] = 1.0
+    volume[4:7, 4:7, 3:17] = 0.8
+    assert automatic_seed(image=volume, pixel_mm=[0.5, 0.5, 0.5], settings=settings)[:2] == (5, 5)

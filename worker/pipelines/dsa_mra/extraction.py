@@ -7,11 +7,15 @@ grown in 3D (``connectivity`` 6 or 26) through voxels that
 
 - lie under the selection (its footprint along the MIP axis, dilated by ``footprint_margin_px``
   so the vessel wall is not cut where the 2D region edge was drawn), and
-- are at least ``background + contrast_fraction · (level − background)``, where ``level`` is the
-  median MIP value of the selection and ``background`` the median of the whole volume (mostly
-  non-vessel voxels in an angiogram): the same half-contrast rule as the 2D region growing.
+- match the MIP value of their own ray: ``f(v) >= M(p) − tolerance · (M(p) − background)``, with
+  ``M(p)`` the MIP value of the voxel's pixel (for the dilated margin, the largest MIP value of
+  the selection within the margin) and ``background`` the median of the whole volume (mostly
+  non-vessel voxels in an angiogram).
 
-The result is the seed set of the fuzzy-connectedness reconstruction.
+The tolerance is tight (a quarter of the contrast by default): the result is the *seed set* of the
+fuzzy-connectedness reconstruction, which recovers the vessel wall; a loose tolerance would let
+bright non-vessel tissue that touches the vessel (skin, fat) into the seeds and so into the
+affinity statistics.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ from worker.pipelines.dsa_mra.mip import Mip
 class ExtractionSettings:
     """Settings of the 3D extraction (fraction of the contrast, voxel connectivity, pixels)."""
 
-    contrast_fraction: float = 0.5
+    tolerance: float = 0.25
     connectivity: int = 26
     footprint_margin_px: int = 1
 
@@ -40,11 +44,12 @@ class ExtractionSettings:
 @dataclass(frozen=True)
 class Extraction:
     """``mask``: extracted voxels (bool, volume shape); ``ray_maxima``: (n, 3) array indices of the
-    MIP-maximum voxels of the selected pixels; ``threshold``: intensity threshold used."""
+    MIP-maximum voxels of the selected pixels; ``threshold``: the per-pixel intensity threshold
+    (MIP shape, ``inf`` outside the dilated selection)."""
 
     mask: np.ndarray
     ray_maxima: np.ndarray
-    threshold: float
+    threshold: np.ndarray
 
 
 def footprint(*, mip: Mip, selection: np.ndarray, shape: tuple[int, int, int], margin_px: int) -> np.ndarray:
@@ -69,10 +74,14 @@ def extract_vessel(
     pixels = np.argwhere(select)
     maxima = mip.voxel_indices(pixels)
     background = float(np.median(volume))
-    level = float(np.median(mip.image[select]))
-    threshold = background + settings.contrast_fraction * (level - background)
-    allowed = footprint(mip=mip, selection=select, shape=volume.shape, margin_px=settings.footprint_margin_px)
-    candidates = allowed & (volume >= threshold)
+    level = np.where(select, mip.image, -np.inf)
+    if settings.footprint_margin_px > 0:
+        size = 2 * settings.footprint_margin_px + 1
+        level = ndimage.grey_dilation(level, size=(size, size))
+    inside = np.isfinite(level)
+    threshold = np.full(level.shape, np.inf)
+    threshold[inside] = level[inside] - settings.tolerance * (level[inside] - background)
+    candidates = volume >= np.expand_dims(threshold, mip.axis)
     structure = ndimage.generate_binary_structure(3, 1 if settings.connectivity == 6 else 3)
     components, _ = ndimage.label(candidates, structure=structure)
     hit = np.unique(components[tuple(maxima.T)])

@@ -4,8 +4,14 @@ The extracted voxels (:mod:`~worker.pipelines.dsa_mra.extraction`) seed the fuzz
 (:mod:`~worker.pipelines.dsa_mra.fuzzy_connectedness`); the vessel is every voxel whose
 connectedness is at least ``threshold`` and that lies under the MIP selection footprint (dilated
 by ``footprint_margin_px``), so the reconstruction refines the selected vessel's wall instead of
-spreading into the rest of the tree. The threshold is a setting; its default was chosen by the
-Dice against the phantom truth (see the module tests and the job report, which records it).
+spreading into the rest of the tree.
+
+Defaults measured on six phantom cases (``tests/phantoms/vessels.vessel_case``, rng seeds 0–5,
+default 128×128×96 at 0.8 mm, the phantom's MRA seed): Dice against the true vessel voxels under
+the footprint 0.870–0.898 for the extraction alone and for the plain affinity (scales 1, 1,
+threshold 0.5 — which adds almost nothing: the seed spread is only the vessel's bright core),
+0.959–0.982 with ``feature_scale`` 3, ``homogeneity_scale`` 4, ``threshold`` 0.3 (the wall's
+partial-volume voxels join). The report records the settings used.
 The model's points are the voxel centres in MRA LPS mm (``VoxelGrid.index_to_lps``, i.e. ITK's
 ``origin + direction @ (spacing * index)``).
 """
@@ -25,9 +31,9 @@ from worker.pipelines.dsa_mra.vessel_model import VesselModel
 class ReconstructionSettings:
     """Connectedness ``threshold`` in [0, 1] and the affinity spread multipliers (dimensionless)."""
 
-    threshold: float = 0.5
-    feature_scale: float = 1.0
-    homogeneity_scale: float = 1.0
+    threshold: float = 0.3
+    feature_scale: float = 3.0
+    homogeneity_scale: float = 4.0
 
     def to_dict(self) -> dict[str, float]:
         """JSON form for the job report."""

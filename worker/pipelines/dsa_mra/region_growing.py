@@ -4,9 +4,12 @@ The seed paper selects "approximately the same piece of vessel" on the MIP and o
 region growing (§2.3) without saying which criterion. Chosen here, with every number a setting:
 
 1. *Background-aware contrast*: the image is smoothed (Gaussian, ``smoothing_px``) and its slowly
-   varying background — the grey-level opening with a ``background_window_px`` square, i.e. the
-   level a structure narrower than the window sits on — is subtracted: ``contrast >= 0``, vessels
-   positive. The noise scale ``sigma`` is the robust (MAD) spread of the contrast image.
+   varying background — the grey-level opening with a square of ``background_window_mm`` at the
+   object (the pixel size at the object, ``pixel_mm``, is the voxel spacing for a MIP and the
+   detector pixel divided by the magnification for a DSA), i.e. the level a structure narrower
+   than the window sits on — is subtracted: ``contrast >= 0``, vessels positive. The default
+   15 mm is 2.5 × the widest phantom vessel (6 mm) and still fits inside the head, so neither the
+   vessels nor the background outside the head leak into the background estimate. The noise scale ``sigma`` is the robust (MAD) spread of the contrast image.
 2. *Seed snapping*: a seed moves to the highest-contrast pixel within ``seed_search_px`` (a click
    on the vessel edge still starts on its axis).
 3. *Criterion relative to the seed*: a pixel joins when its contrast is at least
@@ -39,14 +42,13 @@ class GrowthSettings:
     """Region-growing settings (pixels and fractions of the seed contrast)."""
 
     smoothing_px: float = 1.0
-    background_window_px: int = 41
+    background_window_mm: float = 15.0
     contrast_fraction: float = 0.5
     noise_floor: float = 3.0
     seed_min_snr: float = 6.0
     seed_search_px: int = 3
     max_fraction: float = 0.25
-    auto_smoothing_px: float = 3.0
-    auto_min_elongation: float = 3.0
+    auto_smoothing_mm: float = 1.5
 
     def to_dict(self) -> dict[str, float]:
         """JSON form for the job report."""
@@ -83,13 +85,20 @@ def vessel_positive(*, image: np.ndarray, polarity: str) -> np.ndarray:
     return -values if polarity == "dark" else values.copy()
 
 
-def contrast_image(*, image: np.ndarray, settings: GrowthSettings) -> Contrast:
-    """Background-subtracted contrast (vessels bright, ``>= 0``) of a vessel-positive 2D image."""
+def contrast_image(*, image: np.ndarray, pixel_mm: float, settings: GrowthSettings) -> Contrast:
+    """Background-subtracted contrast (vessels bright, ``>= 0``) of a vessel-positive 2D image.
+
+    ``pixel_mm`` is the size of one pixel at the object (mm), which sizes the background window.
+    """
     if image.ndim != 2:
         msg = f"image must be 2D, got shape {image.shape}"
         raise ValueError(msg)
+    if not pixel_mm > 0:
+        msg = f"pixel_mm must be positive, got {pixel_mm}"
+        raise ValueError(msg)
+    window = max(3, int(round(settings.background_window_mm / pixel_mm)) | 1)  # odd, in pixels
     smooth = ndimage.gaussian_filter(np.asarray(image, dtype=np.float64), settings.smoothing_px)
-    background = ndimage.grey_opening(smooth, size=(settings.background_window_px,) * 2)
+    background = ndimage.grey_opening(smooth, size=(window, window))
     contrast = smooth - background
     spread = np.median(np.abs(contrast - np.median(contrast)))
     sigma = float(1.4826 * spread) if spread > 0 else float(np.std(contrast))
@@ -151,28 +160,16 @@ def grow_region(
     return Region(mask=mask, seeds=np.asarray(snapped, dtype=np.int64), thresholds=np.asarray(thresholds))
 
 
-def automatic_seed(*, contrast: Contrast, settings: GrowthSettings) -> tuple[int, int]:
-    """The seed the service chooses without one: on the brightest large elongated structure.
+def automatic_seed(*, image: np.ndarray, pixel_mm: np.ndarray | float, settings: GrowthSettings) -> tuple[int, ...]:
+    """The seed the service chooses without one: the brightest point of the largest bright vessel.
 
-    Candidates are the 8-connected components of the contrast smoothed at ``auto_smoothing_px``
-    above ``noise_floor · sigma``. A component is vessel-like when its elongation — area over the
-    area of its largest inscribed disc, ``area / (π r²)``, about 1 for a blob and ``2L/(πr)`` for a
-    tube — is at least ``auto_min_elongation``; among those (all components when none is) the one
-    with the largest integrated contrast wins and the seed is its highest-contrast pixel.
+    ``image`` is vessel-positive, 2D (a DSA contrast image) or 3D (the MRA volume, where vessels are
+    the brightest tissue); ``pixel_mm`` the pixel size at the object (mm, one per axis or one for
+    all). The image is smoothed with a Gaussian of ``auto_smoothing_mm`` at the object, which a
+    large vessel survives better than a thin one or than the noise; the seed is the maximum of the
+    smoothed image (array index). Bright non-vessel structures wider than a vessel (fat) can win:
+    the report says when the seed was chosen automatically, and explicit seeds are preferred.
     """
-    smooth = ndimage.gaussian_filter(contrast.image, settings.auto_smoothing_px)
-    candidates = smooth >= settings.noise_floor * contrast.sigma
-    components, count = ndimage.label(candidates, structure=_EIGHT)
-    if count == 0:
-        detail = "no vessel-like structure stands out of the background: give the seed explicitly"
-        raise PipelineError("seed-outside-vessel", detail)
-    index = np.arange(1, count + 1)
-    area = ndimage.sum_labels(candidates, components, index)
-    radius = ndimage.maximum(ndimage.distance_transform_edt(candidates), components, index)
-    elongation = area / (np.pi * np.maximum(np.asarray(radius), 1.0) ** 2)
-    weight = ndimage.sum_labels(contrast.image, components, index)
-    eligible = elongation >= settings.auto_min_elongation
-    score = np.where(eligible, weight, -np.inf) if eligible.any() else weight
-    best = int(index[int(np.argmax(score))])
-    r, c = ndimage.maximum_position(contrast.image, components, best)
-    return int(r), int(c)
+    sigma = settings.auto_smoothing_mm / np.broadcast_to(np.asarray(pixel_mm, dtype=np.float64), (image.ndim,))
+    smooth = ndimage.gaussian_filter(np.asarray(image, dtype=np.float64), sigma)
+    return tuple(int(i) for i in np.unravel_index(int(np.argmax(smooth)), smooth.shape))
