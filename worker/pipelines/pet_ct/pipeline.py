@@ -1,0 +1,248 @@
+"""The ``pet-ct`` pipeline: register PET (moving) to CT (fixed), then resample, fuse and report.
+
+Stages, in order (``progress.stage``): ``register`` (method-specific), ``resample``, ``fuse``,
+``report``. A method only supplies a :class:`Registration` — the fixed→moving 4×4 matrix, its
+type, its own report and artifacts — and everything after it is shared:
+
+- ``"landmarks"``: the closed-form point-pair fit of :mod:`worker.pipelines.pet_ct.landmarks`;
+- ``"mi-3d"`` / ``"mi-slice"``: ``worker.pipelines.pet_ct.mutual_information.register(fixed=,
+  moving=, params=, progress=, workdir=)`` (``fixed``/``moving`` are the :class:`PipelineInput`
+  objects), imported only when asked for.
+
+Artifacts (names are part of the README): ``transform.json``, ``transform.tfm``,
+``pet_on_ct.nii.gz``, ``fusion_axial.png``, ``fusion_coronal.png``, ``fusion_sagittal.png``,
+``checkerboard_axial.png``, ``fusion_montage.png``, ``report.json``, then the method's own.
+The fused slices pass through the centre of the CT's foreground (voxels above its Otsu
+threshold); the montage shows :data:`MONTAGE_SLICES` axial slices spread over that foreground.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import SimpleITK as sitk
+
+from worker.imaging import fusion
+from worker.imaging.transforms import write_itk_transform
+from worker.pipelines.base import Artifact, PipelineError, PipelineInput, PipelineResult, Progress
+from worker.pipelines.pet_ct.landmarks import fit_affine, fit_rigid, registration_errors
+from worker.pipelines.pet_ct.metrics import point_errors
+from worker.pipelines.pet_ct.params import FusionParams, PetCtParams
+from worker.pipelines.pet_ct.resample import resample_onto
+
+_MUTUAL_INFORMATION = "worker.pipelines.pet_ct.mutual_information"
+#: Overall job fraction at the start of each stage.
+STAGES = {"register": 0.0, "resample": 0.7, "fuse": 0.8, "report": 0.95}
+MONTAGE_SLICES = 12
+MONTAGE_COLUMNS = 4
+CHECKERBOARD_TILES = 8
+
+
+@dataclass(frozen=True)
+class Registration:
+    """What a registration method hands back.
+
+    ``matrix``: 4×4 mapping fixed (CT) LPS mm to moving (PET) LPS mm; ``transform_type``:
+    ``"rigid"``, ``"affine"``, …; ``report``: the method's JSON-serialisable report (it should
+    hold ``metric`` ``{name, value}`` and ``iterations``); ``artifacts``: files it wrote in ``workdir``.
+    """
+
+    matrix: np.ndarray
+    transform_type: str
+    report: dict[str, Any]
+    artifacts: list[Artifact] = field(default_factory=list)
+
+
+def run(inputs: dict[str, PipelineInput], params: PetCtParams, progress: Progress, workdir: Path) -> PipelineResult:
+    """Register ``inputs["moving"]`` (PET) to ``inputs["fixed"]`` (CT) and write every output into ``workdir``."""
+    fixed, moving = _volume(inputs, "fixed"), _volume(inputs, "moving")
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    with progress.stage("register", STAGES["register"]):
+        registration = register(fixed=fixed, moving=moving, params=params, progress=progress, workdir=workdir)
+    return write_outputs(
+        fixed=fixed.image,
+        moving=moving.image,
+        registration=registration,
+        params=params,
+        progress=progress,
+        workdir=workdir,
+    )
+
+
+def register(
+    *,
+    fixed: PipelineInput,
+    moving: PipelineInput,
+    params: PetCtParams,
+    progress: Progress,
+    workdir: Path,
+) -> Registration:
+    """Run the registration ``params.method`` names; raises ``PipelineError("method-unavailable")`` if it is not installed."""
+    if params.method == "landmarks":
+        return _register_landmarks(params)
+    try:
+        module = importlib.import_module(_MUTUAL_INFORMATION)
+    except ModuleNotFoundError as error:
+        if error.name != _MUTUAL_INFORMATION:
+            raise
+        detail = f"method {params.method!r} is not available in this build"
+        raise PipelineError("method-unavailable", detail, field="params.method") from None
+    return module.register(fixed=fixed, moving=moving, params=params, progress=progress, workdir=workdir)
+
+
+def write_outputs(
+    *,
+    fixed: sitk.Image,
+    moving: sitk.Image,
+    registration: Registration,
+    params: PetCtParams,
+    progress: Progress,
+    workdir: Path,
+) -> PipelineResult:
+    """Stages ``resample``, ``fuse`` and ``report`` for any method's ``registration``; returns the job result."""
+    matrix = np.asarray(registration.matrix, dtype=float)
+    with progress.stage("resample", STAGES["resample"]):
+        pet_on_ct = resample_onto(moving=moving, reference=fixed, matrix=matrix)
+        resampled = _write_image(pet_on_ct, workdir / "pet_on_ct.nii.gz")
+    with progress.stage("fuse", STAGES["fuse"]):
+        images, fused = _fuse(ct=fixed, pet=pet_on_ct, alphas=params.fusion, workdir=workdir)
+    with progress.stage("report", STAGES["report"]):
+        transform = {"type": registration.transform_type, "matrix": matrix.tolist()}
+        transform_files = [
+            _write_json(transform, workdir / "transform.json"),
+            Artifact("transform.tfm", write_itk_transform(matrix, workdir / "transform.tfm"), "text/plain"),
+        ]
+        report: dict[str, Any] = {
+            "method": params.method,
+            "registration": registration.report,
+            "fusion": fused,
+        }
+        if params.validation_points is not None:
+            fixed_mm, moving_mm = params.validation_points.arrays()
+            report["validation"] = point_errors(fixed_mm=fixed_mm, moving_mm=moving_mm, matrix=matrix)
+    # Written after the stage closes so that its own time is in the file.
+    report["stage_seconds"] = dict(progress.stage_seconds)
+    artifacts = [*transform_files, resampled, *images, _write_json(report, workdir / "report.json")]
+    return PipelineResult(
+        summary={"transform": transform, "report": report},
+        artifacts=[*artifacts, *registration.artifacts],
+    )
+
+
+def _register_landmarks(params: PetCtParams) -> Registration:
+    """Closed-form landmark fit (no iterations); the metric is the mean fiducial registration error, mm."""
+    fixed_mm, moving_mm = params.landmarks.arrays()
+    fit = fit_affine if params.landmark_transform == "affine" else fit_rigid
+    matrix = fit(fixed_mm=fixed_mm, moving_mm=moving_mm)
+    errors = registration_errors(matrix, fixed_mm, moving_mm)
+    report = {
+        "landmark_transform": params.landmark_transform,
+        "metric": {"name": "mean_fre_mm", "value": float(errors.mean())},
+        "iterations": 0,
+        "fre_mm": {"per_point": errors.tolist(), "mean": float(errors.mean()), "max": float(errors.max())},
+        "n_points": len(fixed_mm),
+    }
+    return Registration(matrix=matrix, transform_type=params.landmark_transform, report=report)
+
+
+def _fuse(*, ct: sitk.Image, pet: sitk.Image, alphas: FusionParams, workdir: Path) -> tuple[list[Artifact], dict[str, Any]]:
+    """Fusion, checkerboard and montage PNGs of CT and the resampled PET (same grid); returns artifacts and their report."""
+    ct_window = fusion.percentile_window(sitk.GetArrayViewFromImage(ct), percentiles=fusion.CT_PERCENTILES)
+    pet_window = fusion.percentile_window(sitk.GetArrayViewFromImage(pet), percentiles=fusion.PET_PERCENTILES)
+
+    def blend(ct_slice: np.ndarray, pet_slice: np.ndarray) -> np.ndarray:
+        return fusion.alpha_blend(
+            ct=ct_slice,
+            pet=pet_slice,
+            ct_window=ct_window,
+            pet_window=pet_window,
+            alpha_ct=alphas.alpha_ct,
+            alpha_pet=alphas.alpha_pet,
+        )
+
+    centre, foreground = _object_centre(ct)
+    ct_slices = fusion.orthogonal_slices(ct, center_index=centre)
+    pet_slices = fusion.orthogonal_slices(pet, center_index=centre)
+    artifacts = [
+        _write_png(blend(ct_slices[plane], pet_slices[plane]), workdir / f"fusion_{plane}.png") for plane in fusion.PLANES
+    ]
+    board = fusion.checkerboard(
+        ct=fusion.to_uint8(ct_slices["axial"], window=ct_window),
+        pet=fusion.to_uint8(pet_slices["axial"], window=pet_window),
+        tiles=CHECKERBOARD_TILES,
+    )
+    artifacts.append(_write_png(board, workdir / "checkerboard_axial.png"))
+
+    axis = fusion.slice_axis(ct, plane="axial")
+    low, high = foreground[axis]
+    # Centres of MONTAGE_SLICES equal bins over the foreground's extent along the axial axis.
+    positions = sorted({int(v) for v in np.floor(low + (high - low + 1) * (np.arange(MONTAGE_SLICES) + 0.5) / MONTAGE_SLICES)})
+    tiles = []
+    for position in positions:
+        index = list(centre)
+        index[axis] = position
+        tiles.append(
+            blend(
+                fusion.orthogonal_slices(ct, center_index=index, planes=("axial",))["axial"],
+                fusion.orthogonal_slices(pet, center_index=index, planes=("axial",))["axial"],
+            )
+        )
+    artifacts.append(_write_png(fusion.montage(tiles, columns=MONTAGE_COLUMNS), workdir / "fusion_montage.png"))
+    report = {
+        "alpha_ct": alphas.alpha_ct,
+        "alpha_pet": alphas.alpha_pet,
+        "ct_window": list(ct_window),
+        "pet_window": list(pet_window),
+        "centre_index": list(centre),
+        "centre_mm": list(ct.TransformIndexToPhysicalPoint(centre)),
+        "slices": {plane: centre[fusion.slice_axis(ct, plane=plane)] for plane in fusion.PLANES},
+        "montage_axial": positions,
+    }
+    return artifacts, report
+
+
+def _object_centre(ct: sitk.Image) -> tuple[tuple[int, int, int], list[tuple[int, int]]]:
+    """Rounded centroid (ITK index) of the voxels above the CT's Otsu threshold, and their index range per axis.
+
+    With no foreground (a constant image) the image centre and full extent are used.
+    """
+    mask = sitk.GetArrayViewFromImage(sitk.OtsuThreshold(ct, 0, 1))
+    voxels = np.argwhere(mask > 0)[:, ::-1]  # numpy [k, j, i] -> ITK (i, j, k)
+    if len(voxels) == 0:
+        size = ct.GetSize()
+        return tuple((n - 1) // 2 for n in size), [(0, n - 1) for n in size]
+    centre = tuple(int(v) for v in np.rint(voxels.mean(axis=0)))
+    return centre, [(int(lo), int(hi)) for lo, hi in zip(voxels.min(axis=0), voxels.max(axis=0), strict=True)]
+
+
+def _volume(inputs: dict[str, PipelineInput], role: str) -> PipelineInput:
+    if role not in inputs:
+        raise PipelineError("missing-input", f"input {role!r} is required, got {sorted(inputs)}", field=f"inputs.{role}")
+    image = inputs[role].image
+    if image.GetDimension() != 3 or image.GetNumberOfComponentsPerPixel() != 1:
+        detail = (
+            f"input {role!r} must be a 3D scalar volume, got {image.GetDimension()}D with "
+            f"{image.GetNumberOfComponentsPerPixel()} components per pixel"
+        )
+        raise PipelineError("not-a-volume", detail, field=f"inputs.{role}")
+    return inputs[role]
+
+
+def _write_image(image: sitk.Image, path: Path) -> Artifact:
+    sitk.WriteImage(image, str(path), useCompression=True)
+    return Artifact(path.name, path, "application/gzip")
+
+
+def _write_png(array: np.ndarray, path: Path) -> Artifact:
+    return Artifact(path.name, fusion.write_png(path, array), "image/png")
+
+
+def _write_json(document: dict[str, Any], path: Path) -> Artifact:
+    path.write_text(json.dumps(document, indent=2) + "\n")
+    return Artifact(path.name, path, "application/json")
