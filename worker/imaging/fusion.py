@@ -1,7 +1,8 @@
 """Fusion images: intensity windows, the thesis' alpha blend, checkerboards, display slices, montages and PNGs.
 
 Thesis §2.2.2, eq. 2.3: Val = α1·I_ct + α2·I_pet with α1 = 0.4, α2 = 0.6, applied to the RED
-channel while GREEN and BLUE carry the CT — a grey CT with the PET showing in red.
+channel while GREEN and BLUE carry the CT — a grey CT with the PET showing in red. Taken
+literally, as here, a CT region without PET uptake has R = 0.4·G, so it shows slightly cyan.
 
 Display conventions (radiological, as DICOM viewers show them), for a volume whose index axes
 are (nearly) aligned with the LPS patient axes; other orientations are shown in the nearest
@@ -31,23 +32,28 @@ CT_PERCENTILES = (0.5, 99.5)
 PET_PERCENTILES = (0.0, 99.9)
 #: Display planes and the LPS axis (0 = x, 1 = y, 2 = z) normal to each.
 PLANES = {"axial": 2, "coronal": 1, "sagittal": 0}
+#: Voxels a percentile window is computed from at most (a regular subsample beyond that).
+_WINDOW_SAMPLES = 1 << 22
 
 
 def percentile_window(values: np.ndarray, *, percentiles: tuple[float, float]) -> tuple[float, float]:
     """``(low, high)`` intensity window at the given percentiles (0–100) of ``values``.
 
     Compute it on the whole VOLUME and pass it to every slice, so slices of one volume share a
-    grey scale.
+    grey scale. Volumes of more than :data:`_WINDOW_SAMPLES` voxels are sampled at a regular stride.
     """
     low, high = percentiles
     if not 0 <= low <= high <= 100:
         msg = f"percentiles must satisfy 0 <= low <= high <= 100, got {percentiles}"
         raise ValueError(msg)
-    values = np.asarray(values)
+    values = np.asarray(values).ravel()
     if values.size == 0:
         msg = f"values must not be empty, got shape {values.shape}"
         raise ValueError(msg)
-    window = np.percentile(values, [low, high])
+    # A regular subsample of large volumes: a display window needs no more, and a 600×600×300 CT
+    # would otherwise be copied whole by the partial sort.
+    step = -(-values.size // _WINDOW_SAMPLES)
+    window = np.percentile(values[::step], [low, high])
     return float(window[0]), float(window[1])
 
 

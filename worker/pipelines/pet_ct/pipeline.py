@@ -208,17 +208,19 @@ def _fuse(*, ct: sitk.Image, pet: sitk.Image, alphas: FusionParams, workdir: Pat
 
 
 def _object_centre(ct: sitk.Image) -> tuple[tuple[int, int, int], list[tuple[int, int]]]:
-    """Rounded centroid (ITK index) of the voxels above the CT's Otsu threshold, and their index range per axis.
+    """Nearest voxel (ITK index) to the centroid of the voxels above the CT's Otsu threshold, and their index range per axis.
 
     With no foreground (a constant image) the image centre and full extent are used.
     """
-    mask = sitk.GetArrayViewFromImage(sitk.OtsuThreshold(ct, 0, 1))
-    voxels = np.argwhere(mask > 0)[:, ::-1]  # numpy [k, j, i] -> ITK (i, j, k)
-    if len(voxels) == 0:
+    mask = sitk.OtsuThreshold(ct, 0, 1)  # 1 above the threshold
+    shape = sitk.LabelShapeStatisticsImageFilter()
+    shape.Execute(mask)
+    if not shape.HasLabel(1):
         size = ct.GetSize()
         return tuple((n - 1) // 2 for n in size), [(0, n - 1) for n in size]
-    centre = tuple(int(v) for v in np.rint(voxels.mean(axis=0)))
-    return centre, [(int(lo), int(hi)) for lo, hi in zip(voxels.min(axis=0), voxels.max(axis=0), strict=True)]
+    centre = ct.TransformPhysicalPointToIndex(shape.GetCentroid(1))
+    box = shape.GetBoundingBox(1)  # (start i, j, k, size i, j, k)
+    return tuple(centre), [(box[axis], box[axis] + box[axis + 3] - 1) for axis in range(3)]
 
 
 def _volume(inputs: dict[str, PipelineInput], role: str) -> PipelineInput:
