@@ -34,6 +34,9 @@ from dataclasses import dataclass
 import numpy as np
 import SimpleITK as sitk
 
+from worker.imaging.io import ImageMeta
+from worker.pipelines.base import PipelineInput
+
 HU_AIR, HU_PE, HU_WATER = -1000.0, -90.0, 0.0
 BODY_RADIUS_MM, BODY_HALF_HEIGHT_MM, BODY_FLAT_X_MM = 12.0, 13.0, 9.0
 WALL_MM = 0.5
@@ -244,3 +247,10 @@ def phantom_volumes_ml() -> dict[str, float]:
         vols["A2"] += lab["A2"].sum()
         vols["B2"] += lab["B2"].sum()
     return {k: float(v) * h**3 / 1000.0 for k, v in vols.items()}
+
+
+def as_input(image: sitk.Image, *, modality: str) -> PipelineInput:
+    """Wrap a phantom image as a pipeline input (no DICOM files), metadata taken from the image."""
+    meta = ImageMeta(kind="volume", modality=modality, size=image.GetSize(), spacing=image.GetSpacing(),
+                     origin=image.GetOrigin(), direction=image.GetDirection())
+    return PipelineInput(image=image, meta=meta)

@@ -125,12 +125,15 @@ def run_elastix(
     except RuntimeError as exc:
         log = log_path.read_text(errors="replace") if log_path.exists() else ""
         lines = error_lines(log) or [str(exc).strip().splitlines()[-1] if str(exc).strip() else "unknown error"]
+        reason = next((line for line in lines if line.lower().startswith("description")), lines[-1])
         raise PipelineError(
             "elastix-failed",
-            f"elastix registration failed: {lines[0]}",
+            f"elastix registration failed: {reason}",
             errors=[{"log_line": line} for line in lines],
         ) from exc
     seconds = time.perf_counter() - start
+    for result in output_dir.glob("result.*"):  # written whatever WriteResultImage says (HAZARDS.md)
+        result.unlink()
     log = log_path.read_text(errors="replace") if log_path.exists() else ""
     maps = [{k: tuple(v) for k, v in m.items()} for m in filt.GetTransformParameterMap()]
     paths = sorted(output_dir.glob("TransformParameters.*.txt"), key=lambda p: int(p.stem.split(".")[-1]))

@@ -18,6 +18,10 @@ from worker.pipelines.base import PipelineError
 
 #: The thesis' thresholds on the 0–255 rescaled range.
 THESIS_THRESHOLDS = {"ct": 18.0, "pet": 20.0}
+#: Above this foreground fraction the mask is "full": with a strict ``>`` the darkest voxel is always
+#: background, so a threshold at or just above 0 leaves only noise-level background and no object
+#: boundary to register (below 0.5 % background).
+MAX_FOREGROUND_FRACTION = 0.995
 
 
 @dataclass(frozen=True)
@@ -55,7 +59,7 @@ def binarise(*, image: sitk.Image, threshold: float | str, which: str) -> Binari
     """Threshold ``image`` on its 0–255 rescaled range; ``which`` is ``"ct"`` or ``"pet"`` (for messages).
 
     Raises ``PipelineError("empty-mask" | "full-mask", …, field="params.thresholds")`` when no
-    voxel or every voxel is foreground.
+    voxel is foreground, or more than :data:`MAX_FOREGROUND_FRACTION` of them are.
     """
     values = rescale_255(sitk.GetArrayViewFromImage(image))
     used = otsu_255(values) if threshold == "auto" else float(threshold)
@@ -68,8 +72,9 @@ def binarise(*, image: sitk.Image, threshold: float | str, which: str) -> Binari
     if fraction == 0.0:
         raise PipelineError("empty-mask", f"{label} on the 0-255 rescaled range leaves no foreground voxel",
                             field="params.thresholds")
-    if fraction == 1.0:
-        raise PipelineError("full-mask", f"{label} on the 0-255 rescaled range makes every voxel foreground",
+    if fraction > MAX_FOREGROUND_FRACTION:
+        raise PipelineError("full-mask", f"{label} on the 0-255 rescaled range makes {100 * fraction:.2f}% of "
+                            f"the voxels foreground (at most {100 * MAX_FOREGROUND_FRACTION:.1f}% allowed)",
                             field="params.thresholds")
     mask = sitk.GetImageFromArray(fg.astype(np.uint8))
     mask.CopyInformation(image)

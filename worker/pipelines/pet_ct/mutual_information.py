@@ -33,7 +33,7 @@ import numpy as np
 import SimpleITK as sitk
 
 from worker.imaging.elastix import ElastixRun, final_metric_values, run_elastix, transform_map_to_matrix
-from worker.pipelines.base import Artifact, Progress
+from worker.pipelines.base import Artifact, PipelineInput, Progress
 from worker.pipelines.pet_ct.binarisation import binarise
 from worker.pipelines.pet_ct.hole_filling import fill_holes
 from worker.pipelines.pet_ct.prealign import initial_translation
@@ -128,8 +128,8 @@ def parameter_map(
         "MaximumNumberOfSamplingAttempts": 8,
         "Interpolator": "BSplineInterpolator",
         "BSplineInterpolationOrder": settings.interpolation_order,
-        "ResampleInterpolator": "FinalBSplineInterpolator",
-        "FinalBSplineInterpolationOrder": 3,
+        # elastix always resamples a result image, which we discard: nearest neighbour is cheapest
+        "ResampleInterpolator": "FinalNearestNeighborInterpolator",
         "Resampler": "DefaultResampler",
         "DefaultPixelValue": 0,
         "FixedInternalImagePixelType": "float",
@@ -226,8 +226,8 @@ def _deformation_field(
 
 def register(
     *,
-    fixed: sitk.Image,
-    moving: sitk.Image,
+    fixed: PipelineInput,
+    moving: PipelineInput,
     params: Any,
     progress: Progress | Callable[[str, float], None],
     workdir: Path,
@@ -235,13 +235,14 @@ def register(
 ) -> MiResult:
     """Register PET (``moving``) to CT (``fixed``) by MI on binarised, hole-filled volumes.
 
-    ``params`` is a ``PetCtParams`` (fields read: ``method``, ``scale``, ``thresholds``,
+    ``fixed``/``moving`` are the uploaded inputs (their ``image`` is used). ``params`` is a ``PetCtParams`` (fields read: ``method``, ``scale``, ``thresholds``,
     ``fill_holes``, ``fov_offset_mm``, ``transform``, ``metric``, ``refine``, ``nonrigid``).
     Files are written only under ``workdir``. Returns the 4×4 fixed → moving matrix (LPS mm),
     its type, the step report and the artifacts.
     """
     settings = settings or MiSettings()
     workdir = Path(workdir)
+    fixed_img, moving_img = fixed.image, moving.image
     method = params.method
     transform = getattr(params, "transform", "rigid")
     metric = getattr(params, "metric", "mi")
@@ -261,14 +262,14 @@ def register(
 
     # 1. pre-alignment (and the CT working grid it needs for centres of mass)
     t = time.perf_counter()
-    moving_true = apply_scale(image=moving, scale=params.scale)
-    fixed_w = working_grid(image=fixed, spacing_mm=settings.working_spacing_mm)
+    moving_true = apply_scale(image=moving_img, scale=params.scale)
+    fixed_w = working_grid(image=fixed_img, spacing_mm=settings.working_spacing_mm)
     masks = None
     if params.fov_offset_mm is None:
         masks = (binarise(image=fixed_w, threshold=thresholds["ct"], which="ct"),
                  binarise(image=moving_true, threshold=thresholds["pet"], which="pet"))
     t0, source = initial_translation(
-        fixed=fixed, moving=moving_true, fov_offset_mm=params.fov_offset_mm,
+        fixed=fixed_img, moving=moving_true, fov_offset_mm=params.fov_offset_mm,
         fixed_mask=masks[0].mask if masks else None, moving_mask=masks[1].mask if masks else None,
     )
     step("prealign", 1, t, source=source, translation_mm=[round(float(v), 4) for v in t0])
@@ -333,7 +334,7 @@ def register(
             run = run_elastix(fixed=fixed_reg, moving=moving_reg, parameter_maps=[bmap],
                               output_dir=workdir / "elastix" / "nonrigid", initial_transform=run.transform_paths[-1])
             runs.append(("nonrigid", run))
-    outer = header_from_true(image=moving, scale=params.scale)
+    outer = header_from_true(image=moving_img, scale=params.scale)
     pre = np.eye(4)
     pre[:3, 3] = t0
     matrix = outer @ pre @ inner
