@@ -1,0 +1,67 @@
+"""Virtual DSA (the seed paper's §4.1) and the overlay pictures of the dsa-mra job.
+
+The virtual DSA is "a simple MIP algorithm with a conic projection" of the whole MRA through the
+registered pose: every detector pixel gets the maximum MRA intensity along its ray from the source
+(A's ray caster, :func:`worker.pipelines.dsa_mra.projection.ray_cast`, trilinear samples every
+``step_mm``). Pictures (RGB uint8 arrays; :func:`worker.imaging.fusion.write_png` writes them):
+
+- :func:`transparency_overlay`: the original DSA in grey with the virtual DSA in red on top, the
+  red opacity growing with the virtual DSA's brightness (the MRA background stays transparent);
+- :func:`contour_overlay`: the outline (one pixel wide, 8-connected boundary) of a mask in colour
+  over the DSA or the MIP — the projected MRA vessel, the DSA selection, the MIP selection.
+
+Grey levels use a percentile window of the displayed image (1–99.5 %).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import SimpleITK as sitk
+from scipy import ndimage
+
+from worker.imaging.carm import CArmGeometry
+from worker.imaging.fusion import percentile_window, to_uint8
+from worker.pipelines.dsa_mra.projection import ray_cast
+
+DISPLAY_PERCENTILES = (1.0, 99.5)
+
+
+def virtual_dsa(*, mra: sitk.Image, geometry: CArmGeometry, transform: np.ndarray, step_mm: float) -> np.ndarray:
+    """(H, W) float conic MIP of ``mra`` through ``transform`` (MRA LPS → C-arm) onto the detector of ``geometry``."""
+    _, mip = ray_cast(volume=mra, geometry=geometry, transform=transform, step_mm=step_mm)
+    return mip
+
+
+def grey(image: np.ndarray) -> np.ndarray:
+    """uint8 grey levels of a 2D image in its 1–99.5 % percentile window."""
+    values = np.asarray(image, dtype=np.float64)
+    return to_uint8(values, window=percentile_window(values, percentiles=DISPLAY_PERCENTILES))
+
+
+def transparency_overlay(*, dsa: np.ndarray, virtual: np.ndarray, opacity: float = 0.6) -> np.ndarray:
+    """RGB (H, W, 3) uint8: ``dsa`` in grey, ``virtual`` (same shape) in red with opacity
+    ``opacity · w``, where w in [0, 1] is the virtual DSA rescaled between its median (the MRA
+    background) and its 99.5th percentile."""
+    if dsa.shape != virtual.shape:
+        msg = f"dsa and virtual DSA must have the same shape, got {dsa.shape} and {virtual.shape}"
+        raise ValueError(msg)
+    if not 0.0 <= opacity <= 1.0:
+        msg = f"opacity must be in [0, 1], got {opacity}"
+        raise ValueError(msg)
+    base = np.repeat(grey(dsa)[..., None].astype(np.float64), 3, axis=2)
+    low, high = float(np.median(virtual)), float(np.percentile(virtual, 99.5))
+    weight = np.clip((np.asarray(virtual, dtype=np.float64) - low) / max(high - low, 1e-12), 0.0, 1.0)[..., None]
+    red = np.array([255.0, 0.0, 0.0])
+    return np.rint(base * (1.0 - opacity * weight) + red * opacity * weight).astype(np.uint8)
+
+
+def contour_overlay(*, image: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int] = (255, 40, 40)) -> np.ndarray:
+    """RGB (H, W, 3) uint8: ``image`` in grey with the boundary of ``mask`` (bool, same shape) in ``colour``."""
+    region = np.asarray(mask, dtype=bool)
+    if region.shape != image.shape:
+        msg = f"mask must have the image shape {image.shape}, got {region.shape}"
+        raise ValueError(msg)
+    rgb = np.repeat(grey(image)[..., None], 3, axis=2)
+    boundary = region & ~ndimage.binary_erosion(region, structure=np.ones((3, 3), dtype=bool), border_value=0)
+    rgb[boundary] = colour
+    return rgb
