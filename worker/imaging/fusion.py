@@ -153,7 +153,8 @@ def orthogonal_slices(
         raise ValueError(msg)
     size = volume.GetSize()
     index = tuple(center_index)
-    if len(index) != 3 or not all(isinstance(v, int | np.integer) and 0 <= v < n for v, n in zip(index, size, strict=False)):
+    inside = len(index) == 3 and all(isinstance(v, int | np.integer) and 0 <= v < n for v, n in zip(index, size, strict=True))
+    if not inside:
         msg = f"center_index must be 3 integers inside the volume size {size}, got {center_index}"
         raise ValueError(msg)
     unknown = [plane for plane in planes if plane not in PLANES]
@@ -180,7 +181,10 @@ def orthogonal_slices(
 
 
 def montage(slices: Sequence[np.ndarray], *, columns: int, gap: int = 2) -> np.ndarray:
-    """Tile equal-shape images (2D grey or (h, w, 3) RGB) row by row, ``columns`` per row, ``gap`` black pixels apart."""
+    """Tile equal-shape images (grey (h, w) or RGB (h, w, 3)) row by row in the given order.
+
+    ``columns`` tiles per row, ``gap`` black pixels between tiles; a short last row is left black.
+    """
     if not slices:
         msg = "slices must not be empty, got 0 images"
         raise ValueError(msg)
@@ -230,13 +234,13 @@ def _lps_axes(volume: sitk.Image) -> list[tuple[int, bool]]:
 
 
 def _square_pixels(image: np.ndarray, spacing: tuple[float, float]) -> np.ndarray:
-    """Bilinear resample of a 2D ``image`` with (row, column) ``spacing`` (mm) to square pixels of the smaller spacing."""
+    """Bilinear resample of a 2D ``image`` with (row, column) ``spacing`` (mm) to square pixels of the smaller one."""
     image = np.asarray(image, dtype=float)
     target = min(spacing)
     if np.isclose(spacing[0], spacing[1], rtol=1e-6, atol=0.0):
         return image.copy()
     shape = [max(1, round(n * s / target)) for n, s in zip(image.shape, spacing, strict=True)]
-    # Centre of output pixel u lies at (u + 0.5)·target mm from the slice edge, i.e. input index (u + 0.5)·target/s − 0.5.
+    # Output pixel u is centred (u + 0.5)·target mm from the slice edge: input index (u + 0.5)·target/s − 0.5.
     rows, columns = (((np.arange(n) + 0.5) * target / s) - 0.5 for n, s in zip(shape, spacing, strict=True))
     grid = np.meshgrid(rows, columns, indexing="ij")
     return ndimage.map_coordinates(image, grid, order=1, mode="nearest")

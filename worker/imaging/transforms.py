@@ -60,7 +60,7 @@ def sitk_to_matrix(transform: sitk.Transform, *, dimension: int = 3) -> np.ndarr
 
 
 def write_itk_transform(matrix4: np.ndarray, path: Path | str) -> Path:
-    """Write ``matrix4`` as an ITK transform file (``.tfm``/``.txt``, read back by ``sitk.ReadTransform``); returns the path."""
+    """Write ``matrix4`` as an ITK transform file (``.tfm``; ``sitk.ReadTransform`` reads it back); returns the path."""
     path = Path(path)
     sitk.WriteTransform(matrix_to_sitk(matrix4), str(path))
     return path

@@ -142,7 +142,8 @@ def test_unequal_counts_are_refused():
 
 
 def _landmark_params(fixed, moving, **extra):
-    return {"method": "landmarks", "landmarks": {"fixed_mm": np.asarray(fixed).tolist(), "moving_mm": np.asarray(moving).tolist()}, **extra}
+    landmarks = {"fixed_mm": np.asarray(fixed).tolist(), "moving_mm": np.asarray(moving).tolist()}
+    return {"method": "landmarks", "landmarks": landmarks, **extra}
 
 
 def _error_of(payload):
@@ -169,7 +170,8 @@ def test_params_refuse_coplanar_landmarks_for_affine_but_not_for_rigid():
     (error,) = _error_of(_landmark_params(points, points))
     assert error["loc"] == ("landmarks",)
     assert "coplanar" in error["msg"]
-    assert PetCtParams.model_validate(_landmark_params(points, points, landmark_transform="rigid")).landmarks is not None
+    rigid = PetCtParams.model_validate(_landmark_params(points, points, landmark_transform="rigid"))
+    assert rigid.landmarks is not None
 
 
 def test_params_refuse_collinear_landmarks_for_rigid():

@@ -54,7 +54,8 @@ def _grid(size, spacing, origin):
 def _object(points_mm: np.ndarray, *, cylinder: float, sphere: float) -> np.ndarray:
     """Cylinder along z with hot spheres, evaluated at points in CT space (mm)."""
     radial = np.hypot(points_mm[:, 0] - CYLINDER_CENTRE_MM[0], points_mm[:, 1] - CYLINDER_CENTRE_MM[1])
-    values = np.where((radial <= CYLINDER_RADIUS_MM) & (np.abs(points_mm[:, 2]) <= CYLINDER_HALF_LENGTH_MM), cylinder, 0.0)
+    inside = (radial <= CYLINDER_RADIUS_MM) & (np.abs(points_mm[:, 2]) <= CYLINDER_HALF_LENGTH_MM)
+    values = np.where(inside, cylinder, 0.0)
     for centre in SPHERES_MM:
         values[np.linalg.norm(points_mm - centre, axis=1) <= SPHERE_RADIUS_MM] = sphere
     return values
@@ -116,7 +117,10 @@ def finished(tmp_path_factory):
     validation_ct = np.array([[0.0, 0.0, -8.0], [5.0, 5.0, 5.0], [-4.0, 3.0, 1.0]])
     params = _params(
         truth,
-        validation_points={"fixed_mm": validation_ct.tolist(), "moving_mm": apply_matrix(truth, validation_ct).tolist()},
+        validation_points={
+            "fixed_mm": validation_ct.tolist(),
+            "moving_mm": apply_matrix(truth, validation_ct).tolist(),
+        },
     )
     progress = Progress(lambda stage, fraction: calls.append((stage, fraction)))
     workdir = tmp_path_factory.mktemp("landmarks")

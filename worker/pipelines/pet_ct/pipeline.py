@@ -83,7 +83,10 @@ def register(
     progress: Progress,
     workdir: Path,
 ) -> Registration:
-    """Run the registration ``params.method`` names; raises ``PipelineError("method-unavailable")`` if it is not installed."""
+    """Run the registration ``params.method`` names.
+
+    Raises ``PipelineError("method-unavailable", field="params.method")`` when its module is not installed.
+    """
     if params.method == "landmarks":
         return _register_landmarks(params)
     try:
@@ -151,8 +154,13 @@ def _register_landmarks(params: PetCtParams) -> Registration:
     return Registration(matrix=matrix, transform_type=params.landmark_transform, report=report)
 
 
-def _fuse(*, ct: sitk.Image, pet: sitk.Image, alphas: FusionParams, workdir: Path) -> tuple[list[Artifact], dict[str, Any]]:
-    """Fusion, checkerboard and montage PNGs of CT and the resampled PET (same grid); returns artifacts and their report."""
+def _fuse(
+    *, ct: sitk.Image, pet: sitk.Image, alphas: FusionParams, workdir: Path
+) -> tuple[list[Artifact], dict[str, Any]]:
+    """Fusion, checkerboard and montage PNGs of CT and the resampled PET (same grid); returns artifacts and report.
+
+    The montage shows the axial slices in increasing slice index.
+    """
     ct_window = fusion.percentile_window(sitk.GetArrayViewFromImage(ct), percentiles=fusion.CT_PERCENTILES)
     pet_window = fusion.percentile_window(sitk.GetArrayViewFromImage(pet), percentiles=fusion.PET_PERCENTILES)
 
@@ -170,7 +178,8 @@ def _fuse(*, ct: sitk.Image, pet: sitk.Image, alphas: FusionParams, workdir: Pat
     ct_slices = fusion.orthogonal_slices(ct, center_index=centre)
     pet_slices = fusion.orthogonal_slices(pet, center_index=centre)
     artifacts = [
-        _write_png(blend(ct_slices[plane], pet_slices[plane]), workdir / f"fusion_{plane}.png") for plane in fusion.PLANES
+        _write_png(blend(ct_slices[plane], pet_slices[plane]), workdir / f"fusion_{plane}.png")
+        for plane in fusion.PLANES
     ]
     board = fusion.checkerboard(
         ct=fusion.to_uint8(ct_slices["axial"], window=ct_window),
@@ -182,7 +191,8 @@ def _fuse(*, ct: sitk.Image, pet: sitk.Image, alphas: FusionParams, workdir: Pat
     axis = fusion.slice_axis(ct, plane="axial")
     low, high = foreground[axis]
     # Centres of MONTAGE_SLICES equal bins over the foreground's extent along the axial axis.
-    positions = sorted({int(v) for v in np.floor(low + (high - low + 1) * (np.arange(MONTAGE_SLICES) + 0.5) / MONTAGE_SLICES)})
+    bins = (np.arange(MONTAGE_SLICES) + 0.5) / MONTAGE_SLICES
+    positions = sorted({int(v) for v in np.floor(low + (high - low + 1) * bins)})
     tiles = []
     for position in positions:
         index = list(centre)
@@ -208,7 +218,7 @@ def _fuse(*, ct: sitk.Image, pet: sitk.Image, alphas: FusionParams, workdir: Pat
 
 
 def _object_centre(ct: sitk.Image) -> tuple[tuple[int, int, int], list[tuple[int, int]]]:
-    """Nearest voxel (ITK index) to the centroid of the voxels above the CT's Otsu threshold, and their index range per axis.
+    """Voxel (ITK index) nearest the centroid of the CT voxels above its Otsu threshold, and their index range per axis.
 
     With no foreground (a constant image) the image centre and full extent are used.
     """
@@ -225,7 +235,8 @@ def _object_centre(ct: sitk.Image) -> tuple[tuple[int, int, int], list[tuple[int
 
 def _volume(inputs: dict[str, PipelineInput], role: str) -> PipelineInput:
     if role not in inputs:
-        raise PipelineError("missing-input", f"input {role!r} is required, got {sorted(inputs)}", field=f"inputs.{role}")
+        detail = f"input {role!r} is required, got {sorted(inputs)}"
+        raise PipelineError("missing-input", detail, field=f"inputs.{role}")
     image = inputs[role].image
     if image.GetDimension() != 3 or image.GetNumberOfComponentsPerPixel() != 1:
         detail = (
