@@ -1,0 +1,258 @@
+"""DICOM outputs of a registration: Spatial Registration, the resampled PET series, a fusion Secondary Capture.
+
+- :func:`write_spatial_registration` — a Spatial Registration object (SOP Class
+  1.2.840.10008.5.1.4.1.1.66.1) built with pydicom (neither pydicom nor highdicom builds REG;
+  HAZARDS.md). Its Frame of Reference is the CT's. The RegistrationSequence holds one item per
+  frame of reference: the CT's with the identity, the PET's with the PET → CT matrix. DICOM's
+  FrameOfReferenceTransformationMatrix maps coordinates of the item's (registered, PET) frame into
+  the REG object's frame (the CT's), so it is the INVERSE of the contract matrix (which maps CT
+  LPS mm → PET LPS mm). DICOM patient coordinates are LPS mm, as ITK's, so no axis flip is needed.
+  The Common Instance Reference module lists every SOP instance of both series.
+- :func:`write_pet_series_zip` — the PET resampled on the CT grid as a PT series in the CT's
+  frame of reference (new series UID, CT study and patient), one file per CT slice, zipped.
+- :func:`write_secondary_capture` — an RGB Secondary Capture (highdicom ``sc.SCImage``) of a
+  fusion image, in the CT's study.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import io
+import zipfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import highdicom as hd
+import numpy as np
+import pydicom
+import SimpleITK as sitk
+from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.sequence import Sequence as DicomSequence
+from pydicom.uid import ExplicitVRLittleEndian, PYDICOM_IMPLEMENTATION_UID, generate_uid
+
+SPATIAL_REGISTRATION_SOP_CLASS = "1.2.840.10008.5.1.4.1.1.66.1"
+PET_IMAGE_SOP_CLASS = "1.2.840.10008.5.1.4.1.1.128"
+MANUFACTURER = "Registrar"
+_PATIENT_STUDY_TAGS = ("PatientName", "PatientID", "PatientBirthDate", "PatientSex", "StudyInstanceUID",
+                       "StudyDate", "StudyTime", "StudyID", "AccessionNumber", "ReferringPhysicianName")
+#: PET-specific attributes carried over from the source PET series when present.
+_PET_TAGS = ("Units", "SeriesType", "CorrectedImage", "DecayCorrection", "RadiopharmaceuticalInformationSequence",
+             "CountsSource", "PatientWeight", "AcquisitionDate", "AcquisitionTime", "SeriesDate", "SeriesTime")
+_MATRIX_TYPES = {"rigid": "RIGID", "similarity": "RIGID_SCALE", "affine": "AFFINE"}
+
+
+def _header(path: Path) -> Dataset:
+    return pydicom.dcmread(path, stop_before_pixels=True)
+
+
+def _new_dataset(sop_class: str, sop_instance: str) -> Dataset:
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = sop_class
+    meta.MediaStorageSOPInstanceUID = sop_instance
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    meta.ImplementationClassUID = PYDICOM_IMPLEMENTATION_UID
+    ds = Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID = sop_class
+    ds.SOPInstanceUID = sop_instance
+    now = dt.datetime.now(dt.timezone.utc)
+    ds.InstanceCreationDate = ds.ContentDate = now.strftime("%Y%m%d")
+    ds.InstanceCreationTime = ds.ContentTime = now.strftime("%H%M%S")
+    ds.Manufacturer = MANUFACTURER
+    return ds
+
+
+def _copy(src: Dataset, dst: Dataset, keywords: Sequence[str]) -> None:
+    for kw in keywords:
+        if kw in src:
+            setattr(dst, kw, src.data_element(kw).value)
+
+
+def _series_reference(headers: Sequence[Dataset]) -> Dataset:
+    item = Dataset()
+    item.SeriesInstanceUID = headers[0].SeriesInstanceUID
+    refs = []
+    for h in headers:
+        ref = Dataset()
+        ref.ReferencedSOPClassUID = h.SOPClassUID
+        ref.ReferencedSOPInstanceUID = h.SOPInstanceUID
+        refs.append(ref)
+    item.ReferencedInstanceSequence = DicomSequence(refs)
+    return item
+
+
+def _registration_item(frame_uid: str, matrix: np.ndarray, matrix_type: str, headers: Sequence[Dataset]) -> Dataset:
+    m = Dataset()
+    m.FrameOfReferenceTransformationMatrixType = matrix_type
+    m.FrameOfReferenceTransformationMatrix = [float(v) for v in np.asarray(matrix, dtype=float).reshape(16)]
+    reg = Dataset()
+    reg.MatrixSequence = DicomSequence([m])
+    item = Dataset()
+    item.FrameOfReferenceUID = frame_uid
+    images = []
+    for h in headers:
+        ref = Dataset()
+        ref.ReferencedSOPClassUID = h.SOPClassUID
+        ref.ReferencedSOPInstanceUID = h.SOPInstanceUID
+        images.append(ref)
+    item.ReferencedImageSequence = DicomSequence(images)
+    item.MatrixRegistrationSequence = DicomSequence([reg])
+    return item
+
+
+def write_spatial_registration(
+    *,
+    fixed_files: Sequence[Path],
+    moving_files: Sequence[Path],
+    matrix: np.ndarray,
+    transform_type: str,
+    path: Path,
+) -> Path:
+    """Write the REG object for a fixed (CT) → moving (PET) contract ``matrix`` (4×4, LPS mm).
+
+    ``transform_type`` ("rigid" | "similarity" | "affine") sets FrameOfReferenceTransformationMatrixType
+    (RIGID, RIGID_SCALE, AFFINE). The PET item carries ``inv(matrix)`` (PET frame → CT frame).
+    """
+    if transform_type not in _MATRIX_TYPES:
+        msg = f"transform_type must be one of {sorted(_MATRIX_TYPES)}, got {transform_type!r}"
+        raise ValueError(msg)
+    m = np.asarray(matrix, dtype=float)
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)) or abs(np.linalg.det(m[:3, :3])) < 1e-12:
+        msg = f"matrix must be a finite invertible 4x4, got shape {m.shape}"
+        raise ValueError(msg)
+    ct = [_header(p) for p in fixed_files]
+    pet = [_header(p) for p in moving_files]
+    if not ct or not pet:
+        msg = f"both series need at least one DICOM file, got {len(ct)} CT and {len(pet)} PET"
+        raise ValueError(msg)
+    ds = _new_dataset(SPATIAL_REGISTRATION_SOP_CLASS, generate_uid())
+    _copy(ct[0], ds, _PATIENT_STUDY_TAGS)
+    ds.Modality = "REG"
+    ds.SeriesInstanceUID = generate_uid()
+    ds.SeriesNumber = 9001
+    ds.InstanceNumber = 1
+    ds.FrameOfReferenceUID = ct[0].FrameOfReferenceUID
+    ds.PositionReferenceIndicator = ""
+    ds.ContentLabel = "PETCT_REG"
+    ds.ContentDescription = "PET registered to CT by Registrar (pet-ct)"
+    ds.ContentCreatorName = ""
+    ds.RegistrationSequence = DicomSequence([
+        _registration_item(ct[0].FrameOfReferenceUID, np.eye(4), "RIGID", ct),
+        _registration_item(pet[0].FrameOfReferenceUID, np.linalg.inv(m), _MATRIX_TYPES[transform_type], pet),
+    ])
+    same_study, other_studies = [], {}
+    for headers in (ct, pet):
+        if headers[0].StudyInstanceUID == ds.StudyInstanceUID:
+            same_study.append(_series_reference(headers))
+        else:
+            other_studies.setdefault(headers[0].StudyInstanceUID, []).append(_series_reference(headers))
+    ds.ReferencedSeriesSequence = DicomSequence(same_study)
+    if other_studies:
+        studies = []
+        for uid, series in other_studies.items():
+            item = Dataset()
+            item.StudyInstanceUID = uid
+            item.ReferencedSeriesSequence = DicomSequence(series)
+            studies.append(item)
+        ds.StudiesContainingOtherReferencedInstancesSequence = DicomSequence(studies)
+    ds.save_as(path, enforce_file_format=True)
+    return Path(path)
+
+
+def registration_matrix(ds: Dataset, frame_of_reference_uid: str) -> np.ndarray:
+    """The 4×4 FrameOfReferenceTransformationMatrix of a REG dataset's item for ``frame_of_reference_uid``."""
+    for item in ds.RegistrationSequence:
+        if item.FrameOfReferenceUID == frame_of_reference_uid:
+            values = item.MatrixRegistrationSequence[0].MatrixSequence[0].FrameOfReferenceTransformationMatrix
+            return np.array([float(v) for v in values]).reshape(4, 4)
+    msg = f"no registration item for frame of reference {frame_of_reference_uid}"
+    raise KeyError(msg)
+
+
+def write_pet_series_zip(
+    *,
+    pet_on_ct: sitk.Image,
+    fixed_files: Sequence[Path],
+    moving_files: Sequence[Path],
+    path: Path,
+) -> Path:
+    """Zip the PET resampled on the CT grid as a PT series (one file per axial slice).
+
+    Geometry (ImagePositionPatient, ImageOrientationPatient, PixelSpacing, SliceThickness) comes
+    from ``pet_on_ct`` (which has the CT's grid), FrameOfReferenceUID, study and patient from the
+    CT. Values are stored as uint16 with one RescaleSlope for the series (max value → 65535) and
+    RescaleIntercept 0 (negative values are clipped to 0); PET attributes such as Units are copied
+    from the source PET series when present.
+    """
+    ct0, pet0 = _header(fixed_files[0]), _header(moving_files[0])
+    arr = np.clip(sitk.GetArrayFromImage(pet_on_ct).astype(np.float64), 0.0, None)  # (z, y, x)
+    peak = float(arr.max())
+    slope = peak / 65535.0 if peak > 0 else 1.0
+    stored = np.round(arr / slope).astype(np.uint16)
+    direction = np.asarray(pet_on_ct.GetDirection(), dtype=float).reshape(3, 3)
+    spacing = pet_on_ct.GetSpacing()
+    series_uid = generate_uid()
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for k in range(stored.shape[0]):
+            ds = _new_dataset(PET_IMAGE_SOP_CLASS, generate_uid())
+            _copy(ct0, ds, _PATIENT_STUDY_TAGS)
+            _copy(pet0, ds, _PET_TAGS)
+            ds.Modality = "PT"
+            ds.SeriesInstanceUID = series_uid
+            ds.SeriesNumber = 9002
+            ds.SeriesDescription = "PET registered and resampled on CT (Registrar)"
+            ds.InstanceNumber = k + 1
+            ds.ImageIndex = k + 1
+            ds.NumberOfSlices = stored.shape[0]
+            ds.FrameOfReferenceUID = ct0.FrameOfReferenceUID
+            ds.PositionReferenceIndicator = ""
+            ds.ImageType = ["DERIVED", "SECONDARY"]
+            ds.ImagePositionPatient = [float(v) for v in pet_on_ct.TransformIndexToPhysicalPoint((0, 0, k))]
+            ds.ImageOrientationPatient = [float(v) for v in np.concatenate([direction[:, 0], direction[:, 1]])]
+            ds.PixelSpacing = [float(spacing[1]), float(spacing[0])]  # row spacing (y) first
+            ds.SliceThickness = float(spacing[2])
+            ds.Rows, ds.Columns = int(stored.shape[1]), int(stored.shape[2])
+            ds.SamplesPerPixel = 1
+            ds.PhotometricInterpretation = "MONOCHROME2"
+            ds.BitsAllocated = ds.BitsStored = 16
+            ds.HighBit = 15
+            ds.PixelRepresentation = 0
+            ds.RescaleSlope = f"{slope:.10g}"
+            ds.RescaleIntercept = "0"
+            ds.PixelData = stored[k].tobytes()
+            if "Units" not in ds:
+                ds.Units = pet0.get("Units", "CNTS")
+            buf = io.BytesIO()
+            ds.save_as(buf, enforce_file_format=True)
+            zf.writestr(f"PT{k + 1:05d}.dcm", buf.getvalue())
+    return Path(path)
+
+
+def write_secondary_capture(*, rgb: np.ndarray, fixed_files: Sequence[Path], path: Path, description: str) -> Path:
+    """Write an RGB (rows × columns × 3, uint8) Secondary Capture in the CT's study (highdicom).
+
+    The image is an axial montage displayed radiologically: columns run toward patient left,
+    rows toward posterior, hence PatientOrientation ``("L", "P")``.
+    """
+    pixels = np.ascontiguousarray(np.asarray(rgb))
+    if pixels.ndim != 3 or pixels.shape[2] != 3 or pixels.dtype != np.uint8:
+        msg = f"rgb must be a rows x columns x 3 uint8 array, got shape {pixels.shape} and {pixels.dtype}"
+        raise ValueError(msg)
+    ref = pydicom.dcmread(fixed_files[0], stop_before_pixels=True)
+    sc = hd.sc.SCImage.from_ref_dataset(
+        ref_dataset=ref,
+        pixel_array=pixels,
+        photometric_interpretation="RGB",
+        bits_allocated=8,
+        coordinate_system="PATIENT",
+        series_instance_uid=generate_uid(),
+        series_number=9003,
+        sop_instance_uid=generate_uid(),
+        instance_number=1,
+        manufacturer=MANUFACTURER,
+        patient_orientation=("L", "P"),
+        transfer_syntax_uid=ExplicitVRLittleEndian,
+    )
+    sc.SeriesDescription = description
+    sc.save_as(path, enforce_file_format=True)
+    return Path(path)
