@@ -89,7 +89,13 @@ def _plan(archive: zipfile.ZipFile, *, label: str, limits: UploadLimits) -> list
 
 
 def _copy_member(
-    archive: zipfile.ZipFile, info: zipfile.ZipInfo, target: Path, *, created: list[Path], total: int, limits: UploadLimits
+    archive: zipfile.ZipFile,
+    info: zipfile.ZipInfo,
+    target: Path,
+    *,
+    created: list[Path],
+    total: int,
+    limits: UploadLimits,
 ) -> int:
     """Stream one member to ``target`` while counting its bytes; return the new running total."""
     written = 0

@@ -26,13 +26,14 @@ import zlib
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import pydicom
 import SimpleITK as sitk
 from pydicom.dataset import Dataset
 from pydicom.errors import InvalidDicomError
+from pydicom.multival import MultiValue
 from pydicom.pixels import get_decoder
 from pydicom.uid import UID, ExplicitVRBigEndian, ExplicitVRLittleEndian, ImplicitVRLittleEndian
 
@@ -216,6 +217,7 @@ class _NiftiHeader:
     bitpix: int
     pixdim: tuple[float, ...]  # pixdim[1..dim[0]]
     vox_offset: int
+    endian: str  # "<" or ">", as struct and numpy spell it
 
     @property
     def voxels(self) -> int:
@@ -266,7 +268,28 @@ def _parse_nifti_header(raw: bytes, *, label: str) -> _NiftiHeader:
         bitpix=int(bitpix),
         pixdim=tuple(float(p) for p in pixdim[1 : rank + 1]),
         vox_offset=int(vox_offset),
+        endian=endian,
     )
+
+
+def _open_nifti(path: Path) -> IO[bytes]:
+    return gzip.open(path, "rb") if path.name.lower().endswith(".gz") else path.open("rb")
+
+
+def _check_nifti_finite(path: Path, header: _NiftiHeader, *, label: str) -> None:
+    """Refuse NaN/Inf float voxels by scanning the file: ITK's reader silently turns NaN into 0."""
+    dtype = {16: "f4", 64: "f8"}.get(header.datatype)
+    if dtype is None:
+        return
+    dtype = np.dtype(header.endian + dtype)
+    remaining = header.voxels
+    with _open_nifti(path) as stream:
+        stream.seek(header.vox_offset)
+        while remaining:
+            count = min(remaining, _CHUNK // dtype.itemsize)
+            if not np.isfinite(np.frombuffer(stream.read(count * dtype.itemsize), dtype=dtype)).all():
+                raise ImageValidationError("non-finite-voxels", f"{label} holds NaN or infinite voxel values")
+            remaining -= count
 
 
 def _nifti_header_and_size(path: Path, *, label: str, limits: UploadLimits) -> tuple[bytes, int]:
@@ -281,7 +304,7 @@ def _nifti_header_and_size(path: Path, *, label: str, limits: UploadLimits) -> t
     head = b""
     size = 0
     try:
-        with gzip.open(path, "rb") as stream:
+        with _open_nifti(path) as stream:
             while chunk := stream.read(_CHUNK):
                 if len(head) < 540:
                     head += chunk[: 540 - len(head)]
@@ -300,7 +323,11 @@ def _nifti_header_and_size(path: Path, *, label: str, limits: UploadLimits) -> t
 
 
 def _ingest_nifti(path: Path, *, label: str, limits: UploadLimits) -> Ingested:
-    """Read one NIfTI file, refusing what ITK would read silently wrong (see module notes)."""
+    """Read one NIfTI file, refusing what ITK would read silently wrong.
+
+    ITK zero-fills truncated voxel data, replaces zero/negative/NaN pixdim and turns NaN voxels
+    into 0, so the header, the byte count and float voxels are checked here before ITK reads.
+    """
     head, size = _nifti_header_and_size(path, label=label, limits=limits)
     header = _parse_nifti_header(head, label=label)
     if header.voxels > limits.max_voxels:
@@ -324,6 +351,7 @@ def _ingest_nifti(path: Path, *, label: str, limits: UploadLimits) -> Ingested:
     spatial = header.pixdim[: 3 if len(header.dims) >= 3 and header.dims[2] > 1 else 2]
     if not all(math.isfinite(p) and p > 0 for p in spatial):
         raise ImageValidationError("bad-spacing", f"{label} has voxel spacing {spatial}; it must be positive")
+    _check_nifti_finite(path, header, label=label)
     reader = sitk.ImageFileReader()
     reader.SetImageIO("NiftiImageIO")
     reader.SetFileName(str(path))
@@ -333,7 +361,9 @@ def _ingest_nifti(path: Path, *, label: str, limits: UploadLimits) -> Ingested:
         image = reader.Execute()
     except RuntimeError as error:
         reason = str(error).replace(str(path), label).strip().splitlines()[-1][:300]
-        raise ImageValidationError("not-an-image", f"{label} could not be read as NIfTI: {reason}", status=400) from error
+        raise ImageValidationError(
+            "not-an-image", f"{label} could not be read as NIfTI: {reason}", status=400
+        ) from error
     if image.GetNumberOfComponentsPerPixel() != 1 or image.GetDimension() > 3:
         raise ImageValidationError(
             "unsupported-dimension", f"{label} must be a 2D or 3D scalar image, got {image.GetPixelIDTypeAsString()}"
@@ -362,7 +392,7 @@ def _collapse_z(image: sitk.Image) -> sitk.Image:
 
 
 def _as_float32_if_float(image: sitk.Image, *, label: str) -> sitk.Image:
-    """Cast float64 to float32 and refuse NaN/Inf voxels; integer images pass unchanged."""
+    """Cast float64 to float32 and refuse non-finite voxels (from scaling); integer images pass unchanged."""
     if image.GetPixelID() not in (sitk.sitkFloat32, sitk.sitkFloat64):
         return image
     if image.GetPixelID() == sitk.sitkFloat64:
@@ -484,7 +514,7 @@ def _numbers(ds: Dataset, keyword: str, *, label: str, count: int) -> tuple[floa
         raise bad from error
     if value is None or value == "":
         return None
-    items = list(value) if isinstance(value, pydicom.multival.MultiValue | list | tuple) else [value]
+    items = list(value) if isinstance(value, MultiValue | list | tuple) else [value]
     try:
         numbers = tuple(float(v) for v in items)
     except (TypeError, ValueError, OverflowError) as error:
@@ -585,7 +615,13 @@ def _planes_of(ds: Dataset, *, file: int, label: str, frames: int) -> list[_Plan
 
 
 def _plane(
-    file: int, frame: int, label: str, position: Dataset, orientation: Dataset, measures: Dataset | None, rescale: Dataset
+    file: int,
+    frame: int,
+    label: str,
+    position: Dataset,
+    orientation: Dataset,
+    measures: Dataset | None,
+    rescale: Dataset,
 ) -> _Plane | None:
     ipp = _numbers(position, "ImagePositionPatient", label=label, count=3)
     iop = _numbers(orientation, "ImageOrientationPatient", label=label, count=6)
@@ -658,7 +694,6 @@ def _rescaled(raw: np.ndarray, slopes: np.ndarray, intercepts: np.ndarray) -> np
     """
     if np.all(slopes == 1) and np.all(intercepts == 0) and raw.dtype != np.float64:
         return raw
-    shape = (-1, 1, 1)
     integral = np.all(slopes == np.round(slopes)) and np.all(intercepts == np.round(intercepts))
     if integral and raw.dtype.kind in "iu":
         flat = raw.reshape(raw.shape[0], -1)
@@ -667,10 +702,14 @@ def _rescaled(raw: np.ndarray, slopes: np.ndarray, intercepts: np.ndarray) -> np
         for dtype in (raw.dtype, np.dtype(np.int16), np.dtype(np.int32)):
             info = np.iinfo(dtype)
             if info.min <= bounds.min() and bounds.max() <= info.max:
-                return raw.astype(dtype) * slopes.astype(dtype).reshape(shape) + intercepts.astype(dtype).reshape(shape)
-    return raw.astype(np.float32) * slopes.astype(np.float32).reshape(shape) + intercepts.astype(np.float32).reshape(
-        shape
-    )
+                return _affine(raw, slopes, intercepts, dtype)
+    return _affine(raw, slopes, intercepts, np.dtype(np.float32))
+
+
+def _affine(raw: np.ndarray, slopes: np.ndarray, intercepts: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """``raw * slope + intercept`` per plane, computed in ``dtype``."""
+    shape = (-1, 1, 1)
+    return raw.astype(dtype) * slopes.astype(dtype).reshape(shape) + intercepts.astype(dtype).reshape(shape)
 
 
 def _finite(array: np.ndarray, *, label: str) -> np.ndarray:
@@ -725,7 +764,8 @@ def _ingest_dicom(files: list[tuple[Path, str]], *, limits: UploadLimits) -> Ing
                 f"got {len(datasets)} projection files ({modality}); upload one projection file per image",
             )
         return _projection(datasets[0], path=files[0][0], label=labels[0], shape=shapes[0], modality=modality)
-    return _volume(datasets, files=files, planes=[p for group in planes for p in group], shapes=shapes, modality=modality)
+    flat = [plane for group in planes for plane in group]
+    return _volume(datasets, files=files, planes=flat, shapes=shapes, modality=modality)
 
 
 def _projection(ds: Dataset, *, path: Path, label: str, shape: tuple[int, int, int], modality: str) -> Ingested:
@@ -864,7 +904,10 @@ def _slice_order(planes: list[_Plane], normal: np.ndarray) -> tuple[list[_Plane]
             "duplicate-slice",
             f"{ordered[duplicates[0]].label} and {ordered[duplicates[0] + 1].label} are at the same position "
             f"({distance[duplicates[0]]:.3f} mm along the slice normal)",
-            errors=[{"files": [ordered[i].label, ordered[i + 1].label], "position_mm": float(distance[i])} for i in duplicates],
+            errors=[
+                {"files": [ordered[i].label, ordered[i + 1].label], "position_mm": float(distance[i])}
+                for i in duplicates
+            ],
         )
     step = float(np.median(steps))
     gaps = np.flatnonzero(np.abs(steps - step) > _GAP_TOLERANCE * step)
@@ -982,15 +1025,15 @@ def meta_to_json(meta: ImageMeta) -> dict[str, Any]:
 def meta_from_json(d: dict[str, Any]) -> ImageMeta:
     """Rebuild an :class:`ImageMeta` from :func:`meta_to_json` output."""
     fields = dict(d)
-    carm = fields.get("carm")
-    if carm is not None:
-        spacing = carm.get("imager_pixel_spacing")
-        fields["carm"] = CArmTags(**{**carm, "imager_pixel_spacing": tuple(spacing) if spacing else None})
-    for key in ("spacing", "origin", "direction"):
-        fields[key] = tuple(float(v) for v in fields[key])
-    fields["size"] = tuple(int(v) for v in fields["size"])
     try:
+        carm = fields.get("carm")
+        if carm is not None:
+            spacing = carm.get("imager_pixel_spacing")
+            fields["carm"] = CArmTags(**{**carm, "imager_pixel_spacing": tuple(spacing) if spacing else None})
+        for key in ("spacing", "origin", "direction"):
+            fields[key] = tuple(float(v) for v in fields[key])
+        fields["size"] = tuple(int(v) for v in fields["size"])
         return ImageMeta(**fields)
-    except TypeError as error:
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
         msg = f"not an ImageMeta dict, got keys {sorted(d)}"
         raise ValueError(msg) from error
