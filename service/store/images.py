@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from sqlalchemy import delete as sql_delete
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -25,6 +26,5 @@ def in_use(session: Session, image_id: str) -> bool:
 
 def delete(session: Session, image: Image) -> None:
     """Remove the row; finished jobs keep their inputs' ids in ``jobs.inputs`` but lose the link."""
-    for link in session.scalars(select(JobInput).where(JobInput.image_id == image.id)):
-        session.delete(link)
-    session.delete(image)
+    session.execute(sql_delete(JobInput).where(JobInput.image_id == image.id))
+    session.execute(sql_delete(Image).where(Image.id == image.id))

@@ -1,0 +1,158 @@
+"""Start the real API (uvicorn via ``registrar serve --no-worker``) and real Celery workers as processes."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+
+KEYS = {"alpha": "key-alpha-0123456789", "beta": "key-beta-9876543210"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def descendants(pid: int) -> list[int]:
+    """All descendant pids of ``pid`` (from /proc), children first."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry.name))
+    out: list[int] = []
+    stack = list(children.get(pid, []))
+    while stack:
+        child = stack.pop()
+        out.append(child)
+        stack.extend(children.get(child, []))
+    return out
+
+
+@dataclass
+class Stack:
+    """One API process plus worker processes sharing a data folder, database and broker."""
+
+    data_dir: Path
+    broker_url: str
+    database_url: str | None = None
+    extra_env: dict[str, str] = field(default_factory=dict)
+    port: int = field(default_factory=free_port)
+    api: subprocess.Popen | None = None
+    workers: list[subprocess.Popen] = field(default_factory=list)
+
+    @property
+    def base_url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def env(self) -> dict[str, str]:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("REGISTRAR_")}
+        env.update(
+            REGISTRAR_DATA_DIR=str(self.data_dir),
+            REGISTRAR_BROKER_URL=self.broker_url,
+            REGISTRAR_API_KEYS=",".join(f"{t}:{k}" for t, k in KEYS.items()),
+            REGISTRAR_SECRET_KEY="test-secret-key",
+            REGISTRAR_HEARTBEAT_INTERVAL_S="0.5",
+            REGISTRAR_HEARTBEAT_TIMEOUT_S="4",
+            REGISTRAR_REAPER_INTERVAL_S="1",
+            REGISTRAR_REQUEUE_AFTER_S="60",
+            REGISTRAR_CALLBACK_BACKOFF_S="0.2",
+            REGISTRAR_MAX_UPLOAD_BYTES=str(64 * 1024 * 1024),
+            NUMBA_CACHE_DIR=str(self.data_dir.parent / "numba-cache"),
+        )
+        if self.database_url:
+            env["REGISTRAR_DATABASE_URL"] = self.database_url
+        env.update(self.extra_env)
+        return env
+
+    def _log(self, name: str):
+        return open(self.data_dir.parent / f"{name}.log", "ab")
+
+    def start_api(self) -> None:
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.api = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--no-worker", "--port", str(self.port)],
+            env=self.env(), stdout=self._log("api"), stderr=subprocess.STDOUT,
+        )
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if self.api.poll() is not None:
+                raise RuntimeError(f"API exited with {self.api.returncode}: {self.log('api')[-3000:]}")
+            try:
+                if httpx.get(f"{self.base_url}/readyz", timeout=2).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        raise RuntimeError(f"API not ready: {self.log('api')[-3000:]}")
+
+    def start_worker(self) -> subprocess.Popen:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "worker", "--concurrency", "1", "--loglevel", "INFO"],
+            env=self.env(), stdout=self._log("worker"), stderr=subprocess.STDOUT, start_new_session=True,
+        )
+        self.workers.append(proc)
+        return proc
+
+    def kill_worker(self, proc: subprocess.Popen) -> list[int]:
+        """SIGKILL the worker's main process and its pool children at once; returns the pids killed."""
+        pids = [proc.pid, *descendants(proc.pid)]
+        for pid in pids:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        proc.wait(timeout=10)
+        return pids
+
+    def log(self, name: str) -> str:
+        path = self.data_dir.parent / f"{name}.log"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    def stop(self) -> None:
+        for proc in self.workers:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+        for proc in self.workers:
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+        if self.api and self.api.poll() is None:
+            self.api.terminate()
+            try:
+                self.api.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.api.kill()
+
+    def client(self, tenant: str = "alpha") -> httpx.Client:
+        return httpx.Client(base_url=self.base_url, headers={"Authorization": f"Bearer {KEYS[tenant]}"}, timeout=60)
+
+
+def wait_final(client: httpx.Client, job_id: str, *, timeout_s: float = 300) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if job["status"] in ("succeeded", "failed", "cancelled"):
+            return job
+        time.sleep(0.3)
+    raise TimeoutError(f"job {job_id} not final after {timeout_s} s: {job}")
+
+
+def reset_dir(path: Path) -> Path:
+    shutil.rmtree(path, ignore_errors=True)
+    path.mkdir(parents=True)
+    return path

@@ -1,0 +1,80 @@
+"""Settings refuse unsafe starts; keys are matched by digest; cursors and callback signatures round-trip."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import subprocess
+import sys
+
+import pytest
+from pydantic import ValidationError
+
+from service.auth import KeyRing
+from service.config import Settings
+from service.store.jobs import decode_cursor
+from worker.callbacks import sign
+
+
+def test_no_keys_outside_dev_refuses(monkeypatch):
+    monkeypatch.delenv("REGISTRAR_API_KEYS", raising=False)
+    with pytest.raises(ValidationError, match="no API keys"):
+        Settings(dev=False, api_keys="", secret_key="s")
+
+
+def test_missing_secret_outside_dev_refuses():
+    with pytest.raises(ValidationError, match="SECRET_KEY"):
+        Settings(dev=False, api_keys="a:k", secret_key=None)
+
+
+def test_dev_mode_generates_a_key():
+    settings = Settings(dev=True, api_keys="")
+    assert list(settings.tenant_keys.values()) == ["dev"]
+    assert len(next(iter(settings.tenant_keys))) >= 24
+
+
+def test_bad_key_entry_refused():
+    with pytest.raises(ValueError, match="tenant:key"):
+        _ = Settings(dev=True, api_keys="justakey").tenant_keys
+
+
+def test_serve_refuses_to_start_without_keys(tmp_path):
+    env = {"PATH": "/usr/bin:/bin", "REGISTRAR_DATA_DIR": str(tmp_path), "HOME": str(tmp_path)}
+    proc = subprocess.run([sys.executable, "-m", "service.cli", "serve"], env=env, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode != 0
+    assert "refusing to start" in proc.stderr and "no API keys" in proc.stderr
+
+
+def test_keyring_matches_and_rejects():
+    ring = KeyRing({"k1": "alpha", "k2": "beta"})
+    assert ring.tenant_for("k1") == "alpha"
+    assert ring.tenant_for("k2") == "beta"
+    assert ring.tenant_for("k3") is None
+    assert ring.tenant_for("") is None
+    assert all("k1" not in repr(entry) for entry in ring._entries)
+
+
+def test_celery_config_from_settings():
+    conf = Settings(dev=True, broker_url="redis://127.0.0.1:6379/0", job_time_limit_s=100).celery_config()
+    assert conf["task_acks_late"] and conf["task_reject_on_worker_lost"]
+    assert conf["worker_prefetch_multiplier"] == 1 and conf["task_time_limit"] == 100
+    assert conf["broker_transport_options"]["visibility_timeout"] > 100
+    assert conf["accept_content"] == ["json"] and conf["task_serializer"] == "json"
+
+
+def test_callback_secret_is_per_tenant():
+    settings = Settings(dev=False, api_keys="a:k1,b:k2", secret_key="server-secret")
+    assert settings.callback_secret("a") != settings.callback_secret("b")
+    assert settings.callback_secret("a") == Settings(dev=False, api_keys="a:k1", secret_key="server-secret").callback_secret("a")
+
+
+def test_signature_is_hmac_over_timestamp_and_body():
+    body = b'{"id": "x"}'
+    expected = hmac.new(b"s3cret", b"1700000000." + body, hashlib.sha256).hexdigest()
+    assert sign("s3cret", 1700000000, body) == f"sha256={expected}"
+
+
+def test_cursor_garbage_refused():
+    with pytest.raises(ValueError):
+        decode_cursor("not-a-cursor")
