@@ -311,3 +311,13 @@ def test_params_defaults_and_auto_thresholds():
     assert PetCtParams.model_validate({"thresholds": {"ct": 18, "pet": 20}}).thresholds.ct == 18
     with pytest.raises(ValidationError):
         params.method = "landmarks"  # frozen
+
+
+def test_a_few_stray_bright_voxels_do_not_stretch_the_montage(tmp_path, finished):
+    truth = _truth()
+    inputs = _phantom(truth)
+    ct = inputs["fixed"].image
+    for index in ((0, 0, 0), (63, 63, 47), (0, 63, 1)):
+        ct[index] = 400.0
+    result = run({"fixed": _input(ct, "CT"), "moving": inputs["moving"]}, _params(truth), Progress(), tmp_path)
+    assert result.summary["report"]["fusion"]["montage_axial"] == finished.result.summary["report"]["fusion"]["montage_axial"]

@@ -11,7 +11,11 @@ type, its own report and artifacts — and everything after it is shared:
 
 Artifacts (names are part of the README): ``transform.json``, ``transform.tfm``,
 ``pet_on_ct.nii.gz``, ``fusion_axial.png``, ``fusion_coronal.png``, ``fusion_sagittal.png``,
-``checkerboard_axial.png``, ``fusion_montage.png``, ``report.json``, then the method's own.
+``checkerboard_axial.png``, ``fusion_montage.png``, ``report.json``, then the method's own. When
+both inputs were uploaded as DICOM (``PipelineInput.dicom_files`` non-empty) the ``dicom`` stage
+adds ``registration.dcm`` (Spatial Registration), ``pet_on_ct_dicom.zip`` (the resampled PET as a
+PT series in the CT's frame of reference) and ``fusion_montage_sc.dcm`` (RGB Secondary Capture of
+the montage); see :mod:`worker.imaging.dicom_out`.
 The fused slices pass through the centre of the CT's foreground (voxels above its Otsu
 threshold); the montage shows :data:`MONTAGE_SLICES` axial slices spread over that foreground.
 """
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 import importlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,10 +42,12 @@ from worker.pipelines.pet_ct.resample import resample_onto
 
 _MUTUAL_INFORMATION = "worker.pipelines.pet_ct.mutual_information"
 #: Overall job fraction at the start of each stage.
-STAGES = {"register": 0.0, "resample": 0.7, "fuse": 0.8, "report": 0.95}
+STAGES = {"register": 0.0, "resample": 0.7, "fuse": 0.8, "dicom": 0.9, "report": 0.95}
 MONTAGE_SLICES = 12
 MONTAGE_COLUMNS = 4
 CHECKERBOARD_TILES = 8
+#: Fraction of the CT foreground left out at each end of its extent (see ``_object_centre``).
+_EXTENT_TRIM = 0.005
 
 
 @dataclass(frozen=True)
@@ -72,6 +79,7 @@ def run(inputs: dict[str, PipelineInput], params: PetCtParams, progress: Progres
         params=params,
         progress=progress,
         workdir=workdir,
+        dicom_files=(fixed.dicom_files, moving.dicom_files),
     )
 
 
@@ -107,14 +115,25 @@ def write_outputs(
     params: PetCtParams,
     progress: Progress,
     workdir: Path,
+    dicom_files: tuple[Sequence[Path], Sequence[Path]] = ((), ()),
 ) -> PipelineResult:
-    """Stages ``resample``, ``fuse`` and ``report`` for any method's ``registration``; returns the job result."""
+    """Stages ``resample``, ``fuse``, ``dicom`` and ``report`` for any method's ``registration``; returns the job result.
+
+    ``dicom_files`` are the (CT, PET) uploads' DICOM files; the ``dicom`` stage runs when both are non-empty.
+    """
     matrix = np.asarray(registration.matrix, dtype=float)
     with progress.stage("resample", STAGES["resample"]):
         pet_on_ct = resample_onto(moving=moving, reference=fixed, matrix=matrix)
         resampled = _write_image(pet_on_ct, workdir / "pet_on_ct.nii.gz")
     with progress.stage("fuse", STAGES["fuse"]):
         images, fused = _fuse(ct=fixed, pet=pet_on_ct, alphas=params.fusion, workdir=workdir)
+    dicom_outputs = []
+    if all(dicom_files):
+        with progress.stage("dicom", STAGES["dicom"]):
+            dicom_outputs = _write_dicom(
+                fixed_files=dicom_files[0], moving_files=dicom_files[1], pet_on_ct=pet_on_ct,
+                registration=registration, workdir=workdir,
+            )
     with progress.stage("report", STAGES["report"]):
         transform = {"type": registration.transform_type, "matrix": matrix.tolist()}
         transform_files = [
@@ -131,11 +150,43 @@ def write_outputs(
             report["validation"] = point_errors(fixed_mm=fixed_mm, moving_mm=moving_mm, matrix=matrix)
     # Written after the stage closes so that its own time is in the file.
     report["stage_seconds"] = dict(progress.stage_seconds)
-    artifacts = [*transform_files, resampled, *images, _write_json(report, workdir / "report.json")]
+    artifacts = [*transform_files, resampled, *images, *dicom_outputs, _write_json(report, workdir / "report.json")]
     return PipelineResult(
         summary={"transform": transform, "report": report},
         artifacts=[*artifacts, *registration.artifacts],
     )
+
+
+def _write_dicom(
+    *,
+    fixed_files: Sequence[Path],
+    moving_files: Sequence[Path],
+    pet_on_ct: sitk.Image,
+    registration: Registration,
+    workdir: Path,
+) -> list[Artifact]:
+    """REG, PT series zip and montage Secondary Capture (the montage PNG is already in ``workdir``)."""
+    from PIL import Image
+
+    from worker.imaging import dicom_out
+
+    reg = dicom_out.write_spatial_registration(
+        fixed_files=fixed_files, moving_files=moving_files, matrix=np.asarray(registration.matrix, dtype=float),
+        transform_type=registration.transform_type, path=workdir / "registration.dcm",
+    )
+    series = dicom_out.write_pet_series_zip(
+        pet_on_ct=pet_on_ct, fixed_files=fixed_files, moving_files=moving_files, path=workdir / "pet_on_ct_dicom.zip",
+    )
+    with Image.open(workdir / "fusion_montage.png") as png:
+        rgb = np.asarray(png.convert("RGB"))
+    sc = dicom_out.write_secondary_capture(
+        rgb=rgb, fixed_files=fixed_files, path=workdir / "fusion_montage_sc.dcm", description="PET/CT fusion montage",
+    )
+    return [
+        Artifact(reg.name, reg, "application/dicom"),
+        Artifact(series.name, series, "application/zip"),
+        Artifact(sc.name, sc, "application/dicom"),
+    ]
 
 
 def _register_landmarks(params: PetCtParams) -> Registration:
@@ -218,19 +269,28 @@ def _fuse(
 
 
 def _object_centre(ct: sitk.Image) -> tuple[tuple[int, int, int], list[tuple[int, int]]]:
-    """Voxel (ITK index) nearest the centroid of the CT voxels above its Otsu threshold, and their index range per axis.
+    """Voxel (ITK index) nearest the centroid of the CT voxels above its Otsu threshold, and their extent per axis.
 
+    The extent along each index axis spans the slices holding the central 99 % of those voxels
+    (:data:`_EXTENT_TRIM` cut at each end), so a few stray voxels do not stretch the montage.
     With no foreground (a constant image) the image centre and full extent are used.
     """
-    mask = sitk.OtsuThreshold(ct, 0, 1)  # 1 above the threshold
-    shape = sitk.LabelShapeStatisticsImageFilter()
-    shape.Execute(mask)
-    if not shape.HasLabel(1):
+    mask_image = sitk.OtsuThreshold(ct, 0, 1)  # 1 above the threshold
+    mask = sitk.GetArrayViewFromImage(mask_image)  # [k, j, i]
+    total = int(mask.sum(dtype=np.int64))
+    if total == 0:
         size = ct.GetSize()
         return tuple((n - 1) // 2 for n in size), [(0, n - 1) for n in size]
-    centre = ct.TransformPhysicalPointToIndex(shape.GetCentroid(1))
-    box = shape.GetBoundingBox(1)  # (start i, j, k, size i, j, k)
-    return tuple(centre), [(box[axis], box[axis] + box[axis + 3] - 1) for axis in range(3)]
+    centre, extent = [], []
+    for axis in range(3):
+        others = tuple(a for a in range(3) if a != 2 - axis)
+        profile = mask.sum(axis=others, dtype=np.int64)
+        centre.append(int(np.rint(profile @ np.arange(len(profile)) / total)))
+        cumulative = np.cumsum(profile) / total
+        low = int(np.searchsorted(cumulative, _EXTENT_TRIM, side="right"))  # first slice past the trimmed share
+        high = int(np.searchsorted(cumulative, 1.0 - _EXTENT_TRIM, side="left"))
+        extent.append((low, high))
+    return tuple(centre), extent
 
 
 def _volume(inputs: dict[str, PipelineInput], role: str) -> PipelineInput:
