@@ -244,8 +244,9 @@ def test_truncated_dicom_refused(tmp_path, series, volume):
     rle[0].write_bytes(rle[0].read_bytes()[:-30])  # encapsulated pixel data cut short
     _refused(rle, tmp_path, code="truncated-dicom", status=400)
     header = tmp_path / "header.dcm"
-    header.write_bytes(data[:300])  # cut inside the file meta
-    _refused([header], tmp_path, code="truncated-dicom", status=400)
+    for cut in (300, 460, 800):  # inside the file meta, after the SOP class, after the positions
+        header.write_bytes(data[:cut])
+        _refused([header], tmp_path, code="truncated-dicom", status=400)
 
 
 def test_non_dicom_refused(tmp_path, series):
@@ -305,7 +306,11 @@ def test_missing_pixel_data_and_colour_refused(tmp_path, series):
     for keyword in ("PixelData", "Rows", "Columns", "BitsAllocated", "BitsStored", "HighBit"):
         delattr(ds, keyword)
     ds.save_as(series[0])
-    _refused([series[0]], tmp_path, code="missing-pixel-data", status=422)
+    _refused([series[0]], tmp_path, code="truncated-dicom", status=400)  # a CT image without pixels
+    ds.SOPClassUID = ds.file_meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.88.11"  # Basic Text SR
+    ds.save_as(series[0])
+    error = _refused([series[0]], tmp_path, code="missing-pixel-data", status=422)
+    assert "Basic Text SR" in error.detail
     _edit(series[1], SamplesPerPixel=3, PhotometricInterpretation="RGB")
     _refused([series[1]], tmp_path, code="unsupported-dimension", status=422)
 
@@ -443,3 +448,37 @@ def test_meta_json_round_trip_without_patient_data(tmp_path, series):
         assert "PHANTOM" not in text
     with pytest.raises(ValueError, match="not an ImageMeta"):
         meta_from_json({**meta_to_json(ct), "patient_name": "x"})
+
+
+def test_damaged_files_only_ever_raise_validation_errors(tmp_path, series, volume):
+    """Random byte damage to DICOM (plain, RLE, multi-frame), NIfTI and zip uploads never escapes
+    as anything but an ImageValidationError (which the service turns into a 4xx)."""
+    archive = tmp_path / "series.zip"
+    with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED) as handle:
+        for path in series:
+            handle.write(path, path.name)
+    sources = [
+        series[0],
+        write_dicom_series(volume[:1], directory=tmp_path / "rle", transfer_syntax=RLELossless)[0],
+        write_xa(np.zeros((2, 8, 8), np.uint8), path=tmp_path / "xa.dcm"),
+        write_enhanced_volume(volume, path=tmp_path / "enhanced.dcm"),
+        write_nifti(volume.astype(np.float32), path=tmp_path / "v.nii", spacing=(1, 1, 1), origin=(0, 0, 0)),
+        write_nifti(volume, path=tmp_path / "v.nii.gz", spacing=(1, 1, 1), origin=(0, 0, 0)),
+        archive,
+    ]
+    rng = random.Random(11)
+    for trial in range(300):
+        source = sources[trial % len(sources)]
+        data = bytearray(source.read_bytes())
+        if rng.random() < 0.25:
+            data = data[: rng.randrange(len(data))]
+        else:
+            for _ in range(rng.randint(1, 6)):  # damage mostly the headers, where parsing happens
+                data[rng.randrange(min(len(data), 1500))] = rng.randrange(256)
+        damaged = tmp_path / "damaged" / f"{trial}{''.join(source.suffixes)}"
+        damaged.parent.mkdir(exist_ok=True)
+        damaged.write_bytes(bytes(data))
+        try:
+            ingest([damaged], workdir=tmp_path / "work" / str(trial))
+        except ImageValidationError as error:
+            assert error.status in (400, 413, 422)

@@ -484,6 +484,10 @@ def _read_dicom(path: Path, *, label: str) -> Dataset:
                         raise
                 raw = True
                 ds = pydicom.dcmread(path, force=True)
+            # pydicom converts elements lazily; converting all now makes a damaged element
+            # (unknown VR, bad length) fail here instead of wherever it is first read.
+            for _ in (*ds.file_meta.iterall(), *ds.iterall()):
+                pass
         except InvalidDicomError as error:
             raise not_dicom from error
         # pydicom raises many types (EOFError, struct.error, ValueError, KeyError…) on damaged input.
@@ -493,12 +497,10 @@ def _read_dicom(path: Path, *, label: str) -> Dataset:
             ) from error
     if any("End of file" in str(w.message) for w in caught) or len(ds) == 0:
         raise ImageValidationError("truncated-dicom", f"{label} is cut short", status=400)
-    if raw:
-        if "SOPClassUID" not in ds:
-            raise not_dicom
+    if raw and "SOPClassUID" not in ds:
+        raise not_dicom
+    if raw and "TransferSyntaxUID" not in ds.file_meta:
         implicit, little = ds.original_encoding
-        if getattr(ds, "file_meta", None) is None:
-            ds.file_meta = pydicom.dataset.FileMetaDataset()
         ds.file_meta.TransferSyntaxUID = (
             ImplicitVRLittleEndian if implicit else ExplicitVRLittleEndian if little else ExplicitVRBigEndian
         )
@@ -535,13 +537,18 @@ def _count(ds: Dataset, keyword: str, *, label: str, default: int | None = None)
 
 
 def _check_pixel_module(ds: Dataset, *, label: str) -> None:
-    """Refuse files without pixel data (422; 400 when the pixel element was lost) and colour images."""
+    """Refuse files without pixel data, and colour images.
+
+    pydicom stops silently where a file is cut, so an *image* object (its SOP class, from the
+    data set or the file meta, is an image storage class, or it has Rows) without pixel data is
+    ``truncated-dicom`` (400); a non-image object (a report, a structure set…) is
+    ``missing-pixel-data`` (422).
+    """
     if not any(keyword in ds for keyword in _PIXEL_KEYWORDS):
-        if "Rows" in ds:
+        sop_class = UID(str(ds.get("SOPClassUID") or ds.file_meta.get("MediaStorageSOPClassUID") or ""))
+        if "Rows" in ds or not sop_class or "Image" in sop_class.name:
             raise ImageValidationError("truncated-dicom", f"{label} lost its pixel data (cut short)", status=400)
-        sop_class = ds.get("SOPClassUID")
-        kind = UID(str(sop_class)).name if sop_class else "this object"
-        raise ImageValidationError("missing-pixel-data", f"{label} ({kind}) holds no pixel data")
+        raise ImageValidationError("missing-pixel-data", f"{label} ({sop_class.name}) holds no pixel data")
     samples = _numbers(ds, "SamplesPerPixel", label=label, count=1) or (1.0,)
     photometric = str(ds.get("PhotometricInterpretation", "MONOCHROME2")).strip()
     if samples[0] != 1 or photometric not in ("MONOCHROME1", "MONOCHROME2"):
@@ -648,8 +655,7 @@ def _decode(ds: Dataset, *, label: str, frames: int, rows: int, columns: int) ->
     GDCM, Pillow); one that none of them handles is ``unsupported-transfer-syntax``. Native
     pixel data shorter than Rows x Columns x frames is ``truncated-dicom``.
     """
-    file_meta = getattr(ds, "file_meta", None)
-    syntax = file_meta.get("TransferSyntaxUID") if file_meta is not None else None
+    syntax = ds.file_meta.get("TransferSyntaxUID")
     if syntax is None or not UID(str(syntax)).is_transfer_syntax:
         raise ImageValidationError(
             "unsupported-transfer-syntax", f"{label} has an unknown transfer syntax {syntax}"
