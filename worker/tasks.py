@@ -82,10 +82,12 @@ def _load_inputs(ctx: WorkerContext, job_id: str, job_inputs: dict[str, Any]):
     return inputs
 
 
-def _finish(ctx: WorkerContext, job_id: str, **values: Any) -> None:
+def _finish(ctx: WorkerContext, job_id: str, **values: Any) -> bool:
+    """Write the final state (if this worker still owns the job) and queue its callback."""
     with session_scope(ctx.sessionmaker) as session:
-        job_rows.finish(session, job_id, ctx.worker_id, **values)
+        owned = job_rows.finish(session, job_id, ctx.worker_id, **values)
     deliver_callback.delay(job_id=job_id)
+    return owned
 
 
 @shared_task(name="registrar.run_job", acks_late=True, reject_on_worker_lost=True, ignore_result=True)
@@ -111,6 +113,7 @@ def run_job(**payload: Any) -> None:
     console = io.StringIO()
     progress = Progress(_reporter(ctx, job_id))
     cwd = os.getcwd()
+    finished = False
     try:
         spec = PIPELINES[pipeline]
         params = spec.load_params_model().model_validate(params_json)
@@ -128,23 +131,24 @@ def run_job(**payload: Any) -> None:
                 for f in stored
             )
         result = {**outcome.summary, "artifacts": [f.name for f in stored]}
-        _finish(ctx, job_id, status="succeeded", result=result, log=console.getvalue()[-200_000:],
-                stage_seconds=progress.stage_seconds)
+        finished = _finish(ctx, job_id, status="succeeded", result=result, log=console.getvalue()[-200_000:],
+                           stage_seconds=progress.stage_seconds)
     except Cancelled:
-        _finish(ctx, job_id, status="cancelled", log=console.getvalue()[-200_000:])
+        finished = _finish(ctx, job_id, status="cancelled", log=console.getvalue()[-200_000:])
     except PipelineError as exc:
         errors = [{"field": exc.field, "reason": exc.detail}] if exc.field else []
-        _finish(ctx, job_id, status="failed", error=problem(422, exc.code, exc.detail, errors=errors + exc.errors),
-                log=console.getvalue()[-200_000:])
+        finished = _finish(ctx, job_id, status="failed", log=console.getvalue()[-200_000:],
+                           error=problem(422, exc.code, exc.detail, errors=errors + exc.errors))
     except Exception:  # noqa: BLE001 - an unexpected failure is a bug: record it, do not retry
         log.exception("job %s failed unexpectedly", job_id)
-        _finish(ctx, job_id, status="failed",
-                error=problem(500, "internal-error", "the pipeline failed unexpectedly; see the job log"),
-                log=(console.getvalue() + "\n" + traceback.format_exc())[-200_000:])
+        finished = _finish(ctx, job_id, status="failed",
+                           error=problem(500, "internal-error", "the pipeline failed unexpectedly; see the job log"),
+                           log=(console.getvalue() + "\n" + traceback.format_exc())[-200_000:])
     finally:
         os.chdir(cwd)
         beat.stopped.set()
-        shutil.rmtree(workdir, ignore_errors=True)
+        # The owner of the final state also clears scratch left by earlier attempts whose worker died.
+        shutil.rmtree(workdir.parent if finished else workdir, ignore_errors=True)
 
 
 @shared_task(name="registrar.deliver_callback", bind=True, acks_late=True, ignore_result=True)
