@@ -332,6 +332,34 @@ def test_enhanced_multiframe_volume_sorted_by_position(tmp_path, volume):
     np.testing.assert_allclose(np.reshape(result.meta.direction, (3, 3)), OBLIQUE, atol=1e-6)
 
 
+def test_rt_dose_grid_frames_match_simpleitk_and_are_scaled(tmp_path):
+    path = Path(get_testdata_file("rtdose.dcm"))
+    result = ingest([path], workdir=tmp_path)
+    reference = sitk.ReadImage(str(path))  # GDCM also places frames by GridFrameOffsetVector
+    assert result.meta.kind == "volume" and result.image.GetSize() == reference.GetSize() == (10, 10, 15)
+    np.testing.assert_allclose(result.image.GetOrigin(), reference.GetOrigin(), atol=1e-6)
+    np.testing.assert_allclose(result.image.GetSpacing(), reference.GetSpacing(), atol=1e-6)
+    np.testing.assert_allclose(result.image.GetDirection(), reference.GetDirection(), atol=1e-6)
+    scaling = float(pydicom.dcmread(path).DoseGridScaling)
+    np.testing.assert_allclose(
+        sitk.GetArrayFromImage(result.image), sitk.GetArrayFromImage(reference) * scaling, rtol=1e-6
+    )
+    big_endian = ingest([Path(get_testdata_file("rtdose_expb.dcm"))], workdir=tmp_path)
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(big_endian.image), sitk.GetArrayFromImage(result.image))
+
+
+def test_dicomdir_is_skipped(tmp_path, series, volume):
+    archive = tmp_path / "cd.zip"
+    with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED) as handle:
+        handle.write(get_testdata_file("DICOMDIR"), "DICOMDIR")
+        for path in series:
+            handle.write(path, f"IMAGES/{path.stem}")
+    result = ingest([archive], workdir=tmp_path / "work")
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(result.image), volume)
+    assert len(result.dicom_files) == len(series)
+    _refused([Path(get_testdata_file("DICOMDIR"))], tmp_path, code="empty-upload", status=422)
+
+
 # -------------------------------------------------------------------------------- projections
 
 

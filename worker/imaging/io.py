@@ -24,7 +24,7 @@ import tempfile
 import warnings
 import zlib
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -440,7 +440,8 @@ def _meta_of(
 
 # --------------------------------------------------------------------------------------- DICOM
 
-_RAW_DATASET_STARTS = (b"\x02\x00", b"\x08\x00")  # group 0002 or 0008, little endian, no preamble
+_RAW_DATASET_STARTS = (b"\x02\x00", b"\x08\x00", b"\x00\x02", b"\x00\x08")  # group 0002/0008, no preamble
+_MEDIA_DIRECTORY = UID("1.2.840.10008.1.3.10")  # DICOMDIR: an index of a CD's files, no image
 _PIXEL_KEYWORDS = ("PixelData", "FloatPixelData", "DoubleFloatPixelData")
 
 
@@ -468,8 +469,8 @@ def _read_dicom(path: Path, *, label: str) -> Dataset:
     """Parse one file with pydicom (``force=False``); refuse non-DICOM and cut-short files (400).
 
     A file without the preamble and ``DICM`` prefix is read only when it starts like a raw
-    little-endian data set (group 0002 or 0008) and then holds a SOP Class UID; its transfer
-    syntax is the encoding pydicom detected.
+    data set (group 0002 or 0008, either byte order) and then holds a SOP Class UID; without
+    file meta its transfer syntax is the encoding pydicom detected.
     """
     not_dicom = ImageValidationError("not-dicom", f"{label} is not a DICOM file", status=400)
     with warnings.catch_warnings(record=True) as caught:
@@ -505,6 +506,11 @@ def _read_dicom(path: Path, *, label: str) -> Dataset:
             ImplicitVRLittleEndian if implicit else ExplicitVRLittleEndian if little else ExplicitVRBigEndian
         )
     return ds
+
+
+def _sop_class(ds: Dataset) -> UID:
+    """The SOP Class UID from the data set, else from the file meta ('' when neither has one)."""
+    return UID(str(ds.get("SOPClassUID") or ds.file_meta.get("MediaStorageSOPClassUID") or ""))
 
 
 def _numbers(ds: Dataset, keyword: str, *, label: str, count: int) -> tuple[float, ...] | None:
@@ -545,9 +551,11 @@ def _check_pixel_module(ds: Dataset, *, label: str) -> None:
     ``missing-pixel-data`` (422).
     """
     if not any(keyword in ds for keyword in _PIXEL_KEYWORDS):
-        sop_class = UID(str(ds.get("SOPClassUID") or ds.file_meta.get("MediaStorageSOPClassUID") or ""))
+        sop_class = _sop_class(ds)
         if "Rows" in ds or not sop_class or "Image" in sop_class.name:
-            raise ImageValidationError("truncated-dicom", f"{label} lost its pixel data (cut short)", status=400)
+            raise ImageValidationError(
+                "truncated-dicom", f"{label} is an image without pixel data (cut short or stripped)", status=400
+            )
         raise ImageValidationError("missing-pixel-data", f"{label} ({sop_class.name}) holds no pixel data")
     samples = _numbers(ds, "SamplesPerPixel", label=label, count=1) or (1.0,)
     photometric = str(ds.get("PhotometricInterpretation", "MONOCHROME2")).strip()
@@ -586,9 +594,10 @@ def _slice_step(ds: Dataset | None, *, label: str) -> float | None:
 
 
 def _rescale_of(ds: Dataset | None, *, label: str) -> tuple[float, float]:
+    """(slope, intercept) of the modality rescale; RT Dose keeps its slope in DoseGridScaling (Gy)."""
     if ds is None:
         return 1.0, 0.0
-    slope = _numbers(ds, "RescaleSlope", label=label, count=1)
+    slope = _numbers(ds, "RescaleSlope", label=label, count=1) or _numbers(ds, "DoseGridScaling", label=label, count=1)
     intercept = _numbers(ds, "RescaleIntercept", label=label, count=1)
     return (slope[0] if slope else 1.0), (intercept[0] if intercept else 0.0)
 
@@ -597,8 +606,10 @@ def _planes_of(ds: Dataset, *, file: int, label: str, frames: int) -> list[_Plan
     """The tomographic planes of one file, or None when it has no plane geometry (a projection).
 
     Enhanced multi-frame files give one plane per frame from the per-frame (or shared)
-    functional groups; a multi-frame file without them (cine) and a file without
-    ImagePositionPatient/ImageOrientationPatient give None.
+    functional groups; a classic multi-frame file with GridFrameOffsetVector (RT Dose) one
+    plane per offset.
+    A multi-frame file without either (cine) and a file without ImagePositionPatient and
+    ImageOrientationPatient give None.
     """
     if "PerFrameFunctionalGroupsSequence" in ds:
         planes = []
@@ -615,10 +626,20 @@ def _planes_of(ds: Dataset, *, file: int, label: str, frames: int) -> list[_Plan
                 return None
             planes.append(plane)
         return planes
-    if frames > 1:
-        return None
     plane = _plane(file, 0, label, ds, ds, ds, ds)
-    return None if plane is None else [plane]
+    if frames == 1 or plane is None:
+        return None if plane is None else [plane]
+    # A classic multi-frame volume (RT Dose) places frame k at GridFrameOffsetVector[k] along the
+    # normal. Measuring from the first offset covers both the relative form (first offset 0) and
+    # the older absolute form (offsets are z, and ImagePositionPatient sits at the first one).
+    offsets = _numbers(ds, "GridFrameOffsetVector", label=label, count=frames)
+    if offsets is None:
+        return None
+    normal = np.cross(plane.orientation[:3], plane.orientation[3:])
+    return [
+        replace(plane, frame=k, label=f"{label} frame {k + 1}", position=plane.position + (o - offsets[0]) * normal)
+        for k, o in enumerate(offsets)
+    ]
 
 
 def _plane(
@@ -689,7 +710,8 @@ def _decode(ds: Dataset, *, label: str, frames: int, rows: int, columns: int) ->
             "truncated-dicom", f"{label}: decoded {array.size} pixels, the header says {frames * rows * columns}",
             status=400,
         )
-    return array.reshape(frames, rows, columns)
+    # native byte order: SimpleITK refuses big-endian arrays
+    return array.reshape(frames, rows, columns).astype(array.dtype.newbyteorder("="), copy=False)
 
 
 def _rescaled(raw: np.ndarray, slopes: np.ndarray, intercepts: np.ndarray) -> np.ndarray:
@@ -730,8 +752,16 @@ def _uid(ds: Dataset, keyword: str) -> str | None:
 
 
 def _ingest_dicom(files: list[tuple[Path, str]], *, limits: UploadLimits) -> Ingested:
-    """Read the DICOM files of one series: a tomographic volume or one projection file."""
-    datasets = [_read_dicom(path, label=label) for path, label in files]
+    """Read the DICOM files of one series: a tomographic volume or one projection file.
+
+    A DICOMDIR among them (the index a CD or a PACS export carries) is skipped.
+    """
+    read = [(_read_dicom(path, label=label), (path, label)) for path, label in files]
+    kept = [(ds, file) for ds, file in read if _sop_class(ds) != _MEDIA_DIRECTORY]
+    if not kept:
+        raise ImageValidationError("empty-upload", "the upload holds only a DICOMDIR index, no images")
+    datasets = [ds for ds, _ in kept]
+    files = [file for _, file in kept]
     labels = [label for _, label in files]
     series: dict[str, int] = {}
     for ds in datasets:
