@@ -6,8 +6,8 @@ from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
 from worker.pipelines.base import PipelineError
-from worker.pipelines.pet_ct.landmarks import degeneracy, fit_affine, fit_rigid, registration_errors
-from worker.pipelines.pet_ct.params import PetCtParams
+from worker.pipelines.pet_ct.landmarks import fit_affine, fit_rigid, registration_errors
+from worker.pipelines.pet_ct.params import PetCtParams, degeneracy
 
 
 def _random_points(rng: np.random.Generator, n: int) -> np.ndarray:

@@ -1,6 +1,7 @@
 """The whole ``pet-ct`` pipeline with ``method: "landmarks"`` on a small generated CT/PET pair."""
 
 import json
+import subprocess
 import sys
 import types
 
@@ -321,3 +322,10 @@ def test_a_few_stray_bright_voxels_do_not_stretch_the_montage(tmp_path, finished
         ct[index] = 400.0
     result = run({"fixed": _input(ct, "CT"), "moving": inputs["moving"]}, _params(truth), Progress(), tmp_path)
     assert result.summary["report"]["fusion"]["montage_axial"] == finished.result.summary["report"]["fusion"]["montage_axial"]
+
+
+def test_params_load_without_simpleitk_or_numba():
+    """The API validates job parameters without loading the imaging stack."""
+    code = "import sys, worker.pipelines.pet_ct.params; print(sorted({'SimpleITK', 'numba'} & set(sys.modules)))"
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert loaded.strip() == "[]"

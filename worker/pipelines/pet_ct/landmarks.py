@@ -14,39 +14,9 @@ from __future__ import annotations
 import numpy as np
 
 from worker.pipelines.base import PipelineError
-
-#: Relative singular-value floor below which a centred point cloud counts as lying in a lower
-#: dimension: with points spread over 50 mm, less than 0.05 mm out of a plane (or a line) is
-#: inside picking error, and an affine fitted to it would amplify that error without bound.
-DEGENERACY_TOLERANCE = 1e-3
+from worker.pipelines.pet_ct.params import degeneracy
 
 _FIELD = "params.landmarks"
-
-
-def degeneracy(points_mm: np.ndarray, *, transform: str) -> str | None:
-    """Why ``points_mm`` (n, 3) cannot determine a ``transform`` ("affine" or "rigid"), or None if it can.
-
-    An affine fit needs points spanning 3D (not coplanar, at least 4); a rigid fit needs points
-    spanning at least a plane (not collinear, at least 3). Spread is measured by the singular
-    values of the centred points relative to the largest (:data:`DEGENERACY_TOLERANCE`).
-    """
-    needed = {"affine": 3, "rigid": 2}.get(transform)
-    if needed is None:
-        msg = f"transform must be 'affine' or 'rigid', got {transform!r}"
-        raise ValueError(msg)
-    points = np.asarray(points_mm, dtype=float)
-    if points.ndim != 2 or points.shape[1] != 3:
-        return f"points must be an (n, 3) array, got shape {points.shape}"
-    if len(points) < needed + 1:
-        return f"a {transform} fit needs at least {needed + 1} points, got {len(points)}"
-    singular = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
-    rank = int(np.sum(singular > DEGENERACY_TOLERANCE * singular[0])) if singular[0] > 0 else 0
-    if rank >= needed:
-        return None
-    shape = {0: "coincide", 1: "are collinear", 2: "are coplanar"}[rank]
-    hint = " (use landmark_transform 'rigid', or pick points on several slices)" if rank == 2 else ""
-    article = "an" if transform == "affine" else "a"
-    return f"the points {shape}, so they do not determine {article} {transform} transform{hint}"
 
 
 def fit_affine(*, fixed_mm: np.ndarray, moving_mm: np.ndarray) -> np.ndarray:

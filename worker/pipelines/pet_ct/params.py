@@ -3,6 +3,7 @@
 All fields are optional (CONTRACT.md, ``pet-ct``). Points are LPS mm in the physical space of the
 uploaded image they belong to (``fixed`` = CT, ``moving`` = PET), as the image records report it.
 Validation errors name the offending field through pydantic's error location (``loc``).
+This module imports neither SimpleITK nor numba: the API validates job parameters with it.
 """
 
 from __future__ import annotations
@@ -12,14 +13,42 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationInfo, field_validator, model_validator
 
-from worker.pipelines.pet_ct.landmarks import degeneracy
-
 Point = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
 Intensity = float | Literal["auto"]
 Factor = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 
 #: Point pairs a landmark registration needs at least (the contract asks for 4 whatever the model).
 MIN_LANDMARKS = 4
+#: Relative singular-value floor below which a centred point cloud counts as lying in a lower
+#: dimension: with points spread over 50 mm, less than 0.05 mm out of a plane (or a line) is
+#: inside picking error, and an affine fitted to it would amplify that error without bound.
+DEGENERACY_TOLERANCE = 1e-3
+
+
+def degeneracy(points_mm: np.ndarray, *, transform: str) -> str | None:
+    """Why ``points_mm`` (n, 3) cannot determine a ``transform`` ("affine" or "rigid"), or None if it can.
+
+    An affine fit needs points spanning 3D (not coplanar, at least 4); a rigid fit needs points
+    spanning at least a plane (not collinear, at least 3). Spread is measured by the singular
+    values of the centred points relative to the largest (:data:`DEGENERACY_TOLERANCE`).
+    """
+    needed = {"affine": 3, "rigid": 2}.get(transform)
+    if needed is None:
+        msg = f"transform must be 'affine' or 'rigid', got {transform!r}"
+        raise ValueError(msg)
+    points = np.asarray(points_mm, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3:
+        return f"points must be an (n, 3) array, got shape {points.shape}"
+    if len(points) < needed + 1:
+        return f"a {transform} fit needs at least {needed + 1} points, got {len(points)}"
+    singular = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+    rank = int(np.sum(singular > DEGENERACY_TOLERANCE * singular[0])) if singular[0] > 0 else 0
+    if rank >= needed:
+        return None
+    shape = {0: "coincide", 1: "are collinear", 2: "are coplanar"}[rank]
+    hint = " (use landmark_transform 'rigid', or pick points on several slices)" if rank == 2 else ""
+    article = "an" if transform == "affine" else "a"
+    return f"the points {shape}, so they do not determine {article} {transform} transform{hint}"
 
 
 class _Frozen(BaseModel):
@@ -48,10 +77,14 @@ class PointPairs(_Frozen):
 
 
 class Thresholds(_Frozen):
-    """Binarisation thresholds on the 0–255 rescaled intensity range, or ``"auto"`` (chosen from the image)."""
+    """Binarisation thresholds on the 0–255 rescaled intensity range, or ``"auto"`` (Otsu, chosen from the image).
 
-    ct: Intensity = "auto"
-    pet: Intensity = "auto"
+    Defaults are the thesis' 18 (CT) and 20 (PET): on the phantom-2 cases of benchmarks/pet_ct.py
+    they gave a lower registration error than Otsu (see :mod:`worker.pipelines.pet_ct.binarisation`).
+    """
+
+    ct: Intensity = 18.0
+    pet: Intensity = 20.0
 
     @field_validator("ct", "pet")
     @classmethod
@@ -98,6 +131,25 @@ class PetCtParams(_Frozen):
     fusion: FusionParams = FusionParams()
 
     # --- mutual-information methods (mi-3d, mi-slice): their fields go here ---
+    #: Linear model of the MI registration (``mi-slice`` is always 2D rigid).
+    transform: Literal["rigid", "similarity", "affine"] = "rigid"
+    #: Similarity metric on the binarised volumes: Mattes MI, normalised correlation, mean squares.
+    metric: Literal["mi", "ncc", "msd"] = "mi"
+    #: ``"intensity"``: a last rigid MI pass on the (working-grid) original intensities.
+    refine: Literal["intensity"] | None = None
+    #: A final B-spline step; the 4×4 is then the linear part and the field is an artifact.
+    nonrigid: bool = False
+
+    @model_validator(mode="after")
+    def _slice_is_rigid_2d(self) -> PetCtParams:
+        if self.method == "mi-slice" and (self.transform != "rigid" or self.refine or self.nonrigid):
+            msg = (
+                "mi-slice registers a 2D rigid transform on the central slice; transform must be 'rigid' "
+                f"without refine or nonrigid, got transform={self.transform!r}, refine={self.refine!r}, "
+                f"nonrigid={self.nonrigid}"
+            )
+            raise ValueError(msg)
+        return self
 
     @field_validator("thresholds", mode="before")
     @classmethod
