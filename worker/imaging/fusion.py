@@ -153,8 +153,8 @@ def orthogonal_slices(
         raise ValueError(msg)
     size = volume.GetSize()
     index = tuple(center_index)
-    inside = len(index) == 3 and all(isinstance(v, int | np.integer) and 0 <= v < n for v, n in zip(index, size, strict=True))
-    if not inside:
+    integers = len(index) == 3 and all(isinstance(v, int | np.integer) for v in index)
+    if not integers or not all(0 <= v < n for v, n in zip(index, size, strict=True)):
         msg = f"center_index must be 3 integers inside the volume size {size}, got {center_index}"
         raise ValueError(msg)
     unknown = [plane for plane in planes if plane not in PLANES]
