@@ -112,3 +112,41 @@ def test_secondary_capture_opens_as_rgb(series: dict, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="uint8"):
         write_secondary_capture(rgb=rgb.astype(float), fixed_files=series["ct_files"], path=tmp_path / "y.dcm",
                                 description="x")
+
+
+def test_mi_pipeline_on_dicom_inputs_writes_the_dicom_outputs(tmp_path: Path) -> None:
+    from tests.phantoms.pet_ct import SIZES, thesis_phantom
+    from worker.imaging.io import ImageMeta
+    from worker.pipelines.base import PipelineInput, Progress
+    from worker.pipelines.pet_ct.params import PetCtParams
+    from worker.pipelines.pet_ct.pipeline import run
+
+    case = thesis_phantom(**SIZES["small"], rotation_deg=(1.0, -1.0, 2.0), translation_mm=(1.0, 0.5, -0.5),
+                          z_offset_mm=3.0, rng=np.random.default_rng(11))
+    inputs = {}
+    for role, image, modality in (("fixed", case.ct, "CT"), ("moving", case.pet, "PT")):
+        files = write_dicom_series(image, tmp_path / modality, modality=modality, study_uid=generate_uid(),
+                                   frame_uid=generate_uid())
+        reader = sitk.ImageSeriesReader()
+        reader.SetFileNames([str(f) for f in files])
+        img = reader.Execute()
+        meta = ImageMeta(kind="volume", modality=modality, size=img.GetSize(), spacing=img.GetSpacing(),
+                         origin=img.GetOrigin(), direction=img.GetDirection())
+        inputs[role] = PipelineInput(image=img, meta=meta, dicom_files=tuple(files))
+    params = PetCtParams(fov_offset_mm=case.fov_offset_mm, thresholds={"ct": 18, "pet": 20},
+                         validation_points={"fixed_mm": case.points_fixed_mm.tolist(),
+                                            "moving_mm": case.points_moving_mm.tolist()})
+    result = run(inputs, params, Progress(), tmp_path / "work")
+    names = {a.name: a.path for a in result.artifacts}
+    assert {"registration.dcm", "pet_on_ct_dicom.zip", "fusion_montage_sc.dcm", "TransformParameters.txt"} <= set(names)
+    matrix = np.array(result.summary["transform"]["matrix"])
+    ds = pydicom.dcmread(names["registration.dcm"])
+    pet_frame = pydicom.dcmread(inputs["moving"].dicom_files[0]).FrameOfReferenceUID
+    np.testing.assert_allclose(np.linalg.inv(registration_matrix(ds, pet_frame)), matrix, atol=1e-9)
+    assert result.summary["report"]["validation"]["max_3d_mm"] < 2 * max(SIZES["small"]["ct_spacing"])
+    assert pydicom.dcmread(names["fusion_montage_sc.dcm"]).PhotometricInterpretation == "RGB"
+    ct_frame = pydicom.dcmread(inputs["fixed"].dicom_files[0]).FrameOfReferenceUID
+    with zipfile.ZipFile(names["pet_on_ct_dicom.zip"]) as zf:
+        first = pydicom.dcmread(zf.open(zf.namelist()[0]))
+        assert len(zf.namelist()) == case.ct.GetSize()[2]
+    assert first.FrameOfReferenceUID == ct_frame

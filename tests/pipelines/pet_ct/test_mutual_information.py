@@ -46,8 +46,8 @@ def test_mi_3d_recovers_a_known_misalignment_within_two_ct_voxels(tmp_path: Path
     assert all(a.path.is_file() and a.path.parent == tmp_path for a in result.artifacts)
     steps = [s["step"] for s in result.report["steps"]]
     assert steps == ["prealign", "scaling", "binarisation", "hole_filling", "registration"]
-    assert all(len(v) == 3 for v in result.report["iterations_per_resolution"].values())
-    assert result.report["metric"]["final_value"] < 0  # elastix minimises -MI
+    assert all(len(v) == 3 for v in result.report["iterations"].values())
+    assert result.report["metric"]["value"] < 0  # elastix minimises -MI
 
 
 def test_mi_3d_without_fov_offset_uses_centres_of_mass(tmp_path: Path) -> None:

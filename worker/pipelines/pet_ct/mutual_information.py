@@ -25,7 +25,7 @@ from __future__ import annotations
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,8 @@ from worker.imaging.elastix import ElastixRun, final_metric_values, run_elastix,
 from worker.pipelines.base import Artifact, PipelineInput, Progress
 from worker.pipelines.pet_ct.binarisation import binarise
 from worker.pipelines.pet_ct.hole_filling import fill_holes
+from worker.pipelines.pet_ct.params import PetCtParams
+from worker.pipelines.pet_ct.pipeline import Registration
 from worker.pipelines.pet_ct.prealign import initial_translation
 from worker.pipelines.pet_ct.scaling import apply_scale, header_from_true, resample_into, working_grid
 
@@ -62,22 +64,12 @@ class MiSettings:
     working_spacing_mm: float = 0.25
     shrink: tuple[int, ...] = (4, 2, 1)
     iterations: tuple[int, ...] = (200, 200, 200)
-    samples: int = 2000
+    samples: int = 5000
     bins: int = 32
     interpolation_order: int = 1
     refine_iterations: int = 200
     nonrigid_grid_spacing_mm: float = 5.0
     nonrigid_iterations: int = 200
-
-
-@dataclass
-class MiResult:
-    """What :func:`register` gives pipeline.py: 4×4 fixed CT LPS mm → moving PET (header) LPS mm."""
-
-    matrix: np.ndarray
-    transform_type: str
-    report: dict[str, Any]
-    artifacts: list[Artifact] = field(default_factory=list)
 
 
 def parameter_map(
@@ -228,11 +220,11 @@ def register(
     *,
     fixed: PipelineInput,
     moving: PipelineInput,
-    params: Any,
+    params: PetCtParams,
     progress: Progress | Callable[[str, float], None],
     workdir: Path,
     settings: MiSettings | None = None,
-) -> MiResult:
+) -> Registration:
     """Register PET (``moving``) to CT (``fixed``) by MI on binarised, hole-filled volumes.
 
     ``fixed``/``moving`` are the uploaded inputs (their ``image`` is used). ``params`` is a ``PetCtParams`` (fields read: ``method``, ``scale``, ``thresholds``,
@@ -244,13 +236,7 @@ def register(
     workdir = Path(workdir)
     fixed_img, moving_img = fixed.image, moving.image
     method = params.method
-    transform = getattr(params, "transform", "rigid")
-    metric = getattr(params, "metric", "mi")
-    refine = getattr(params, "refine", None)
-    nonrigid = bool(getattr(params, "nonrigid", False))
-    if method == "mi-slice" and transform != "rigid":
-        msg = f"mi-slice registers a 2D rigid transform on the central slice, got transform {transform!r}"
-        raise ValueError(msg)
+    transform, metric, refine, nonrigid = params.transform, params.metric, params.refine, params.nonrigid
     steps: list[dict[str, Any]] = []
     lo, hi = _PROGRESS_SPAN
 
@@ -363,9 +349,9 @@ def register(
     report = {
         "method": method,
         "steps": steps,
-        "metric": {"name": _METRICS[metric], "final_value": finals[runs[0][0]][-1] if finals[runs[0][0]] else None,
-                   "final_values_per_pass": finals},
-        "iterations_per_resolution": iterations,
+        "metric": {"name": _METRICS[metric], "value": finals[runs[-1][0]][-1] if finals[runs[-1][0]] else None,
+                   "final_value_per_pass": finals},
+        "iterations": iterations,
         "registration_seconds": round(sum(r.seconds for _, r in runs), 4),
         "elastix_space": "TransformParameters.txt maps the CT working grid to the PET resampled through "
                          "the pre-alignment translation (and scale correction); result.matrix is in the "
@@ -376,4 +362,4 @@ def register(
                               "displacement u (mm, LPS) on the CT working grid: p + u(p) is the PET point")
     if method == "mi-slice":
         report["limitation"] = "mi-slice finds a 2D rigid transform on the central axial slice; z is not corrected"
-    return MiResult(matrix=matrix, transform_type=transform_type, report=report, artifacts=artifacts)
+    return Registration(matrix=matrix, transform_type=transform_type, report=report, artifacts=artifacts)
