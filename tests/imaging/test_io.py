@@ -478,6 +478,20 @@ def test_meta_json_round_trip_without_patient_data(tmp_path, series):
         meta_from_json({**meta_to_json(ct), "patient_name": "x"})
 
 
+def test_value_swallowing_the_patient_name_never_reaches_meta(tmp_path, series):
+    """A damaged length makes Modality swallow the PatientName element that follows it."""
+    data = series[0].read_bytes()
+    name = data.index(b"\x10\x00\x10\x00PN")
+    name_length = int.from_bytes(data[name + 6 : name + 8], "little")
+    modality = data.index(b"\x08\x00\x60\x00CS\x02\x00CT")
+    swallowed = (2 + 8 + name_length).to_bytes(2, "little")
+    series[0].write_bytes(data[: modality + 6] + swallowed + data[modality + 8 :])
+    assert pydicom.dcmread(series[0]).get("PatientName") is None
+    meta = ingest([series[0]], workdir=tmp_path).meta
+    assert meta.modality == "OT"
+    assert "PHANTOM" not in json.dumps(meta_to_json(meta))
+
+
 def test_damaged_files_only_ever_raise_validation_errors(tmp_path, series, volume):
     """Random byte damage to DICOM (plain, RLE, multi-frame), NIfTI and zip uploads never escapes
     as anything but an ImageValidationError (which the service turns into a 4xx)."""

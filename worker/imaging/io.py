@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import gzip
 import math
+import re
 import shutil
 import struct
 import tempfile
@@ -442,6 +443,8 @@ def _meta_of(
 
 _RAW_DATASET_STARTS = (b"\x02\x00", b"\x08\x00", b"\x00\x02", b"\x00\x08")  # group 0002/0008, no preamble
 _MEDIA_DIRECTORY = UID("1.2.840.10008.1.3.10")  # DICOMDIR: an index of a CD's files, no image
+_UID_TEXT = re.compile(r"[0-9]+(\.[0-9]+)*")  # at most 64 characters
+_CODE_TEXT = re.compile(r"[A-Z0-9_ ]{1,16}")  # a DICOM code string (CS)
 _PIXEL_KEYWORDS = ("PixelData", "FloatPixelData", "DoubleFloatPixelData")
 
 
@@ -510,7 +513,7 @@ def _read_dicom(path: Path, *, label: str) -> Dataset:
 
 def _sop_class(ds: Dataset) -> UID:
     """The SOP Class UID from the data set, else from the file meta ('' when neither has one)."""
-    return UID(str(ds.get("SOPClassUID") or ds.file_meta.get("MediaStorageSOPClassUID") or ""))
+    return UID(_uid(ds, "SOPClassUID") or _uid(ds.file_meta, "MediaStorageSOPClassUID") or "")
 
 
 def _numbers(ds: Dataset, keyword: str, *, label: str, count: int) -> tuple[float, ...] | None:
@@ -558,7 +561,7 @@ def _check_pixel_module(ds: Dataset, *, label: str) -> None:
             )
         raise ImageValidationError("missing-pixel-data", f"{label} ({sop_class.name}) holds no pixel data")
     samples = _numbers(ds, "SamplesPerPixel", label=label, count=1) or (1.0,)
-    photometric = str(ds.get("PhotometricInterpretation", "MONOCHROME2")).strip()
+    photometric = _code(ds, "PhotometricInterpretation") or "MONOCHROME2"
     if samples[0] != 1 or photometric not in ("MONOCHROME1", "MONOCHROME2"):
         raise ImageValidationError(
             "unsupported-dimension",
@@ -676,12 +679,12 @@ def _decode(ds: Dataset, *, label: str, frames: int, rows: int, columns: int) ->
     GDCM, Pillow); one that none of them handles is ``unsupported-transfer-syntax``. Native
     pixel data shorter than Rows x Columns x frames is ``truncated-dicom``.
     """
-    syntax = ds.file_meta.get("TransferSyntaxUID")
-    if syntax is None or not UID(str(syntax)).is_transfer_syntax:
+    text = _uid(ds.file_meta, "TransferSyntaxUID")
+    if text is None or not UID(text).is_transfer_syntax:
         raise ImageValidationError(
-            "unsupported-transfer-syntax", f"{label} has an unknown transfer syntax {syntax}"
+            "unsupported-transfer-syntax", f"{label} has an unknown or malformed transfer syntax {text or ''}"
         )
-    syntax = UID(str(syntax))
+    syntax = UID(text)
     if syntax.is_compressed:
         try:
             available = get_decoder(syntax).is_available
@@ -746,9 +749,23 @@ def _finite(array: np.ndarray, *, label: str) -> np.ndarray:
     return array
 
 
-def _uid(ds: Dataset, keyword: str) -> str | None:
+def _text(ds: Dataset, keyword: str, pattern: re.Pattern[str], longest: int) -> str | None:
+    """Attribute ``keyword`` as text when it is well formed, else None.
+
+    A damaged length can make one value swallow the next elements (a patient's name among
+    them), so only values matching ``pattern`` ever reach metadata or error messages.
+    """
     value = ds.get(keyword)
-    return str(value) if value else None
+    text = str(value).strip() if value is not None else ""
+    return text if len(text) <= longest and pattern.fullmatch(text) else None
+
+
+def _uid(ds: Dataset, keyword: str) -> str | None:
+    return _text(ds, keyword, _UID_TEXT, 64)
+
+
+def _code(ds: Dataset, keyword: str) -> str | None:
+    return _text(ds, keyword, _CODE_TEXT, 16)
 
 
 def _ingest_dicom(files: list[tuple[Path, str]], *, limits: UploadLimits) -> Ingested:
@@ -765,7 +782,7 @@ def _ingest_dicom(files: list[tuple[Path, str]], *, limits: UploadLimits) -> Ing
     labels = [label for _, label in files]
     series: dict[str, int] = {}
     for ds in datasets:
-        uid = _uid(ds, "SeriesInstanceUID") or ""
+        uid = _uid(ds, "SeriesInstanceUID") or ""  # missing and malformed UIDs count as one series
         series[uid] = series.get(uid, 0) + 1
     if len(series) > 1:
         raise ImageValidationError(
@@ -792,7 +809,7 @@ def _ingest_dicom(files: list[tuple[Path, str]], *, limits: UploadLimits) -> Ing
         _planes_of(ds, file=i, label=label, frames=shape[0])
         for i, (ds, label, shape) in enumerate(zip(datasets, labels, shapes, strict=True))
     ]
-    modality = str(datasets[0].get("Modality", "OT")).strip() or "OT"
+    modality = _code(datasets[0], "Modality") or "OT"
     if modality in _PROJECTION_MODALITIES or any(p is None for p in planes):
         if len(datasets) > 1:
             raise ImageValidationError(
@@ -866,8 +883,8 @@ def _dicom_extra(ds: Dataset) -> dict[str, Any]:
     return {
         "source": "dicom",
         "sop_class_uid": _uid(ds, "SOPClassUID"),
-        "transfer_syntax_uid": str(ds.file_meta.get("TransferSyntaxUID", "")) or None,
-        "photometric_interpretation": str(ds.get("PhotometricInterpretation", "MONOCHROME2")).strip(),
+        "transfer_syntax_uid": _uid(ds.file_meta, "TransferSyntaxUID"),
+        "photometric_interpretation": _code(ds, "PhotometricInterpretation") or "MONOCHROME2",
     }
 
 
