@@ -229,6 +229,21 @@ def test_inconsistent_orientation_spacing_size_and_tilt_refused(tmp_path, series
     _refused(tilted, tmp_path, code="inconsistent-orientation", status=422)
 
 
+def test_malformed_geometry_attributes_refused(tmp_path, series, volume):
+    _edit(series[1], ImagePositionPatient=[1.0, 2.0])
+    _refused(series, tmp_path, code="bad-geometry", status=422)
+    path = write_enhanced_volume(volume, path=tmp_path / "enhanced.dcm")
+    ds = pydicom.dcmread(path)
+    del ds.PerFrameFunctionalGroupsSequence[-1]
+    ds.save_as(path)
+    _refused([path], tmp_path, code="bad-geometry", status=422)
+
+
+def test_paths_must_be_files(tmp_path):
+    with pytest.raises(ValueError, match="regular file"):
+        ingest([tmp_path], workdir=tmp_path)
+
+
 def test_missing_pixel_spacing_is_bad_spacing(tmp_path, series):
     ds = pydicom.dcmread(series[0])
     del ds.PixelSpacing

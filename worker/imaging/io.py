@@ -96,6 +96,15 @@ class ImageValidationError(Exception):
     ``code`` is a slug used as the problem type; ``status`` is 400 for malformed or unreadable
     files, 413 for uploads over a limit and 422 for readable files that cannot be used;
     ``field`` names the request field; ``errors`` carries structured details (files, UIDs…).
+
+    Codes: 400 ``not-dicom``, ``truncated-dicom`` (cut short or damaged), ``not-an-image``,
+    ``corrupt-zip``, ``zip-slip``; 413 ``zip-bomb``, ``too-many-files``, ``too-large``; 422
+    ``empty-upload``, ``mixed-upload`` (NIfTI or zip together with other files),
+    ``mixed-series``, ``multiple-projections``, ``inconsistent-orientation`` (also a tilted
+    stack), ``inconsistent-spacing``, ``inconsistent-size``, ``slice-gap``, ``duplicate-slice``,
+    ``unsupported-dimension`` (4D, vector, colour), ``non-finite-voxels``, ``bad-spacing``,
+    ``bad-geometry`` (malformed geometry attributes), ``unsupported-transfer-syntax``,
+    ``missing-pixel-data``, ``encrypted-zip``, ``nested-zip``.
     """
 
     def __init__(
@@ -615,6 +624,12 @@ def _planes_of(ds: Dataset, *, file: int, label: str, frames: int) -> list[_Plan
     ImageOrientationPatient give None.
     """
     if "PerFrameFunctionalGroupsSequence" in ds:
+        if len(ds.PerFrameFunctionalGroupsSequence) != frames:
+            raise ImageValidationError(
+                "bad-geometry",
+                f"{label} has {len(ds.PerFrameFunctionalGroupsSequence)} per-frame functional groups "
+                f"for {frames} frames",
+            )
         planes = []
         for k in range(frames):
             where = f"{label} frame {k + 1}" if frames > 1 else label
