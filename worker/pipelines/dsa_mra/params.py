@@ -93,6 +93,7 @@ class SegmentationParams(_Frozen):
     seed_search_px: int | None = Field(default=None, ge=0)
     max_fraction: float | None = Field(default=None, gt=0, le=1)
     auto_smoothing_mm: Positive | None = None
+    dsa_edge_margin_mm: float | None = Field(default=None, ge=0, allow_inf_nan=False)
 
     def settings(self) -> GrowthSettings:
         """The :class:`GrowthSettings` these parameters describe."""

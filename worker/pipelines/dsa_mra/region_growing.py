@@ -7,7 +7,9 @@ region growing (§2.3) without saying which criterion. Chosen here, with every n
    varying background — the grey-level opening with a square of ``background_window_mm`` at the
    object (the pixel size at the object, ``pixel_mm``, is the voxel spacing for a MIP and the
    detector pixel divided by the magnification for a DSA), i.e. the level a structure narrower
-   than the window sits on — is subtracted: ``contrast >= 0``, vessels positive. The default
+   than the window sits on — is subtracted, and the result re-centred on its median (the opening
+   follows the noise minima, so it sits a little below the true background): background ≈ 0,
+   vessels positive. The default
    15 mm is 2.5 × the widest phantom vessel (6 mm) and still fits inside the head, so neither the
    vessels nor the background outside the head leak into the background estimate. The noise scale ``sigma`` is the robust (MAD) spread of the contrast image.
 2. *Seed snapping*: a seed moves to the highest-contrast pixel within ``seed_search_px`` (a click
@@ -18,6 +20,17 @@ region growing (§2.3) without saying which criterion. Chosen here, with every n
    this fixed per-seed threshold the grown region is exactly the 8-connected component of the
    thresholded contrast that holds the seed, so it does not depend on visiting order. A list of
    seeds (a vessel tree) grows each seed with its own threshold and unites the regions.
+   *Edge extension* (projections only, ``edge_margin_mm`` > 0): a threshold relative to the vessel
+   centre cuts the wall of a line-integral image — a DSA vessel's chord length falls to half its
+   maximum at 0.87 of the radius — so the region then takes every pixel within ``edge_margin_mm``
+   (at the object) of it whose contrast is above the noise floor ``noise_floor · sigma``: the mask
+   reaches the vessel's visible edge, whose width the projected MRA vessel must match (a width
+   bias turns into a depth error of the pose). A MIP's vessel profile is flat-topped and its
+   half-contrast cut already sits at the wall, so the MIP is grown without extension: extending it
+   would put background columns under the selection and let bright tissue into the extraction.
+   Measured on the phantom DSA (rng seeds 0–2, view 0): 0 / 0.5 / 1.0 mm give 0.63–0.70 /
+   0.81–0.92 / 0.91–0.97 of the true vessel shadow near the selection at a precision of 1.0 /
+   0.99 / 0.96–0.97; 1.0 mm is the default.
 4. *Stops*: a seed whose contrast is below ``seed_min_snr · sigma`` is not on a vessel, and a region
    covering more than ``max_fraction`` of the image has exploded into the background; both raise
    ``PipelineError("seed-outside-vessel")`` naming the seed and the parameter.
@@ -47,6 +60,7 @@ class GrowthSettings:
     noise_floor: float = 3.0
     seed_min_snr: float = 6.0
     seed_search_px: int = 3
+    dsa_edge_margin_mm: float = 1.0
     max_fraction: float = 0.25
     auto_smoothing_mm: float = 1.5
 
@@ -57,10 +71,12 @@ class GrowthSettings:
 
 @dataclass(frozen=True)
 class Contrast:
-    """Background-subtracted, vessel-positive image and its robust noise scale (image units)."""
+    """Background-subtracted, vessel-positive image, its robust noise scale (image units) and the
+    size of one pixel at the object (mm)."""
 
     image: np.ndarray
     sigma: float
+    pixel_mm: float
 
 
 @dataclass(frozen=True)
@@ -86,7 +102,7 @@ def vessel_positive(*, image: np.ndarray, polarity: str) -> np.ndarray:
 
 
 def contrast_image(*, image: np.ndarray, pixel_mm: float, settings: GrowthSettings) -> Contrast:
-    """Background-subtracted contrast (vessels bright, ``>= 0``) of a vessel-positive 2D image.
+    """Background-subtracted contrast (vessels bright, background about 0) of a vessel-positive 2D image.
 
     ``pixel_mm`` is the size of one pixel at the object (mm), which sizes the background window.
     """
@@ -100,9 +116,10 @@ def contrast_image(*, image: np.ndarray, pixel_mm: float, settings: GrowthSettin
     smooth = ndimage.gaussian_filter(np.asarray(image, dtype=np.float64), settings.smoothing_px)
     background = ndimage.grey_opening(smooth, size=(window, window))
     contrast = smooth - background
-    spread = np.median(np.abs(contrast - np.median(contrast)))
+    contrast -= np.median(contrast)  # the opening sits below the noise: re-centre the background on 0
+    spread = np.median(np.abs(contrast))
     sigma = float(1.4826 * spread) if spread > 0 else float(np.std(contrast))
-    return Contrast(image=contrast, sigma=max(sigma, np.finfo(np.float64).tiny))
+    return Contrast(image=contrast, sigma=max(sigma, np.finfo(np.float64).tiny), pixel_mm=float(pixel_mm))
 
 
 def _snap(contrast: np.ndarray, seed: np.ndarray, radius: int) -> tuple[int, int]:
@@ -120,12 +137,14 @@ def grow_region(
     seeds_rc: np.ndarray,
     settings: GrowthSettings,
     field: str,
+    edge_margin_mm: float = 0.0,
     seed_labels: list[str] | None = None,
 ) -> Region:
     """Grow the vessel region from ``seeds_rc`` ((n, 2) pixels, row/col) in ``contrast``.
 
     ``field`` names the parameter the seeds came from (e.g. ``"params.dsa_seed[0]"``) for the
-    ``seed-outside-vessel`` error; ``seed_labels`` are the seeds as the user gave them (for the
+    ``seed-outside-vessel`` error; ``edge_margin_mm`` the edge extension (mm at the object; 0 for
+    a MIP, ``settings.dsa_edge_margin_mm`` for a DSA); ``seed_labels`` are the seeds as the user gave them (for the
     error detail, default the pixel coordinates).
     """
     seeds = np.atleast_2d(np.asarray(seeds_rc, dtype=np.float64))
@@ -148,6 +167,10 @@ def grow_region(
         threshold = max(settings.contrast_fraction * level, settings.noise_floor * contrast.sigma)
         components, _ = ndimage.label(contrast.image >= threshold, structure=_EIGHT)
         region = components == components[r, c]
+        margin = int(round(edge_margin_mm / contrast.pixel_mm))
+        if margin > 0:
+            near = ndimage.binary_dilation(region, structure=_EIGHT, iterations=margin)
+            region |= near & (contrast.image >= settings.noise_floor * contrast.sigma)
         if region.mean() > settings.max_fraction:
             detail = (
                 f"region grown from seed {label} covers {100 * region.mean():.1f}% of the image "

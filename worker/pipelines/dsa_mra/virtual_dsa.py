@@ -7,13 +7,15 @@ registered pose: every detector pixel gets the maximum MRA intensity along its r
 
 - :func:`transparency_overlay`: the original DSA in grey with the virtual DSA in red on top, the
   red opacity growing with the virtual DSA's brightness (the MRA background stays transparent);
-- :func:`contour_overlay`: the outline (one pixel wide, 8-connected boundary) of a mask in colour
+- :func:`contour_overlay`: the outlines (one pixel wide, 8-connected boundary) of masks in colour
   over the DSA or the MIP — the projected MRA vessel, the DSA selection, the MIP selection.
 
 Grey levels use a percentile window of the displayed image (1–99.5 %).
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 import SimpleITK as sitk
@@ -55,13 +57,19 @@ def transparency_overlay(*, dsa: np.ndarray, virtual: np.ndarray, opacity: float
     return np.rint(base * (1.0 - opacity * weight) + red * opacity * weight).astype(np.uint8)
 
 
-def contour_overlay(*, image: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int] = (255, 40, 40)) -> np.ndarray:
-    """RGB (H, W, 3) uint8: ``image`` in grey with the boundary of ``mask`` (bool, same shape) in ``colour``."""
-    region = np.asarray(mask, dtype=bool)
-    if region.shape != image.shape:
-        msg = f"mask must have the image shape {image.shape}, got {region.shape}"
+def contour_overlay(
+    *, image: np.ndarray, masks: Sequence[np.ndarray], colours: Sequence[tuple[int, int, int]]
+) -> np.ndarray:
+    """RGB (H, W, 3) uint8: ``image`` in grey with the boundary of each of ``masks`` (bool, image
+    shape) drawn in the matching colour of ``colours``, later masks on top."""
+    if len(masks) != len(colours):
+        msg = f"need one colour per mask, got {len(masks)} masks and {len(colours)} colours"
         raise ValueError(msg)
     rgb = np.repeat(grey(image)[..., None], 3, axis=2)
-    boundary = region & ~ndimage.binary_erosion(region, structure=np.ones((3, 3), dtype=bool), border_value=0)
-    rgb[boundary] = colour
+    for mask, colour in zip(masks, colours, strict=True):
+        region = np.asarray(mask, dtype=bool)
+        if region.shape != image.shape:
+            msg = f"masks must have the image shape {image.shape}, got {region.shape}"
+            raise ValueError(msg)
+        rgb[region & ~ndimage.binary_erosion(region, structure=np.ones((3, 3), dtype=bool), border_value=0)] = colour
     return rgb

@@ -1,0 +1,419 @@
+"""The ``dsa-mra`` pipeline: register DSA views to an MRA through a reconstructed reference vessel.
+
+Stages (``progress.stage``): ``geometry`` (DSA frames, intrinsics, initial poses), ``mip``,
+``segment_mra`` (region growing on the MIP), ``segment_dsa`` (region growing on every DSA),
+``extract`` (3D extraction, the paper's Fig. 2), ``fuzzy`` (fuzzy-connectedness reconstruction),
+``register`` (HSA over the rigid pose, :func:`registration.register`), ``evaluate`` (the Table 1
+protocol, when ``params.evaluation``), ``render`` (virtual DSA, overlays, navigation, 3D
+reconstruction from ≥ 3 views, ``report.json``).
+
+Choices where the contract is silent:
+
+- *Frame of a multi-frame DSA*: ``params.frame`` or the frame of maximum opacification — the frame
+  whose vessel-positive image (negated for dark vessels) has the largest 99.5th percentile above
+  its median, i.e. the most contrast-filled vessel pixels above the background.
+- *Initial pose without* ``params.initial_transform``: :func:`carm.pose_from_positioner` from the
+  DICOM positioner angles and DistanceSourceToPatient, the isocentre at the MRA volume centre.
+  With several views, view k's pose relative to view 0 is ``initial_k · initial_0⁻¹``; one rigid
+  pose of the MRA is optimised and the views keep their mutual geometry.
+- *Automatic seeds*: the MRA seed is the brightest voxel of the Gaussian-smoothed MRA, the DSA seed
+  the brightest pixel of the smoothed background-subtracted vessel-positive DSA
+  (:func:`region_growing.automatic_seed`); the summary says ``auto_seed: true``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import SimpleITK as sitk
+
+from worker.imaging.carm import (
+    CArmGeometry,
+    invert_rigid,
+    make_geometry,
+    pose_from_positioner,
+    project_points,
+    projection_matrix,
+    view_direction_in_volume,
+)
+from worker.imaging.fusion import write_png
+from worker.pipelines.base import Artifact, PipelineError, PipelineInput, PipelineResult, Progress
+from worker.pipelines.dsa_mra.extraction import extract_vessel, footprint
+from worker.pipelines.dsa_mra.metrics import marker_report
+from worker.pipelines.dsa_mra.mip import VoxelGrid, closest_axis, maximum_intensity_projection
+from worker.pipelines.dsa_mra.navigation import epipolar_line, fundamental_matrix, ray_maximum, space_carving, triangulate
+from worker.pipelines.dsa_mra.params import DsaMraParams
+from worker.pipelines.dsa_mra.projection import binary_projection
+from worker.pipelines.dsa_mra.reconstruction import reconstruct_vessel
+from worker.pipelines.dsa_mra.region_growing import (
+    GrowthSettings,
+    Region,
+    automatic_seed,
+    contrast_image,
+    grow_region,
+    vessel_positive,
+)
+from worker.pipelines.dsa_mra.registration import Registration, View, register
+from worker.pipelines.dsa_mra.virtual_dsa import contour_overlay, transparency_overlay, virtual_dsa
+
+PNG = "image/png"
+SELECTION = (40, 220, 40)  # green: the region-grown selection (DSA mask, MIP selection)
+PROJECTION = (255, 40, 40)  # red: the registered projection of the reconstructed MRA vessel
+OPACIFICATION_PERCENTILE = 99.5
+
+
+@dataclass(frozen=True)
+class DsaView:
+    """One DSA view ready for segmentation: the chosen frame (H, W) float, its geometry, initial pose."""
+
+    image: np.ndarray
+    frame: int
+    geometry: CArmGeometry
+    initial_transform: np.ndarray
+
+
+def _check_count(name: str, value: list | None, n_views: int) -> None:
+    if value is not None and len(value) != n_views:
+        detail = f"{name} needs one entry per DSA view ({n_views}), got {len(value)}"
+        raise PipelineError("invalid-parameter", detail, field=name)
+
+
+def opacified_frame(*, frames: np.ndarray, polarity: str) -> int:
+    """Index of the frame (``frames``: (n, H, W)) with the most vessel contrast: the largest
+    99.5th percentile of the vessel-positive frame above its median."""
+    scores = []
+    for frame in frames:
+        positive = vessel_positive(image=frame, polarity=polarity)
+        scores.append(float(np.percentile(positive, OPACIFICATION_PERCENTILE) - np.median(positive)))
+    return int(np.argmax(scores))
+
+
+def _dsa_frame(dsa: PipelineInput, index: int, params: DsaMraParams) -> tuple[np.ndarray, int]:
+    array = sitk.GetArrayFromImage(dsa.image).astype(np.float64)
+    if array.ndim == 2:
+        return array, 0
+    if array.ndim != 3 or (dsa.meta.number_of_frames <= 1 and array.shape[0] != 1):
+        detail = f"DSA view {index} must be a 2D image or a multi-frame stack, got an image of shape {array.shape}"
+        raise PipelineError("invalid-input", detail, field=f"inputs.dsa[{index}]")
+    requested = params.frame[index] if isinstance(params.frame, list) else params.frame
+    if requested is None:
+        chosen = opacified_frame(frames=array, polarity=params.dsa_polarity)
+        return array[chosen], chosen
+    if requested >= array.shape[0]:
+        detail = f"frame {requested} does not exist: DSA view {index} has {array.shape[0]} frames"
+        raise PipelineError("invalid-parameter", detail, field="params.frame")
+    return array[requested], int(requested)
+
+
+def _geometry(dsa: PipelineInput, index: int, shape: tuple[int, int], params: DsaMraParams) -> CArmGeometry:
+    if params.geometry is not None:
+        given = params.geometry[index]
+        return make_geometry(
+            source_detector_mm=given.source_detector_mm,
+            pixel_spacing_mm=given.pixel_spacing_mm,
+            shape=shape,
+            principal_point_px=given.principal_point_px,
+        )
+    tags = dsa.meta.carm
+    missing = []
+    if tags is None or tags.source_detector_mm is None:
+        missing.append("DistanceSourceToDetector (0018,1110)")
+    if tags is None or tags.imager_pixel_spacing is None:
+        missing.append("ImagerPixelSpacing (0018,1164)")
+    if missing:
+        detail = f"DSA view {index} lacks {' and '.join(missing)}: give params.geometry[{index}]"
+        raise PipelineError("missing-geometry", detail, field="params.geometry")
+    dv, du = tags.imager_pixel_spacing
+    return make_geometry(source_detector_mm=tags.source_detector_mm, pixel_spacing_mm=(du, dv), shape=shape)
+
+
+def _initial_pose(dsa: PipelineInput, index: int, grid: VoxelGrid, params: DsaMraParams) -> np.ndarray:
+    if params.initial_transform is not None:
+        return np.asarray(params.initial_transform[index], dtype=np.float64)
+    tags = dsa.meta.carm
+    needed = {
+        "PositionerPrimaryAngle (0018,1510)": None if tags is None else tags.primary_angle_deg,
+        "PositionerSecondaryAngle (0018,1511)": None if tags is None else tags.secondary_angle_deg,
+        "DistanceSourceToPatient (0018,1111)": None if tags is None else tags.source_patient_mm,
+    }
+    missing = [name for name, value in needed.items() if value is None]
+    if missing:
+        detail = f"DSA view {index} lacks {', '.join(missing)} for the initial pose: give params.initial_transform"
+        raise PipelineError("missing-geometry", detail, field="params.initial_transform")
+    return pose_from_positioner(
+        primary_deg=tags.primary_angle_deg,
+        secondary_deg=tags.secondary_angle_deg,
+        source_patient_mm=tags.source_patient_mm,
+        isocenter_lps=grid.center_lps(),
+    )
+
+
+def prepare_views(*, dsa: list[PipelineInput], grid: VoxelGrid, params: DsaMraParams) -> list[DsaView]:
+    """Frames, geometries and initial poses of every DSA view (``PipelineError`` on missing geometry)."""
+    n_views = len(dsa)
+    for name in ("geometry", "initial_transform", "dsa_seed"):
+        _check_count(f"params.{name}", getattr(params, name), n_views)
+    if isinstance(params.frame, list):
+        _check_count("params.frame", params.frame, n_views)
+    if params.markers is not None:
+        _check_count("params.markers.dsa_px", params.markers.dsa_px, n_views)
+    views = []
+    for index, item in enumerate(dsa):
+        image, frame = _dsa_frame(item, index, params)
+        geometry = _geometry(item, index, image.shape, params)
+        views.append(DsaView(image=image, frame=frame, geometry=geometry, initial_transform=_initial_pose(item, index, grid, params)))
+    return views
+
+
+def _object_pixel_mm(view: DsaView, grid: VoxelGrid) -> float:
+    """Detector pixel size at the MRA volume centre's depth (mm): du · z / SID."""
+    depth = float(view.initial_transform[2, :3] @ grid.center_lps() + view.initial_transform[2, 3])
+    if depth <= 0:
+        detail = f"the MRA volume centre is behind the X-ray source (depth {depth:.1f} mm) in the initial pose"
+        raise PipelineError("invalid-parameter", detail, field="params.initial_transform")
+    return view.geometry.pixel_spacing_mm[0] * depth / view.geometry.source_detector_mm
+
+
+def _segment_mra(volume, grid, mip, params, growth) -> tuple[Region, np.ndarray, bool]:
+    seeds_mm = params.mra_seeds()
+    pixel_mm = float(np.delete(grid.spacing[::-1], mip.axis).mean())
+    contrast = contrast_image(image=mip.image, pixel_mm=pixel_mm, settings=growth)
+    if seeds_mm is None:
+        index = np.asarray(automatic_seed(image=volume, pixel_mm=grid.spacing[::-1], settings=growth))
+        seeds_mm = grid.index_to_lps(index[None])
+        labels = None
+    else:
+        index = grid.lps_to_index(seeds_mm)
+        outside = ~np.all((index > -0.5) & (index < np.asarray(grid.shape) - 0.5), axis=1)
+        if outside.any():
+            detail = f"mra_seed {seeds_mm[np.argmax(outside)].tolist()} (LPS mm) lies outside the MRA volume"
+            raise PipelineError("seed-outside-vessel", detail, field="params.mra_seed")
+        labels = [f"{s.tolist()} (LPS mm)" for s in seeds_mm]
+    pixels = mip.pixel_of_index(grid.lps_to_index(seeds_mm))
+    region = grow_region(contrast=contrast, seeds_rc=pixels, settings=growth, field="params.mra_seed", seed_labels=labels)
+    return region, seeds_mm, labels is None
+
+
+def _segment_dsa(view: DsaView, index: int, grid: VoxelGrid, params: DsaMraParams, growth: GrowthSettings):
+    positive = vessel_positive(image=view.image, polarity=params.dsa_polarity)
+    pixel_mm = _object_pixel_mm(view, grid)
+    contrast = contrast_image(image=positive, pixel_mm=pixel_mm, settings=growth)
+    seeds_uv = params.dsa_seeds(index)
+    auto = seeds_uv is None
+    if auto:
+        row, col = automatic_seed(image=contrast.image, pixel_mm=pixel_mm, settings=growth)
+        seeds_uv = np.array([[col, row]], dtype=np.float64)
+    labels = [f"[u, v] {s.tolist()}" for s in seeds_uv]
+    region = grow_region(
+        contrast=contrast,
+        seeds_rc=seeds_uv[:, ::-1],
+        settings=growth,
+        field=f"params.dsa_seed[{index}]",
+        edge_margin_mm=growth.dsa_edge_margin_mm,
+        seed_labels=labels,
+    )
+    return region, seeds_uv, auto, pixel_mm
+
+
+def _navigation(params, views, transforms, volume, grid) -> dict[str, Any]:
+    nav = params.navigation
+    projections = [projection_matrix(geometry=v.geometry, transform=t) for v, t in zip(views, transforms, strict=True)]
+    step = float(grid.spacing.min()) / 2.0
+    points = []
+    for number, pixel in enumerate(nav.points_px):
+        entry: dict[str, Any] = {"pixel_view0": list(pixel)}
+        try:
+            found, value = ray_maximum(pixel=np.asarray(pixel), geometry=views[0].geometry, transform=transforms[0], volume=volume, grid=grid, step_mm=step)
+            entry["mra_ray_maximum"] = {
+                "point_mm": found.tolist(),
+                "voxel_index_ijk": grid.lps_to_index(found[None])[0][::-1].tolist(),
+                "intensity": value,
+                "pixels_other_views": [
+                    project_points(points_mm=found[None], geometry=v.geometry, transform=t)[0].tolist()
+                    for v, t in zip(views[1:], transforms[1:], strict=True)
+                ],
+            }
+        except ValueError as error:
+            entry["mra_ray_maximum"] = {"error": str(error)}
+        entry["epipolar_lines"] = [
+            epipolar_line(fundamental=fundamental_matrix(projection_1=projections[0], projection_2=p), pixel=np.asarray(pixel)).tolist()
+            for p in projections[1:]
+        ]
+        if nav.match_px is not None and len(views) >= 2:
+            match = np.asarray(nav.match_px[number])
+            point = triangulate(projections=projections[:2], pixels=np.array([pixel, match]))
+            residual = [
+                float(np.linalg.norm(project_points(points_mm=point[None], geometry=v.geometry, transform=t)[0] - px))
+                for v, t, px in zip(views[:2], transforms[:2], (np.asarray(pixel), match), strict=True)
+            ]
+            entry["triangulated"] = {
+                "point_mm": point.tolist(),
+                "voxel_index_ijk": grid.lps_to_index(point[None])[0][::-1].tolist(),
+                "reprojection_px": residual,
+            }
+        points.append(entry)
+    return {"points": points, "line_format": "a·u + b·v + c = 0 with a² + b² = 1 (pixels), one line per view 1…"}
+
+
+def _annealing_png(registration: Registration, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    history = np.asarray(registration.history, dtype=np.float64).reshape(-1, 2)
+    figure, left = plt.subplots(figsize=(7, 4), dpi=100)
+    left.plot(history[:, 0], color="tab:blue")
+    left.set_xlabel("HSA trajectory")
+    left.set_ylabel("smoothed energy", color="tab:blue")
+    right = left.twinx()
+    right.semilogy(history[:, 1], color="tab:red")
+    right.set_ylabel("temperature", color="tab:red")
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
+def run(
+    inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdir: Path
+) -> PipelineResult:
+    """Register ``inputs["dsa"]`` (list of projection inputs) to ``inputs["mra"]`` (volume); files go to ``workdir``."""
+    workdir = Path(workdir)
+    mra: PipelineInput = inputs["mra"]
+    dsa: list[PipelineInput] = list(inputs["dsa"])
+    if not dsa:
+        raise PipelineError("invalid-input", "at least one DSA view is needed, got none", field="inputs.dsa")
+    if mra.image.GetDimension() != 3:
+        raise PipelineError("invalid-input", f"the MRA must be a 3D volume, got dimension {mra.image.GetDimension()}", field="inputs.mra")
+    growth = params.segmentation.settings()
+    extraction_settings = params.reconstruction.extraction()
+    reconstruction_settings = params.reconstruction.reconstruction()
+    annealing = params.optimizer.settings()
+    artifacts: list[Artifact] = []
+    report: dict[str, Any] = {}
+
+    with progress.stage("geometry", 0.0):
+        grid = VoxelGrid.from_image(mra.image)
+        volume = sitk.GetArrayFromImage(mra.image).astype(np.float64)
+        views = prepare_views(dsa=dsa, grid=grid, params=params)
+        inverse0 = invert_rigid(views[0].initial_transform)
+        relative = [v.initial_transform @ inverse0 for v in views]
+    with progress.stage("mip", 0.04):
+        axis = closest_axis(grid=grid, view_direction_lps=view_direction_in_volume(views[0].initial_transform))
+        mip = maximum_intensity_projection(volume=volume, axis=axis)
+    with progress.stage("segment_mra", 0.08):
+        mra_region, mra_seeds_mm, mra_auto = _segment_mra(volume, grid, mip, params, growth)
+    with progress.stage("segment_dsa", 0.12):
+        dsa_segments = [_segment_dsa(v, i, grid, params, growth) for i, v in enumerate(views)]
+    with progress.stage("extract", 0.16):
+        extraction = extract_vessel(volume=volume, mip=mip, selection=mra_region.mask, settings=extraction_settings)
+    with progress.stage("fuzzy", 0.2):
+        domain = footprint(mip=mip, selection=mra_region.mask, shape=volume.shape, margin_px=extraction_settings.footprint_margin_px)
+        try:
+            vessel = reconstruct_vessel(volume=volume, grid=grid, seeds=extraction.mask, domain=domain, settings=reconstruction_settings)
+        except ValueError as error:
+            raise PipelineError("empty-vessel", f"the MRA vessel reconstruction is empty: {error}", field="params.reconstruction") from error
+    with progress.stage("register", 0.25):
+        registration = register(
+            vessel=vessel.model,
+            views=[View(mask=seg[0].mask, geometry=v.geometry, relative_pose=r) for seg, v, r in zip(dsa_segments, views, relative, strict=True)],
+            initial_transform=views[0].initial_transform,
+            settings=annealing,
+            rng=np.random.default_rng(params.optimizer.random_seed),
+            progress=lambda f: progress("register", 0.25 + 0.45 * f),
+        )
+        transforms = registration.view_transforms
+        if params.markers is not None:
+            report["markers"] = marker_report(
+                markers_mm=np.asarray(params.markers.mra_mm),
+                markers_px=[np.asarray(p) for p in params.markers.dsa_px],
+                geometries=[v.geometry for v in views],
+                transforms=transforms,
+            )
+    with progress.stage("render", 0.9):
+        for index, (view, transform, segment) in enumerate(zip(views, transforms, dsa_segments, strict=True)):
+            virtual = virtual_dsa(mra=mra.image, geometry=view.geometry, transform=transform, step_mm=float(grid.spacing.min()))
+            projected = binary_projection(vessel=vessel.model, geometry=view.geometry, transform=transform)
+            contour = contour_overlay(image=view.image, masks=[segment[0].mask, projected], colours=[SELECTION, PROJECTION])
+            for name, picture in (
+                (f"virtual_dsa_overlay_{index}.png", transparency_overlay(dsa=view.image, virtual=virtual)),
+                (f"vessel_contour_{index}.png", contour),
+                (f"dsa_mask_{index}.png", (segment[0].mask * 255).astype(np.uint8)),
+            ):
+                artifacts.append(Artifact(name=name, path=write_png(workdir / name, picture), media_type=PNG))
+        selection = contour_overlay(image=mip.image, masks=[mra_region.mask], colours=[SELECTION])
+        artifacts.append(Artifact(name="mip_selection.png", path=write_png(workdir / "mip_selection.png", selection), media_type=PNG))
+        artifacts.append(Artifact(name="annealing.png", path=_annealing_png(registration, workdir / "annealing.png"), media_type=PNG))
+        if len(views) >= 3:
+            carved = space_carving(masks=[s[0].mask for s in dsa_segments], geometries=[v.geometry for v in views], transforms=transforms, grid=grid)
+            image = sitk.GetImageFromArray(carved.astype(np.uint8))
+            image.CopyInformation(mra.image)
+            path = workdir / "reconstruction_3d.nii.gz"
+            sitk.WriteImage(image, str(path))
+            artifacts.append(Artifact(name="reconstruction_3d.nii.gz", path=path, media_type="application/gzip"))
+            report["reconstruction_3d"] = {
+                "method": "space carving of the DSA vessel masks",
+                "voxels": int(carved.sum()),
+                "mra_vessel_voxels_inside": float((carved & vessel.mask).sum() / max(int(vessel.mask.sum()), 1)),
+            }
+        if params.navigation is not None:
+            report["navigation"] = _navigation(params, views, transforms, volume, grid)
+
+    summary_views = []
+    for index, (view, transform, segment) in enumerate(zip(views, transforms, dsa_segments, strict=True)):
+        region, seeds_uv, auto, pixel_mm = segment
+        summary_views.append(
+            {
+                "transform": transform.tolist(),
+                "projection_matrix": projection_matrix(geometry=view.geometry, transform=transform).tolist(),
+                "energy": int(registration.energies[index]),
+                "seed_mra": mra_seeds_mm.tolist(),
+                "seed_dsa": seeds_uv.tolist(),
+                "seed_dsa_snapped": region.seeds[:, ::-1].tolist(),
+                "auto_seed": bool(auto or mra_auto),
+                "auto_seed_mra": bool(mra_auto),
+                "auto_seed_dsa": bool(auto),
+                "frame": view.frame,
+                "dsa_mask_pixels": int(region.mask.sum()),
+                "object_pixel_mm": pixel_mm,
+            }
+        )
+    report.update(
+        {
+            "stage_seconds": dict(progress.stage_seconds),
+            "parameters": {
+                "dsa_polarity": params.dsa_polarity,
+                "mip_axis": int(axis),
+                "segmentation": growth.to_dict(),
+                "mra_thresholds": mra_region.thresholds.tolist(),
+                "dsa_thresholds": [s[0].thresholds.tolist() for s in dsa_segments],
+                "extraction": extraction_settings.to_dict(),
+                "reconstruction": reconstruction_settings.to_dict(),
+                "affinity": vessel.affinity.to_dict(),
+                "optimizer": registration.settings,
+                "random_seed": params.optimizer.random_seed,
+            },
+            "mra_selection_pixels": int(mra_region.mask.sum()),
+            "extracted_voxels": int(extraction.mask.sum()),
+            "vessel_voxels": int(vessel.mask.sum()),
+            "registration": {
+                "params": registration.params.tolist(),
+                "center_mm": registration.center.tolist(),
+                "smooth_energy": registration.smooth_energy,
+                "n_evaluations": registration.n_evaluations,
+                "seconds": registration.seconds,
+                "n_points": registration.n_points,
+            },
+        }
+    )
+    summary = {"views": summary_views, "report": report}
+    path = workdir / "report.json"
+    path.write_text(json.dumps(summary, indent=2))
+    artifacts.append(Artifact(name="report.json", path=path, media_type="application/json"))
+    progress("done", 1.0)
+    return PipelineResult(summary=summary, artifacts=artifacts)
