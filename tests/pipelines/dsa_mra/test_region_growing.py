@@ -78,7 +78,7 @@ def test_seed_in_background_is_a_pipeline_error_naming_the_field():
 def test_region_exploding_into_the_background_is_refused():
     rng = np.random.default_rng(4)
     image = _noisy((30, 30), rng)
-    image[:, :20] += 1.0  # a plateau over two thirds of the image, not a vessel
+    image[:, :12] += 1.0  # a plateau over 40 % of the image, not a vessel
     settings = GrowthSettings(smoothing_px=0.0, background_window_mm=61)
     with pytest.raises(PipelineError, match="covers"):
         grow_region(contrast=contrast_image(image=image, pixel_mm=1.0, settings=settings), seeds_rc=np.array([[15, 10]]), settings=settings, field="f")
