@@ -1,0 +1,168 @@
+"""The dsa-mra pipeline end to end on the vessel phantom, and its input/parameter errors."""
+
+import json
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+from PIL import Image
+
+from tests.phantoms.vessels import vessel_case
+from worker.imaging.carm import project_points, projection_matrix, rigid_matrix
+from worker.imaging.io import CArmTags, ImageMeta
+from worker.pipelines.base import PipelineError, PipelineInput, Progress
+from worker.pipelines.dsa_mra.params import DsaMraParams
+from worker.pipelines.dsa_mra.pipeline import opacified_frame, run
+
+STAGES = ["geometry", "mip", "segment_mra", "segment_dsa", "extract", "fuzzy", "register", "render"]
+
+
+def _meta(image: sitk.Image, kind: str, carm: CArmTags | None = None, frames: int = 1) -> ImageMeta:
+    return ImageMeta(
+        kind=kind,
+        modality="MR" if kind == "volume" else "XA",
+        size=image.GetSize(),
+        spacing=image.GetSpacing(),
+        origin=image.GetOrigin(),
+        direction=image.GetDirection(),
+        carm=carm,
+        number_of_frames=frames,
+    )
+
+
+def _inputs(case, carm: CArmTags | None = None):
+    dsa = []
+    for view in case.views:
+        image = sitk.GetImageFromArray(view.dsa.astype(np.float32))
+        dsa.append(PipelineInput(image=image, meta=_meta(image, "projection", carm)))
+    return {"mra": PipelineInput(image=case.mra, meta=_meta(case.mra, "volume")), "dsa": dsa}
+
+
+def _geometry(case):
+    g = case.views[0].geometry
+    return [{"source_detector_mm": g.source_detector_mm, "pixel_spacing_mm": list(g.pixel_spacing_mm)}] * len(case.views)
+
+
+def _perturbed(case, params):
+    """Initial poses: the true poses with one rigid perturbation of the MRA in view 0's C-arm frame."""
+    truth0 = case.views[0].transform_true
+    centre = truth0[:3, :3] @ case.volume_centre_mm + truth0[:3, 3]
+    moved = rigid_matrix(params=np.asarray(params, dtype=np.float64), center=centre) @ truth0
+    return [(view.transform_true @ np.linalg.inv(truth0) @ moved).tolist() for view in case.views]
+
+
+@pytest.fixture(scope="module")
+def three_views():
+    return vessel_case(rng=np.random.default_rng(3), n_views=3, dsa_shape=(256, 256), pixel_mm=0.6)
+
+
+@pytest.fixture(scope="module")
+def small():
+    return vessel_case(
+        rng=np.random.default_rng(5), shape=(48, 48, 40), spacing_mm=(1.5, 1.5, 1.5), dsa_shape=(96, 96), pixel_mm=1.5, dsa_grid_mm=1.0
+    )
+
+
+def test_three_views_recover_a_moderate_perturbation_and_write_every_artifact(three_views, tmp_path):
+    case = three_views
+    truth1 = case.views[1].transform_true
+    target = case.mra_seed_mm
+    match = project_points(points_mm=target[None], geometry=case.views[1].geometry, transform=truth1)[0]
+    params = DsaMraParams.model_validate(
+        {
+            "geometry": _geometry(case),
+            "initial_transform": _perturbed(case, [0.0, 0.0, 20.0, 3.0, -3.0, 3.0]),
+            "mra_seed": case.mra_seed_mm.tolist(),
+            "dsa_seed": [s.tolist() for s in case.dsa_seed_px],
+            "markers": {"mra_mm": case.markers_mm.tolist(), "dsa_px": [v.markers_px.tolist() for v in case.views]},
+            "optimizer": {"sigmas_px": [12, 6, 3, 1.5]},  # half of the 0.3 mm-pixel defaults: these pixels are 0.6 mm
+            "navigation": {"points_px": [case.dsa_seed_px[0].tolist()], "match_px": [match.tolist()]},
+        }
+    )
+    seen = []
+    progress = Progress(lambda stage, fraction: seen.append((stage, fraction)))
+    result = run(_inputs(case), params, progress, tmp_path)
+
+    report = result.summary["report"]
+    assert report["markers"]["rms_mm"] < 1.0
+    assert report["markers"]["success"] is True
+    assert [s for s in dict.fromkeys(stage for stage, _ in seen) if s in STAGES] == STAGES
+    fractions = [f for _, f in seen]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+
+    assert len(result.summary["views"]) == 3
+    for view, entry in zip(case.views, result.summary["views"], strict=True):
+        transform = np.asarray(entry["transform"])
+        np.testing.assert_allclose(entry["projection_matrix"], projection_matrix(geometry=view.geometry, transform=transform))
+        assert entry["auto_seed"] is False
+        pixels = project_points(points_mm=case.markers_mm, geometry=view.geometry, transform=transform)
+        assert np.sqrt(np.mean(np.sum((pixels - view.markers_px) ** 2, axis=1))) < 5.0  # pixels of 0.6 mm
+
+    navigation = report["navigation"]["points"][0]
+    line = np.asarray(navigation["epipolar_lines"][0])
+    assert abs(line @ np.r_[match, 1.0]) < 3.0  # the true correspondence lies on the registered epipolar line (px)
+    assert np.linalg.norm(np.asarray(navigation["triangulated"]["point_mm"]) - target) < 2.0
+    assert np.linalg.norm(np.asarray(navigation["mra_ray_maximum"]["point_mm"]) - target) < 5.0
+
+    names = {a.name for a in result.artifacts}
+    expected = {"mip_selection.png", "annealing.png", "report.json", "reconstruction_3d.nii.gz"}
+    expected |= {f"{stem}_{i}.png" for stem in ("virtual_dsa_overlay", "vessel_contour", "dsa_mask") for i in range(3)}
+    assert names == expected
+    for artifact in result.artifacts:
+        assert artifact.path.parent == tmp_path and artifact.path.stat().st_size > 0
+        if artifact.name.endswith(".png"):
+            with Image.open(artifact.path) as picture:
+                picture.verify()
+    carved = sitk.ReadImage(str(tmp_path / "reconstruction_3d.nii.gz"))
+    assert carved.GetSize() == case.mra.GetSize()
+    truth = sitk.GetArrayFromImage(case.vessel_mask_true) > 0
+    assert (sitk.GetArrayFromImage(carved) > 0)[truth].mean() > 0.5
+    assert json.loads((tmp_path / "report.json").read_text()) == json.loads(json.dumps(result.summary))
+
+
+def test_missing_geometry_names_the_dicom_tags(small, tmp_path):
+    with pytest.raises(PipelineError) as caught:
+        run(_inputs(small), DsaMraParams(), Progress(), tmp_path)
+    assert caught.value.code == "missing-geometry"
+    assert caught.value.field == "params.geometry"
+    assert "(0018,1110)" in caught.value.detail and "(0018,1164)" in caught.value.detail
+
+    tags = CArmTags(source_detector_mm=1000.0, imager_pixel_spacing=(1.5, 1.5))  # no angles, no source distance
+    with pytest.raises(PipelineError) as caught:
+        run(_inputs(small, tags), DsaMraParams(), Progress(), tmp_path)
+    assert caught.value.code == "missing-geometry"
+    assert caught.value.field == "params.initial_transform"
+    assert "(0018,1510)" in caught.value.detail and "(0018,1111)" in caught.value.detail
+
+
+def test_per_view_lists_must_match_the_views(small, tmp_path):
+    params = DsaMraParams.model_validate({"geometry": _geometry(small) * 2})
+    with pytest.raises(PipelineError) as caught:
+        run(_inputs(small), params, Progress(), tmp_path)
+    assert caught.value.field == "params.geometry"
+    assert "one entry per DSA view (1), got 2" in caught.value.detail
+
+
+@pytest.mark.parametrize("which", ["mra", "dsa"])
+def test_seed_outside_any_vessel_is_refused(small, tmp_path, which):
+    corner = np.asarray(small.mra.TransformIndexToPhysicalPoint((2, 2, 2)))  # air outside the head
+    params = {
+        "geometry": _geometry(small),
+        "initial_transform": [v.transform_true.tolist() for v in small.views],
+        "mra_seed": corner.tolist() if which == "mra" else small.mra_seed_mm.tolist(),
+        "dsa_seed": [[3.0, 3.0]] if which == "dsa" else [s.tolist() for s in small.dsa_seed_px],
+    }
+    with pytest.raises(PipelineError) as caught:
+        run(_inputs(small), DsaMraParams.model_validate(params), Progress(), tmp_path)
+    assert caught.value.code == "seed-outside-vessel"
+    assert caught.value.field == ("params.mra_seed" if which == "mra" else "params.dsa_seed[0]")
+    assert not any(tmp_path.iterdir())
+
+
+def test_frame_of_maximum_opacification():
+    rng = np.random.default_rng(0)
+    frames = 1.0 + rng.normal(0.0, 0.01, size=(5, 40, 40))
+    for k, depth in enumerate([0.0, 0.2, 0.6, 0.3, 0.1]):
+        frames[k, 18:22, 5:35] -= depth  # contrast arrives, peaks in frame 2, washes out
+    assert opacified_frame(frames=frames, polarity="dark") == 2
+    assert opacified_frame(frames=2.0 - frames, polarity="bright") == 2
