@@ -18,7 +18,7 @@ from worker.pipelines.pet_ct.params import PetCtParams
 SMALL = SIZES["small"]
 CT_VOXEL = np.asarray(SMALL["ct_spacing"])
 #: Fewer iterations than the service default: enough on the small phantom, and quick.
-FAST = MiSettings(iterations=(120, 120, 120))
+FAST = MiSettings(iterations=(120, 120))
 
 
 def _register(case, tmp_path: Path, **params):
@@ -46,7 +46,7 @@ def test_mi_3d_recovers_a_known_misalignment_within_two_ct_voxels(tmp_path: Path
     assert all(a.path.is_file() and a.path.parent == tmp_path for a in result.artifacts)
     steps = [s["step"] for s in result.report["steps"]]
     assert steps == ["prealign", "scaling", "binarisation", "hole_filling", "registration"]
-    assert all(len(v) == 3 for v in result.report["iterations"].values())
+    assert all(len(v) == 2 for v in result.report["iterations"].values())
     assert result.report["metric"]["value"] < 0  # elastix minimises -MI
 
 

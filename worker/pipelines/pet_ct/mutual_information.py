@@ -61,13 +61,13 @@ class MiSettings:
     ``interpolation_order`` of the B-spline interpolator used during optimisation.
     """
 
-    working_spacing_mm: float = 0.25
-    shrink: tuple[int, ...] = (4, 2, 1)
-    iterations: tuple[int, ...] = (200, 200, 200)
+    working_spacing_mm: float = 0.5
+    shrink: tuple[int, ...] = (2, 1)
+    iterations: tuple[int, ...] = (150, 150)
     samples: int = 5000
     bins: int = 32
     interpolation_order: int = 1
-    refine_iterations: int = 200
+    refine_iterations: int = 150
     nonrigid_grid_spacing_mm: float = 5.0
     nonrigid_iterations: int = 200
 
