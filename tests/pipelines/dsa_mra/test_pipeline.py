@@ -8,11 +8,12 @@ import SimpleITK as sitk
 from PIL import Image
 
 from tests.phantoms.vessels import vessel_case
-from worker.imaging.carm import project_points, projection_matrix, rigid_matrix
+from worker.imaging.carm import pose_from_positioner, project_points, projection_matrix, rigid_matrix
 from worker.imaging.io import CArmTags, ImageMeta
 from worker.pipelines.base import PipelineError, PipelineInput, Progress
 from worker.pipelines.dsa_mra.params import DsaMraParams
-from worker.pipelines.dsa_mra.pipeline import opacified_frame, run
+from worker.pipelines.dsa_mra.mip import VoxelGrid
+from worker.pipelines.dsa_mra.pipeline import opacified_frame, prepare_views, run
 
 STAGES = ["geometry", "mip", "segment_mra", "segment_dsa", "extract", "fuzzy", "register", "render"]
 
@@ -166,3 +167,24 @@ def test_frame_of_maximum_opacification():
         frames[k, 18:22, 5:35] -= depth  # contrast arrives, peaks in frame 2, washes out
     assert opacified_frame(frames=frames, polarity="dark") == 2
     assert opacified_frame(frames=2.0 - frames, polarity="bright") == 2
+
+
+def test_views_from_dicom_tags_and_a_multi_frame_stack(small):
+    dsa = small.views[0].dsa
+    stack = np.stack([np.full_like(dsa, np.median(dsa)), dsa, 0.5 * (dsa + np.median(dsa))]).astype(np.float32)
+    image = sitk.GetImageFromArray(stack)  # frames along z
+    tags = CArmTags(source_detector_mm=1100.0, source_patient_mm=780.0, imager_pixel_spacing=(0.4, 0.3), primary_angle_deg=30.0, secondary_angle_deg=-10.0)
+    inputs = [PipelineInput(image=image, meta=_meta(image, "projection", tags, frames=3))]
+    grid = VoxelGrid.from_image(small.mra)
+    (view,) = prepare_views(dsa=inputs, grid=grid, params=DsaMraParams())
+    assert view.frame == 1
+    np.testing.assert_array_equal(view.image, stack[1])
+    assert view.geometry.pixel_spacing_mm == (0.3, 0.4)  # (du, dv) from DICOM's [dv, du]
+    assert view.geometry.source_detector_mm == 1100.0
+    assert view.geometry.principal_point_px == ((dsa.shape[1] - 1) / 2.0, (dsa.shape[0] - 1) / 2.0)
+    expected = pose_from_positioner(primary_deg=30.0, secondary_deg=-10.0, source_patient_mm=780.0, isocenter_lps=grid.center_lps())
+    np.testing.assert_allclose(view.initial_transform, expected)
+    (chosen,) = prepare_views(dsa=inputs, grid=grid, params=DsaMraParams(frame=2))
+    assert chosen.frame == 2
+    with pytest.raises(PipelineError, match="does not exist"):
+        prepare_views(dsa=inputs, grid=grid, params=DsaMraParams(frame=3))

@@ -48,7 +48,7 @@ from worker.pipelines.dsa_mra.mip import VoxelGrid, closest_axis, maximum_intens
 from worker.pipelines.dsa_mra.navigation import epipolar_line, fundamental_matrix, ray_maximum, space_carving, triangulate
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.projection import binary_projection
-from worker.pipelines.dsa_mra.reconstruction import reconstruct_vessel
+from worker.pipelines.dsa_mra.reconstruction import Reconstruction, reconstruct_vessel
 from worker.pipelines.dsa_mra.region_growing import (
     GrowthSettings,
     Region,
@@ -74,6 +74,17 @@ class DsaView:
     frame: int
     geometry: CArmGeometry
     initial_transform: np.ndarray
+
+
+@dataclass(frozen=True)
+class DsaSegment:
+    """A view's vessel selection: the grown ``region``, the seeds ``[u, v]`` as given or chosen,
+    whether they were chosen automatically, and the pixel size at the object (mm)."""
+
+    region: Region
+    seeds_uv: np.ndarray
+    auto: bool
+    pixel_mm: float
 
 
 def _check_count(name: str, value: list | None, n_views: int) -> None:
@@ -161,6 +172,9 @@ def prepare_views(*, dsa: list[PipelineInput], grid: VoxelGrid, params: DsaMraPa
         _check_count("params.frame", params.frame, n_views)
     if params.markers is not None:
         _check_count("params.markers.dsa_px", params.markers.dsa_px, n_views)
+    if params.navigation is not None and params.navigation.match_px is not None and n_views < 2:
+        detail = f"navigation.match_px pairs view 0 with view 1, but there is {n_views} DSA view"
+        raise PipelineError("invalid-parameter", detail, field="params.navigation.match_px")
     views = []
     for index, item in enumerate(dsa):
         image, frame = _dsa_frame(item, index, params)
@@ -198,7 +212,7 @@ def _segment_mra(volume, grid, mip, params, growth) -> tuple[Region, np.ndarray,
     return region, seeds_mm, labels is None
 
 
-def _segment_dsa(view: DsaView, index: int, grid: VoxelGrid, params: DsaMraParams, growth: GrowthSettings):
+def _segment_dsa(view: DsaView, index: int, grid: VoxelGrid, params: DsaMraParams, growth: GrowthSettings) -> DsaSegment:
     positive = vessel_positive(image=view.image, polarity=params.dsa_polarity)
     pixel_mm = _object_pixel_mm(view, grid)
     contrast = contrast_image(image=positive, pixel_mm=pixel_mm, settings=growth)
@@ -216,7 +230,7 @@ def _segment_dsa(view: DsaView, index: int, grid: VoxelGrid, params: DsaMraParam
         edge_margin_mm=growth.dsa_edge_margin_mm,
         seed_labels=labels,
     )
-    return region, seeds_uv, auto, pixel_mm
+    return DsaSegment(region=region, seeds_uv=seeds_uv, auto=auto, pixel_mm=pixel_mm)
 
 
 def _navigation(params, views, transforms, volume, grid) -> dict[str, Any]:
@@ -279,9 +293,65 @@ def _annealing_png(registration: Registration, path: Path) -> Path:
     return path
 
 
-def run(
-    inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdir: Path
-) -> PipelineResult:
+def _write_png(workdir: Path, name: str, picture: np.ndarray) -> Artifact:
+    return Artifact(name=name, path=write_png(workdir / name, picture), media_type=PNG)
+
+
+def _render(
+    *, workdir: Path, mra: sitk.Image, grid: VoxelGrid, views: list[DsaView], segments: list[DsaSegment],
+    transforms: list[np.ndarray], vessel: Reconstruction, mip_image: np.ndarray, mra_region: Region,
+    registration: Registration,
+) -> tuple[list[Artifact], dict[str, Any]]:
+    """Pictures of every view, the MIP selection, the annealing history and, with ≥ 3 views, the
+    space-carved 3D reconstruction; returns the artifacts and what the report says about them."""
+    artifacts = []
+    for index, (view, transform, segment) in enumerate(zip(views, transforms, segments, strict=True)):
+        virtual = virtual_dsa(mra=mra, geometry=view.geometry, transform=transform, step_mm=float(grid.spacing.min()))
+        projected = binary_projection(vessel=vessel.model, geometry=view.geometry, transform=transform)
+        mask = segment.region.mask
+        artifacts.append(_write_png(workdir, f"virtual_dsa_overlay_{index}.png", transparency_overlay(dsa=view.image, virtual=virtual)))
+        contours = contour_overlay(image=view.image, masks=[mask, projected], colours=[SELECTION, PROJECTION])
+        artifacts.append(_write_png(workdir, f"vessel_contour_{index}.png", contours))
+        artifacts.append(_write_png(workdir, f"dsa_mask_{index}.png", mask.astype(np.uint8) * 255))
+    selection = contour_overlay(image=mip_image, masks=[mra_region.mask], colours=[SELECTION])
+    artifacts.append(_write_png(workdir, "mip_selection.png", selection))
+    artifacts.append(Artifact(name="annealing.png", path=_annealing_png(registration, workdir / "annealing.png"), media_type=PNG))
+    report: dict[str, Any] = {}
+    if len(views) >= 3:
+        carved = space_carving(
+            masks=[s.region.mask for s in segments], geometries=[v.geometry for v in views], transforms=transforms, grid=grid
+        )
+        image = sitk.GetImageFromArray(carved.astype(np.uint8))
+        image.CopyInformation(mra)
+        path = workdir / "reconstruction_3d.nii.gz"
+        sitk.WriteImage(image, str(path))
+        artifacts.append(Artifact(name="reconstruction_3d.nii.gz", path=path, media_type="application/gzip"))
+        report["reconstruction_3d"] = {
+            "method": "space carving: MRA voxels projecting into every view's DSA vessel mask",
+            "voxels": int(carved.sum()),
+            "mra_vessel_fraction_inside": float((carved & vessel.mask).sum() / vessel.mask.sum()),
+        }
+    return artifacts, report
+
+
+def _view_summary(view: DsaView, transform: np.ndarray, segment: DsaSegment, energy: int, seeds_mm: np.ndarray, mra_auto: bool) -> dict[str, Any]:
+    return {
+        "transform": transform.tolist(),
+        "projection_matrix": projection_matrix(geometry=view.geometry, transform=transform).tolist(),
+        "energy": int(energy),
+        "seed_mra": seeds_mm.tolist(),
+        "seed_dsa": segment.seeds_uv.tolist(),
+        "seed_dsa_snapped": segment.region.seeds[:, ::-1].tolist(),
+        "auto_seed": bool(segment.auto or mra_auto),
+        "auto_seed_mra": bool(mra_auto),
+        "auto_seed_dsa": bool(segment.auto),
+        "frame": view.frame,
+        "dsa_mask_pixels": int(segment.region.mask.sum()),
+        "object_pixel_mm": segment.pixel_mm,
+    }
+
+
+def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdir: Path) -> PipelineResult:
     """Register ``inputs["dsa"]`` (list of projection inputs) to ``inputs["mra"]`` (volume); files go to ``workdir``."""
     workdir = Path(workdir)
     mra: PipelineInput = inputs["mra"]
@@ -289,12 +359,11 @@ def run(
     if not dsa:
         raise PipelineError("invalid-input", "at least one DSA view is needed, got none", field="inputs.dsa")
     if mra.image.GetDimension() != 3:
-        raise PipelineError("invalid-input", f"the MRA must be a 3D volume, got dimension {mra.image.GetDimension()}", field="inputs.mra")
+        detail = f"the MRA must be a 3D volume, got dimension {mra.image.GetDimension()}"
+        raise PipelineError("invalid-input", detail, field="inputs.mra")
     growth = params.segmentation.settings()
     extraction_settings = params.reconstruction.extraction()
     reconstruction_settings = params.reconstruction.reconstruction()
-    annealing = params.optimizer.settings()
-    artifacts: list[Artifact] = []
     report: dict[str, Any] = {}
 
     with progress.stage("geometry", 0.0):
@@ -302,14 +371,13 @@ def run(
         volume = sitk.GetArrayFromImage(mra.image).astype(np.float64)
         views = prepare_views(dsa=dsa, grid=grid, params=params)
         inverse0 = invert_rigid(views[0].initial_transform)
-        relative = [v.initial_transform @ inverse0 for v in views]
     with progress.stage("mip", 0.04):
         axis = closest_axis(grid=grid, view_direction_lps=view_direction_in_volume(views[0].initial_transform))
         mip = maximum_intensity_projection(volume=volume, axis=axis)
     with progress.stage("segment_mra", 0.08):
         mra_region, mra_seeds_mm, mra_auto = _segment_mra(volume, grid, mip, params, growth)
     with progress.stage("segment_dsa", 0.12):
-        dsa_segments = [_segment_dsa(v, i, grid, params, growth) for i, v in enumerate(views)]
+        segments = [_segment_dsa(v, i, grid, params, growth) for i, v in enumerate(views)]
     with progress.stage("extract", 0.16):
         extraction = extract_vessel(volume=volume, mip=mip, selection=mra_region.mask, settings=extraction_settings)
     with progress.stage("fuzzy", 0.2):
@@ -317,13 +385,17 @@ def run(
         try:
             vessel = reconstruct_vessel(volume=volume, grid=grid, seeds=extraction.mask, domain=domain, settings=reconstruction_settings)
         except ValueError as error:
-            raise PipelineError("empty-vessel", f"the MRA vessel reconstruction is empty: {error}", field="params.reconstruction") from error
+            detail = f"the MRA vessel reconstruction is empty: {error}"
+            raise PipelineError("empty-vessel", detail, field="params.reconstruction") from error
     with progress.stage("register", 0.25):
         registration = register(
             vessel=vessel.model,
-            views=[View(mask=seg[0].mask, geometry=v.geometry, relative_pose=r) for seg, v, r in zip(dsa_segments, views, relative, strict=True)],
+            views=[
+                View(mask=s.region.mask, geometry=v.geometry, relative_pose=v.initial_transform @ inverse0)
+                for s, v in zip(segments, views, strict=True)
+            ],
             initial_transform=views[0].initial_transform,
-            settings=annealing,
+            settings=params.optimizer.settings(),
             rng=np.random.default_rng(params.optimizer.random_seed),
             progress=lambda f: progress("register", 0.25 + 0.45 * f),
         )
@@ -336,53 +408,14 @@ def run(
                 transforms=transforms,
             )
     with progress.stage("render", 0.9):
-        for index, (view, transform, segment) in enumerate(zip(views, transforms, dsa_segments, strict=True)):
-            virtual = virtual_dsa(mra=mra.image, geometry=view.geometry, transform=transform, step_mm=float(grid.spacing.min()))
-            projected = binary_projection(vessel=vessel.model, geometry=view.geometry, transform=transform)
-            contour = contour_overlay(image=view.image, masks=[segment[0].mask, projected], colours=[SELECTION, PROJECTION])
-            for name, picture in (
-                (f"virtual_dsa_overlay_{index}.png", transparency_overlay(dsa=view.image, virtual=virtual)),
-                (f"vessel_contour_{index}.png", contour),
-                (f"dsa_mask_{index}.png", (segment[0].mask * 255).astype(np.uint8)),
-            ):
-                artifacts.append(Artifact(name=name, path=write_png(workdir / name, picture), media_type=PNG))
-        selection = contour_overlay(image=mip.image, masks=[mra_region.mask], colours=[SELECTION])
-        artifacts.append(Artifact(name="mip_selection.png", path=write_png(workdir / "mip_selection.png", selection), media_type=PNG))
-        artifacts.append(Artifact(name="annealing.png", path=_annealing_png(registration, workdir / "annealing.png"), media_type=PNG))
-        if len(views) >= 3:
-            carved = space_carving(masks=[s[0].mask for s in dsa_segments], geometries=[v.geometry for v in views], transforms=transforms, grid=grid)
-            image = sitk.GetImageFromArray(carved.astype(np.uint8))
-            image.CopyInformation(mra.image)
-            path = workdir / "reconstruction_3d.nii.gz"
-            sitk.WriteImage(image, str(path))
-            artifacts.append(Artifact(name="reconstruction_3d.nii.gz", path=path, media_type="application/gzip"))
-            report["reconstruction_3d"] = {
-                "method": "space carving of the DSA vessel masks",
-                "voxels": int(carved.sum()),
-                "mra_vessel_voxels_inside": float((carved & vessel.mask).sum() / max(int(vessel.mask.sum()), 1)),
-            }
+        artifacts, rendered = _render(
+            workdir=workdir, mra=mra.image, grid=grid, views=views, segments=segments, transforms=transforms,
+            vessel=vessel, mip_image=mip.image, mra_region=mra_region, registration=registration,
+        )
+        report.update(rendered)
         if params.navigation is not None:
             report["navigation"] = _navigation(params, views, transforms, volume, grid)
 
-    summary_views = []
-    for index, (view, transform, segment) in enumerate(zip(views, transforms, dsa_segments, strict=True)):
-        region, seeds_uv, auto, pixel_mm = segment
-        summary_views.append(
-            {
-                "transform": transform.tolist(),
-                "projection_matrix": projection_matrix(geometry=view.geometry, transform=transform).tolist(),
-                "energy": int(registration.energies[index]),
-                "seed_mra": mra_seeds_mm.tolist(),
-                "seed_dsa": seeds_uv.tolist(),
-                "seed_dsa_snapped": region.seeds[:, ::-1].tolist(),
-                "auto_seed": bool(auto or mra_auto),
-                "auto_seed_mra": bool(mra_auto),
-                "auto_seed_dsa": bool(auto),
-                "frame": view.frame,
-                "dsa_mask_pixels": int(region.mask.sum()),
-                "object_pixel_mm": pixel_mm,
-            }
-        )
     report.update(
         {
             "stage_seconds": dict(progress.stage_seconds),
@@ -391,7 +424,7 @@ def run(
                 "mip_axis": int(axis),
                 "segmentation": growth.to_dict(),
                 "mra_thresholds": mra_region.thresholds.tolist(),
-                "dsa_thresholds": [s[0].thresholds.tolist() for s in dsa_segments],
+                "dsa_thresholds": [s.region.thresholds.tolist() for s in segments],
                 "extraction": extraction_settings.to_dict(),
                 "reconstruction": reconstruction_settings.to_dict(),
                 "affinity": vessel.affinity.to_dict(),
@@ -411,7 +444,13 @@ def run(
             },
         }
     )
-    summary = {"views": summary_views, "report": report}
+    summary = {
+        "views": [
+            _view_summary(v, t, s, e, mra_seeds_mm, mra_auto)
+            for v, t, s, e in zip(views, transforms, segments, registration.energies, strict=True)
+        ],
+        "report": report,
+    }
     path = workdir / "report.json"
     path.write_text(json.dumps(summary, indent=2))
     artifacts.append(Artifact(name="report.json", path=path, media_type="application/json"))
