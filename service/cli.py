@@ -69,9 +69,10 @@ def worker(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> None:
     """Run a pipeline locally on files (NIfTI, a DICOM file, folder of a series, or zip) with a progress bar."""
+    from pydantic import ValidationError
     from tqdm import tqdm
 
-    from worker.imaging.io import ingest
+    from worker.imaging.io import ImageValidationError, ingest
     from worker.pipelines import PIPELINES
     from worker.pipelines.base import PipelineError, PipelineInput, Progress
 
@@ -79,8 +80,11 @@ def run(args: argparse.Namespace) -> None:
     params = json.loads(Path(args.params).read_text()) if args.params else {}
     if args.landmarks:
         params["landmarks"] = json.loads(Path(args.landmarks).read_text())
+    if args.pipeline == "pet-ct" and not (args.fixed and args.moving):
+        sys.exit("registrar run pet-ct needs --fixed and --moving")
+    if args.pipeline == "dsa-mra" and not (args.mra and args.dsa):
+        sys.exit("registrar run dsa-mra needs --mra and at least one --dsa")
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     scratch = Path(tempfile.mkdtemp(prefix="registrar-run-"))
 
     def load(path_text: str, index: int) -> PipelineInput:
@@ -91,14 +95,6 @@ def run(args: argparse.Namespace) -> None:
         got = ingest(files, workdir=work)
         return PipelineInput(image=got.image, meta=got.meta, dicom_files=got.dicom_files)
 
-    if args.pipeline == "pet-ct":
-        if not (args.fixed and args.moving):
-            sys.exit("registrar run pet-ct needs --fixed and --moving")
-        inputs = {"fixed": load(args.fixed, 0), "moving": load(args.moving, 1)}
-    else:
-        if not (args.mra and args.dsa):
-            sys.exit("registrar run dsa-mra needs --mra and at least one --dsa")
-        inputs = {"mra": load(args.mra, 0), "dsa": [load(p, i + 1) for i, p in enumerate(args.dsa)]}
     bar = tqdm(total=100, unit="%", bar_format="{l_bar}{bar}| {n:.0f}% {postfix}")
 
     def report(stage: str, fraction: float) -> None:
@@ -107,17 +103,26 @@ def run(args: argparse.Namespace) -> None:
         bar.refresh()
 
     try:
+        if args.pipeline == "pet-ct":
+            inputs = {"fixed": load(args.fixed, 0), "moving": load(args.moving, 1)}
+        else:
+            inputs = {"mra": load(args.mra, 0), "dsa": [load(p, i + 1) for i, p in enumerate(args.dsa)]}
         model = spec.load_params_model().model_validate(params)
         result = spec.load_run()(inputs, model, Progress(report), scratch / "out")
-    except PipelineError as exc:
+        report("done", 1.0)
+        out.mkdir(parents=True, exist_ok=True)
+        for artifact in result.artifacts:
+            shutil.copyfile(artifact.path, out / artifact.name)
+        summary = {**result.summary, "artifacts": [a.name for a in result.artifacts]}
+        (out / "result.json").write_text(json.dumps(summary, indent=2))
+    except ValidationError as exc:
+        fields = "; ".join(f"params.{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        sys.exit(f"registrar: invalid-params: {fields}")
+    except (PipelineError, ImageValidationError) as exc:
         sys.exit(f"registrar: {exc.code}: {exc.detail}")
     finally:
         bar.close()
-    for artifact in result.artifacts:
-        shutil.copyfile(artifact.path, out / artifact.name)
-    summary = {**result.summary, "artifacts": [a.name for a in result.artifacts]}
-    (out / "result.json").write_text(json.dumps(summary, indent=2))
-    shutil.rmtree(scratch, ignore_errors=True)
+        shutil.rmtree(scratch, ignore_errors=True)
     print(json.dumps(summary.get("transform", summary.get("views")), indent=2))
 
 

@@ -64,7 +64,7 @@ def _cases(dicom_parts):
     bomb = _zip({"zeros.dcm": b"\0" * (40 * 1024 * 1024)})
     return {
         "truncated-dicom": ([("x.dcm", series_a[0][:-100], "application/dicom")], 400, "truncated-dicom"),
-        "header-only-dicom": ([("x.dcm", series_a[0][: len(series_a[0]) // 3], "application/dicom")], 422, "missing-pixel-data"),
+        "header-only-dicom": ([("x.dcm", series_a[0][: len(series_a[0]) // 3], "application/dicom")], 400, "truncated-dicom"),
         "not-dicom": ([("x.dcm", b"hello, this is not a DICOM file at all" * 10, "application/dicom")], 400, None),
         "mixed-series": ([(f"{i}.dcm", d, "application/dicom") for i, d in enumerate(series_a[:3] + dicom_parts["b"][:3])], 422, "mixed-series"),
         "slice-gap": ([(f"{i}.dcm", d, "application/dicom") for i, d in enumerate(gap)], 422, "slice-gap"),

@@ -86,8 +86,12 @@ def alpha_blend(
     """RGB uint8 (h, w, 3) fusion of a CT slice and the PET slice on the same grid (thesis eq. 2.3).
 
     ``ct`` and ``pet`` are 2D arrays of the same shape, rescaled to [0, 255] with their VOLUMES'
-    windows (see :func:`percentile_window`): c = rescale(ct), p = rescale(pet). Then
-    R = round(alpha_ct·c + alpha_pet·p), G = B = round(c), each clipped to 0–255. Alphas are in [0, 1].
+    windows (see :func:`percentile_window`): c = rescale(ct), p = rescale(pet). The fused pixel is the
+    alpha blend of a grey CT pixel (c, c, c) and a red PET pixel (p, 0, 0):
+    R = round(alpha_ct·c + alpha_pet·p), G = B = round(alpha_ct·c), each clipped to 0–255.
+    Eq. 2.3 goes to the red channel as in the thesis; the thesis' wording "green and blue are given
+    the CT values" taken as G = B = c would tint every PET-free CT pixel cyan (R = 0.4·G), not grey,
+    so the CT's own weight is applied to all three channels. Alphas are in [0, 1].
     """
     ct, pet = np.asarray(ct), np.asarray(pet)
     if ct.ndim != 2 or ct.shape != pet.shape:
@@ -98,8 +102,9 @@ def alpha_blend(
             msg = f"{name} must be in [0, 1], got {alpha}"
             raise ValueError(msg)
     grey = rescale(ct, window=ct_window)
-    red = alpha_ct * grey + alpha_pet * rescale(pet, window=pet_window)
-    rgb = np.stack([red, grey, grey], axis=-1)
+    weighted_ct = alpha_ct * grey
+    red = weighted_ct + alpha_pet * rescale(pet, window=pet_window)
+    rgb = np.stack([red, weighted_ct, weighted_ct], axis=-1)
     return np.rint(np.clip(rgb, 0.0, 255.0)).astype(np.uint8)
 
 

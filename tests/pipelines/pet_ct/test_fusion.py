@@ -20,7 +20,7 @@ from worker.imaging.fusion import (
 FULL = (0.0, 255.0)
 
 
-def test_alpha_blend_puts_the_weighted_sum_in_red_and_ct_in_green_and_blue():
+def test_alpha_blend_is_grey_ct_blended_with_red_pet():
     ct = np.array([[0.0, 100.0], [200.0, 255.0]])
     pet = np.array([[255.0, 50.0], [0.0, 100.0]])
     rgb = alpha_blend(ct=ct, pet=pet, ct_window=FULL, pet_window=FULL)
@@ -28,8 +28,9 @@ def test_alpha_blend_puts_the_weighted_sum_in_red_and_ct_in_green_and_blue():
     assert rgb.shape == (2, 2, 3)
     # R = 0.4·CT + 0.6·PET: 0 + 153, 40 + 30, 80 + 0, 102 + 60.
     assert rgb[..., 0].tolist() == [[153, 70], [80, 162]]
-    assert rgb[..., 1].tolist() == [[0, 100], [200, 255]]
-    assert rgb[..., 2].tolist() == [[0, 100], [200, 255]]
+    # G = B = 0.4·CT: a PET-free pixel is grey, never tinted.
+    assert rgb[..., 1].tolist() == [[0, 40], [80, 102]]
+    assert rgb[..., 2].tolist() == [[0, 40], [80, 102]]
 
 
 def test_alpha_blend_applies_the_windows_and_custom_alphas():
@@ -37,7 +38,7 @@ def test_alpha_blend_applies_the_windows_and_custom_alphas():
     pet = np.array([[0.0, 2.0, 4.0, 8.0]])  # window (0, 4): 0, 127.5, 255, clipped 255
     rgb = alpha_blend(ct=ct, pet=pet, ct_window=(-1000.0, 1000.0), pet_window=(0.0, 4.0), alpha_ct=0.0, alpha_pet=1.0)
     assert rgb[0, :, 0].tolist() == [0, 128, 255, 255]
-    assert rgb[0, :, 1].tolist() == [0, 128, 255, 255]
+    assert rgb[0, :, 1].tolist() == [0, 0, 0, 0]  # alpha_ct = 0: no CT at all
 
 
 def test_alpha_blend_refuses_bad_inputs():
