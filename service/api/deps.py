@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 from service.config import Settings
 from service.problems import ProblemError
 from service.store.artifacts import ArtifactStore
+from service.store.db import session_scope
 
 
 def get_settings(request: Request) -> Settings:
@@ -22,15 +23,8 @@ def get_store(request: Request) -> ArtifactStore:
 
 
 def get_session(request: Request) -> Iterator[Session]:
-    session = request.app.state.sessionmaker()
-    try:
+    with session_scope(request.app.state.sessionmaker) as session:
         yield session
-        session.commit()
-    except BaseException:
-        session.rollback()
-        raise
-    finally:
-        session.close()
 
 
 def current_tenant(request: Request) -> str:
