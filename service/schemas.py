@@ -43,6 +43,11 @@ class ImagePublic(BaseModel):
     sha256: str
     series_instance_uid: str | None = None
     number_of_frames: int = 1
+    carm: dict[str, Any] | None = Field(
+        default=None,
+        description="X-ray view geometry read from DICOM XA/XRF: source_detector_mm (0018,1110), source_patient_mm "
+        "(0018,1111), imager_pixel_spacing [dv, du] (0018,1164), primary/secondary_angle_deg (0018,1510/1511)",
+    )
     created_at: datetime
 
     @field_serializer("created_at")

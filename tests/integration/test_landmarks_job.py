@@ -113,3 +113,32 @@ def test_landmark_job_dicom_ct(stack, pair, tmp_path):
     job = wait_final(client, job["id"])
     assert job["status"] == "succeeded", job
     assert np.abs(np.array(job["result"]["transform"]["matrix"]) - pair.matrix).max() < 1e-6
+
+
+def test_xa_projection_and_zip_series_uploads(embedded_stack, pair, tmp_path):
+    import zipfile
+
+    from tests.phantoms.dicom import write_xa
+
+    client = embedded_stack.client()
+    frames = np.random.default_rng(0).integers(0, 4000, size=(3, 40, 50)).astype(np.uint16)
+    xa = write_xa(frames, path=tmp_path / "xa.dcm", source_detector_mm=1100.0, source_patient_mm=800.0,
+                  imager_pixel_spacing=(0.3, 0.25), primary_angle_deg=30.0, secondary_angle_deg=-10.0)
+    record = upload(client, [xa], "application/dicom")
+    assert record.status_code == 201, record.text
+    record = record.json()
+    assert record["kind"] == "projection" and record["modality"] == "XA" and record["number_of_frames"] == 3
+    assert record["size"][:2] == [50, 40] and record["spacing"][:2] == pytest.approx([0.25, 0.3])
+    assert record["carm"]["source_detector_mm"] == pytest.approx(1100.0)
+    assert record["carm"]["imager_pixel_spacing"] == pytest.approx([0.3, 0.25])
+    assert record["carm"]["primary_angle_deg"] == pytest.approx(30.0)
+
+    files = write_dicom_series(sitk.GetArrayFromImage(pair.ct).astype(np.int16), directory=tmp_path / "ct",
+                               modality="CT", spacing=pair.ct.GetSpacing(), origin=pair.ct.GetOrigin())
+    archive = tmp_path / "ct.zip"
+    with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED) as zf:
+        for index, path in enumerate(files):
+            zf.write(path, f"series/slice{index:03d}.dcm")
+    record = upload(client, [archive], "application/zip")
+    assert record.status_code == 201, record.text
+    assert record.json()["size"] == [48, 48, 32] and record.json()["modality"] == "CT"

@@ -51,6 +51,7 @@ def to_public(row: Image) -> ImagePublic:
         sha256=row.sha256,
         series_instance_uid=row.series_instance_uid,
         number_of_frames=int(meta.get("number_of_frames", 1)),
+        carm=meta.get("carm"),
         created_at=row.created_at,
     )
 
