@@ -98,3 +98,22 @@ def test_attempt_cap_fails_the_job(tmp_path, big_pair):
         assert job["error"]["type"] == "urn:registrar:problem:attempts-exhausted"
     finally:
         stack.stop()
+
+
+def test_cancel_running_job_stops_at_a_stage_boundary(tmp_path, big_pair):
+    stack = _start(tmp_path, "embedded")
+    try:
+        stack.start_worker()
+        client = stack.client()
+        job_id = _submit(stack, big_pair)
+        deadline = time.monotonic() + 120
+        while client.get(f"/v1/jobs/{job_id}").json()["status"] != "running" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        response = client.delete(f"/v1/jobs/{job_id}")
+        assert response.status_code == 202
+        job = wait_final(client, job_id, timeout_s=120)
+        assert job["status"] == "cancelled", job
+        assert job["result"] is None
+        assert client.get(f"/v1/jobs/{job_id}/artifacts").json()["data"] == []
+    finally:
+        stack.stop()
