@@ -9,6 +9,7 @@ from worker.pipelines.dsa_mra.region_growing import (
     automatic_seed,
     contrast_image,
     grow_region,
+    refine_to_projection,
     vessel_positive,
 )
 
@@ -97,3 +98,21 @@ def test_automatic_seed_is_on_the_widest_vessel_not_on_a_brighter_speck():
     volume[10, 10, 3:17] = 1.0
     volume[4:7, 4:7, 3:17] = 0.8
     assert automatic_seed(image=volume, pixel_mm=[0.5, 0.5, 0.5], settings=settings)[:2] == (5, 5)
+
+
+def test_refinement_takes_the_faint_branch_the_projection_covers_and_nothing_far_away():
+    rng = np.random.default_rng(6)
+    image = _noisy((40, 40), rng, amplitude=0.01)
+    image[10:13, 2:38] += 1.0  # main vessel: the seed's
+    image[13:30, 20] += 0.2  # faint branch, below half the seed contrast
+    image[35, 2:38] += 0.2  # faint vessel far from the projection
+    settings = GrowthSettings(smoothing_px=0.0, background_window_mm=9, refine_margin_mm=2.0, refine_fraction=0.1)
+    contrast = contrast_image(image=image, pixel_mm=1.0, settings=settings)
+    first = grow_region(contrast=contrast, seeds_rc=np.array([[11, 5]]), settings=settings, field="f")
+    assert not first.mask[20, 20]
+    projection = np.zeros(image.shape, dtype=bool)
+    projection[10:13, 2:38] = True
+    projection[13:30, 21] = True  # the registered projection of the branch, one pixel off
+    refined = refine_to_projection(contrast=contrast, projection=projection, seed_level=float(first.levels[0]), settings=settings)
+    assert refined[13:30, 20].all() and refined[10:13, 2:38].all()
+    assert not refined[35].any()

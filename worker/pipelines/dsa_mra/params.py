@@ -94,6 +94,9 @@ class SegmentationParams(_Frozen):
     max_fraction: float | None = Field(default=None, gt=0, le=1)
     auto_smoothing_mm: Positive | None = None
     dsa_edge_margin_mm: float | None = Field(default=None, ge=0, allow_inf_nan=False)
+    refine_selection: bool | None = None
+    refine_fraction: float | None = Field(default=None, gt=0, lt=1)
+    refine_margin_mm: Positive | None = None
 
     def settings(self) -> GrowthSettings:
         """The :class:`GrowthSettings` these parameters describe."""

@@ -24,7 +24,7 @@ Choices where the contract is silent:
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,11 +50,13 @@ from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.projection import binary_projection
 from worker.pipelines.dsa_mra.reconstruction import Reconstruction, reconstruct_vessel
 from worker.pipelines.dsa_mra.region_growing import (
+    Contrast,
     GrowthSettings,
     Region,
     automatic_seed,
     contrast_image,
     grow_region,
+    refine_to_projection,
     vessel_positive,
 )
 from worker.pipelines.dsa_mra.registration import Registration, View, register
@@ -78,10 +80,12 @@ class DsaView:
 
 @dataclass(frozen=True)
 class DsaSegment:
-    """A view's vessel selection: the grown ``region``, the seeds ``[u, v]`` as given or chosen,
-    whether they were chosen automatically, and the pixel size at the object (mm)."""
+    """A view's vessel selection: the grown ``region`` and its ``contrast`` image, the seeds
+    ``[u, v]`` as given or chosen, whether they were chosen automatically, and the pixel size at
+    the object (mm)."""
 
     region: Region
+    contrast: Contrast
     seeds_uv: np.ndarray
     auto: bool
     pixel_mm: float
@@ -230,7 +234,7 @@ def _segment_dsa(view: DsaView, index: int, grid: VoxelGrid, params: DsaMraParam
         edge_margin_mm=growth.dsa_edge_margin_mm,
         seed_labels=labels,
     )
-    return DsaSegment(region=region, seeds_uv=seeds_uv, auto=auto, pixel_mm=pixel_mm)
+    return DsaSegment(region=region, contrast=contrast, seeds_uv=seeds_uv, auto=auto, pixel_mm=pixel_mm)
 
 
 def _navigation(params, views, transforms, volume, grid) -> dict[str, Any]:
@@ -273,13 +277,14 @@ def _navigation(params, views, transforms, volume, grid) -> dict[str, Any]:
     return {"points": points, "line_format": "a·u + b·v + c = 0 with a² + b² = 1 (pixels), one line per view 1…"}
 
 
-def _annealing_png(registration: Registration, path: Path) -> Path:
+def _annealing_png(passes: list[Registration], path: Path) -> Path:
+    """Energy and temperature per HSA trajectory over all registration passes (dashed lines between passes)."""
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
-    history = np.asarray(registration.history, dtype=np.float64).reshape(-1, 2)
+    history = np.concatenate([np.asarray(r.history, dtype=np.float64).reshape(-1, 2) for r in passes])
     figure, left = plt.subplots(figsize=(7, 4), dpi=100)
     left.plot(history[:, 0], color="tab:blue")
     left.set_xlabel("HSA trajectory")
@@ -287,6 +292,8 @@ def _annealing_png(registration: Registration, path: Path) -> Path:
     right = left.twinx()
     right.semilogy(history[:, 1], color="tab:red")
     right.set_ylabel("temperature", color="tab:red")
+    for boundary in np.cumsum([len(r.history) for r in passes])[:-1]:
+        left.axvline(boundary, color="grey", linestyle="--")
     figure.tight_layout()
     figure.savefig(path)
     plt.close(figure)
@@ -298,29 +305,26 @@ def _write_png(workdir: Path, name: str, picture: np.ndarray) -> Artifact:
 
 
 def _render(
-    *, workdir: Path, mra: sitk.Image, grid: VoxelGrid, views: list[DsaView], segments: list[DsaSegment],
-    transforms: list[np.ndarray], vessel: Reconstruction, mip_image: np.ndarray, mra_region: Region,
-    registration: Registration,
+    *, workdir: Path, mra: sitk.Image, grid: VoxelGrid, views: list[DsaView],
+    masks: list[np.ndarray], transforms: list[np.ndarray], vessel: Reconstruction, mip_image: np.ndarray,
+    mra_region: Region, passes: list[Registration],
 ) -> tuple[list[Artifact], dict[str, Any]]:
     """Pictures of every view, the MIP selection, the annealing history and, with ≥ 3 views, the
     space-carved 3D reconstruction; returns the artifacts and what the report says about them."""
     artifacts = []
-    for index, (view, transform, segment) in enumerate(zip(views, transforms, segments, strict=True)):
+    for index, (view, transform, mask) in enumerate(zip(views, transforms, masks, strict=True)):
         virtual = virtual_dsa(mra=mra, geometry=view.geometry, transform=transform, step_mm=float(grid.spacing.min()))
         projected = binary_projection(vessel=vessel.model, geometry=view.geometry, transform=transform)
-        mask = segment.region.mask
         artifacts.append(_write_png(workdir, f"virtual_dsa_overlay_{index}.png", transparency_overlay(dsa=view.image, virtual=virtual)))
         contours = contour_overlay(image=view.image, masks=[mask, projected], colours=[SELECTION, PROJECTION])
         artifacts.append(_write_png(workdir, f"vessel_contour_{index}.png", contours))
         artifacts.append(_write_png(workdir, f"dsa_mask_{index}.png", mask.astype(np.uint8) * 255))
     selection = contour_overlay(image=mip_image, masks=[mra_region.mask], colours=[SELECTION])
     artifacts.append(_write_png(workdir, "mip_selection.png", selection))
-    artifacts.append(Artifact(name="annealing.png", path=_annealing_png(registration, workdir / "annealing.png"), media_type=PNG))
+    artifacts.append(Artifact(name="annealing.png", path=_annealing_png(passes, workdir / "annealing.png"), media_type=PNG))
     report: dict[str, Any] = {}
     if len(views) >= 3:
-        carved = space_carving(
-            masks=[s.region.mask for s in segments], geometries=[v.geometry for v in views], transforms=transforms, grid=grid
-        )
+        carved = space_carving(masks=masks, geometries=[v.geometry for v in views], transforms=transforms, grid=grid)
         image = sitk.GetImageFromArray(carved.astype(np.uint8))
         image.CopyInformation(mra)
         path = workdir / "reconstruction_3d.nii.gz"
@@ -334,7 +338,9 @@ def _render(
     return artifacts, report
 
 
-def _view_summary(view: DsaView, transform: np.ndarray, segment: DsaSegment, energy: int, seeds_mm: np.ndarray, mra_auto: bool) -> dict[str, Any]:
+def _view_summary(
+    view: DsaView, transform: np.ndarray, segment: DsaSegment, mask: np.ndarray, energy: int, seeds_mm: np.ndarray, mra_auto: bool
+) -> dict[str, Any]:
     return {
         "transform": transform.tolist(),
         "projection_matrix": projection_matrix(geometry=view.geometry, transform=transform).tolist(),
@@ -346,9 +352,48 @@ def _view_summary(view: DsaView, transform: np.ndarray, segment: DsaSegment, ene
         "auto_seed_mra": bool(mra_auto),
         "auto_seed_dsa": bool(segment.auto),
         "frame": view.frame,
-        "dsa_mask_pixels": int(segment.region.mask.sum()),
+        "dsa_mask_pixels": int(mask.sum()),
+        "dsa_mask_pixels_first_selection": int(segment.region.mask.sum()),
         "object_pixel_mm": segment.pixel_mm,
     }
+
+
+def _register(
+    *, vessel: Reconstruction, views: list[DsaView], segments: list[DsaSegment], params: DsaMraParams,
+    growth: GrowthSettings, progress: Progress,
+) -> tuple[list[Registration], list[np.ndarray]]:
+    """Register the vessel to the DSA selections; with ``refine_selection``, re-grow every selection
+    around the registered projection (:func:`region_growing.refine_to_projection`) and refine the
+    pose over the three finest blur levels. Returns the passes and the masks of the last one."""
+    inverse0 = invert_rigid(views[0].initial_transform)
+    relative = [v.initial_transform @ inverse0 for v in views]
+    settings = params.optimizer.settings()
+    rng = np.random.default_rng(params.optimizer.random_seed)
+    masks = [s.region.mask for s in segments]
+    span = 0.6 if growth.refine_selection else 0.85
+
+    def one_pass(start: np.ndarray, pass_settings, low: float, high: float) -> Registration:
+        return register(
+            vessel=vessel.model,
+            views=[View(mask=m, geometry=v.geometry, relative_pose=r) for m, v, r in zip(masks, views, relative, strict=True)],
+            initial_transform=start,
+            settings=pass_settings,
+            rng=rng,
+            progress=lambda f: progress("register", low + (high - low) * f),
+        )
+
+    passes = [one_pass(views[0].initial_transform, settings, 0.25, span)]
+    if growth.refine_selection:
+        refined = []
+        for segment, view, transform, mask in zip(segments, views, passes[0].view_transforms, masks, strict=True):
+            projection = binary_projection(vessel=vessel.model, geometry=view.geometry, transform=transform)
+            grown = refine_to_projection(
+                contrast=segment.contrast, projection=projection, seed_level=float(segment.region.levels.min()), settings=growth
+            )
+            refined.append(grown if grown.any() else mask)
+        masks = refined
+        passes.append(one_pass(passes[0].transform, replace(settings, sigmas_px=settings.sigmas_px[-3:]), span, 0.85))
+    return passes, masks
 
 
 def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdir: Path) -> PipelineResult:
@@ -370,7 +415,6 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
         grid = VoxelGrid.from_image(mra.image)
         volume = sitk.GetArrayFromImage(mra.image).astype(np.float64)
         views = prepare_views(dsa=dsa, grid=grid, params=params)
-        inverse0 = invert_rigid(views[0].initial_transform)
     with progress.stage("mip", 0.04):
         axis = closest_axis(grid=grid, view_direction_lps=view_direction_in_volume(views[0].initial_transform))
         mip = maximum_intensity_projection(volume=volume, axis=axis)
@@ -388,17 +432,8 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
             detail = f"the MRA vessel reconstruction is empty: {error}"
             raise PipelineError("empty-vessel", detail, field="params.reconstruction") from error
     with progress.stage("register", 0.25):
-        registration = register(
-            vessel=vessel.model,
-            views=[
-                View(mask=s.region.mask, geometry=v.geometry, relative_pose=v.initial_transform @ inverse0)
-                for s, v in zip(segments, views, strict=True)
-            ],
-            initial_transform=views[0].initial_transform,
-            settings=params.optimizer.settings(),
-            rng=np.random.default_rng(params.optimizer.random_seed),
-            progress=lambda f: progress("register", 0.25 + 0.45 * f),
-        )
+        passes, masks = _register(vessel=vessel, views=views, segments=segments, params=params, growth=growth, progress=progress)
+        registration = passes[-1]
         transforms = registration.view_transforms
         if params.markers is not None:
             report["markers"] = marker_report(
@@ -409,8 +444,8 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
             )
     with progress.stage("render", 0.9):
         artifacts, rendered = _render(
-            workdir=workdir, mra=mra.image, grid=grid, views=views, segments=segments, transforms=transforms,
-            vessel=vessel, mip_image=mip.image, mra_region=mra_region, registration=registration,
+            workdir=workdir, mra=mra.image, grid=grid, views=views, masks=masks, transforms=transforms,
+            vessel=vessel, mip_image=mip.image, mra_region=mra_region, passes=passes,
         )
         report.update(rendered)
         if params.navigation is not None:
@@ -435,19 +470,27 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
             "extracted_voxels": int(extraction.mask.sum()),
             "vessel_voxels": int(vessel.mask.sum()),
             "registration": {
-                "params": registration.params.tolist(),
-                "center_mm": registration.center.tolist(),
-                "smooth_energy": registration.smooth_energy,
-                "n_evaluations": registration.n_evaluations,
-                "seconds": registration.seconds,
-                "n_points": registration.n_points,
+                "passes": [
+                    {
+                        "params": r.params.tolist(),
+                        "center_mm": r.center.tolist(),
+                        "smooth_energy": r.smooth_energy,
+                        "energies": [int(e) for e in r.energies],
+                        "n_evaluations": r.n_evaluations,
+                        "seconds": r.seconds,
+                        "n_points": r.n_points,
+                        "sigmas_px": list(r.settings["sigmas_px"]),
+                    }
+                    for r in passes
+                ],
+                "params_meaning": "per pass: (tx, ty, tz mm, θ, φ, ψ deg) about center_mm (view-0 C-arm) from the pass's start pose",
             },
         }
     )
     summary = {
         "views": [
-            _view_summary(v, t, s, e, mra_seeds_mm, mra_auto)
-            for v, t, s, e in zip(views, transforms, segments, registration.energies, strict=True)
+            _view_summary(v, t, s, m, e, mra_seeds_mm, mra_auto)
+            for v, t, s, m, e in zip(views, transforms, segments, masks, registration.energies, strict=True)
         ],
         "report": report,
     }

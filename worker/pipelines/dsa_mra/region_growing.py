@@ -31,7 +31,17 @@ region growing (§2.3) without saying which criterion. Chosen here, with every n
    Measured on the phantom DSA (rng seeds 0–2, view 0): 0 / 0.5 / 1.0 mm give 0.63–0.70 /
    0.81–0.92 / 0.91–0.97 of the true vessel shadow near the selection at a precision of 1.0 /
    0.99 / 0.96–0.97; 1.0 mm is the default.
-4. *Stops*: a seed whose contrast is below ``seed_min_snr · sigma`` is not on a vessel, and a region
+4. *Selection refinement* (:func:`refine_to_projection`, after a first registration): the MIP and
+   the DSA show vessels with different contrast — a TOF MIP hardly depends on the vessel
+   diameter, a DSA's line integral does — so the two half-contrast selections are not quite "the
+   same piece of vessel" (the paper selects it interactively). Once the reconstructed vessel
+   has been registered, the DSA selection is re-grown with a low threshold (``refine_fraction`` of
+   the seed contrast, at least the noise floor) inside ``refine_margin_mm`` of the projected
+   vessel, keeping the components that touch the projection, and the pose is refined against it.
+   Measured on the phantom (rng seeds 0–5, one view, start perturbed by 20 mm / 3° per axis):
+   marker RMS 0.63 / 3.85 / 1.13 / 0.28 / 10.5 / 0.30 mm after the first registration and
+   0.38 / 4.00 / 0.82 / 0.10 / 9.21 / 0.15 mm after the refinement.
+5. *Stops*: a seed whose contrast is below ``seed_min_snr · sigma`` is not on a vessel, and a region
    covering more than ``max_fraction`` of the image has exploded into the background; both raise
    ``PipelineError("seed-outside-vessel")`` naming the seed and the parameter.
 
@@ -61,6 +71,9 @@ class GrowthSettings:
     seed_min_snr: float = 6.0
     seed_search_px: int = 3
     dsa_edge_margin_mm: float = 1.0
+    refine_selection: bool = True
+    refine_fraction: float = 0.1
+    refine_margin_mm: float = 2.0
     max_fraction: float = 0.25
     auto_smoothing_mm: float = 1.5
 
@@ -81,10 +94,12 @@ class Contrast:
 
 @dataclass(frozen=True)
 class Region:
-    """A grown region: ``mask`` (bool, image shape), the snapped seeds (row, col) and thresholds."""
+    """A grown region: ``mask`` (bool, image shape), the snapped seeds (row, col), their contrast
+    ``levels`` and the ``thresholds`` used."""
 
     mask: np.ndarray
     seeds: np.ndarray
+    levels: np.ndarray
     thresholds: np.ndarray
 
 
@@ -151,7 +166,7 @@ def grow_region(
     labels = seed_labels or [f"pixel (row, col) {tuple(s)}" for s in seeds.tolist()]
     shape = contrast.image.shape
     mask = np.zeros(shape, dtype=bool)
-    snapped, thresholds = [], []
+    snapped, levels, thresholds = [], [], []
     for seed, label in zip(seeds, labels, strict=True):
         if not (0 <= round(seed[0]) < shape[0] and 0 <= round(seed[1]) < shape[1]):
             detail = f"seed {label} lies outside the image ({shape[0]} rows × {shape[1]} columns)"
@@ -179,8 +194,30 @@ def grow_region(
             raise PipelineError("seed-outside-vessel", detail, field=field)
         mask |= region
         snapped.append((r, c))
+        levels.append(level)
         thresholds.append(threshold)
-    return Region(mask=mask, seeds=np.asarray(snapped, dtype=np.int64), thresholds=np.asarray(thresholds))
+    return Region(
+        mask=mask, seeds=np.asarray(snapped, dtype=np.int64), levels=np.asarray(levels), thresholds=np.asarray(thresholds)
+    )
+
+
+def refine_to_projection(*, contrast: Contrast, projection: np.ndarray, seed_level: float, settings: GrowthSettings) -> np.ndarray:
+    """The DSA selection re-grown to match the registered projection of the MRA vessel (bool, image shape).
+
+    Pixels with contrast at least ``max(refine_fraction · seed_level, noise_floor · sigma)`` within
+    ``refine_margin_mm`` (at the object) of ``projection`` (bool), in 8-connected components that
+    touch the projection. ``seed_level`` is the contrast at the (snapped) seed.
+    """
+    inside = np.asarray(projection, dtype=bool)
+    if inside.shape != contrast.image.shape:
+        msg = f"projection must have the image shape {contrast.image.shape}, got {inside.shape}"
+        raise ValueError(msg)
+    margin = max(1, int(round(settings.refine_margin_mm / contrast.pixel_mm)))
+    near = ndimage.binary_dilation(inside, structure=_EIGHT, iterations=margin)
+    threshold = max(settings.refine_fraction * seed_level, settings.noise_floor * contrast.sigma)
+    components, _ = ndimage.label(near & (contrast.image >= threshold), structure=_EIGHT)
+    touched = np.unique(components[inside & (components > 0)])
+    return np.isin(components, touched)
 
 
 def automatic_seed(*, image: np.ndarray, pixel_mm: np.ndarray | float, settings: GrowthSettings) -> tuple[int, ...]:
