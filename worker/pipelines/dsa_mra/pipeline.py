@@ -19,6 +19,12 @@ Choices where the contract is silent:
 - *Automatic seeds*: the MRA seed is the brightest voxel of the Gaussian-smoothed MRA, the DSA seed
   the brightest pixel of the smoothed background-subtracted vessel-positive DSA
   (:func:`region_growing.automatic_seed`); the summary says ``auto_seed: true``.
+- *Two registration passes* (``segmentation.refine_selection``, default on): after the first
+  registration every DSA selection is re-grown around the registered projection of the MRA vessel
+  (:func:`region_growing.refine_to_projection`) and the pose is refined over the three finest
+  blur levels; the report lists both passes.
+- *One annealing picture*: the views share one optimised pose, so ``annealing.png`` shows the
+  HSA history of the job (all passes), not one picture per view.
 """
 
 from __future__ import annotations
@@ -237,15 +243,21 @@ def _segment_dsa(view: DsaView, index: int, grid: VoxelGrid, params: DsaMraParam
     return DsaSegment(region=region, contrast=contrast, seeds_uv=seeds_uv, auto=auto, pixel_mm=pixel_mm)
 
 
-def _navigation(params, views, transforms, volume, grid) -> dict[str, Any]:
+def _navigation(
+    *, params: DsaMraParams, views: list[DsaView], transforms: list[np.ndarray], volume: np.ndarray, grid: VoxelGrid
+) -> dict[str, Any]:
+    """Navigation answers for ``params.navigation`` with the registered poses (see :mod:`navigation`)."""
     nav = params.navigation
     projections = [projection_matrix(geometry=v.geometry, transform=t) for v, t in zip(views, transforms, strict=True)]
+    fundamentals = [fundamental_matrix(projection_1=projections[0], projection_2=p) for p in projections[1:]]
     step = float(grid.spacing.min()) / 2.0
     points = []
-    for number, pixel in enumerate(nav.points_px):
-        entry: dict[str, Any] = {"pixel_view0": list(pixel)}
+    for number, pixel in enumerate(np.asarray(nav.points_px, dtype=np.float64)):
+        entry: dict[str, Any] = {"pixel_view0": pixel.tolist()}
         try:
-            found, value = ray_maximum(pixel=np.asarray(pixel), geometry=views[0].geometry, transform=transforms[0], volume=volume, grid=grid, step_mm=step)
+            found, value = ray_maximum(
+                pixel=pixel, geometry=views[0].geometry, transform=transforms[0], volume=volume, grid=grid, step_mm=step
+            )
             entry["mra_ray_maximum"] = {
                 "point_mm": found.tolist(),
                 "voxel_index_ijk": grid.lps_to_index(found[None])[0][::-1].tolist(),
@@ -257,16 +269,13 @@ def _navigation(params, views, transforms, volume, grid) -> dict[str, Any]:
             }
         except ValueError as error:
             entry["mra_ray_maximum"] = {"error": str(error)}
-        entry["epipolar_lines"] = [
-            epipolar_line(fundamental=fundamental_matrix(projection_1=projections[0], projection_2=p), pixel=np.asarray(pixel)).tolist()
-            for p in projections[1:]
-        ]
-        if nav.match_px is not None and len(views) >= 2:
-            match = np.asarray(nav.match_px[number])
-            point = triangulate(projections=projections[:2], pixels=np.array([pixel, match]))
+        entry["epipolar_lines"] = [epipolar_line(fundamental=f, pixel=pixel).tolist() for f in fundamentals]
+        if nav.match_px is not None:
+            pair = np.array([pixel, nav.match_px[number]], dtype=np.float64)
+            point = triangulate(projections=projections[:2], pixels=pair)
             residual = [
                 float(np.linalg.norm(project_points(points_mm=point[None], geometry=v.geometry, transform=t)[0] - px))
-                for v, t, px in zip(views[:2], transforms[:2], (np.asarray(pixel), match), strict=True)
+                for v, t, px in zip(views[:2], transforms[:2], pair, strict=True)
             ]
             entry["triangulated"] = {
                 "point_mm": point.tolist(),
@@ -274,7 +283,7 @@ def _navigation(params, views, transforms, volume, grid) -> dict[str, Any]:
                 "reprojection_px": residual,
             }
         points.append(entry)
-    return {"points": points, "line_format": "a·u + b·v + c = 0 with a² + b² = 1 (pixels), one line per view 1…"}
+    return {"points": points, "line_format": "[a, b, c]: a·u + b·v + c = 0, a² + b² = 1 (pixels); one line per view 1, 2, …"}
 
 
 def _annealing_png(passes: list[Registration], path: Path) -> Path:
@@ -449,7 +458,7 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
         )
         report.update(rendered)
         if params.navigation is not None:
-            report["navigation"] = _navigation(params, views, transforms, volume, grid)
+            report["navigation"] = _navigation(params=params, views=views, transforms=transforms, volume=volume, grid=grid)
 
     report.update(
         {
