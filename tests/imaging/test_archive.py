@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import random
 import stat
 import zipfile
 from pathlib import Path
@@ -150,3 +151,25 @@ def test_refusal_keeps_files_that_were_already_in_dest(tmp_path):
     archive = _zip(tmp_path / "bad.zip", {"sub/a.dcm": b"fine", "b.dcm": b"PK\x03\x04 nested"})
     _refused(archive, dest, code="nested-zip", status=422)
     assert [p.name for p in dest.iterdir()] == ["keep.txt"]
+
+
+def test_damaged_archives_only_ever_raise_validation_errors_and_leave_nothing(tmp_path):
+    members = {f"study/{k}.dcm": bytes(range(256)) * (k + 1) for k in range(4)}
+    members["study/sub/x.dcm"] = b"x" * 100
+    source = _zip(tmp_path / "source.zip", members).read_bytes()
+    rng = random.Random(3)
+    for trial in range(400):
+        data = bytearray(source)
+        if rng.random() < 0.25:
+            data = data[: rng.randrange(len(data))]
+        else:
+            for _ in range(rng.randint(1, 6)):
+                data[rng.randrange(len(data))] = rng.randrange(256)
+        damaged = tmp_path / f"damaged{trial}.zip"
+        damaged.write_bytes(bytes(data))
+        dest = tmp_path / f"out{trial}"
+        try:
+            extract_zip(damaged, dest=dest, limits=UploadLimits())
+        except ImageValidationError as error:
+            assert error.status in (400, 413, 422)
+            assert not dest.exists() or list(dest.iterdir()) == []

@@ -251,6 +251,7 @@ def test_missing_pixel_spacing_is_bad_spacing(tmp_path, series):
     _refused(series, tmp_path, code="bad-spacing", status=422)
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning")  # pydicom warns about malformed input
 def test_truncated_dicom_refused(tmp_path, series, volume):
     data = series[2].read_bytes()
     series[2].write_bytes(data[:-50])  # native pixel data cut short
@@ -347,6 +348,7 @@ def test_enhanced_multiframe_volume_sorted_by_position(tmp_path, volume):
     np.testing.assert_allclose(np.reshape(result.meta.direction, (3, 3)), OBLIQUE, atol=1e-6)
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning")  # pydicom warns about malformed input
 def test_rt_dose_grid_frames_match_simpleitk_and_are_scaled(tmp_path):
     path = Path(get_testdata_file("rtdose.dcm"))
     result = ingest([path], workdir=tmp_path)
@@ -507,6 +509,7 @@ def test_value_swallowing_the_patient_name_never_reaches_meta(tmp_path, series):
     assert "PHANTOM" not in json.dumps(meta_to_json(meta))
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning")  # pydicom warns about malformed input
 def test_damaged_files_only_ever_raise_validation_errors(tmp_path, series, volume):
     """Random byte damage to DICOM (plain, RLE, multi-frame), NIfTI and zip uploads never escapes
     as anything but an ImageValidationError (which the service turns into a 4xx)."""

@@ -13,7 +13,6 @@ from __future__ import annotations
 import re
 import stat
 import zipfile
-import zlib
 from pathlib import Path, PurePosixPath
 
 from worker.imaging.io import ImageValidationError, UploadLimits
@@ -26,6 +25,8 @@ _CHUNK = 1 << 20
 def _relative_path(info: zipfile.ZipInfo) -> PurePosixPath:
     """The member's path below the destination; refuse anything that could leave it (400)."""
     name = info.filename
+    if not name:
+        raise ImageValidationError("corrupt-zip", "a zip member has no name", status=400)
     normal = name.replace("\\", "/")
     parts = normal.split("/")
     if (
@@ -153,7 +154,8 @@ def extract_zip(zip_path: Path, *, dest: Path, limits: UploadLimits) -> list[Pat
     label = zip_path.name
     try:
         archive = zipfile.ZipFile(zip_path)
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError) as error:
+    # zipfile raises BadZipFile, but also OSError, ValueError, NotImplementedError… on hostile bytes.
+    except Exception as error:
         raise ImageValidationError("corrupt-zip", f"{label} is not a readable zip file", status=400) from error
     created: list[Path] = []
     extracted = []
@@ -172,7 +174,10 @@ def extract_zip(zip_path: Path, *, dest: Path, limits: UploadLimits) -> list[Pat
                     )
                 try:
                     total = _copy_member(archive, info, target, created=created, total=total, limits=limits)
-                except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, OSError) as error:
+                except ImageValidationError:
+                    raise
+                # BadZipFile (CRC), zlib.error, lzma.LZMAError, NotImplementedError (method), OSError…
+                except Exception as error:
                     # an OSError's text names server paths: give only its reason
                     reason = error.strerror if isinstance(error, OSError) and error.strerror else str(error)
                     raise ImageValidationError(

@@ -22,7 +22,6 @@ import re
 import shutil
 import struct
 import tempfile
-import warnings
 import zlib
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -485,30 +484,31 @@ def _read_dicom(path: Path, *, label: str) -> Dataset:
     file meta its transfer syntax is the encoding pydicom detected.
     """
     not_dicom = ImageValidationError("not-dicom", f"{label} is not a DICOM file", status=400)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        raw = False
+    raw = False
+    try:
         try:
-            try:
-                ds = pydicom.dcmread(path, force=False)
-            except InvalidDicomError:
-                with path.open("rb") as handle:
-                    if handle.read(2) not in _RAW_DATASET_STARTS:
-                        raise
-                raw = True
-                ds = pydicom.dcmread(path, force=True)
-            # pydicom converts elements lazily; converting all now makes a damaged element
-            # (unknown VR, bad length) fail here instead of wherever it is first read.
-            for _ in (*ds.file_meta.iterall(), *ds.iterall()):
-                pass
-        except InvalidDicomError as error:
-            raise not_dicom from error
-        # pydicom raises many types (EOFError, struct.error, ValueError, KeyError…) on damaged input.
-        except Exception as error:
-            raise ImageValidationError(
-                "truncated-dicom", f"{label} is cut short or damaged: {type(error).__name__}", status=400
-            ) from error
-    if any("End of file" in str(w.message) for w in caught) or len(ds) == 0:
+            ds = pydicom.dcmread(path, force=False)
+        except InvalidDicomError:
+            with path.open("rb") as handle:
+                if handle.read(2) not in _RAW_DATASET_STARTS:
+                    raise
+            raw = True
+            ds = pydicom.dcmread(path, force=True)
+        # pydicom converts elements lazily; converting all now makes a damaged element
+        # (unknown VR, bad length) fail here instead of wherever it is first read.
+        for _ in (*ds.file_meta.iterall(), *ds.iterall()):
+            pass
+    except InvalidDicomError as error:
+        raise not_dicom from error
+    # pydicom raises many types (EOFError, struct.error, ValueError, KeyError…) on damaged input.
+    except Exception as error:
+        raise ImageValidationError(
+            "truncated-dicom", f"{label} is cut short or damaged: {type(error).__name__}", status=400
+        ) from error
+    # Where a file ends inside an element of undefined length (encapsulated pixel data), pydicom
+    # warns and returns an empty data set; a file cut elsewhere loses its last elements, which
+    # the pixel-data check below catches.
+    if len(ds) == 0:
         raise ImageValidationError("truncated-dicom", f"{label} is cut short", status=400)
     if raw and "SOPClassUID" not in ds:
         raise not_dicom
@@ -710,9 +710,7 @@ def _decode(ds: Dataset, *, label: str, frames: int, rows: int, columns: int) ->
                 "unsupported-transfer-syntax", f"{label} uses {syntax.name}, which no installed decoder reads"
             )
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            array = ds.pixel_array
+        array = ds.pixel_array
     # pydicom and its plugins raise ValueError, RuntimeError, struct.error… on damaged pixel data.
     except Exception as error:
         if syntax.is_compressed:
