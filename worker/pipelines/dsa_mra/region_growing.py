@@ -5,13 +5,13 @@ region growing (§2.3) without saying which criterion. Chosen here, with every n
 
 1. *Background-aware contrast*: the image is smoothed (Gaussian, ``smoothing_px``) and its slowly
    varying background — the grey-level opening with a square of ``background_window_mm`` at the
-   object (the pixel size at the object, ``pixel_mm``, is the voxel spacing for a MIP and the
-   detector pixel divided by the magnification for a DSA), i.e. the level a structure narrower
-   than the window sits on — is subtracted, and the result re-centred on its median (the opening
-   follows the noise minima, so it sits a little below the true background): background ≈ 0,
-   vessels positive. The default
-   15 mm is 2.5 × the widest phantom vessel (6 mm) and still fits inside the head, so neither the
-   vessels nor the background outside the head leak into the background estimate. The noise scale ``sigma`` is the robust (MAD) spread of the contrast image.
+   object, i.e. the level a structure narrower than the window sits on — is subtracted; the
+   result is re-centred on its median (the opening follows the noise minima, so it sits a little
+   below the true background): background ≈ 0, vessels positive. The pixel size at the object,
+   ``pixel_mm``, is the voxel spacing for a MIP and the detector pixel divided by the
+   magnification for a DSA. The default 15 mm is 2.5 × the widest phantom vessel (6 mm) and still
+   fits inside the head, so neither the vessels nor the air outside the head leak into the
+   background estimate. The noise scale ``sigma`` is the robust (MAD) spread of the contrast.
 2. *Seed snapping*: a seed moves to the highest-contrast pixel within ``seed_search_px`` (a click
    on the vessel edge still starts on its axis).
 3. *Criterion relative to the seed*: a pixel joins when its contrast is at least
@@ -20,7 +20,7 @@ region growing (§2.3) without saying which criterion. Chosen here, with every n
    this fixed per-seed threshold the grown region is exactly the 8-connected component of the
    thresholded contrast that holds the seed, so it does not depend on visiting order. A list of
    seeds (a vessel tree) grows each seed with its own threshold and unites the regions.
-   *Edge extension* (projections only, ``edge_margin_mm`` > 0): a threshold relative to the vessel
+   *Edge extension* (projections only: ``edge_margin_mm`` > 0, ``dsa_edge_margin_mm`` in the pipeline): a threshold relative to the vessel
    centre cuts the wall of a line-integral image — a DSA vessel's chord length falls to half its
    maximum at 0.87 of the radius — so the region then takes every pixel within ``edge_margin_mm``
    (at the object) of it whose contrast is above the noise floor ``noise_floor · sigma``: the mask
@@ -62,7 +62,8 @@ _EIGHT = np.ones((3, 3), dtype=bool)
 
 @dataclass(frozen=True)
 class GrowthSettings:
-    """Region-growing settings (pixels and fractions of the seed contrast)."""
+    """Region-growing settings: ``*_px`` in pixels, ``*_mm`` in mm at the object, fractions of the
+    seed contrast, multiples of the noise scale ``sigma``; see the module docstring."""
 
     smoothing_px: float = 1.0
     background_window_mm: float = 15.0
