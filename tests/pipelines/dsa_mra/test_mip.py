@@ -1,10 +1,12 @@
-"""MIP along the axis closest to the view direction, argmax depth and voxel ↔ LPS mapping."""
+"""MIP along the axis closest to the view direction, argmax depth, voxel ↔ LPS mapping; the conic MIP (virtual DSA)."""
 
 import numpy as np
 import pytest
 import SimpleITK as sitk
 
+from worker.imaging.carm import make_geometry, pose_from_positioner, project_points
 from worker.pipelines.dsa_mra.mip import VoxelGrid, closest_axis, maximum_intensity_projection
+from worker.pipelines.dsa_mra.virtual_dsa import contour_overlay, transparency_overlay, virtual_dsa
 
 
 def _image(shape_zyx=(4, 5, 6), spacing=(0.5, 0.8, 1.2), origin=(10.0, -20.0, 30.0), direction=None):
@@ -55,3 +57,31 @@ def test_closest_axis_follows_direction_cosines():
     assert closest_axis(grid=grid, view_direction_lps=np.array([0.1, 0.2, -1.0])) == 0
     with pytest.raises(ValueError, match="non-zero"):
         closest_axis(grid=grid, view_direction_lps=np.zeros(3))
+
+
+def test_virtual_dsa_is_a_conic_mip_and_overlays_keep_the_dsa():
+    volume = np.zeros((30, 32, 34), dtype=np.float32)
+    volume[18:20, 9:11, 24:26] = 100.0  # a small bright cube off centre
+    image = sitk.GetImageFromArray(volume)
+    image.SetOrigin((-20.0, 10.0, 5.0))
+    grid = VoxelGrid.from_image(image)
+    geometry = make_geometry(source_detector_mm=1000.0, pixel_spacing_mm=(0.5, 0.5), shape=(120, 140))
+    pose = pose_from_positioner(primary_deg=20.0, secondary_deg=10.0, source_patient_mm=700.0, isocenter_lps=grid.center_lps())
+    virtual = virtual_dsa(mra=image, geometry=geometry, transform=pose, step_mm=0.25)
+    assert virtual.shape == (120, 140)
+    cube_centre = grid.index_to_lps(np.array([[18.5, 9.5, 24.5]]))
+    u, v = project_points(points_mm=cube_centre, geometry=geometry, transform=pose)[0]
+    peak_v, peak_u = np.unravel_index(np.argmax(virtual), virtual.shape)
+    assert abs(peak_u - u) <= 2 and abs(peak_v - v) <= 2
+    assert virtual.max() > 90.0 and virtual[0, 0] == 0.0
+
+    dsa = np.ones((120, 140))
+    overlay = transparency_overlay(dsa=dsa, virtual=virtual)
+    assert overlay.shape == (120, 140, 3)
+    assert overlay[peak_v, peak_u, 0] > overlay[peak_v, peak_u, 1]  # red where the virtual DSA is bright
+    assert np.all(overlay[0, 0] == overlay[0, 0, 0])  # grey elsewhere
+    mask = np.zeros((120, 140), dtype=bool)
+    mask[40:60, 50:80] = True
+    contours = contour_overlay(image=dsa, masks=[mask], colours=[(0, 255, 0)])
+    drawn = np.all(contours == (0, 255, 0), axis=2)
+    assert drawn.sum() == 2 * (20 + 30) - 4 and not drawn[50, 65]
