@@ -88,6 +88,55 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+@dataclass(frozen=True)
+class Snapshot:
+    """One moment: perf_counter seconds, the API's and this process's CPU seconds, the machine's jiffies."""
+
+    t: float
+    api_rss_kib: int
+    api_cpu_s: float
+    own_cpu_s: float
+    machine_busy: int  # all cores, all processes: every /proc/stat column but idle and iowait
+    machine_total: int
+
+
+def snapshot(api_pid: int) -> Snapshot:
+    values = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    idle = values[3] + values[4]
+    return Snapshot(t=time.perf_counter(), api_rss_kib=rss_kib(api_pid), api_cpu_s=cpu_seconds(api_pid),
+                    own_cpu_s=time.process_time(),
+                    machine_busy=sum(values) - idle, machine_total=sum(values))
+
+
+@dataclass(frozen=True)
+class Interval:
+    """What happened between two snapshots: seconds, CPU seconds, and how busy the whole machine was."""
+
+    seconds: float
+    api_cpu_s: float
+    own_cpu_s: float
+    machine_busy: float  # fraction of all cores
+
+    @classmethod
+    def between(cls, first: Snapshot, last: Snapshot) -> Interval:
+        jiffies = last.machine_total - first.machine_total
+        return cls(seconds=last.t - first.t, api_cpu_s=last.api_cpu_s - first.api_cpu_s,
+                   own_cpu_s=last.own_cpu_s - first.own_cpu_s,
+                   machine_busy=(last.machine_busy - first.machine_busy) / jiffies if jiffies else 0.0)
+
+    def cpu_rows(self, label: str) -> list[tuple[str, str, str]]:
+        """Table rows: API and benchmark CPU as % of one core, the machine as % of all its cores."""
+        def share(cpu_s: float) -> str:
+            return f"s ({100 * cpu_s / self.seconds:.0f}% of one core)" if self.seconds > 0 else "s"
+
+        return [
+            (f"API CPU, {label}", f"{self.api_cpu_s:.2f}", share(self.api_cpu_s)),
+            (f"benchmark CPU, {label}", f"{self.own_cpu_s:.2f}", share(self.own_cpu_s)),
+            (f"machine busy, {label} (all processes)", f"{100 * self.machine_busy:.0f}",
+             f"% of {os.cpu_count()} cores"),
+        ]
+
+
 class RssSampler:
     """Samples a process's VmRSS every ``interval_s`` in a daemon thread while used as a context manager."""
 
@@ -111,13 +160,10 @@ class RssSampler:
         self._stop.set()
         self._thread.join()
 
-    def peak_mib(self, *, start: float, end: float) -> float:
-        """Largest sampled RSS (MiB) with ``start <= t <= end`` (perf_counter seconds)."""
-        inside = [kib for t, kib in self.samples if start <= t <= end]
-        if not inside:
-            msg = f"no RSS sample between {start:.3f} and {end:.3f} s"
-            raise RuntimeError(msg)
-        return max(inside) / 1024
+    def peak_mib(self, *, start: Snapshot, end: Snapshot) -> float:
+        """Largest RSS (MiB) sampled between two snapshots, the snapshots' own readings included."""
+        inside = [kib for t, kib in self.samples if start.t <= t <= end.t]
+        return max(start.api_rss_kib, end.api_rss_kib, *inside) / 1024
 
 
 # ------------------------------------------------------------------------------------------- NIfTI
@@ -170,11 +216,10 @@ def write_noise_nifti(*, path: Path, slices: int, seed: int) -> str:
 
 @dataclass
 class StreamMarks:
-    """What the upload generator saw: bytes handed to httpx and when the last one was sent (perf_counter s)."""
+    """What the upload generator saw: bytes handed to httpx, and the moment the last one was sent."""
 
     sent: int = 0
-    last_byte: float | None = None
-    api_cpu_at_last_byte: float | None = None
+    last_byte: Snapshot | None = None
 
 
 def multipart_body(*, path: Path, head: bytes, tail: bytes, marks: StreamMarks, api_pid: int) -> Iterator[bytes]:
@@ -187,8 +232,7 @@ def multipart_body(*, path: Path, head: bytes, tail: bytes, marks: StreamMarks, 
             marks.sent += len(chunk)
     yield tail
     # httpx asks for the next chunk only after sendall() of the previous one returned.
-    marks.last_byte = time.perf_counter()
-    marks.api_cpu_at_last_byte = cpu_seconds(api_pid)
+    marks.last_byte = snapshot(api_pid)
     marks.sent += len(tail)
 
 
@@ -197,19 +241,17 @@ class UploadFigures:
     status: int
     detail: str
     body_bytes: int
-    stream_s: float
-    total_s: float
+    stream: Interval  # request start -> last byte sent
+    after: Interval  # last byte sent -> 201 received
     rss_base_mib: float
     rss_peak_stream_mib: float
     rss_peak_total_mib: float
     rss_after_mib: float
     api_hwm_mib: float
-    api_cpu_stream_s: float
-    api_cpu_after_s: float
     samples: int
 
 
-def upload_streamed(*, stack: Stack, path: Path, expected_sha256: str) -> UploadFigures:
+def upload_streamed(*, stack: Stack, path: Path, expected_sha256: str, expected_size: list[int]) -> UploadFigures:
     """POST ``path`` to /v1/images as a streamed multipart body while sampling the API's RSS."""
     boundary = uuid.uuid4().hex
     head = (
@@ -225,37 +267,32 @@ def upload_streamed(*, stack: Stack, path: Path, expected_sha256: str) -> Upload
     }
     pid = stack.api.pid
     marks = StreamMarks()
-    time.sleep(0.5)  # let the API settle after start-up before taking the base
-    rss_base = rss_kib(pid) / 1024
     with httpx.Client(timeout=httpx.Timeout(1800.0)) as client, RssSampler(pid=pid) as sampler:
-        cpu_start = cpu_seconds(pid)
-        start = time.perf_counter()
+        start = snapshot(pid)
         response = client.post(f"{stack.base_url}/v1/images", headers=headers,
                                content=multipart_body(path=path, head=head, tail=tail, marks=marks, api_pid=pid))
-        end = time.perf_counter()
-        cpu_end = cpu_seconds(pid)
-    rss_after = rss_kib(pid) / 1024
+        end = snapshot(pid)
     if marks.last_byte is None or marks.sent != length:
         msg = f"the upload body was not sent in full: {marks.sent} of {length} bytes"
         raise RuntimeError(msg)
-    detail = "created"
+    detail = "created, sha256 and size match"
     if response.status_code != 201:
         detail = response.text[:300]
     elif response.json()["sha256"] != expected_sha256:
         detail = f"sha256 mismatch: the service stored {response.json()['sha256']}, the file is {expected_sha256}"
+    elif response.json()["size"] != expected_size:
+        detail = f"size mismatch: the service read {response.json()['size']}, the file holds {expected_size}"
     return UploadFigures(
         status=response.status_code,
         detail=detail,
         body_bytes=length,
-        stream_s=marks.last_byte - start,
-        total_s=end - start,
-        rss_base_mib=rss_base,
+        stream=Interval.between(start, marks.last_byte),
+        after=Interval.between(marks.last_byte, end),
+        rss_base_mib=start.api_rss_kib / 1024,
         rss_peak_stream_mib=sampler.peak_mib(start=start, end=marks.last_byte),
         rss_peak_total_mib=sampler.peak_mib(start=start, end=end),
-        rss_after_mib=rss_after,
+        rss_after_mib=end.api_rss_kib / 1024,
         api_hwm_mib=rss_kib(pid, field_name="VmHWM") / 1024,
-        api_cpu_stream_s=marks.api_cpu_at_last_byte - cpu_start,
-        api_cpu_after_s=cpu_end - marks.api_cpu_at_last_byte,
         samples=len(sampler.samples),
     )
 
@@ -281,7 +318,12 @@ def finished_landmark_job(*, stack: Stack, workdir: Path) -> dict:
         if created.status_code != 202:
             msg = f"creating the job failed: {created.status_code} {created.text[:300]}"
             raise RuntimeError(msg)
-        return wait_final(client, created.json()["id"], timeout_s=300)
+        try:
+            return wait_final(client, created.json()["id"], timeout_s=300)
+        except TimeoutError as exc:
+            alive = [proc.poll() is None for proc in stack.workers]
+            msg = f"{exc}\nworker alive: {alive}\n--- worker log (tail) ---\n{stack.log('worker')[-3000:]}"
+            raise RuntimeError(msg) from exc
 
 
 @dataclass
@@ -317,20 +359,20 @@ async def _phase(client: httpx.AsyncClient, *, url: str, clients: int, total: in
 
 
 async def _load(*, base_url: str, job_id: str, clients: int, requests: int, warmup: int,
-                api_pid: int) -> tuple[LoadPhase, float, float]:
+                api_pid: int) -> tuple[LoadPhase, Interval]:
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
     headers = {"Authorization": f"Bearer {KEYS['alpha']}"}
     async with httpx.AsyncClient(base_url=base_url, headers=headers, limits=limits, timeout=60) as client:
         url = f"/v1/jobs/{job_id}"
         await _phase(client, url=url, clients=clients, total=warmup)
-        api_cpu, own_cpu = cpu_seconds(api_pid), time.process_time()
+        first = snapshot(api_pid)
         measured = await _phase(client, url=url, clients=clients, total=requests)
-        return measured, cpu_seconds(api_pid) - api_cpu, time.process_time() - own_cpu
+        return measured, Interval.between(first, snapshot(api_pid))
 
 
 def get_under_load(*, stack: Stack, job_id: str, clients: int, requests: int,
-                   warmup: int) -> tuple[LoadPhase, float, float]:
-    """Measured phase of GET /v1/jobs/{id} under ``clients`` concurrent clients; plus API and client CPU s."""
+                   warmup: int) -> tuple[LoadPhase, Interval]:
+    """The measured phase of GET /v1/jobs/{id} under ``clients`` concurrent clients, and its CPU figures."""
     return asyncio.run(_load(base_url=stack.base_url, job_id=job_id, clients=clients, requests=requests,
                              warmup=warmup, api_pid=stack.api.pid))
 
@@ -349,7 +391,7 @@ def machine_facts() -> list[tuple[str, str]]:
         ("nproc (usable cores)", f"{len(os.sched_getaffinity(0))} (os.cpu_count {os.cpu_count()})"),
         ("cpu", cpu_model),
         ("memory", f"{mem_kib / MIB:.1f} GiB"),
-        ("python", f"{platform.python_version()} ({platform.python_implementation()}) on {platform.platform()}"),
+        ("python / kernel", f"{platform.python_version()} ({platform.python_implementation()}) / Linux {platform.release()}"),
         ("uvicorn / httpx", f"{uvicorn.__version__} / {httpx.__version__}"),
     ]
 
@@ -364,56 +406,52 @@ def print_table(title: str, rows: list[tuple[str, str, str]]) -> None:
 
 def upload_rows(up: UploadFigures, *, file_bytes: int, write_s: float) -> list[tuple[str, str, str]]:
     mb = up.body_bytes / 1e6
-    after = up.total_s - up.stream_s
+    total_s = up.stream.seconds + up.after.seconds
     return [
-        ("file (float32 noise, 512x512xN)", f"{file_bytes}", "bytes"),
+        ("file (float32 noise, 512x512xN, 1 MiB slices)", f"{file_bytes}", "bytes"),
         ("file written in", f"{write_s:.1f}", "s"),
         ("answer", f"{up.status} {up.detail}", ""),
         ("request body", f"{up.body_bytes}", "bytes"),
-        ("streaming phase (start -> last byte sent)", f"{up.stream_s:.2f}", "s"),
-        ("throughput, streaming phase", f"{mb / up.stream_s:.1f}", "MB/s"),
-        ("after last byte (validation + canonical copy)", f"{after:.2f}", "s"),
-        ("whole request (start -> 201)", f"{up.total_s:.2f}", "s"),
-        ("throughput, whole request", f"{mb / up.total_s:.1f}", "MB/s"),
-        ("API RSS before upload (base)", f"{up.rss_base_mib:.1f}", "MiB"),
+        ("streaming phase (start -> last byte sent)", f"{up.stream.seconds:.2f}", "s"),
+        ("throughput, streaming phase", f"{mb / up.stream.seconds:.1f}", "MB/s"),
+        ("after last byte (validation + canonical copy)", f"{up.after.seconds:.2f}", "s"),
+        ("whole request (start -> 201)", f"{total_s:.2f}", "s"),
+        ("throughput, whole request", f"{mb / total_s:.1f}", "MB/s"),
+        ("API RSS at request start (base)", f"{up.rss_base_mib:.1f}", "MiB"),
         ("API peak RSS, streaming phase", f"{up.rss_peak_stream_mib:.1f}",
          f"MiB (+{up.rss_peak_stream_mib - up.rss_base_mib:.1f} over base)"),
         ("API peak RSS, whole request", f"{up.rss_peak_total_mib:.1f}",
          f"MiB (+{up.rss_peak_total_mib - up.rss_base_mib:.1f} over base)"),
         ("API RSS right after the 201", f"{up.rss_after_mib:.1f}", "MiB"),
         ("API VmHWM (exact peak since start)", f"{up.api_hwm_mib:.1f}", "MiB"),
-        ("API CPU, streaming phase", f"{up.api_cpu_stream_s:.2f}",
-         f"s ({100 * up.api_cpu_stream_s / up.stream_s:.0f}% of one core)"),
-        ("API CPU, after last byte", f"{up.api_cpu_after_s:.2f}",
-         f"s ({100 * up.api_cpu_after_s / after:.0f}% of one core)" if after > 0 else "s"),
         ("RSS samples (every 20 ms)", f"{up.samples}", ""),
+        *up.stream.cpu_rows("streaming"),
+        *up.after.cpu_rows("after last byte"),
     ]
 
 
-def load_rows(phase: LoadPhase, *, clients: int, warmup: int, api_cpu_s: float,
-              own_cpu_s: float) -> list[tuple[str, str, str]]:
-    ok = phase.statuses.get(200, 0)
+def load_rows(phase: LoadPhase, interval: Interval, *, clients: int, warmup: int) -> list[tuple[str, str, str]]:
+    answered = sum(phase.statuses.values())
     bad = {code: n for code, n in phase.statuses.items() if code != 200}
     rows = [
         ("concurrent clients / connection limit", f"{clients}", ""),
         ("warm-up requests (not counted)", f"{warmup}", ""),
-        ("requests counted", f"{sum(phase.statuses.values()) + sum(phase.errors.values())}", ""),
-        ("200 answers", f"{ok}", ""),
+        ("requests counted", f"{answered + sum(phase.errors.values())}", ""),
+        ("200 answers", f"{phase.statuses.get(200, 0)}", ""),
         ("other answers", f"{dict(sorted(bad.items())) or 0}", "status: count"),
         ("transport errors", f"{dict(phase.errors) or 0}", "type: count"),
         ("wall time", f"{phase.wall_s:.2f}", "s"),
-        ("throughput", f"{sum(phase.statuses.values()) / phase.wall_s:.0f}", "requests/s"),
+        ("throughput (answers / wall time)", f"{answered / phase.wall_s:.0f}", "requests/s"),
     ]
     if phase.latencies_s:
         lat = np.asarray(phase.latencies_s) * 1000
-        for name, value in (("p50", np.percentile(lat, 50)), ("p90", np.percentile(lat, 90)),
-                            ("p99", np.percentile(lat, 99)), ("max", lat.max())):
-            rows.append((f"latency {name}", f"{value:.1f}", "ms"))
-    rows += [
-        ("API CPU", f"{api_cpu_s:.2f}", f"s ({100 * api_cpu_s / phase.wall_s:.0f}% of one core)"),
-        ("benchmark client CPU", f"{own_cpu_s:.2f}", f"s ({100 * own_cpu_s / phase.wall_s:.0f}% of one core)"),
-    ]
-    return rows
+        rows += [(f"latency {name}", f"{np.percentile(lat, q):.1f}", "ms")
+                 for name, q in (("p50", 50), ("p90", 90), ("p99", 99), ("max", 100))]
+    return rows + interval.cpu_rows("GET load")
+
+
+def loadavg() -> str:
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
 
 
 # -------------------------------------------------------------------------------------------- main
@@ -421,6 +459,7 @@ def load_rows(phase: LoadPhase, *, clients: int, warmup: int, api_cpu_s: float,
 
 def run_benchmark(*, size_mb: int, clients: int, requests: int, warmup: int) -> None:
     """Start the stack in a temporary folder, run both measurements, print the tables, clean everything up."""
+    load_at_start = loadavg()
     root = Path(tempfile.mkdtemp(prefix="registrar-bench-uploads-"))
     stack = None
     try:
@@ -430,10 +469,9 @@ def run_benchmark(*, size_mb: int, clients: int, requests: int, warmup: int) -> 
         sha = write_noise_nifti(path=big, slices=size_mb, seed=SEED)
         write_s = time.perf_counter() - start
         file_bytes = big.stat().st_size
-        voxels = SLICE_XY * SLICE_XY * size_mb
         stack = Stack(data_dir=root / "data", broker_url="embedded", extra_env={
             "REGISTRAR_MAX_UPLOAD_BYTES": str(file_bytes + 16 * MIB),
-            "REGISTRAR_MAX_VOXELS": str(max(voxels, 1024**3)),
+            "REGISTRAR_MAX_VOXELS": str(max(SLICE_XY * SLICE_XY * size_mb, 1024**3)),
         })
         print("starting the API and one worker ...", flush=True)
         stack.start_api()
@@ -442,18 +480,20 @@ def run_benchmark(*, size_mb: int, clients: int, requests: int, warmup: int) -> 
         print("running a landmark pet-ct job on a small phantom ...", flush=True)
         job = finished_landmark_job(stack=stack, workdir=root)
         print(f"uploading {file_bytes} bytes to {stack.base_url}/v1/images ...", flush=True)
-        up = upload_streamed(stack=stack, path=big, expected_sha256=sha)
+        up = upload_streamed(stack=stack, path=big, expected_sha256=sha, expected_size=[SLICE_XY, SLICE_XY, size_mb])
         big.unlink()
-        print(f"GET /v1/jobs/{job['id']} (status {job['status']}) x {warmup} + {requests} with {clients} clients ...", flush=True)
-        phase, api_cpu_s, own_cpu_s = get_under_load(stack=stack, job_id=job["id"], clients=clients,
-                                                     requests=requests, warmup=warmup)
+        print(f"GET /v1/jobs/{job['id']} ({job['status']}): {warmup} + {requests} requests, {clients} clients ...",
+              flush=True)
+        phase, interval = get_under_load(stack=stack, job_id=job["id"], clients=clients, requests=requests,
+                                         warmup=warmup)
         own_hwm = rss_kib(os.getpid(), field_name="VmHWM") / 1024
-        print_table("machine", [(name, value, "") for name, value in machine_facts()])
+        print_table("machine", [(name, value, "") for name, value in machine_facts()]
+                    + [("load average at start / end (1, 5, 15 min)", f"{load_at_start} / {loadavg()}", "")])
         print_table(f"upload of a {size_mb} MiB NIfTI (POST /v1/images, streamed multipart, one client)",
                     upload_rows(up, file_bytes=file_bytes, write_s=write_s)
                     + [("benchmark process VmHWM (whole run)", f"{own_hwm:.1f}", "MiB")])
         print_table(f"GET /v1/jobs/{{id}} under load (job {job['status']}, SQLite, embedded broker)",
-                    load_rows(phase, clients=clients, warmup=warmup, api_cpu_s=api_cpu_s, own_cpu_s=own_cpu_s))
+                    load_rows(phase, interval, clients=clients, warmup=warmup))
     finally:
         if stack is not None:
             stack.stop()
