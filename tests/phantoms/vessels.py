@@ -296,3 +296,11 @@ def true_vessel_model(case: VesselCase) -> VesselModel:
     return VesselModel(
         points_mm=points, voxel_size_mm=np.array(case.mra.GetSpacing()), membership=np.ones(len(points), np.float32)
     )
+
+
+def small_vessel_case(*, rng: np.random.Generator, n_views: int = 1, noise: bool = True) -> VesselCase:
+    """A fast case for unit tests: 64×64×48 MRA at 1.2 mm, 256×256 DSA at 0.6 mm (same field of view as the default)."""
+    return vessel_case(
+        rng=rng, shape=(64, 64, 48), spacing_mm=(1.2, 1.2, 1.2), n_views=n_views, dsa_shape=(256, 256),
+        pixel_mm=0.6, dsa_grid_mm=0.6, noise=noise,
+    )

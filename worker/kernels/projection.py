@@ -1,4 +1,4 @@
-"""Conic (perspective) projection kernels: binary splatting, smooth point score, ray-cast DRR.
+"""Conic (perspective) projection kernels: binary splatting, soft density splat and its gradient, ray-cast DRR.
 
 Private numba kernels over contiguous float64/uint8 arrays; the validated public wrappers are in
 ``worker.pipelines.dsa_mra.projection`` and ``worker.pipelines.dsa_mra.energy``. Intrinsics are
@@ -69,67 +69,133 @@ def mismatch_count(a, b):
     return total
 
 
-@njit(cache=True)
-def score_and_gradient(points, weights, rot, drot, centre, trans, fu, fv, cu, cv, scale, score, grad):
-    """Weighted mean of a score image at the projected points, and its gradient in six pose parameters.
+@njit(cache=True, inline="always")
+def _project(points, i, rot, centre, trans, fu, fv, cu, cv):
+    """C-arm (x, y, z) and pixel (u, v) of ``points[i]`` moved by ``q = rot·p + centre + trans``."""
+    px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+    x = rot[0, 0] * px + rot[0, 1] * py + rot[0, 2] * pz + centre[0] + trans[0]
+    y = rot[1, 0] * px + rot[1, 1] * py + rot[1, 2] * pz + centre[1] + trans[1]
+    z = rot[2, 0] * px + rot[2, 1] * py + rot[2, 2] * pz + centre[2] + trans[2]
+    if z <= 0.0:
+        return x, y, z, 0.0, 0.0
+    return x, y, z, cu + fu * x / z, cv + fv * y / z
 
-    ``points`` (n, 3): the points in the C-arm frame at the reference pose, minus ``centre`` (mm).
-    The current pose maps them to ``q = rot·p + centre + trans``. ``drot`` (3, 3, 3) holds
-    ∂rot/∂θ, ∂rot/∂φ, ∂rot/∂ψ (per radian). ``score`` (h, w) is sampled bilinearly at
-    ``(u, v)·scale`` (``scale`` = score-image pixels per detector pixel; the image is a reduced
-    copy of the detector grid whose pixel centres sit at ``(k + 0.5)/scale − 0.5``). Points
-    outside the image or at z ≤ 0 score 0 with zero gradient. ``grad`` (6,) receives
-    ∂mean/∂(tx, ty, tz) per mm and ∂mean/∂(θ, φ, ψ) per radian. Returns the mean.
+
+@njit(cache=True, inline="always")
+def _overlap(centre, half, k):
+    """Overlap length of [centre − half, centre + half] with pixel [k − 0.5, k + 0.5], and its
+    derivatives with respect to ``centre`` and ``half``."""
+    lo_edge = centre - half > k - 0.5
+    hi_edge = centre + half < k + 0.5
+    lo = centre - half if lo_edge else k - 0.5
+    hi = centre + half if hi_edge else k + 0.5
+    if hi <= lo:
+        return 0.0, 0.0, 0.0
+    d_centre = (1.0 if hi_edge else 0.0) - (1.0 if lo_edge else 0.0)
+    d_half = (1.0 if hi_edge else 0.0) + (1.0 if lo_edge else 0.0)
+    return hi - lo, d_centre, d_half
+
+
+@njit(cache=True)
+def splat_density(points, weights, rot, centre, trans, fu, fv, cu, cv, scale, half_x, half_y, density):
+    """Add to ``density`` (h, w) the area each point's footprint rectangle covers in every grid pixel.
+
+    ``points`` (n, 3): C-arm points at the reference pose minus ``centre`` (mm); the current pose
+    maps them to ``q = rot·p + centre + trans``. The grid is the detector reduced by ``1/scale``
+    (grid pixel k is centred on detector pixel ``(k + 0.5)/scale − 0.5``). A point's footprint is
+    the rectangle of half widths ``fu·half_x·scale/z`` × ``fv·half_y·scale/z`` grid pixels
+    (``half_x``, ``half_y``: its voxel's half extents along C-arm x, y, mm) centred on its
+    projection; pixel (r, c) gets ``weights[i]`` × the overlap area (grid pixels²). So a pixel
+    inside the shadow of k stacked voxels has density k. Points at z ≤ 0 add nothing. Returns
+    ``(total, inside)``: the weighted footprint area of all points (z > 0) and the part of it that
+    fell on the grid.
     """
-    rows, cols = score.shape
-    for k in range(6):
-        grad[k] = 0.0
-    total_w = 0.0
+    rows, cols = density.shape
     total = 0.0
+    inside = 0.0
     for i in range(points.shape[0]):
-        w = weights[i]
-        total_w += w
-        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
-        x = rot[0, 0] * px + rot[0, 1] * py + rot[0, 2] * pz + centre[0] + trans[0]
-        y = rot[1, 0] * px + rot[1, 1] * py + rot[1, 2] * pz + centre[1] + trans[1]
-        z = rot[2, 0] * px + rot[2, 1] * py + rot[2, 2] * pz + centre[2] + trans[2]
+        x, y, z, u, v = _project(points, i, rot, centre, trans, fu, fv, cu, cv)
         if z <= 0.0:
             continue
-        u = cu + fu * x / z
-        v = cv + fv * y / z
         su = (u + 0.5) * scale - 0.5
         sv = (v + 0.5) * scale - 0.5
-        c0 = int(math.floor(su))
-        r0 = int(math.floor(sv))
-        if c0 < 0 or r0 < 0 or c0 + 1 >= cols or r0 + 1 >= rows:
+        hu = fu * half_x * scale / z
+        hv = fv * half_y * scale / z
+        total += weights[i] * 4.0 * hu * hv
+        c0 = max(int(math.floor(su - hu + 0.5)), 0)
+        c1 = min(int(math.floor(su + hu + 0.5)), cols - 1)
+        r0 = max(int(math.floor(sv - hv + 0.5)), 0)
+        r1 = min(int(math.floor(sv + hv + 0.5)), rows - 1)
+        for r in range(r0, r1 + 1):
+            ov, _, _ = _overlap(sv, hv, r)
+            if ov == 0.0:
+                continue
+            for c in range(c0, c1 + 1):
+                ou, _, _ = _overlap(su, hu, c)
+                density[r, c] += weights[i] * ou * ov
+                inside += weights[i] * ou * ov
+    return total, inside
+
+
+@njit(cache=True)
+def gather_gradient(points, weights, rot, drot, centre, trans, fu, fv, cu, cv, scale, half_x, half_y, field, grad):
+    """Gradient of ``Σ_pixels field·density`` (density as built by :func:`splat_density`).
+
+    ``field`` (h, w) is ∂E/∂density on the grid, so the result is ∂E/∂pose by the chain rule
+    through the footprint overlaps, their 1/z size and the perspective projection. ``drot``
+    (3, 3, 3) holds ∂rot/∂θ, ∂rot/∂φ, ∂rot/∂ψ (per radian). ``grad`` (8,) receives ∂E/∂(tx, ty,
+    tz) per mm, ∂E/∂(θ, φ, ψ) per radian with the footprint sizes held fixed, and ∂E/∂half_x,
+    ∂E/∂half_y per mm (the caller adds the footprint's own dependence on the rotation).
+    """
+    rows, cols = field.shape
+    for k in range(8):
+        grad[k] = 0.0
+    for i in range(points.shape[0]):
+        x, y, z, u, v = _project(points, i, rot, centre, trans, fu, fv, cu, cv)
+        if z <= 0.0:
             continue
-        fc = su - c0
-        fr = sv - r0
-        s00 = score[r0, c0]
-        s01 = score[r0, c0 + 1]
-        s10 = score[r0 + 1, c0]
-        s11 = score[r0 + 1, c0 + 1]
-        value = (1 - fr) * ((1 - fc) * s00 + fc * s01) + fr * ((1 - fc) * s10 + fc * s11)
-        total += w * value
-        ds_du = ((1 - fr) * (s01 - s00) + fr * (s11 - s10)) * scale
-        ds_dv = ((1 - fc) * (s10 - s00) + fc * (s11 - s01)) * scale
-        # d(u, v)/d(x, y, z)
-        gx = w * ds_du * fu / z
-        gy = w * ds_dv * fv / z
-        gz = -w * (ds_du * fu * x + ds_dv * fv * y) / (z * z)
+        su = (u + 0.5) * scale - 0.5
+        sv = (v + 0.5) * scale - 0.5
+        hu = fu * half_x * scale / z
+        hv = fv * half_y * scale / z
+        c0 = max(int(math.floor(su - hu + 0.5)), 0)
+        c1 = min(int(math.floor(su + hu + 0.5)), cols - 1)
+        r0 = max(int(math.floor(sv - hv + 0.5)), 0)
+        r1 = min(int(math.floor(sv + hv + 0.5)), rows - 1)
+        e_su = 0.0
+        e_sv = 0.0
+        e_hu = 0.0
+        e_hv = 0.0
+        for r in range(r0, r1 + 1):
+            ov, dv_c, dv_h = _overlap(sv, hv, r)
+            if ov == 0.0:
+                continue
+            for c in range(c0, c1 + 1):
+                ou, du_c, du_h = _overlap(su, hu, c)
+                f = field[r, c]
+                e_su += f * du_c * ov
+                e_sv += f * ou * dv_c
+                e_hu += f * du_h * ov
+                e_hv += f * ou * dv_h
+        w = weights[i]
+        e_u = w * e_su * scale
+        e_v = w * e_sv * scale
+        e_hu *= w
+        e_hv *= w
+        gx = e_u * fu / z
+        gy = e_v * fv / z
+        gz = -(e_u * fu * x + e_v * fv * y) / (z * z) - (e_hu * hu + e_hv * hv) / z
         grad[0] += gx
         grad[1] += gy
         grad[2] += gz
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
         for k in range(3):
             dx = drot[k, 0, 0] * px + drot[k, 0, 1] * py + drot[k, 0, 2] * pz
             dy = drot[k, 1, 0] * px + drot[k, 1, 1] * py + drot[k, 1, 2] * pz
             dz = drot[k, 2, 0] * px + drot[k, 2, 1] * py + drot[k, 2, 2] * pz
             grad[3 + k] += gx * dx + gy * dy + gz * dz
-    if total_w <= 0.0:
-        return 0.0
-    for k in range(6):
-        grad[k] /= total_w
-    return total / total_w
+        grad[6] += e_hu * hu / half_x
+        grad[7] += e_hv * hv / half_y
 
 
 @njit(cache=True)

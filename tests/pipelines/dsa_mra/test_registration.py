@@ -1,0 +1,80 @@
+"""Registration recovers a perturbed pose from one view and from two views jointly."""
+
+import numpy as np
+import pytest
+
+from tests.phantoms.vessels import small_vessel_case, true_vessel_model
+from worker.imaging.carm import invert_rigid, rigid_matrix
+from worker.pipelines.dsa_mra.annealing import AnnealingSettings
+from worker.pipelines.dsa_mra.metrics import marker_report
+from worker.pipelines.dsa_mra.registration import View, register
+
+
+@pytest.fixture(scope="module")
+def case():
+    return small_vessel_case(rng=np.random.default_rng(21), n_views=2)
+
+
+def _views(case, count):
+    reference = case.views[0].transform_true
+    return [
+        View(mask=v.vessel_mask_true, geometry=v.geometry, relative_pose=v.transform_true @ invert_rigid(reference))
+        for v in case.views[:count]
+    ]
+
+
+def _perturbed(case, params):
+    gold = case.views[0].transform_true
+    centre = (gold @ np.r_[case.volume_centre_mm, 1.0])[:3]
+    return rigid_matrix(params=params, center=centre) @ gold
+
+
+def _rms(case, registration, count):
+    return marker_report(
+        markers_mm=case.markers_mm,
+        markers_px=[v.markers_px for v in case.views[:count]],
+        geometries=[v.geometry for v in case.views[:count]],
+        transforms=registration.view_transforms,
+    )["rms_mm"]
+
+
+def test_moderate_perturbation_is_recovered_from_one_view(case):
+    start = _perturbed(case, [0, 0, 10, 3, -3, 3])
+    fractions = []
+    result = register(
+        vessel=true_vessel_model(case), views=_views(case, 1), initial_transform=start,
+        settings=AnnealingSettings(), rng=np.random.default_rng(0), progress=fractions.append,
+    )
+    before = marker_report(markers_mm=case.markers_mm, markers_px=[case.views[0].markers_px],
+                           geometries=[case.views[0].geometry], transforms=[start])["rms_mm"]
+    assert before > 2.0
+    assert _rms(case, result, 1) < 1.0
+    assert fractions[-1] == 1.0 and fractions == sorted(fractions)
+    assert len(result.energies) == 1 and result.energies[0] >= 0
+    assert result.n_evaluations > 0 and len(result.history) == 4 * AnnealingSettings().trajectories_per_level
+
+
+def test_two_views_register_jointly_and_keep_their_mutual_geometry(case):
+    views = _views(case, 2)
+    result = register(
+        vessel=true_vessel_model(case), views=views, initial_transform=_perturbed(case, [0, 0, 30, -6, 5, 6]),
+        settings=AnnealingSettings(), rng=np.random.default_rng(1),
+    )
+    assert _rms(case, result, 2) < 1.0
+    np.testing.assert_allclose(result.view_transforms[1], views[1].relative_pose @ result.transform)
+
+
+def test_same_rng_same_result(case):
+    kwargs = dict(vessel=true_vessel_model(case), views=_views(case, 1), initial_transform=_perturbed(case, [0, 0, 5, 1, 1, 1]),
+                  settings=AnnealingSettings(sigmas_px=(6.0,), trajectories_per_level=3, refine_iterations=2))
+    one = register(rng=np.random.default_rng(3), **kwargs)
+    two = register(rng=np.random.default_rng(3), **kwargs)
+    np.testing.assert_array_equal(one.transform, two.transform)
+
+
+def test_empty_mask_is_refused(case):
+    view = _views(case, 1)[0]
+    empty = View(mask=np.zeros_like(view.mask), geometry=view.geometry, relative_pose=view.relative_pose)
+    with pytest.raises(ValueError, match="empty"):
+        register(vessel=true_vessel_model(case), views=[empty], initial_transform=case.views[0].transform_true,
+                 settings=AnnealingSettings(), rng=np.random.default_rng(0))

@@ -1,0 +1,190 @@
+"""Rigid 2D/3D registration of the reconstructed MRA vessel to one or more DSA vessel selections.
+
+One rigid pose of the MRA is optimised in view 0's C-arm frame; view k sees
+``relative_pose_k @ transform``. The pose is parametrised as ``rigid_matrix(params, center) @
+initial_transform`` with params (tx, ty, tz mm, θ, φ, ψ degrees) about the C-arm axes through
+``center``, the weighted centroid of the vessel points at the initial pose (rotating about the
+object decouples rotation from translation). Coarse to fine over the blur σ of the DSA masks,
+Hybrid Simulated Annealing (``annealing.hybrid_annealing``) minimises the smooth energy
+``energy.SmoothEnergy``; a BFGS polish follows at ``settings.refine_sigma_px``; the binary energy of
+eq. (1) is reported per view at the end.
+
+Parameter scales (one HSA unit per coordinate moves the projection by about σ detector pixels):
+with ``a`` = view-0 pixel size at the object's depth (du·z/SID, mm) and ``r`` the RMS in-plane
+radius of the vessel points about their centroid (mm), tx, ty: σ·a mm; tz: σ·a·z/r mm (a depth
+change dz magnifies by dz/z, moving a point at radius r by r·dz/z — depth is poorly constrained by
+one view, hence its larger unit); θ, φ, ψ: σ·a/r radians.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy import optimize
+
+from worker.imaging.carm import CArmGeometry, rigid_matrix
+from worker.pipelines.dsa_mra.annealing import AnnealingSettings, hybrid_annealing
+from worker.pipelines.dsa_mra.energy import SmoothEnergy, binary_energy, blurred_mask
+from worker.pipelines.dsa_mra.vessel_model import VesselModel
+
+
+@dataclass(frozen=True)
+class View:
+    """One DSA view: ``mask`` (H, W) bool vessel selection, its geometry, and ``relative_pose`` (4×4),
+    this view's C-arm frame from view 0's C-arm frame (identity for view 0)."""
+
+    mask: np.ndarray
+    geometry: CArmGeometry
+    relative_pose: np.ndarray
+
+
+@dataclass
+class Registration:
+    """Result of :func:`register`.
+
+    ``transform``: MRA LPS → view-0 C-arm (4×4). ``view_transforms``: ``relative_pose_k @ transform``
+    per view. ``energies``: eq. (1) per view (pixels that differ). ``smooth_energy``: the final
+    ``E_σ`` at the finest σ. ``params``: (tx, ty, tz mm, θ, φ, ψ deg) from the initial pose about
+    ``center`` (view-0 C-arm mm). ``history``: (energy, temperature) per HSA trajectory, all levels.
+    """
+
+    transform: np.ndarray
+    view_transforms: list[np.ndarray]
+    energies: list[int]
+    smooth_energy: float
+    params: np.ndarray
+    center: np.ndarray
+    history: list[tuple[float, float]]
+    n_evaluations: int
+    seconds: float
+    settings: dict = field(default_factory=dict)
+    n_points: int = 0
+
+
+def _validate(vessel: VesselModel, views: list[View], initial_transform: np.ndarray) -> np.ndarray:
+    if not views:
+        msg = "views must hold at least one DSA view, got none"
+        raise ValueError(msg)
+    for index, view in enumerate(views):
+        if np.asarray(view.mask).shape != tuple(view.geometry.shape):
+            msg = f"view {index}: mask shape must match geometry.shape {view.geometry.shape}, got {np.asarray(view.mask).shape}"
+            raise ValueError(msg)
+        if not np.asarray(view.mask).any():
+            msg = f"view {index}: the DSA vessel mask is empty, got 0 pixels"
+            raise ValueError(msg)
+    matrix = np.asarray(initial_transform, dtype=np.float64)
+    if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
+        msg = f"initial_transform must be a finite 4x4 matrix, got shape {matrix.shape}"
+        raise ValueError(msg)
+    if len(vessel.points_mm) < 3:
+        msg = f"the vessel model needs at least 3 points, got {len(vessel.points_mm)}"
+        raise ValueError(msg)
+    return matrix
+
+
+def parameter_scales(*, points_carm: np.ndarray, weights: np.ndarray, geometry: CArmGeometry, sigma_px: float) -> np.ndarray:
+    """(6,) HSA units (mm, mm, mm, deg, deg, deg) at blur ``sigma_px``; see the module docstring."""
+    centre = np.average(points_carm, axis=0, weights=weights)
+    depth = max(float(centre[2]), 1e-6)
+    pixel_at_object = geometry.pixel_spacing_mm[0] * depth / geometry.source_detector_mm
+    radius = float(np.sqrt(np.average(np.sum((points_carm[:, :2] - centre[:2]) ** 2, axis=1), weights=weights)))
+    radius = max(radius, 1.0)
+    move = sigma_px * pixel_at_object
+    angle = np.degrees(move / radius)
+    return np.array([move, move, move * depth / radius, angle, angle, angle])
+
+
+def register(
+    *,
+    vessel: VesselModel,
+    views: list[View],
+    initial_transform: np.ndarray,
+    settings: AnnealingSettings,
+    rng: np.random.Generator,
+    progress: Callable[[float], None] | None = None,
+) -> Registration:
+    """Register ``vessel`` (MRA LPS mm) to the DSA ``views`` from ``initial_transform`` (MRA → view-0 C-arm).
+
+    ``progress(fraction)`` is called after each level with the fraction done in [0, 1].
+    Deterministic given ``rng`` (which also draws the point subset when the model has more than
+    ``settings.max_points`` points).
+    """
+    start = time.perf_counter()
+    initial = _validate(vessel, views, initial_transform)
+    points, weights = vessel.points_mm, vessel.membership.astype(np.float64)
+    if not np.any(weights > 0):
+        weights = np.ones(len(points))
+    if len(points) > settings.max_points:
+        # a random subset stands for the whole model: its weights grow so the projected density is kept
+        keep = np.sort(rng.choice(len(points), settings.max_points, replace=False))
+        points, weights = points[keep], weights[keep] * (len(points) / settings.max_points)
+    carm = points @ initial[:3, :3].T + initial[:3, 3]
+    center = np.average(carm, axis=0, weights=weights)
+    energy = SmoothEnergy(
+        points_mm=points,
+        weights=weights,
+        voxel_size_mm=vessel.voxel_size_mm,
+        reference=initial,
+        center=center,
+        relative_poses=[view.relative_pose for view in views],
+        geometries=[view.geometry for view in views],
+    )
+    params = np.zeros(6)
+    history: list[tuple[float, float]] = []
+    levels = settings.sigmas_px
+    value = float("nan")
+    for index, sigma in enumerate(levels):
+        energy.set_level([blurred_mask(mask=view.mask, sigma_px=sigma) for view in views])
+        result = hybrid_annealing(
+            energy=energy,
+            x0=params,
+            scales=parameter_scales(points_carm=carm, weights=weights, geometry=views[0].geometry, sigma_px=sigma),
+            n_trajectories=settings.trajectories_per_level,
+            leapfrog_steps=settings.leapfrog_steps,
+            step_size=settings.step_size,
+            temperature_start=settings.temperature_start,
+            temperature_end=settings.temperature_end,
+            rng=rng,
+        )
+        params, value = result.x, result.energy
+        history.extend(result.history)
+        if progress is not None:
+            progress((index + 1) / (len(levels) + 1))
+    if settings.refine_iterations > 0:
+        energy.set_level([blurred_mask(mask=view.mask, sigma_px=settings.refine_sigma_px) for view in views])
+        value = energy(params)[0]
+        scales = parameter_scales(points_carm=carm, weights=weights, geometry=views[0].geometry, sigma_px=settings.refine_sigma_px)
+
+        def scaled(y: np.ndarray) -> tuple[float, np.ndarray]:
+            e, g = energy(y * scales)
+            return e, g * scales
+
+        polished = optimize.minimize(
+            scaled, params / scales, jac=True, method="BFGS", options={"maxiter": int(settings.refine_iterations)}
+        )
+        if polished.fun <= value:
+            params, value = polished.x * scales, float(polished.fun)
+    transform = rigid_matrix(params=params, center=center) @ initial
+    view_transforms = [np.asarray(view.relative_pose, dtype=np.float64) @ transform for view in views]
+    energies = [
+        binary_energy(vessel=vessel, mask=view.mask, geometry=view.geometry, transform=matrix)
+        for view, matrix in zip(views, view_transforms, strict=True)
+    ]
+    if progress is not None:
+        progress(1.0)
+    return Registration(
+        transform=transform,
+        view_transforms=view_transforms,
+        energies=energies,
+        smooth_energy=float(value),
+        params=params,
+        center=center,
+        history=history,
+        n_evaluations=energy.n_evaluations,
+        seconds=time.perf_counter() - start,
+        settings=asdict(settings),
+        n_points=len(points),
+    )
