@@ -1,4 +1,4 @@
-"""Registration recovers a perturbed pose from one view and from two views jointly."""
+"""Registration recovers a perturbed pose from one view and from two views jointly; multiview geometry; Table 1 protocol."""
 
 import numpy as np
 import pytest
@@ -6,7 +6,9 @@ import pytest
 from tests.phantoms.vessels import small_vessel_case, true_vessel_model
 from worker.imaging.carm import invert_rigid, rigid_matrix
 from worker.pipelines.dsa_mra.annealing import AnnealingSettings
+from worker.pipelines.dsa_mra.evaluation import evaluate, evaluation_plot, perturbation, perturbed_start
 from worker.pipelines.dsa_mra.metrics import marker_report
+from worker.pipelines.dsa_mra.multiview import relative_poses, view_separation_deg, view_transforms
 from worker.pipelines.dsa_mra.registration import View, register
 
 
@@ -78,3 +80,39 @@ def test_empty_mask_is_refused(case):
     with pytest.raises(ValueError, match="empty"):
         register(vessel=true_vessel_model(case), views=[empty], initial_transform=case.views[0].transform_true,
                  settings=AnnealingSettings(), rng=np.random.default_rng(0))
+
+
+def test_relative_poses_and_view_separation(case):
+    transforms = [v.transform_true for v in case.views]
+    relative = relative_poses(transforms=transforms)
+    np.testing.assert_allclose(relative[0], np.eye(4), atol=1e-12)
+    for expected, got in zip(transforms, view_transforms(transform=transforms[0], relative=relative), strict=True):
+        np.testing.assert_allclose(got, expected, atol=1e-9)
+    a, b = (t[2, :3] for t in transforms)
+    np.testing.assert_allclose(view_separation_deg(relative_pose=relative[1]), np.degrees(np.arccos(a @ b)), atol=1e-6)
+
+
+def test_table1_perturbations_stay_in_range_and_turn_about_the_volume_centre(case):
+    rng = np.random.default_rng(0)
+    draws = np.array([perturbation(level=3, rng=rng) for _ in range(200)])
+    assert np.all(draws[:, :2] == 0) and np.abs(draws[:, 2]).max() <= 75 and np.abs(draws[:, 3:]).max() <= 12
+    assert np.abs(draws[:, 2]).max() > 60 and np.abs(draws[:, 3:]).max() > 10
+    gold = case.views[0].transform_true
+    start = perturbed_start(gold_transform=gold, center_mm=case.volume_centre_mm, params=np.r_[0, 0, 0, 5, -7, 9])
+    np.testing.assert_allclose(start @ np.r_[case.volume_centre_mm, 1], gold @ np.r_[case.volume_centre_mm, 1], atol=1e-9)
+    with pytest.raises(ValueError, match="got 5"):
+        perturbation(level=5, rng=rng)
+
+
+def test_evaluation_protocol_reports_success_and_plots(case, tmp_path):
+    result = evaluate(
+        vessel=true_vessel_model(case), views=_views(case, 1), gold_transform=case.views[0].transform_true,
+        markers_mm=case.markers_mm, markers_px=[case.views[0].markers_px], center_mm=case.volume_centre_mm,
+        levels=[1], starts=2, settings=AnnealingSettings(), rng=np.random.default_rng(4),
+    )
+    assert result["gold_rms_mm"] < 1e-9
+    row = result["levels"][0]
+    assert row["level"] == 1 and row["starts"] == 2 and len(row["rms_mm"]) == 2
+    assert row["successes"] == 2 and row["mean_rms_success_mm"] < 1.0
+    png = evaluation_plot(result, path=tmp_path / "fig5.png")
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and (tmp_path / "fig5.png").read_bytes() == png
