@@ -187,6 +187,17 @@ def test_rescale_keeps_integers_when_exact_and_gives_float32_otherwise(tmp_path,
     np.testing.assert_allclose(sitk.GetArrayFromImage(image), volume * 0.25)
 
 
+def test_files_with_different_pixel_types_widen(tmp_path, volume):
+    uid = generate_uid()
+    signed = write_dicom_series(volume[:3], directory=tmp_path / "signed", series_uid=uid)
+    unsigned = (volume[3:].astype(np.int32) + 40000).astype(np.uint16)  # above the int16 range
+    upper = write_dicom_series(unsigned, directory=tmp_path / "unsigned", series_uid=uid, origin=(0, 0, 3.0))
+    image = ingest([*upper, *signed], workdir=tmp_path).image
+    assert image.GetPixelID() == sitk.sitkInt32
+    expected = np.concatenate([volume[:3].astype(np.int32), unsigned.astype(np.int32)])
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(image), expected)
+
+
 def test_single_slice_is_a_one_slice_volume(tmp_path, series):
     result = ingest([series[2]], workdir=tmp_path)
     assert result.meta.kind == "volume" and result.meta.size == (10, 8, 1)

@@ -700,17 +700,17 @@ def _decode(ds: Dataset, *, label: str, frames: int, rows: int, columns: int) ->
             "unsupported-transfer-syntax", f"{label} has an unknown or malformed transfer syntax {text or ''}"
         )
     syntax = UID(text)
-    if syntax.is_compressed:
-        try:
-            available = get_decoder(syntax).is_available
-        except NotImplementedError:
-            available = False
-        if not available:
-            raise ImageValidationError(
-                "unsupported-transfer-syntax", f"{label} uses {syntax.name}, which no installed decoder reads"
-            )
     try:
-        array = ds.pixel_array
+        decoder = get_decoder(syntax)
+    except NotImplementedError:
+        decoder = None
+    if decoder is None or not decoder.is_available:
+        raise ImageValidationError(
+            "unsupported-transfer-syntax", f"{label} uses {syntax.name}, which no installed decoder reads"
+        )
+    try:
+        # the decoder, unlike Dataset.pixel_array, keeps no decoded copy inside the data set
+        array, _ = decoder.as_array(ds)
     # pydicom and its plugins raise ValueError, RuntimeError, struct.error… on damaged pixel data.
     except Exception as error:
         if syntax.is_compressed:
@@ -1014,12 +1014,19 @@ def _volume(
     row, column, (dx, dy) = _check_planes(planes)
     normal = np.cross(row, column)
     ordered, step = _slice_order(planes, normal)
-    decoded = [
-        _decode(ds, label=label, frames=shape[0], rows=rows, columns=columns)
-        for ds, (_, label), shape in zip(datasets, files, shapes, strict=True)
-    ]
-    raw = np.stack([decoded[plane.file][plane.frame] for plane in ordered])
-    del decoded
+    slot = {(plane.file, plane.frame): k for k, plane in enumerate(ordered)}
+    raw = None
+    for i, (ds, (_, label), shape) in enumerate(zip(datasets, files, shapes, strict=True)):
+        frames = _decode(ds, label=label, frames=shape[0], rows=rows, columns=columns)
+        for keyword in _PIXEL_KEYWORDS:  # hold one encoded and one decoded copy of the series, not two
+            if keyword in ds:
+                delattr(ds, keyword)
+        if raw is None:
+            raw = np.empty((len(ordered), rows, columns), frames.dtype)
+        elif not np.can_cast(frames.dtype, raw.dtype, casting="safe"):  # e.g. int16 and uint16 files
+            raw = raw.astype(np.result_type(raw.dtype, frames.dtype))
+        for k in range(shape[0]):
+            raw[slot[(i, k)]] = frames[k]
     slopes = np.array([plane.slope for plane in ordered])
     intercepts = np.array([plane.intercept for plane in ordered])
     volume = _finite(_rescaled(raw, slopes, intercepts), label=files[0][1])
