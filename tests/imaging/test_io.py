@@ -15,7 +15,7 @@ import pydicom
 import pytest
 import SimpleITK as sitk
 from pydicom.data import get_testdata_file
-from pydicom.uid import JPEG2000Lossless, RLELossless, generate_uid
+from pydicom.uid import JPEG2000Lossless, JPEGLSLossless, RLELossless, generate_uid
 from scipy.spatial.transform import Rotation
 
 from tests.phantoms.dicom import write_dicom_series, write_enhanced_volume, write_nifti, write_xa
@@ -296,7 +296,7 @@ def test_dataset_without_preamble_is_read(tmp_path, series, volume):
     np.testing.assert_array_equal(sitk.GetArrayFromImage(result.image)[0], volume[0])
 
 
-@pytest.mark.parametrize("syntax", [RLELossless, JPEG2000Lossless])
+@pytest.mark.parametrize("syntax", [RLELossless, JPEG2000Lossless, JPEGLSLossless])
 def test_compressed_series_decoded(tmp_path, syntax):
     volume = np.random.default_rng(2).integers(0, 4000, (3, 32, 32)).astype(np.uint16)  # J2K needs >= 32 px
     paths = write_dicom_series(volume, directory=tmp_path / "c", modality="MR", transfer_syntax=syntax)

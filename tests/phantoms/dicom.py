@@ -1,8 +1,10 @@
 """DICOM and NIfTI phantom writers with known geometry, for tests (no real patient data).
 
-Every writer takes pixel values as the *stored* values (integer arrays for DICOM) and
-geometry in LPS mm, the frame ITK and DICOM use. Patient attributes are the fixed
-placeholders ``PHANTOM^TEST`` / ``PHANTOM``.
+``write_dicom_series`` (one file per slice, any transfer syntax pydicom can encode),
+``write_enhanced_volume`` (one enhanced multi-frame file), ``write_xa`` (XA/XRF, single frame
+or cine) and ``write_nifti``. Every writer takes pixel values as the *stored* values (integer
+arrays for DICOM) and geometry in LPS mm, the frame ITK and DICOM use. Patient attributes are
+the fixed placeholders ``PHANTOM^TEST`` / ``PHANTOM``.
 """
 
 from __future__ import annotations
@@ -115,7 +117,9 @@ def write_dicom_series(
     ``spacing`` is (sx, sy, sz) mm, ``origin`` the LPS position (mm) of voxel (0, 0, 0) and
     ``direction`` a 3x3 matrix whose columns are the x, y, z axis directions in LPS (identity by
     default). Slice k sits at ``origin + k * sz * direction[:, 2]``. A compressed
-    ``transfer_syntax`` (e.g. RLE Lossless, JPEG 2000 Lossless) is encoded by pydicom.
+    ``transfer_syntax`` is encoded by pydicom: RLE Lossless natively, JPEG 2000 Lossless and
+    JPEG-LS Lossless through pylibjpeg-openjpeg / pyjpegls (the JPEG 2000 encoder fails on
+    images smaller than 32 x 32 pixels).
     A reader should see ``volume * rescale_slope + rescale_intercept``. Files are named
     ``slice_000.dcm``… in slice order.
     """
