@@ -463,6 +463,8 @@ def test_zip_of_series_is_extracted_into_workdir(tmp_path, series, volume):
     np.testing.assert_array_equal(sitk.GetArrayFromImage(result.image), volume)
     assert [p.name for p in result.dicom_files] == [p.name for p in series]
     assert all(p.is_relative_to(workdir) for p in result.dicom_files)
+    unnamed = archive.rename(tmp_path / "upload")  # recognised by its signature too
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(ingest([unnamed], workdir=workdir).image), volume)
 
 
 def test_zip_with_non_dicom_member_refused_and_cleaned(tmp_path, series):

@@ -149,8 +149,12 @@ _NIFTI_VECTOR_TYPES = frozenset({32, 128, 1792, 2048, 2304})  # complex64, RGB24
 _CHUNK = 1 << 20
 
 
-def _is_zip_name(path: Path) -> bool:
-    return path.name.lower().endswith(".zip")
+def _is_zip(path: Path) -> bool:
+    """A ``.zip`` name, or a zip local-file signature at the start (a DICOM file starts with its preamble)."""
+    if path.name.lower().endswith(".zip"):
+        return True
+    with path.open("rb") as handle:
+        return handle.read(4) == b"PK\x03\x04"
 
 
 def _is_nifti_name(path: Path) -> bool:
@@ -184,7 +188,7 @@ def ingest(paths: Sequence[Path], *, workdir: Path, limits: UploadLimits = Uploa
         raise ImageValidationError(
             "too-large", f"the upload holds {total} bytes, more than {limits.max_total_bytes}", status=413
         )
-    zips = [p for p in paths if _is_zip_name(p)]
+    zips = [p for p in paths if _is_zip(p)]
     niftis = [p for p in paths if _is_nifti_name(p)]
     if (zips or niftis) and len(paths) > 1:
         raise ImageValidationError(
