@@ -531,20 +531,18 @@ def _sop_class(ds: Dataset) -> UID:
 
 def _numbers(ds: Dataset, keyword: str, *, label: str, count: int) -> tuple[float, ...] | None:
     """``count`` finite numbers from attribute ``keyword``, or None when it is absent or empty."""
-    bad = ImageValidationError("bad-geometry", f"{label} has a malformed {keyword}")
-    try:
-        value = ds.get(keyword)
-    except (TypeError, ValueError, OverflowError) as error:
-        raise bad from error
+    value = ds.get(keyword)
     if value is None or value == "":
         return None
     items = list(value) if isinstance(value, MultiValue | list | tuple) else [value]
     try:
         numbers = tuple(float(v) for v in items)
     except (TypeError, ValueError, OverflowError) as error:
-        raise bad from error
+        raise ImageValidationError("bad-geometry", f"{label} has a malformed {keyword}") from error
     if len(numbers) != count or not all(math.isfinite(n) for n in numbers):
-        raise bad
+        raise ImageValidationError(
+            "bad-geometry", f"{label} has a malformed {keyword}: {count} finite numbers expected"
+        )
     return numbers
 
 
@@ -554,7 +552,8 @@ def _count(ds: Dataset, keyword: str, *, label: str, default: int | None = None)
     if value is None and default is not None:
         return default
     if value is None or value[0] < 1 or value[0] != int(value[0]):
-        raise ImageValidationError("bad-geometry", f"{label} has {keyword} {value}; it must be a positive integer")
+        shown = "none" if value is None else f"{value[0]:g}"
+        raise ImageValidationError("bad-geometry", f"{label} has {keyword} {shown}; it must be a positive integer")
     return int(value[0])
 
 
