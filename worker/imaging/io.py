@@ -583,11 +583,11 @@ def _check_pixel_module(ds: Dataset, *, label: str) -> None:
 
 
 def _frame_item(ds: Dataset, frame: int, sequence: str) -> Dataset | None:
-    """First item of functional group ``sequence`` for ``frame``: per-frame first, then shared."""
-    groups = []
-    per_frame = ds.get("PerFrameFunctionalGroupsSequence")
-    if per_frame is not None and frame < len(per_frame):
-        groups.append(per_frame[frame])
+    """First item of functional group ``sequence`` for ``frame``: per-frame first, then shared.
+
+    The caller has checked that there is one per-frame group per frame.
+    """
+    groups = [ds.PerFrameFunctionalGroupsSequence[frame]]
     shared = ds.get("SharedFunctionalGroupsSequence")
     if shared:
         groups.append(shared[0])
