@@ -126,10 +126,12 @@ def test_nifti_4d_vector_and_rgb_refused(tmp_path):
     _refused([tmp_path / "rgb.nii.gz"], tmp_path, code="unsupported-dimension", status=422)
 
 
-def test_nifti_non_finite_voxels_refused(tmp_path):
-    array = np.ones((3, 4, 5), np.float32)
-    array[1, 2, 3] = np.nan
-    path = write_nifti(array, path=tmp_path / "nan.nii.gz", spacing=(1, 1, 1), origin=(0, 0, 0))
+@pytest.mark.parametrize(("value", "dtype"), [(np.nan, np.float32), (np.inf, np.float32), (-np.inf, np.float64)])
+def test_nifti_non_finite_voxels_refused(tmp_path, value, dtype):
+    """ITK would read NaN as 0, so the file itself is scanned."""
+    array = np.ones((3, 4, 5), dtype)
+    array[1, 2, 3] = value
+    path = write_nifti(array, path=tmp_path / "bad.nii.gz", spacing=(1, 1, 1), origin=(0, 0, 0))
     _refused([path], tmp_path, code="non-finite-voxels", status=422)
 
 
