@@ -19,15 +19,20 @@ data folder), all on 127.0.0.1, and measures:
    20 ms in a thread; the peak over the streaming phase (request start → last byte sent) and over the
    whole request (→ 201 received: validation reads the volume into memory and writes the
    zlib-compressed canonical .mha) are reported in MiB, absolute and above the RSS just before the
-   request. Page cache is not part of RSS. VmHWM (the kernel's exact high-water mark since the API
-   started) is printed beside them, since 20 ms sampling can miss a short spike.
+   request, plus the RSS 5 s after the 201 (is the memory given back?). Page cache is not part of
+   RSS. VmHWM (the kernel's exact high-water mark since the API started) is printed beside them,
+   since 20 ms sampling can miss a short spike. The small job of step 2 runs first, so the API has
+   imported SimpleITK and numpy (about 150 MiB of RSS) before the big upload's base is taken.
 2. GET load. A landmark pet-ct job on the small ``tests.integration.data.pet_ct_pair`` phantom is run
    to completion, then ``GET /v1/jobs/{id}`` is requested ``--requests`` times by ``--clients``
    asyncio tasks sharing one ``httpx.AsyncClient`` limited to ``--clients`` connections, after
    ``--warmup`` requests that are not counted. Latency is per request (send → response body read),
-   percentiles by linear interpolation (numpy's default); throughput is counted requests / wall time.
-   Any non-200 answer or transport error is counted and printed. The client runs on the same
-   machine and competes for the same cores, so its CPU use is printed beside the API's.
+   percentiles by linear interpolation (numpy's default); throughput is answers / wall time.
+   Any non-200 answer or transport error is counted and printed.
+
+The client runs on the same machine and competes for the same cores, so each phase prints the API's
+and the benchmark's CPU time beside how busy the whole machine was (/proc/stat, all processes), and
+the load average at start and end: on a shared machine the figures are only as good as these.
 
 Everything started is stopped and the temporary folder (the big file with it) deleted at the end,
 also on an error or Ctrl-C.
@@ -54,6 +59,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import uvicorn
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -66,6 +72,7 @@ SLAB_SLICES = 16  # slices generated and written at a time (16 MiB)
 CHUNK = 1 << 20  # the client's read size for the upload body
 NIFTI_VOX_OFFSET = 352  # 348-byte NIfTI-1 header + 4-byte (empty) extension flag
 SAMPLE_INTERVAL_S = 0.02
+RSS_SETTLE_S = 5.0
 MIB = 1 << 20
 SEED = 20261213
 
@@ -116,13 +123,15 @@ class Interval:
     api_cpu_s: float
     own_cpu_s: float
     machine_busy: float  # fraction of all cores
+    end_rss_kib: int  # the API's RSS at the last snapshot
 
     @classmethod
     def between(cls, first: Snapshot, last: Snapshot) -> Interval:
         jiffies = last.machine_total - first.machine_total
         return cls(seconds=last.t - first.t, api_cpu_s=last.api_cpu_s - first.api_cpu_s,
                    own_cpu_s=last.own_cpu_s - first.own_cpu_s,
-                   machine_busy=(last.machine_busy - first.machine_busy) / jiffies if jiffies else 0.0)
+                   machine_busy=(last.machine_busy - first.machine_busy) / jiffies if jiffies else 0.0,
+                   end_rss_kib=last.api_rss_kib)
 
     def cpu_rows(self, label: str) -> list[tuple[str, str, str]]:
         """Table rows: API and benchmark CPU as % of one core, the machine as % of all its cores."""
@@ -238,6 +247,8 @@ def multipart_body(*, path: Path, head: bytes, tail: bytes, marks: StreamMarks, 
 
 @dataclass
 class UploadFigures:
+    """Everything measured about the big upload (RSS in MiB)."""
+
     status: int
     detail: str
     body_bytes: int
@@ -247,6 +258,7 @@ class UploadFigures:
     rss_peak_stream_mib: float
     rss_peak_total_mib: float
     rss_after_mib: float
+    rss_later_mib: float
     api_hwm_mib: float
     samples: int
 
@@ -272,6 +284,8 @@ def upload_streamed(*, stack: Stack, path: Path, expected_sha256: str, expected_
         response = client.post(f"{stack.base_url}/v1/images", headers=headers,
                                content=multipart_body(path=path, head=head, tail=tail, marks=marks, api_pid=pid))
         end = snapshot(pid)
+    time.sleep(RSS_SETTLE_S)  # is the memory given back once the request is over?
+    rss_later = rss_kib(pid) / 1024
     if marks.last_byte is None or marks.sent != length:
         msg = f"the upload body was not sent in full: {marks.sent} of {length} bytes"
         raise RuntimeError(msg)
@@ -292,6 +306,7 @@ def upload_streamed(*, stack: Stack, path: Path, expected_sha256: str, expected_
         rss_peak_stream_mib=sampler.peak_mib(start=start, end=marks.last_byte),
         rss_peak_total_mib=sampler.peak_mib(start=start, end=end),
         rss_after_mib=end.api_rss_kib / 1024,
+        rss_later_mib=rss_later,
         api_hwm_mib=rss_kib(pid, field_name="VmHWM") / 1024,
         samples=len(sampler.samples),
     )
@@ -307,7 +322,8 @@ def finished_landmark_job(*, stack: Stack, workdir: Path) -> dict:
         ids = {}
         for role, image in (("fixed", pair.ct), ("moving", pair.pet)):
             path = write_nifti(image, workdir / f"{role}.nii.gz")
-            answer = client.post("/v1/images", files=[("files", (path.name, path.read_bytes(), "application/octet-stream"))])
+            part = (path.name, path.read_bytes(), "application/octet-stream")
+            answer = client.post("/v1/images", files=[("files", part)])
             if answer.status_code != 201:
                 msg = f"uploading the {role} phantom failed: {answer.status_code} {answer.text[:300]}"
                 raise RuntimeError(msg)
@@ -328,6 +344,8 @@ def finished_landmark_job(*, stack: Stack, workdir: Path) -> dict:
 
 @dataclass
 class LoadPhase:
+    """One batch of GETs: per-request latencies (s), answers by status, transport errors by type."""
+
     latencies_s: list[float] = field(default_factory=list)
     statuses: collections.Counter = field(default_factory=collections.Counter)
     errors: collections.Counter = field(default_factory=collections.Counter)
@@ -385,13 +403,11 @@ def machine_facts() -> list[tuple[str, str]]:
                       if line.startswith("model name")), "unknown")
     mem_kib = int(next(line.split()[1] for line in Path("/proc/meminfo").read_text().splitlines()
                        if line.startswith("MemTotal:")))
-    import uvicorn
-
     return [
         ("nproc (usable cores)", f"{len(os.sched_getaffinity(0))} (os.cpu_count {os.cpu_count()})"),
         ("cpu", cpu_model),
         ("memory", f"{mem_kib / MIB:.1f} GiB"),
-        ("python / kernel", f"{platform.python_version()} ({platform.python_implementation()}) / Linux {platform.release()}"),
+        ("python / kernel", f"{platform.python_version()} ({platform.python_implementation()}) / {platform.release()}"),
         ("uvicorn / httpx", f"{uvicorn.__version__} / {httpx.__version__}"),
     ]
 
@@ -423,6 +439,7 @@ def upload_rows(up: UploadFigures, *, file_bytes: int, write_s: float) -> list[t
         ("API peak RSS, whole request", f"{up.rss_peak_total_mib:.1f}",
          f"MiB (+{up.rss_peak_total_mib - up.rss_base_mib:.1f} over base)"),
         ("API RSS right after the 201", f"{up.rss_after_mib:.1f}", "MiB"),
+        (f"API RSS {RSS_SETTLE_S:.0f} s after the 201", f"{up.rss_later_mib:.1f}", "MiB"),
         ("API VmHWM (exact peak since start)", f"{up.api_hwm_mib:.1f}", "MiB"),
         ("RSS samples (every 20 ms)", f"{up.samples}", ""),
         *up.stream.cpu_rows("streaming"),
@@ -447,7 +464,9 @@ def load_rows(phase: LoadPhase, interval: Interval, *, clients: int, warmup: int
         lat = np.asarray(phase.latencies_s) * 1000
         rows += [(f"latency {name}", f"{np.percentile(lat, q):.1f}", "ms")
                  for name, q in (("p50", 50), ("p90", 90), ("p99", 99), ("max", 100))]
-    return rows + interval.cpu_rows("GET load")
+    if answered:
+        rows.append(("API CPU per answer", f"{1000 * interval.api_cpu_s / answered:.2f}", "ms"))
+    return rows + interval.cpu_rows("GET load") + [("API RSS at the end", f"{interval.end_rss_kib / 1024:.1f}", "MiB")]
 
 
 def loadavg() -> str:
