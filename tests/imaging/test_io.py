@@ -431,6 +431,17 @@ def test_single_frame_rf_is_2d(tmp_path):
     np.testing.assert_array_equal(sitk.GetArrayFromImage(select_frame(result.image, frame=0)), image)
 
 
+def test_monochrome1_projection_reads_like_monochrome2(tmp_path):
+    image = np.array([[10, 20, 30], [40, 50, 200]], np.uint8)
+    path = _edit(write_xa(image, path=tmp_path / "m1.dcm"), PhotometricInterpretation="MONOCHROME1")
+    result = ingest([path], workdir=tmp_path)
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(result.image), 210 - image)
+    assert result.meta.extra["inverted_monochrome1"] is True
+    plain = ingest([write_xa(image, path=tmp_path / "m2.dcm")], workdir=tmp_path)
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(plain.image), image)
+    assert plain.meta.extra["inverted_monochrome1"] is False
+
+
 def test_two_projection_files_refused(tmp_path):
     image = np.zeros((6, 7), np.uint8)
     first = write_xa(image, path=tmp_path / "a.dcm")

@@ -843,11 +843,18 @@ def _projection(ds: Dataset, *, path: Path, label: str, shape: tuple[int, int, i
     Spacing is (du, dv) from ImagerPixelSpacing (the detector plane, which the C-arm model
     needs), else PixelSpacing, else 1 mm (recorded as ``extra["pixel_spacing_source"] = "none"``);
     origin (0, 0) and identity direction: a projection has no patient frame of its own.
+    A MONOCHROME1 image (brighter pixels displayed darker) is mirrored within its value range,
+    so every projection reads the MONOCHROME2 way — as it is displayed, vessels dark in a DSA —
+    and ``extra["inverted_monochrome1"]`` records it.
     """
     frames, rows, columns = shape
     slope, intercept = _rescale_of(ds, label=label)
     raw = _decode(ds, label=label, frames=frames, rows=rows, columns=columns)
     pixels = _finite(_rescaled(raw, np.full(frames, slope), np.full(frames, intercept)), label=label)
+    inverted = _code(ds, "PhotometricInterpretation") == "MONOCHROME1"
+    if inverted:  # low + high - v stays inside [low, high], so the pixel type holds it
+        low, high = pixels.min(), pixels.max()
+        pixels = (low.astype(np.float64) + high - pixels).astype(pixels.dtype)
     imager = _numbers(ds, "ImagerPixelSpacing", label=label, count=2)
     calibrated = _numbers(ds, "PixelSpacing", label=label, count=2)
     spacing_source = "ImagerPixelSpacing" if imager else "PixelSpacing" if calibrated else "none"
@@ -879,7 +886,7 @@ def _projection(ds: Dataset, *, path: Path, label: str, shape: tuple[int, int, i
     else:
         image = sitk.GetImageFromArray(pixels)
         image.SetSpacing((du, dv, 1.0))
-    extra = _dicom_extra(ds) | {"pixel_spacing_source": spacing_source}
+    extra = _dicom_extra(ds) | {"pixel_spacing_source": spacing_source, "inverted_monochrome1": inverted}
     meta = _meta_of(
         frame_image,
         kind="projection",
