@@ -22,7 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-# Once per process, before ITK's global thread pool is first used (HAZARDS.md).
+# Once per process (HAZARDS.md). ITK reads this when its global thread pool first starts, so a
+# worker that wants another count sets it in its environment before starting; the default here
+# equals ITK's own (all cores) and only makes the choice explicit.
 os.environ.setdefault("ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS", str(os.cpu_count() or 1))
 
 import SimpleITK as sitk  # noqa: E402  (must follow the environment setting above)

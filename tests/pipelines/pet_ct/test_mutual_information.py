@@ -18,7 +18,7 @@ from worker.pipelines.pet_ct.params import PetCtParams
 SMALL = SIZES["small"]
 CT_VOXEL = np.asarray(SMALL["ct_spacing"])
 #: Fewer iterations than the service default: enough on the small phantom, and quick.
-FAST = MiSettings(iterations=(120, 120))
+FAST = MiSettings(iterations=(120, 120), refine_iterations=60, nonrigid_iterations=40)
 
 
 def _register(case, tmp_path: Path, **params):
@@ -134,3 +134,19 @@ def test_parameter_map_refuses_unknown_choices() -> None:
         parameter_map(dimension=3, transform="shear", metric="mi", settings=FAST)
     with pytest.raises(ValueError, match="metric"):
         parameter_map(dimension=3, transform="rigid", metric="cc", settings=FAST)
+
+
+def test_refine_and_nonrigid_passes(tmp_path: Path) -> None:
+    case = thesis_phantom(**SMALL, rotation_deg=(2.0, 1.0, -3.0), translation_mm=(1.5, -1.0, 1.0),
+                          z_offset_mm=4.0, rng=np.random.default_rng(9))
+    result = _register(case, tmp_path, refine="intensity", nonrigid=True)
+    assert (_errors(case, result.matrix) <= 2 * CT_VOXEL).all()  # the linear part
+    assert set(result.report["iterations"]) == {"masks", "refine", "nonrigid"}
+    assert "LINEAR part" in result.report["nonrigid"]
+    field = sitk.ReadImage(str(next(a.path for a in result.artifacts if a.name == "deformation_field.nii.gz")))
+    assert field.GetNumberOfComponentsPerPixel() == 3
+    # p + u(p) is the PET point: check at the validation points (nearest voxel of the field)
+    for p, q in zip(case.points_fixed_mm, case.points_moving_mm, strict=True):
+        u = np.array(field[field.TransformPhysicalPointToIndex(tuple(p))])
+        assert np.all(np.abs(p + u - q) <= 2 * CT_VOXEL + np.asarray(field.GetSpacing()))
+    assert not list(tmp_path.glob("deformationField.*"))

@@ -5,6 +5,15 @@ volume as it is binarised (for the MI methods that is the working-grid volume). 
 foreground when v' > threshold (strictly, as the thesis' ε). ``"auto"`` takes Otsu's threshold
 on the 256-bin histogram of the rescaled values (the thesis' "future work": a threshold derived
 from the intensity statistics).
+
+Measured (benchmarks on phantom 2, half size, 6 cases, masks-only mi-3d): the thesis' fixed
+thresholds gave a mean TRE of 0.095 mm (worst point 0.19 mm), Otsu 0.41 mm (worst 0.56 mm). Why:
+Otsu puts both boundaries at about half the object level — the CT's at the body's outer surface,
+the PET's at the inside of the PE wall, which holds no activity — so the two masks differ by the
+wall thickness, unevenly around the flat side and the filling port. The low fixed PET threshold
+(20/255, a quarter of the chamber level) takes in the blur spill-out across the wall and lands
+near the CT outline. So the fixed thresholds are the default; ``"auto"`` stays available for
+volumes whose range the fixed values do not suit.
 """
 
 from __future__ import annotations

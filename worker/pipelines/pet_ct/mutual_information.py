@@ -58,7 +58,9 @@ class MiSettings:
     ``working_spacing_mm``: target voxel size of the working grid (mm); ``shrink`` the pyramid
     shrink factor per resolution (coarse first, per axis the same); ``iterations`` per resolution;
     ``samples`` random coordinates per iteration; ``bins`` Mattes histogram bins;
-    ``interpolation_order`` of the B-spline interpolator used during optimisation.
+    ``interpolation_order`` of the B-spline interpolator used during optimisation; ``refine_*`` the
+    intensity pass (one resolution); ``nonrigid_*`` the B-spline step: control-point spacing (mm),
+    iterations per resolution (two) and the weight of the bending-energy penalty against the metric.
     """
 
     working_spacing_mm: float = 0.5
@@ -68,8 +70,9 @@ class MiSettings:
     bins: int = 32
     interpolation_order: int = 1
     refine_iterations: int = 150
-    nonrigid_grid_spacing_mm: float = 5.0
+    nonrigid_grid_spacing_mm: float = 8.0
     nonrigid_iterations: int = 200
+    nonrigid_bending_weight: float = 50.0
 
 
 def parameter_map(
@@ -198,9 +201,11 @@ def _deformation_field(
     tfx.SetTransformParameterMap(vec)
     tfx.SetMovingImage(reference)
     tfx.ComputeDeformationFieldOn()
-    tfx.SetOutputDirectory(str(path.parent))
+    out_dir = path.parent / "elastix" / "transformix"  # its own files (deformationField, result) stay here
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tfx.SetOutputDirectory(str(out_dir))
     tfx.LogToConsoleOff()
-    tfx.LogToFileOff()
+    tfx.LogToFileOn()
     tfx.Execute()
     disp = sitk.GetArrayFromImage(tfx.GetDeformationField()).astype(np.float64)  # (z, y, x, 3)
     size = reference.GetSize()
@@ -211,7 +216,7 @@ def _deformation_field(
     field_img = sitk.GetImageFromArray((q - p).astype(np.float32), isVector=True)
     field_img.CopyInformation(reference)
     sitk.WriteImage(field_img, str(path))
-    for leftover in path.parent.glob("deformationField.*"):
+    for leftover in out_dir.glob("*.nii*"):
         leftover.unlink()
     return path
 
@@ -313,11 +318,17 @@ def register(
             runs.append(("refine", run))
             inner = _linear_matrix(run, 3) @ inner
         if nonrigid:
-            bmap = parameter_map(dimension=3, transform="rigid", metric=metric, settings=settings,
-                                 shrink=(2, 1), iterations=(settings.nonrigid_iterations,) * 2)
-            bmap.update({"Transform": "BSplineTransform",
+            # on the images of the last linear pass, with a bending-energy penalty: binary masks say
+            # nothing about the interior, and an unpenalised B-spline drifts there
+            images = (fixed_w, moving_w) if refine == "intensity" else (fixed_reg, moving_reg)
+            bmap = parameter_map(dimension=3, transform="rigid", metric="mi" if refine else metric,
+                                 settings=settings, shrink=(2, 1), iterations=(settings.nonrigid_iterations,) * 2)
+            bmap.update({"Registration": "MultiMetricMultiResolutionRegistration",
+                         "Metric": [bmap["Metric"], "TransformBendingEnergyPenalty"],
+                         "Metric0Weight": 1.0, "Metric1Weight": settings.nonrigid_bending_weight,
+                         "Transform": "BSplineTransform",
                          "FinalGridSpacingInPhysicalUnits": settings.nonrigid_grid_spacing_mm})
-            run = run_elastix(fixed=fixed_reg, moving=moving_reg, parameter_maps=[bmap],
+            run = run_elastix(fixed=images[0], moving=images[1], parameter_maps=[bmap],
                               output_dir=workdir / "elastix" / "nonrigid", initial_transform=run.transform_paths[-1])
             runs.append(("nonrigid", run))
     outer = header_from_true(image=moving_img, scale=params.scale)
