@@ -102,6 +102,12 @@ def test_nifti_2d_and_one_voxel_deep_3d_are_projections(tmp_path):
     )
     assert deep.image.GetDimension() == 2 and deep.meta.kind == "projection" and deep.meta.size == (5, 4)
     np.testing.assert_array_equal(sitk.GetArrayFromImage(deep.image), array)
+    for name, direction, expected in [
+        ("flipped.nii", np.diag([-1.0, 1.0, -1.0]), (-1.0, 0.0, 0.0, 1.0)),  # orthonormal in-plane block: kept
+        ("oblique.nii", OBLIQUE, (1.0, 0.0, 0.0, 1.0)),  # sheared in-plane block: identity
+    ]:
+        path = write_nifti(array[None], path=tmp_path / name, spacing=(1, 1, 1), origin=(0, 0, 0), direction=direction)
+        assert ingest([path], workdir=tmp_path).meta.direction == pytest.approx(expected)
 
 
 def _patched_pixdim(path: Path, axis: int, value: float) -> Path:

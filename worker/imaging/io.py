@@ -391,17 +391,22 @@ def _ingest_nifti(path: Path, *, label: str, limits: UploadLimits) -> Ingested:
 
 
 def _collapse_z(image: sitk.Image) -> sitk.Image:
-    """Drop the one-voxel z axis of a 3D image, keeping the in-plane 2x2 direction block.
+    """Drop the one-voxel z axis of a 3D image.
 
-    When that block is not a valid direction (the slice is not parallel to the x/y axes of
-    the file), ITK's guess strategy falls back to identity: a 2D projection has no patient
-    frame of its own, so nothing downstream relies on it.
+    The 2D direction is the in-plane 2x2 block of the 3D one when that block is orthonormal
+    (the image plane contains the x and y axes), else identity: ITK's own collapse strategies
+    either fail or keep a sheared block there, and a 2D projection has no patient frame that
+    anything downstream relies on.
     """
     extractor = sitk.ExtractImageFilter()
     extractor.SetSize([image.GetSize()[0], image.GetSize()[1], 0])
     extractor.SetIndex([0, 0, 0])
-    extractor.SetDirectionCollapseToStrategy(sitk.ExtractImageFilter.DIRECTIONCOLLAPSETOGUESS)
-    return extractor.Execute(image)
+    extractor.SetDirectionCollapseToStrategy(sitk.ExtractImageFilter.DIRECTIONCOLLAPSETOIDENTITY)
+    flat = extractor.Execute(image)
+    block = np.reshape(image.GetDirection(), (3, 3))[:2, :2]
+    if np.allclose(block.T @ block, np.eye(2), atol=1e-6):
+        flat.SetDirection(block.ravel().tolist())
+    return flat
 
 
 def _as_float32_if_float(image: sitk.Image, *, label: str) -> sitk.Image:
