@@ -144,6 +144,9 @@ def openapi(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from service.logs import configure_logging
+
+    configure_logging()
     parser = argparse.ArgumentParser(prog="registrar", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("serve", help="run the API (and an embedded worker with the embedded broker)")
