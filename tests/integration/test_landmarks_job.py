@@ -113,6 +113,9 @@ def test_landmark_job_dicom_ct(stack, pair, tmp_path):
     job = wait_final(client, job["id"])
     assert job["status"] == "succeeded", job
     assert np.abs(np.array(job["result"]["transform"]["matrix"]) - pair.matrix).max() < 1e-6
+    for name in ("api", "worker"):
+        assert "PHANTOM" not in stack.log(name), f"patient name or id in the {name} log"
+    assert "PHANTOM" not in json.dumps(job) and "PHANTOM" not in json.dumps(record)
 
 
 def test_xa_projection_and_zip_series_uploads(embedded_stack, pair, tmp_path):
