@@ -15,7 +15,7 @@ from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.mip import VoxelGrid
 from worker.pipelines.dsa_mra.pipeline import opacified_frame, prepare_views, run
 
-STAGES = ["geometry", "mip", "segment_mra", "segment_dsa", "extract", "fuzzy", "register", "render"]
+STAGES = ["geometry", "mip", "segment_mra", "segment_dsa", "extract", "fuzzy", "register", "evaluate", "render"]
 
 
 def _meta(image: sitk.Image, kind: str, carm: CArmTags | None = None, frames: int = 1) -> ImageMeta:
@@ -78,6 +78,7 @@ def test_three_views_recover_a_moderate_perturbation_and_write_every_artifact(th
             "markers": {"mra_mm": case.markers_mm.tolist(), "dsa_px": [v.markers_px.tolist() for v in case.views]},
             "optimizer": {"sigmas_px": [12, 6, 3, 1.5]},  # half of the 0.3 mm-pixel defaults: these pixels are 0.6 mm
             "navigation": {"points_px": [case.dsa_seed_px[0].tolist()], "match_px": [match.tolist()]},
+            "evaluation": {"levels": [1], "starts": 1},
         }
     )
     seen = []
@@ -99,6 +100,10 @@ def test_three_views_recover_a_moderate_perturbation_and_write_every_artifact(th
         pixels = project_points(points_mm=case.markers_mm, geometry=view.geometry, transform=transform)
         assert np.sqrt(np.mean(np.sum((pixels - view.markers_px) ** 2, axis=1))) < 5.0  # pixels of 0.6 mm
 
+    (level,) = report["evaluation"]["levels"]
+    assert level["level"] == 1 and level["starts"] == 1 and len(level["rms_mm"]) == 1
+    assert report["evaluation"]["gold_rms_mm"] == pytest.approx(report["markers"]["rms_mm"])
+
     navigation = report["navigation"]["points"][0]
     line = np.asarray(navigation["epipolar_lines"][0])
     assert abs(line @ np.r_[match, 1.0]) < 3.0  # the true correspondence lies on the registered epipolar line (px)
@@ -106,7 +111,7 @@ def test_three_views_recover_a_moderate_perturbation_and_write_every_artifact(th
     assert np.linalg.norm(np.asarray(navigation["mra_ray_maximum"]["point_mm"]) - target) < 5.0
 
     names = {a.name for a in result.artifacts}
-    expected = {"mip_selection.png", "annealing.png", "report.json", "reconstruction_3d.nii.gz"}
+    expected = {"mip_selection.png", "annealing.png", "report.json", "reconstruction_3d.nii.gz", "evaluation_plot.png"}
     expected |= {f"{stem}_{i}.png" for stem in ("virtual_dsa_overlay", "vessel_contour", "dsa_mask") for i in range(3)}
     assert names == expected
     for artifact in result.artifacts:
@@ -142,6 +147,10 @@ def test_per_view_lists_must_match_the_views(small, tmp_path):
         run(_inputs(small), params, Progress(), tmp_path)
     assert caught.value.field == "params.geometry"
     assert "one entry per DSA view (1), got 2" in caught.value.detail
+    params = DsaMraParams.model_validate({"geometry": _geometry(small), "evaluation": {"levels": [1], "starts": 1}})
+    with pytest.raises(PipelineError) as caught:
+        run(_inputs(small), params, Progress(), tmp_path)
+    assert caught.value.field == "params.evaluation"
 
 
 @pytest.mark.parametrize("which", ["mra", "dsa"])

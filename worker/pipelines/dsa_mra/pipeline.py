@@ -23,6 +23,9 @@ Choices where the contract is silent:
   registration every DSA selection is re-grown around the registered projection of the MRA vessel
   (:func:`region_growing.refine_to_projection`) and the pose is refined over the three finest
   blur levels; the report lists both passes.
+- *Evaluation* (``params.evaluation``, needs ``params.markers``): A's Table 1 protocol
+  (:func:`evaluation.evaluate`) from this job's registered pose as the gold standard, on the final
+  DSA selections, one registration pass per start; ``evaluation_plot.png`` is its Fig. 5 plot.
 - *One annealing picture*: the views share one optimised pose, so ``annealing.png`` shows the
   HSA history of the job (all passes), not one picture per view.
 """
@@ -39,7 +42,6 @@ import SimpleITK as sitk
 
 from worker.imaging.carm import (
     CArmGeometry,
-    invert_rigid,
     make_geometry,
     pose_from_positioner,
     project_points,
@@ -49,8 +51,10 @@ from worker.imaging.carm import (
 from worker.imaging.fusion import write_png
 from worker.pipelines.base import Artifact, PipelineError, PipelineInput, PipelineResult, Progress
 from worker.pipelines.dsa_mra.extraction import extract_vessel, footprint
+from worker.pipelines.dsa_mra.evaluation import evaluate, evaluation_plot
 from worker.pipelines.dsa_mra.metrics import marker_report
 from worker.pipelines.dsa_mra.mip import VoxelGrid, closest_axis, maximum_intensity_projection
+from worker.pipelines.dsa_mra.multiview import relative_poses
 from worker.pipelines.dsa_mra.navigation import epipolar_line, fundamental_matrix, ray_maximum, space_carving, triangulate
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.projection import binary_projection
@@ -182,6 +186,9 @@ def prepare_views(*, dsa: list[PipelineInput], grid: VoxelGrid, params: DsaMraPa
         _check_count("params.frame", params.frame, n_views)
     if params.markers is not None:
         _check_count("params.markers.dsa_px", params.markers.dsa_px, n_views)
+    if params.evaluation is not None and params.markers is None:
+        detail = "evaluation measures marker re-projection distances: give params.markers"
+        raise PipelineError("invalid-parameter", detail, field="params.evaluation")
     if params.navigation is not None and params.navigation.match_px is not None and n_views < 2:
         detail = f"navigation.match_px pairs view 0 with view 1, but there is {n_views} DSA view"
         raise PipelineError("invalid-parameter", detail, field="params.navigation.match_px")
@@ -374,12 +381,11 @@ def _register(
     """Register the vessel to the DSA selections; with ``refine_selection``, re-grow every selection
     around the registered projection (:func:`region_growing.refine_to_projection`) and refine the
     pose over the three finest blur levels. Returns the passes and the masks of the last one."""
-    inverse0 = invert_rigid(views[0].initial_transform)
-    relative = [v.initial_transform @ inverse0 for v in views]
+    relative = relative_poses(transforms=[v.initial_transform for v in views])
     settings = params.optimizer.settings()
     rng = np.random.default_rng(params.optimizer.random_seed)
     masks = [s.region.mask for s in segments]
-    span = 0.6 if growth.refine_selection else 0.85
+    span = 0.5 if growth.refine_selection else 0.6
 
     def one_pass(start: np.ndarray, pass_settings, low: float, high: float) -> Registration:
         return register(
@@ -401,7 +407,7 @@ def _register(
             )
             refined.append(grown if grown.any() else mask)
         masks = refined
-        passes.append(one_pass(passes[0].transform, replace(settings, sigmas_px=settings.sigmas_px[-3:]), span, 0.85))
+        passes.append(one_pass(passes[0].transform, replace(settings, sigmas_px=settings.sigmas_px[-3:]), span, 0.6))
     return passes, masks
 
 
@@ -419,6 +425,7 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
     extraction_settings = params.reconstruction.extraction()
     reconstruction_settings = params.reconstruction.reconstruction()
     report: dict[str, Any] = {}
+    artifacts: list[Artifact] = []
 
     with progress.stage("geometry", 0.0):
         grid = VoxelGrid.from_image(mra.image)
@@ -451,11 +458,32 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
                 geometries=[v.geometry for v in views],
                 transforms=transforms,
             )
+    if params.evaluation is not None:
+        with progress.stage("evaluate", 0.6):
+            relative = relative_poses(transforms=[v.initial_transform for v in views])
+            report["evaluation"] = evaluate(
+                vessel=vessel.model,
+                views=[View(mask=m, geometry=v.geometry, relative_pose=r) for m, v, r in zip(masks, views, relative, strict=True)],
+                gold_transform=registration.transform,
+                markers_mm=np.asarray(params.markers.mra_mm),
+                markers_px=[np.asarray(p) for p in params.markers.dsa_px],
+                center_mm=grid.center_lps(),
+                levels=params.evaluation.levels,
+                starts=params.evaluation.starts,
+                settings=params.optimizer.settings(),
+                rng=np.random.default_rng(params.optimizer.random_seed + 1),
+                progress=lambda f: progress("evaluate", 0.6 + 0.3 * f),
+            )
+            report["evaluation"]["gold"] = "the registered pose of this job (its final masks, one registration pass per start)"
+            path = workdir / "evaluation_plot.png"
+            evaluation_plot(report["evaluation"], path=path)
+            artifacts.append(Artifact(name="evaluation_plot.png", path=path, media_type=PNG))
     with progress.stage("render", 0.9):
-        artifacts, rendered = _render(
+        pictures, rendered = _render(
             workdir=workdir, mra=mra.image, grid=grid, views=views, masks=masks, transforms=transforms,
             vessel=vessel, mip_image=mip.image, mra_region=mra_region, passes=passes,
         )
+        artifacts.extend(pictures)
         report.update(rendered)
         if params.navigation is not None:
             report["navigation"] = _navigation(params=params, views=views, transforms=transforms, volume=volume, grid=grid)
