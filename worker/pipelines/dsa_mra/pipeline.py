@@ -53,7 +53,7 @@ from worker.pipelines.base import Artifact, PipelineError, PipelineInput, Pipeli
 from worker.pipelines.dsa_mra.extraction import extract_vessel, footprint
 from worker.pipelines.dsa_mra.evaluation import evaluate, evaluation_plot
 from worker.pipelines.dsa_mra.metrics import marker_report
-from worker.pipelines.dsa_mra.mip import VoxelGrid, closest_axis, maximum_intensity_projection
+from worker.pipelines.dsa_mra.mip import Mip, VoxelGrid, closest_axis, maximum_intensity_projection
 from worker.pipelines.dsa_mra.multiview import relative_poses
 from worker.pipelines.dsa_mra.navigation import epipolar_line, fundamental_matrix, ray_maximum, space_carving, triangulate
 from worker.pipelines.dsa_mra.params import DsaMraParams
@@ -153,7 +153,11 @@ def _geometry(dsa: PipelineInput, index: int, shape: tuple[int, int], params: Ds
         detail = f"DSA view {index} lacks {' and '.join(missing)}: give params.geometry[{index}]"
         raise PipelineError("missing-geometry", detail, field="params.geometry")
     dv, du = tags.imager_pixel_spacing
-    return make_geometry(source_detector_mm=tags.source_detector_mm, pixel_spacing_mm=(du, dv), shape=shape)
+    try:
+        return make_geometry(source_detector_mm=tags.source_detector_mm, pixel_spacing_mm=(du, dv), shape=shape)
+    except ValueError as error:
+        detail = f"DSA view {index} has unusable geometry tags ({error}): give params.geometry[{index}]"
+        raise PipelineError("missing-geometry", detail, field="params.geometry") from error
 
 
 def _initial_pose(dsa: PipelineInput, index: int, grid: VoxelGrid, params: DsaMraParams) -> np.ndarray:
@@ -169,12 +173,16 @@ def _initial_pose(dsa: PipelineInput, index: int, grid: VoxelGrid, params: DsaMr
     if missing:
         detail = f"DSA view {index} lacks {', '.join(missing)} for the initial pose: give params.initial_transform"
         raise PipelineError("missing-geometry", detail, field="params.initial_transform")
-    return pose_from_positioner(
-        primary_deg=tags.primary_angle_deg,
-        secondary_deg=tags.secondary_angle_deg,
-        source_patient_mm=tags.source_patient_mm,
-        isocenter_lps=grid.center_lps(),
-    )
+    try:
+        return pose_from_positioner(
+            primary_deg=tags.primary_angle_deg,
+            secondary_deg=tags.secondary_angle_deg,
+            source_patient_mm=tags.source_patient_mm,
+            isocenter_lps=grid.center_lps(),
+        )
+    except ValueError as error:
+        detail = f"DSA view {index} has unusable positioner tags ({error}): give params.initial_transform"
+        raise PipelineError("missing-geometry", detail, field="params.initial_transform") from error
 
 
 def prepare_views(*, dsa: list[PipelineInput], grid: VoxelGrid, params: DsaMraParams) -> list[DsaView]:
@@ -209,7 +217,10 @@ def _object_pixel_mm(view: DsaView, grid: VoxelGrid) -> float:
     return view.geometry.pixel_spacing_mm[0] * depth / view.geometry.source_detector_mm
 
 
-def _segment_mra(volume, grid, mip, params, growth) -> tuple[Region, np.ndarray, bool]:
+def _segment_mra(
+    *, volume: np.ndarray, grid: VoxelGrid, mip: Mip, params: DsaMraParams, growth: GrowthSettings
+) -> tuple[Region, np.ndarray, bool]:
+    """The MIP selection, the MRA seeds used (LPS mm) and whether they were chosen automatically."""
     seeds_mm = params.mra_seeds()
     pixel_mm = float(np.delete(grid.spacing[::-1], mip.axis).mean())
     contrast = contrast_image(image=mip.image, pixel_mm=pixel_mm, settings=growth)
@@ -229,7 +240,10 @@ def _segment_mra(volume, grid, mip, params, growth) -> tuple[Region, np.ndarray,
     return region, seeds_mm, labels is None
 
 
-def _segment_dsa(view: DsaView, index: int, grid: VoxelGrid, params: DsaMraParams, growth: GrowthSettings) -> DsaSegment:
+def _segment_dsa(
+    *, view: DsaView, index: int, grid: VoxelGrid, params: DsaMraParams, growth: GrowthSettings
+) -> DsaSegment:
+    """Region growing on view ``index`` after polarity normalisation, from its seeds or an automatic one."""
     positive = vessel_positive(image=view.image, polarity=params.dsa_polarity)
     pixel_mm = _object_pixel_mm(view, grid)
     contrast = contrast_image(image=positive, pixel_mm=pixel_mm, settings=growth)
@@ -435,9 +449,9 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
         axis = closest_axis(grid=grid, view_direction_lps=view_direction_in_volume(views[0].initial_transform))
         mip = maximum_intensity_projection(volume=volume, axis=axis)
     with progress.stage("segment_mra", 0.08):
-        mra_region, mra_seeds_mm, mra_auto = _segment_mra(volume, grid, mip, params, growth)
+        mra_region, mra_seeds_mm, mra_auto = _segment_mra(volume=volume, grid=grid, mip=mip, params=params, growth=growth)
     with progress.stage("segment_dsa", 0.12):
-        segments = [_segment_dsa(v, i, grid, params, growth) for i, v in enumerate(views)]
+        segments = [_segment_dsa(view=v, index=i, grid=grid, params=params, growth=growth) for i, v in enumerate(views)]
     with progress.stage("extract", 0.16):
         extraction = extract_vessel(volume=volume, mip=mip, selection=mra_region.mask, settings=extraction_settings)
     with progress.stage("fuzzy", 0.2):
