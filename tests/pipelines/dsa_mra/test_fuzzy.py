@@ -49,9 +49,9 @@ def test_connectedness_is_high_along_the_tube_and_low_across_the_bridge():
 
 def test_kernel_equals_the_relaxation_reference_on_a_random_volume():
     rng = np.random.default_rng(7)
-    volume = rng.normal(1.0, 0.3, size=(6, 7, 8))
+    volume = rng.normal(1.0, 0.3, size=(20, 24, 28))  # large enough for the heap to outgrow its first allocation
     seeds = np.zeros(volume.shape, dtype=bool)
-    seeds[1, 2, 3] = seeds[4, 5, 6] = True
+    seeds[1, 2, 3] = seeds[14, 15, 16] = True
     affinity = AffinityParameters(mean=1.1, sigma_feature=0.3, sigma_homogeneity=0.25)
     strength = fuzzy_connectedness(volume=volume, seeds=seeds, affinity=affinity)
     np.testing.assert_allclose(strength, _relaxed_reference(volume, seeds, affinity), rtol=1e-6, atol=1e-7)

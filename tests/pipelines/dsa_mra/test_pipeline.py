@@ -1,5 +1,6 @@
 """The dsa-mra pipeline end to end on the vessel phantom, and its input/parameter errors."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -13,7 +14,7 @@ from worker.imaging.io import CArmTags, ImageMeta
 from worker.pipelines.base import PipelineError, PipelineInput, Progress
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.mip import VoxelGrid
-from worker.pipelines.dsa_mra.pipeline import opacified_frame, prepare_views, run
+from worker.pipelines.dsa_mra.pipeline import _segment_dsa, opacified_frame, prepare_views, run
 
 STAGES = ["geometry", "mip", "segment_mra", "segment_dsa", "extract", "fuzzy", "register", "evaluate", "render"]
 
@@ -197,3 +198,18 @@ def test_views_from_dicom_tags_and_a_multi_frame_stack(small):
     assert chosen.frame == 2
     with pytest.raises(PipelineError, match="does not exist"):
         prepare_views(dsa=inputs, grid=grid, params=DsaMraParams(frame=3))
+
+
+def test_bright_polarity_selects_the_same_vessel_as_dark(small):
+    grid = VoxelGrid.from_image(small.mra)
+    base = {"geometry": _geometry(small), "initial_transform": [small.views[0].transform_true.tolist()], "dsa_seed": [small.dsa_seed_px[0].tolist()]}
+    dark = DsaMraParams.model_validate(base)
+    bright = DsaMraParams.model_validate({**base, "dsa_polarity": "bright"})
+    (view,) = prepare_views(dsa=_inputs(small)["dsa"], grid=grid, params=dark)
+    inverted = dataclasses.replace(view, image=2.0 - view.image)
+    one = _segment_dsa(view=view, index=0, grid=grid, params=dark, growth=dark.segmentation.settings())
+    two = _segment_dsa(view=inverted, index=0, grid=grid, params=bright, growth=bright.segmentation.settings())
+    assert one.region.mask.sum() > 20
+    np.testing.assert_array_equal(one.region.mask, two.region.mask)
+    assert one.region.mask[small.views[0].vessel_mask_true].mean() > 0.2
+    assert small.views[0].vessel_mask_true[one.region.mask].mean() > 0.6  # 1.5 mm pixels: the edge is coarse
