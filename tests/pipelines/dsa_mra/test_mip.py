@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 import SimpleITK as sitk
+from PIL import Image
 
 from worker.imaging.carm import make_geometry, pose_from_positioner, project_points
 from worker.pipelines.dsa_mra.mip import VoxelGrid, closest_axis, maximum_intensity_projection
-from worker.pipelines.dsa_mra.virtual_dsa import contour_overlay, transparency_overlay, virtual_dsa
+from worker.pipelines.dsa_mra.virtual_dsa import annealing_plot, contour_overlay, transparency_overlay, virtual_dsa
 
 
 def _image(shape_zyx=(4, 5, 6), spacing=(0.5, 0.8, 1.2), origin=(10.0, -20.0, 30.0), direction=None):
@@ -85,3 +86,11 @@ def test_virtual_dsa_is_a_conic_mip_and_overlays_keep_the_dsa():
     contours = contour_overlay(image=dsa, masks=[mask], colours=[(0, 255, 0)])
     drawn = np.all(contours == (0, 255, 0), axis=2)
     assert drawn.sum() == 2 * (20 + 30) - 4 and not drawn[50, 65]
+
+
+def test_annealing_plot_is_a_png_and_refuses_an_empty_history(tmp_path):
+    path = annealing_plot(histories=[[(0.5, 0.02), (0.3, 0.01)], [(0.2, 0.001)]], path=tmp_path / "a.png")
+    with Image.open(path) as picture:
+        assert picture.format == "PNG" and picture.size == (700, 400)
+    with pytest.raises(ValueError, match="at least one"):
+        annealing_plot(histories=[[]], path=tmp_path / "b.png")

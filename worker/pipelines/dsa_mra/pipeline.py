@@ -70,7 +70,7 @@ from worker.pipelines.dsa_mra.region_growing import (
     vessel_positive,
 )
 from worker.pipelines.dsa_mra.registration import Registration, View, register
-from worker.pipelines.dsa_mra.virtual_dsa import contour_overlay, transparency_overlay, virtual_dsa
+from worker.pipelines.dsa_mra.virtual_dsa import annealing_plot, contour_overlay, transparency_overlay, virtual_dsa
 
 PNG = "image/png"
 SELECTION = (40, 220, 40)  # green: the region-grown selection (DSA mask, MIP selection)
@@ -307,29 +307,6 @@ def _navigation(
     return {"points": points, "line_format": "[a, b, c]: a·u + b·v + c = 0, a² + b² = 1 (pixels); one line per view 1, 2, …"}
 
 
-def _annealing_png(passes: list[Registration], path: Path) -> Path:
-    """Energy and temperature per HSA trajectory over all registration passes (dashed lines between passes)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
-    history = np.concatenate([np.asarray(r.history, dtype=np.float64).reshape(-1, 2) for r in passes])
-    figure, left = plt.subplots(figsize=(7, 4), dpi=100)
-    left.plot(history[:, 0], color="tab:blue")
-    left.set_xlabel("HSA trajectory")
-    left.set_ylabel("smoothed energy", color="tab:blue")
-    right = left.twinx()
-    right.semilogy(history[:, 1], color="tab:red")
-    right.set_ylabel("temperature", color="tab:red")
-    for boundary in np.cumsum([len(r.history) for r in passes])[:-1]:
-        left.axvline(boundary, color="grey", linestyle="--")
-    figure.tight_layout()
-    figure.savefig(path)
-    plt.close(figure)
-    return path
-
-
 def _write_png(workdir: Path, name: str, picture: np.ndarray) -> Artifact:
     return Artifact(name=name, path=write_png(workdir / name, picture), media_type=PNG)
 
@@ -351,7 +328,8 @@ def _render(
         artifacts.append(_write_png(workdir, f"dsa_mask_{index}.png", mask.astype(np.uint8) * 255))
     selection = contour_overlay(image=mip_image, masks=[mra_region.mask], colours=[SELECTION])
     artifacts.append(_write_png(workdir, "mip_selection.png", selection))
-    artifacts.append(Artifact(name="annealing.png", path=_annealing_png(passes, workdir / "annealing.png"), media_type=PNG))
+    annealing = annealing_plot(histories=[r.history for r in passes], path=workdir / "annealing.png")
+    artifacts.append(Artifact(name="annealing.png", path=annealing, media_type=PNG))
     report: dict[str, Any] = {}
     if len(views) >= 3:
         carved = space_carving(masks=masks, geometries=[v.geometry for v in views], transforms=transforms, grid=grid)

@@ -8,7 +8,9 @@ registered pose: every detector pixel gets the maximum MRA intensity along its r
 - :func:`transparency_overlay`: the original DSA in grey with the virtual DSA in red on top, the
   red opacity growing with the virtual DSA's brightness (the MRA background stays transparent);
 - :func:`contour_overlay`: the outlines (one pixel wide, 8-connected boundary) of masks in colour
-  over the DSA or the MIP — the projected MRA vessel, the DSA selection, the MIP selection.
+  over the DSA or the MIP — the projected MRA vessel, the DSA selection, the MIP selection;
+- :func:`annealing_plot`: the energy and temperature of the Hybrid Simulated Annealing over its
+  trajectories (matplotlib, Agg backend), one dashed line between registration passes.
 
 Grey levels use a percentile window of the displayed image (1–99.5 %).
 """
@@ -16,6 +18,7 @@ Grey levels use a percentile window of the displayed image (1–99.5 %).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import SimpleITK as sitk
@@ -73,3 +76,30 @@ def contour_overlay(
             raise ValueError(msg)
         rgb[region & ~ndimage.binary_erosion(region, structure=np.ones((3, 3), dtype=bool), border_value=0)] = colour
     return rgb
+
+
+def annealing_plot(*, histories: Sequence[Sequence[tuple[float, float]]], path: Path) -> Path:
+    """PNG at ``path`` of (energy, temperature) per HSA trajectory, the passes' ``histories`` end to end."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    steps = [np.asarray(h, dtype=np.float64).reshape(-1, 2) for h in histories]
+    history = np.concatenate(steps)
+    if len(history) == 0:
+        msg = "histories must hold at least one (energy, temperature) step, got none"
+        raise ValueError(msg)
+    figure, left = plt.subplots(figsize=(7, 4), dpi=100)
+    left.plot(history[:, 0], color="tab:blue")
+    left.set_xlabel("HSA trajectory")
+    left.set_ylabel("smoothed energy", color="tab:blue")
+    right = left.twinx()
+    right.semilogy(history[:, 1], color="tab:red")
+    right.set_ylabel("temperature", color="tab:red")
+    for boundary in np.cumsum([len(h) for h in steps])[:-1]:
+        left.axvline(boundary, color="grey", linestyle="--")
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return Path(path)
