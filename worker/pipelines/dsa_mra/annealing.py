@@ -36,14 +36,14 @@ class AnnealingSettings:
     """
 
     sigmas_px: tuple[float, ...] = (24.0, 12.0, 6.0, 3.0)
-    trajectories_per_level: int = 20
+    trajectories_per_level: int = 12
     leapfrog_steps: int = 5
     step_size: float = 0.4
     temperature_start: float = 0.005
     temperature_end: float = 1e-5
     max_points: int = 3000
     refine_sigma_px: float = 1.5
-    refine_iterations: int = 30
+    refine_iterations: int = 60
 
     def __post_init__(self) -> None:
         sigmas = tuple(float(s) for s in self.sigmas_px)
