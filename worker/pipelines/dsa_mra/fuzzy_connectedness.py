@@ -13,8 +13,8 @@ path is its smallest affinity, the connectedness of a voxel the largest strength
 from the seeds (seeds have connectedness 1), computed by max–min Dijkstra propagation
 (:mod:`worker.kernels.fuzzy`).
 
-m and s are the mean and standard deviation of the seed intensities; σ_h is the standard
-deviation of the intensity differences between 6-adjacent seed voxels (the noise and texture
+m and s are the mean and standard deviation of the seed intensities; σ_h is the root mean
+square of the intensity differences between 6-adjacent seed voxels (the noise and texture
 inside the vessel). Both spreads can be scaled by a setting.
 """
 

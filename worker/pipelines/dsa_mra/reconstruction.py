@@ -7,11 +7,11 @@ by ``footprint_margin_px``), so the reconstruction refines the selected vessel's
 spreading into the rest of the tree.
 
 Defaults measured on six phantom cases (``tests/phantoms/vessels.vessel_case``, rng seeds 0–5,
-default 128×128×96 at 0.8 mm, the phantom's MRA seed): Dice against the true vessel voxels under
-the footprint 0.870–0.898 for the extraction alone and for the plain affinity (scales 1, 1,
-threshold 0.5 — which adds almost nothing: the seed spread is only the vessel's bright core),
-0.959–0.982 with ``feature_scale`` 3, ``homogeneity_scale`` 4, ``threshold`` 0.3 (the wall's
-partial-volume voxels join). The report records the settings used.
+default 128×128×96 at 0.8 mm, the phantom's MRA seed, default region growing): Dice against the
+true vessel voxels under the footprint 0.862–0.897 for the extraction alone and 0.863–0.897 for
+the plain affinity (scales 1, 1, threshold 0.5 — it adds almost nothing: the seed spread is only
+the vessel's bright core), 0.954–0.982 with ``feature_scale`` 3, ``homogeneity_scale`` 4,
+``threshold`` 0.3 (the wall's partial-volume voxels join). The report records the settings used.
 The model's points are the voxel centres in MRA LPS mm (``VoxelGrid.index_to_lps``, i.e. ITK's
 ``origin + direction @ (spacing * index)``).
 """
