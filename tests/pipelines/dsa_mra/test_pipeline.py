@@ -8,9 +8,10 @@ import pytest
 import SimpleITK as sitk
 from PIL import Image
 
+from tests.phantoms.dicom import write_xa
 from tests.phantoms.vessels import vessel_case
 from worker.imaging.carm import pose_from_positioner, project_points, projection_matrix, rigid_matrix
-from worker.imaging.io import CArmTags, ImageMeta
+from worker.imaging.io import CArmTags, ImageMeta, ingest
 from worker.pipelines.base import PipelineError, PipelineInput, Progress
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.mip import VoxelGrid
@@ -213,3 +214,37 @@ def test_bright_polarity_selects_the_same_vessel_as_dark(small):
     np.testing.assert_array_equal(one.region.mask, two.region.mask)
     assert one.region.mask[small.views[0].vessel_mask_true].mean() > 0.2
     assert small.views[0].vessel_mask_true[one.region.mask].mean() > 0.6  # 1.5 mm pixels: the edge is coarse
+
+
+def test_one_view_from_a_dicom_cine_uses_its_tags_and_its_opacified_frame(three_views, tmp_path):
+    case = three_views  # its view 0 alone: one view
+    view = case.views[0]
+    background = np.full_like(view.dsa, np.median(view.dsa))
+    cine = np.rint(4000.0 * np.stack([background, view.dsa, 0.5 * (view.dsa + background)])).astype(np.uint16)
+    dv, du = view.geometry.pixel_spacing_mm[::-1]
+    path = write_xa(cine, path=tmp_path / "xa.dcm", source_detector_mm=view.geometry.source_detector_mm, imager_pixel_spacing=(dv, du))
+    uploaded = ingest([path], workdir=tmp_path / "staging")
+    assert uploaded.meta.number_of_frames == 3 and uploaded.meta.carm.source_detector_mm == view.geometry.source_detector_mm
+    inputs = {
+        "mra": PipelineInput(image=case.mra, meta=_meta(case.mra, "volume")),
+        "dsa": [PipelineInput(image=uploaded.image, meta=uploaded.meta, dicom_files=uploaded.dicom_files)],
+    }
+    params = DsaMraParams.model_validate(
+        {
+            "initial_transform": _perturbed(case, [0.0, 0.0, -15.0, -2.0, 3.0, 2.0])[:1],
+            "mra_seed": case.mra_seed_mm.tolist(),
+            "dsa_seed": [case.dsa_seed_px[0].tolist()],
+            "markers": {"mra_mm": case.markers_mm.tolist(), "dsa_px": [view.markers_px.tolist()]},
+            "optimizer": {"sigmas_px": [12, 6, 3, 1.5]},
+        }
+    )
+    workdir = tmp_path / "job"
+    workdir.mkdir()
+    result = run(inputs, params, Progress(), workdir)
+    (entry,) = result.summary["views"]
+    assert entry["frame"] == 1
+    np.testing.assert_allclose(
+        entry["projection_matrix"], projection_matrix(geometry=view.geometry, transform=np.asarray(entry["transform"]))
+    )
+    assert result.summary["report"]["markers"]["rms_mm"] < 1.0
+    assert "reconstruction_3d.nii.gz" not in {a.name for a in result.artifacts}
