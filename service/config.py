@@ -41,7 +41,7 @@ class Settings(BaseSettings):
     job_max_attempts: int = 3
     heartbeat_interval_s: float = 5.0
     heartbeat_timeout_s: float = 60.0
-    requeue_after_s: float = 600.0  # a queued job whose message is this old is enqueued again
+    requeue_after_s: float = 120.0  # a queued job whose message is this old is enqueued again
     reaper_interval_s: float = 10.0
     worker_concurrency: int = 1
     worker_max_tasks_per_child: int = 20

@@ -27,13 +27,14 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        from worker.celery_app import make_celery
+        from worker.celery_app import declare_queue, make_celery
         from worker.tasks import enqueue
 
         settings.ensure_dirs()
+        celery = make_celery(settings)
+        declare_queue(celery)  # before migrating: workers start once the schema is there
         engine = make_engine(settings.resolved_database_url)
         upgrade(engine)
-        celery = make_celery(settings)
         app.state.engine = engine
         app.state.sessionmaker = make_sessionmaker(engine)
         app.state.store = ArtifactStore(settings.data_dir)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from celery import Celery
+from kombu import Queue
 
 from service.config import Settings
 
@@ -23,3 +24,13 @@ def make_celery(settings: Settings) -> Celery:
     app.conf.registrar_settings = settings
     app.conf.imports = ("worker.tasks",)
     return app
+
+
+def declare_queue(app: Celery) -> None:
+    """Create the job queue (for the embedded transport: its tables) before anything publishes to it.
+
+    Two processes creating the SQLite transport's tables at the same moment can make the first
+    publish fail; declaring once at API start-up, before workers are let in, avoids that race.
+    """
+    with app.connection_for_write() as conn:
+        Queue(app.conf.task_default_queue, routing_key=app.conf.task_default_queue)(conn.default_channel).declare()

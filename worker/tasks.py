@@ -165,8 +165,9 @@ def deliver_callback(self, *, job_id: str, attempt: int = 1) -> None:
 
 
 def enqueue(app, job_id: str) -> None:
-    """Send the run message for ``job_id`` (used by the API and the reaper)."""
-    app.send_task("registrar.run_job", kwargs=RunJob(job_id=job_id).model_dump(), queue="registrar")
+    """Send the run message for ``job_id`` (used by the API and the reaper); the broker retries briefly."""
+    app.send_task("registrar.run_job", kwargs=RunJob(job_id=job_id).model_dump(), queue="registrar",
+                  retry=True, retry_policy={"max_retries": 3, "interval_start": 0.2, "interval_step": 0.5})
 
 
 __all__ = ["deliver_callback", "enqueue", "run_job"]

@@ -1080,15 +1080,17 @@ def select_frame(image: sitk.Image, *, frame: int) -> sitk.Image:
 
 
 def save_canonical(image: sitk.Image, path: Path) -> None:
-    """Store ``image`` losslessly as MetaImage (``.mha``: full direction, zlib compression).
+    """Store ``image`` losslessly as MetaImage (``.mha``: full direction, raw pixels).
 
+    Uncompressed on purpose: zlib on the canonical copy took ~60 s and ~1.8× the voxel data in extra
+    memory for a 1 GiB noisy upload (benchmarks/uploads.py), and the copy is read back by every job.
     Written to a sibling temporary file and renamed, so a crash never leaves a partial copy.
     """
     if path.suffix.lower() != ".mha":
         msg = f"the canonical copy must be a .mha file, got {path.name}"
         raise ValueError(msg)
     partial = path.with_name(f".{path.stem}.partial.mha")
-    sitk.WriteImage(image, str(partial), useCompression=True)
+    sitk.WriteImage(image, str(partial), useCompression=False)
     partial.replace(path)
 
 
