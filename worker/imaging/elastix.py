@@ -33,7 +33,7 @@ from worker.pipelines.base import PipelineError  # noqa: E402
 
 ParameterMap = Mapping[str, str | float | int | bool | Sequence[str | float | int | bool]]
 
-_ERROR_LINE = re.compile(r"error|exception|too many samples|could not|failed|invalid", re.IGNORECASE)
+_ERROR_LINE = re.compile(r"error|exception|description|too many samples|could not|failed|invalid", re.IGNORECASE)
 
 
 @dataclass(frozen=True)
@@ -92,13 +92,15 @@ def run_elastix(
     parameter_maps: Sequence[ParameterMap],
     output_dir: Path,
     initial_transform: Path | None = None,
+    fixed_mask: sitk.Image | None = None,
 ) -> ElastixRun:
     """Register ``moving`` onto ``fixed`` with the given parameter maps (applied in sequence).
 
     ``output_dir`` is created if needed and receives ``elastix.log``, ``TransformParameters.<k>.txt``
     and ``IterationInfo.<k>.R<level>.txt`` (``WriteIterationInfo`` is forced on). No result image is
     written. ``initial_transform`` is an elastix transform parameter file applied before the first
-    map. Raises ``PipelineError("elastix-failed", …)`` with the relevant log lines on failure.
+    map. ``fixed_mask`` (0/1 uint8 on the fixed grid) restricts where the metric is sampled. Raises
+    ``PipelineError("elastix-failed", …)`` with the relevant log lines on failure.
     """
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
@@ -117,6 +119,8 @@ def run_elastix(
     filt.SetParameterMap(params)
     if initial_transform is not None:
         filt.SetInitialTransformParameterFileName(str(initial_transform))
+    if fixed_mask is not None:
+        filt.SetFixedMask(sitk.Cast(fixed_mask, sitk.sitkUInt8))
     filt.SetOutputDirectory(str(output_dir))
     filt.LogToConsoleOff()
     filt.LogToFileOn()

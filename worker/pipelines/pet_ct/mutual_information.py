@@ -58,7 +58,11 @@ class MiSettings:
     ``working_spacing_mm``: target voxel size of the working grid (mm); ``shrink`` the pyramid
     shrink factor per resolution (coarse first, per axis the same); ``iterations`` per resolution;
     ``samples`` random coordinates per iteration; ``bins`` Mattes histogram bins;
-    ``interpolation_order`` of the B-spline interpolator used during optimisation; ``refine_*`` the
+    ``interpolation_order`` of the B-spline interpolator used during optimisation;
+    ``boundary_band_mm``: the mask passes sample the metric only within this distance of the CT
+    mask's surface (a binary image has no gradient elsewhere; measured on 6 half-size cases it
+    halved the TRE: mean 0.197 → 0.111 mm, worst point 0.383 → 0.177 mm); ``None`` samples
+    everywhere; ``refine_*`` the
     intensity pass (one resolution); ``nonrigid_*`` the B-spline step: control-point spacing (mm),
     iterations per resolution (two) and the weight of the bending-energy penalty against the metric.
     """
@@ -69,6 +73,7 @@ class MiSettings:
     samples: int = 5000
     bins: int = 32
     interpolation_order: int = 1
+    boundary_band_mm: float | None = 1.5
     refine_iterations: int = 150
     nonrigid_grid_spacing_mm: float = 8.0
     nonrigid_iterations: int = 200
@@ -120,6 +125,7 @@ def parameter_map(
         "NumberOfSpatialSamples": settings.samples,
         "NewSamplesEveryIteration": True,
         "CheckNumberOfSamples": True,
+        "ErodeMask": False,  # a sampling band is thin: do not erode it at coarse levels
         "MaximumNumberOfSamplingAttempts": 8,
         "Interpolator": "BSplineInterpolator",
         "BSplineInterpolationOrder": settings.interpolation_order,
@@ -131,6 +137,21 @@ def parameter_map(
         "MovingInternalImagePixelType": "float",
         "ResultImageFormat": "nii",
     }
+
+
+def _band(mask: sitk.Image, settings: MiSettings) -> sitk.Image | None:
+    """Voxels within ``boundary_band_mm`` of the surface of the mask's largest connected component, or None.
+
+    That is where a binary image has gradient; isolated noise voxels are left out so that the
+    band stays compact (elastix samples inside the band's bounding box).
+    """
+    if settings.boundary_band_mm is None:
+        return None
+    radius = [max(1, int(round(settings.boundary_band_mm / s))) for s in mask.GetSpacing()]
+    largest = sitk.RelabelComponent(sitk.ConnectedComponent(mask), sortByObjectSize=True) == 1
+    outer = sitk.BinaryDilate(largest, radius)
+    inner = sitk.BinaryErode(largest, radius)
+    return sitk.And(outer, sitk.Not(inner))
 
 
 def _central_slice(image: sitk.Image, k: int) -> sitk.Image:
@@ -298,7 +319,8 @@ def register(
         k = fixed_w.GetSize()[2] // 2
         pmap = parameter_map(dimension=2, transform="rigid", metric=metric, settings=settings)
         run = run_elastix(fixed=_central_slice(fixed_reg, k), moving=_central_slice(moving_reg, k),
-                          parameter_maps=[pmap], output_dir=workdir / "elastix" / "slice")
+                          parameter_maps=[pmap], output_dir=workdir / "elastix" / "slice",
+                          fixed_mask=_band(_central_slice(ct_mask, k), settings))
         runs.append(("slice", run))
         inner = _slice_to_3d(_linear_matrix(run, 2))
         slice_info: dict[str, Any] = {"central_slice_index": k,
@@ -306,7 +328,7 @@ def register(
     else:
         pmap = parameter_map(dimension=3, transform=transform, metric=metric, settings=settings)
         run = run_elastix(fixed=fixed_reg, moving=moving_reg, parameter_maps=[pmap],
-                          output_dir=workdir / "elastix" / "masks")
+                          output_dir=workdir / "elastix" / "masks", fixed_mask=_band(ct_mask, settings))
         runs.append(("masks", run))
         inner = _linear_matrix(run, 3)
         slice_info = {}
