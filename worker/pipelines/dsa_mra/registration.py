@@ -9,11 +9,11 @@ Hybrid Simulated Annealing (``annealing.hybrid_annealing``) minimises the smooth
 ``energy.SmoothEnergy``; a BFGS polish follows at ``settings.refine_sigma_px``; the binary energy of
 eq. (1) is reported per view at the end.
 
-Parameter scales (one HSA unit per coordinate moves the projection by about σ detector pixels):
-with ``a`` = view-0 pixel size at the object's depth (du·z/SID, mm) and ``r`` the RMS in-plane
-radius of the vessel points about their centroid (mm), tx, ty: σ·a mm; tz: σ·a·z/r mm (a depth
-change dz magnifies by dz/z, moving a point at radius r by r·dz/z — depth is poorly constrained by
-one view, hence its larger unit); θ, φ, ψ: σ·a/r radians.
+Parameter scales: one HSA unit of a parameter moves the projected vessel by σ detector pixels
+(weighted RMS over the points) in the view where it moves most (:func:`pixel_sensitivity`). In
+one view this makes the depth unit tz about z/r times the in-plane one (a depth change dz
+magnifies by dz/z, moving a point at radius r by r·dz/z: depth is poorly constrained by one view),
+while with a second, lateral view the same tz is an in-plane shift there and gets a unit to match.
 """
 
 from __future__ import annotations
@@ -85,16 +85,26 @@ def _validate(vessel: VesselModel, views: list[View], initial_transform: np.ndar
     return matrix
 
 
-def parameter_scales(*, points_carm: np.ndarray, weights: np.ndarray, geometry: CArmGeometry, sigma_px: float) -> np.ndarray:
-    """(6,) HSA units (mm, mm, mm, deg, deg, deg) at blur ``sigma_px``; see the module docstring."""
-    centre = np.average(points_carm, axis=0, weights=weights)
-    depth = max(float(centre[2]), 1e-6)
-    pixel_at_object = geometry.pixel_spacing_mm[0] * depth / geometry.source_detector_mm
-    radius = float(np.sqrt(np.average(np.sum((points_carm[:, :2] - centre[:2]) ** 2, axis=1), weights=weights)))
-    radius = max(radius, 1.0)
-    move = sigma_px * pixel_at_object
-    angle = np.degrees(move / radius)
-    return np.array([move, move, move * depth / radius, angle, angle, angle])
+def pixel_sensitivity(*, points_carm: np.ndarray, weights: np.ndarray, center: np.ndarray, views: list[View]) -> np.ndarray:
+    """(6,) how far the projected vessel moves per unit of each parameter: for (tx, ty, tz) per mm and
+    (θ, φ, ψ) per degree, the weighted RMS displacement (detector pixels) of the projected points,
+    the largest over the views (central differences of ±0.1 mm / ±0.1°). ``points_carm`` are in
+    view 0's C-arm frame (mm), ``center`` the rotation centre there."""
+    step = 0.1
+    sensitivity = np.zeros(6)
+    homogeneous = np.column_stack((points_carm, np.ones(len(points_carm))))
+    for view in views:
+        projection = view.geometry.intrinsics() @ np.asarray(view.relative_pose, dtype=np.float64)[:3, :]
+        for k in range(6):
+            delta = np.zeros(6)
+            delta[k] = step
+            ends = []
+            for sign in (1.0, -1.0):
+                moved = homogeneous @ (projection @ rigid_matrix(params=sign * delta, center=center)).T
+                ends.append(moved[:, :2] / moved[:, 2:])
+            shift = np.sum((ends[0] - ends[1]) ** 2, axis=1) / (2.0 * step) ** 2
+            sensitivity[k] = max(sensitivity[k], float(np.sqrt(np.average(shift, weights=weights))))
+    return np.maximum(sensitivity, 1e-9)
 
 
 def register(
@@ -132,6 +142,7 @@ def register(
         relative_poses=[view.relative_pose for view in views],
         geometries=[view.geometry for view in views],
     )
+    sensitivity = pixel_sensitivity(points_carm=carm, weights=weights, center=center, views=views)
     params = np.zeros(6)
     history: list[tuple[float, float]] = []
     levels = settings.sigmas_px
@@ -141,7 +152,7 @@ def register(
         result = hybrid_annealing(
             energy=energy,
             x0=params,
-            scales=parameter_scales(points_carm=carm, weights=weights, geometry=views[0].geometry, sigma_px=sigma),
+            scales=sigma / sensitivity,
             n_trajectories=settings.trajectories_per_level,
             leapfrog_steps=settings.leapfrog_steps,
             step_size=settings.step_size,
@@ -156,7 +167,7 @@ def register(
     if settings.refine_iterations > 0:
         energy.set_level([blurred_mask(mask=view.mask, sigma_px=settings.refine_sigma_px) for view in views])
         value = energy(params)[0]
-        scales = parameter_scales(points_carm=carm, weights=weights, geometry=views[0].geometry, sigma_px=settings.refine_sigma_px)
+        scales = settings.refine_sigma_px / sensitivity
 
         def scaled(y: np.ndarray) -> tuple[float, np.ndarray]:
             e, g = energy(y * scales)
