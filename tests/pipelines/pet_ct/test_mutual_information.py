@@ -18,13 +18,13 @@ from worker.pipelines.pet_ct.params import PetCtParams
 SMALL = SIZES["small"]
 CT_VOXEL = np.asarray(SMALL["ct_spacing"])
 #: Fewer iterations than the service default: enough on the small phantom, and quick.
-FAST = MiSettings(iterations=(120, 120), refine_iterations=60, nonrigid_iterations=40)
+FAST = MiSettings(iterations=(120, 120))
 
 
-def _register(case, tmp_path: Path, **params):
+def _register(case, tmp_path: Path, settings: MiSettings = FAST, **params):
     p = PetCtParams(fov_offset_mm=case.fov_offset_mm, thresholds={"ct": 18, "pet": 20}, **params)
     return register(fixed=as_input(case.ct, modality="CT"), moving=as_input(case.pet, modality="PT"),
-                    params=p, progress=lambda stage, fraction: None, workdir=tmp_path, settings=FAST)
+                    params=p, progress=lambda stage, fraction: None, workdir=tmp_path, settings=settings)
 
 
 def _errors(case, matrix: np.ndarray) -> np.ndarray:
@@ -139,7 +139,8 @@ def test_parameter_map_refuses_unknown_choices() -> None:
 def test_refine_and_nonrigid_passes(tmp_path: Path) -> None:
     case = thesis_phantom(**SMALL, rotation_deg=(2.0, 1.0, -3.0), translation_mm=(1.5, -1.0, 1.0),
                           z_offset_mm=4.0, rng=np.random.default_rng(9))
-    result = _register(case, tmp_path, refine="intensity", nonrigid=True)
+    light = MiSettings(iterations=(100, 100), samples=2000, refine_iterations=60, nonrigid_iterations=20)
+    result = _register(case, tmp_path, settings=light, refine="intensity", nonrigid=True)
     assert (_errors(case, result.matrix) <= 2 * CT_VOXEL).all()  # the linear part
     assert set(result.report["iterations"]) == {"masks", "refine", "nonrigid"}
     assert "LINEAR part" in result.report["nonrigid"]

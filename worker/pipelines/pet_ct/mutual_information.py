@@ -348,6 +348,8 @@ def register(
             bmap.update({"Registration": "MultiMetricMultiResolutionRegistration",
                          "Metric": [bmap["Metric"], "TransformBendingEnergyPenalty"],
                          "Metric0Weight": 1.0, "Metric1Weight": settings.nonrigid_bending_weight,
+                         "ASGDParameterEstimationMethod": "DisplacementDistribution",  # fast with many parameters
+                         "NoiseCompensation": False,
                          "Transform": "BSplineTransform",
                          "FinalGridSpacingInPhysicalUnits": settings.nonrigid_grid_spacing_mm})
             run = run_elastix(fixed=images[0], moving=images[1], parameter_maps=[bmap],
