@@ -227,7 +227,7 @@ def _segment_mra(
     if seeds_mm is None:
         index = np.asarray(automatic_seed(image=volume, pixel_mm=grid.spacing[::-1], settings=growth))
         seeds_mm = grid.index_to_lps(index[None])
-        labels = None
+        labels = [f"{seeds_mm[0].round(2).tolist()} (LPS mm, chosen automatically: give params.mra_seed)"]
     else:
         index = grid.lps_to_index(seeds_mm)
         outside = ~np.all((index > -0.5) & (index < np.asarray(grid.shape) - 0.5), axis=1)
@@ -237,7 +237,7 @@ def _segment_mra(
         labels = [f"{s.tolist()} (LPS mm)" for s in seeds_mm]
     pixels = mip.pixel_of_index(grid.lps_to_index(seeds_mm))
     region = grow_region(contrast=contrast, seeds_rc=pixels, settings=growth, field="params.mra_seed", seed_labels=labels)
-    return region, seeds_mm, labels is None
+    return region, seeds_mm, params.mra_seed is None
 
 
 def _segment_dsa(
@@ -252,7 +252,8 @@ def _segment_dsa(
     if auto:
         row, col = automatic_seed(image=contrast.image, pixel_mm=pixel_mm, settings=growth)
         seeds_uv = np.array([[col, row]], dtype=np.float64)
-    labels = [f"[u, v] {s.tolist()}" for s in seeds_uv]
+    note = f" (chosen automatically: give params.dsa_seed[{index}])" if auto else ""
+    labels = [f"[u, v] {s.tolist()}{note}" for s in seeds_uv]
     region = grow_region(
         contrast=contrast,
         seeds_rc=seeds_uv[:, ::-1],
