@@ -34,7 +34,7 @@ def _as_projection(matrix: np.ndarray) -> np.ndarray:
     return projection
 
 
-def camera_centre(projection: np.ndarray) -> np.ndarray:
+def camera_centre(*, projection: np.ndarray) -> np.ndarray:
     """(4,) homogeneous centre (the X-ray source, MRA LPS mm) of a 3×4 projection: its null vector."""
     _, _, vt = np.linalg.svd(_as_projection(projection))
     return vt[-1]
@@ -43,7 +43,7 @@ def camera_centre(projection: np.ndarray) -> np.ndarray:
 def fundamental_matrix(*, projection_1: np.ndarray, projection_2: np.ndarray) -> np.ndarray:
     """3×3 F with ``x₂ᵀ F x₁ = 0``: ``F = [e₂]ₓ P₂ P₁⁺``, ``e₂ = P₂ C₁`` (Hartley & Zisserman 9.2.2), scaled to unit norm."""
     p1, p2 = _as_projection(projection_1), _as_projection(projection_2)
-    epipole = p2 @ camera_centre(p1)
+    epipole = p2 @ camera_centre(projection=p1)
     cross = np.array([[0.0, -epipole[2], epipole[1]], [epipole[2], 0.0, -epipole[0]], [-epipole[1], epipole[0], 0.0]])
     fundamental = cross @ p2 @ np.linalg.pinv(p1)
     return fundamental / np.linalg.norm(fundamental)

@@ -37,7 +37,7 @@ def virtual_dsa(*, mra: sitk.Image, geometry: CArmGeometry, transform: np.ndarra
     return mip
 
 
-def grey(image: np.ndarray) -> np.ndarray:
+def grey(*, image: np.ndarray) -> np.ndarray:
     """uint8 grey levels of a 2D image in its 1–99.5 % percentile window."""
     values = np.asarray(image, dtype=np.float64)
     return to_uint8(values, window=percentile_window(values, percentiles=DISPLAY_PERCENTILES))
@@ -53,7 +53,7 @@ def transparency_overlay(*, dsa: np.ndarray, virtual: np.ndarray, opacity: float
     if not 0.0 <= opacity <= 1.0:
         msg = f"opacity must be in [0, 1], got {opacity}"
         raise ValueError(msg)
-    base = np.repeat(grey(dsa)[..., None].astype(np.float64), 3, axis=2)
+    base = np.repeat(grey(image=dsa)[..., None].astype(np.float64), 3, axis=2)
     low, high = float(np.median(virtual)), float(np.percentile(virtual, 99.5))
     weight = np.clip((np.asarray(virtual, dtype=np.float64) - low) / max(high - low, 1e-12), 0.0, 1.0)[..., None]
     red = np.array([255.0, 0.0, 0.0])
@@ -68,7 +68,7 @@ def contour_overlay(
     if len(masks) != len(colours):
         msg = f"need one colour per mask, got {len(masks)} masks and {len(colours)} colours"
         raise ValueError(msg)
-    rgb = np.repeat(grey(image)[..., None], 3, axis=2)
+    rgb = np.repeat(grey(image=image)[..., None], 3, axis=2)
     for mask, colour in zip(masks, colours, strict=True):
         region = np.asarray(mask, dtype=bool)
         if region.shape != image.shape:
