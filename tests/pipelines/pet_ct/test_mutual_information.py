@@ -151,3 +151,13 @@ def test_refine_and_nonrigid_passes(tmp_path: Path) -> None:
         u = np.array(field[field.TransformPhysicalPointToIndex(tuple(p))])
         assert np.all(np.abs(p + u - q) <= 2 * CT_VOXEL + np.asarray(field.GetSpacing()))
     assert not list(tmp_path.glob("deformationField.*"))
+
+
+@pytest.mark.parametrize(("transform", "metric"), [("similarity", "ncc"), ("affine", "msd")])
+def test_other_transforms_and_metrics(tmp_path: Path, transform: str, metric: str) -> None:
+    case = thesis_phantom(**SMALL, rotation_deg=(1.0, -2.0, 2.0), translation_mm=(1.0, 1.5, -1.0),
+                          z_offset_mm=2.0, rng=np.random.default_rng(10))
+    result = _register(case, tmp_path, transform=transform, metric=metric)
+    assert result.transform_type == transform
+    assert result.report["metric"]["name"] in {"AdvancedNormalizedCorrelation", "AdvancedMeanSquares"}
+    assert (_errors(case, result.matrix) <= 2 * CT_VOXEL).all()

@@ -253,8 +253,9 @@ def register(
 ) -> Registration:
     """Register PET (``moving``) to CT (``fixed``) by MI on binarised, hole-filled volumes.
 
-    ``fixed``/``moving`` are the uploaded inputs (their ``image`` is used). ``params`` is a ``PetCtParams`` (fields read: ``method``, ``scale``, ``thresholds``,
-    ``fill_holes``, ``fov_offset_mm``, ``transform``, ``metric``, ``refine``, ``nonrigid``).
+    ``fixed``/``moving`` are the uploaded inputs (their ``image`` is used). ``params`` is a
+    ``PetCtParams`` (fields read: ``method``, ``scale``, ``thresholds``, ``fill_holes``,
+    ``fov_offset_mm``, ``transform``, ``metric``, ``refine``, ``nonrigid``).
     Files are written only under ``workdir``. Returns the 4×4 fixed → moving matrix (LPS mm),
     its type, the step report and the artifacts.
     """
@@ -300,7 +301,7 @@ def register(
     pet_bin = binarise(image=moving_w, threshold=thresholds["pet"], which="pet")
     step("binarisation", 3, t, range="min-max to 0-255",
          thresholds={"ct": round(ct_bin.threshold, 3), "pet": round(pet_bin.threshold, 3)},
-         requested={k: v for k, v in thresholds.items()},
+         requested=dict(thresholds),
          foreground_fraction={"ct": round(ct_bin.foreground_fraction, 5), "pet": round(pet_bin.foreground_fraction, 5)})
 
     # 4. hole filling
