@@ -32,7 +32,9 @@ class AnnealingSettings:
     units of the energy (which lies in [0, 1]). ``max_points``: vessel points used (a random
     subset when the model has more). ``refine_sigma_px``: blur of the final local refinement
     (BFGS on the smooth energy, at most ``refine_iterations`` iterations; 0 turns it off).
-    Defaults were chosen by measurement on the vessel phantom (benchmarks/dsa_mra.py).
+    ``joint_sigmas_px``: with several views, view 0 is first registered alone over ``sigmas_px``
+    (a large depth error is found there first; in a second, lateral view it is a shift far beyond
+    the blur's reach), then all views together over these levels, then the polish. Defaults were chosen by measurement on the vessel phantom (benchmarks/dsa_mra.py).
     """
 
     sigmas_px: tuple[float, ...] = (24.0, 12.0, 6.0, 3.0)
@@ -44,6 +46,7 @@ class AnnealingSettings:
     max_points: int = 3000
     refine_sigma_px: float = 1.5
     refine_iterations: int = 60
+    joint_sigmas_px: tuple[float, ...] = (12.0, 6.0, 3.0)
 
     def __post_init__(self) -> None:
         sigmas = tuple(float(s) for s in self.sigmas_px)
@@ -57,6 +60,11 @@ class AnnealingSettings:
                 f"got {self.refine_sigma_px} and {self.refine_iterations}"
             )
             raise ValueError(msg)
+        joint = tuple(float(s) for s in self.joint_sigmas_px)
+        if min(joint, default=1.0) <= 0:
+            msg = f"joint_sigmas_px must be positive numbers, got {self.joint_sigmas_px}"
+            raise ValueError(msg)
+        object.__setattr__(self, "joint_sigmas_px", joint)
         for name in ("trajectories_per_level", "leapfrog_steps", "max_points"):
             if int(getattr(self, name)) < 1:
                 msg = f"{name} must be a positive integer, got {getattr(self, name)}"

@@ -6,8 +6,11 @@ initial_transform`` with params (tx, ty, tz mm, θ, φ, ψ degrees) about the C-
 ``center``, the weighted centroid of the vessel points at the initial pose (rotating about the
 object decouples rotation from translation). Coarse to fine over the blur σ of the DSA masks,
 Hybrid Simulated Annealing (``annealing.hybrid_annealing``) minimises the smooth energy
-``energy.SmoothEnergy``; a BFGS polish follows at ``settings.refine_sigma_px``; the binary energy of
-eq. (1) is reported per view at the end.
+``energy.SmoothEnergy``; a BFGS polish follows at ``settings.refine_sigma_px``. With several
+views this runs twice: view 0 alone (levels ``sigmas_px``, polish), then all views together
+(levels ``joint_sigmas_px``, polish) — measured on the two-view phantom, starting jointly lost
+the large depth errors of Table 1 (in a lateral second view they are shifts beyond any blur's
+reach). The binary energy of eq. (1) is reported per view at the end.
 
 Parameter scales: one HSA unit of a parameter moves the projected vessel by σ detector pixels
 (weighted RMS over the points) in the view where it moves most (:func:`pixel_sensitivity`). In
@@ -107,6 +110,20 @@ def pixel_sensitivity(*, points_carm: np.ndarray, weights: np.ndarray, center: n
     return np.maximum(sensitivity, 1e-9)
 
 
+def _polish(energy: SmoothEnergy, params: np.ndarray, scales: np.ndarray, iterations: int) -> tuple[np.ndarray, float]:
+    """BFGS on ``energy`` from ``params`` in units ``scales``; keeps the start if BFGS ends higher."""
+    start_value = energy(params)[0]
+
+    def scaled(y: np.ndarray) -> tuple[float, np.ndarray]:
+        value, gradient = energy(y * scales)
+        return value, gradient * scales
+
+    polished = optimize.minimize(scaled, params / scales, jac=True, method="BFGS", options={"maxiter": int(iterations)})
+    if polished.fun <= start_value:
+        return polished.x * scales, float(polished.fun)
+    return params, float(start_value)
+
+
 def register(
     *,
     vessel: VesselModel,
@@ -133,51 +150,57 @@ def register(
         points, weights = points[keep], weights[keep] * (len(points) / settings.max_points)
     carm = points @ initial[:3, :3].T + initial[:3, 3]
     center = np.average(carm, axis=0, weights=weights)
-    energy = SmoothEnergy(
-        points_mm=points,
-        weights=weights,
-        voxel_size_mm=vessel.voxel_size_mm,
-        reference=initial,
-        center=center,
-        relative_poses=[view.relative_pose for view in views],
-        geometries=[view.geometry for view in views],
-    )
-    sensitivity = pixel_sensitivity(points_carm=carm, weights=weights, center=center, views=views)
+    def energy_of(subset: list[View]) -> SmoothEnergy:
+        return SmoothEnergy(
+            points_mm=points,
+            weights=weights,
+            voxel_size_mm=vessel.voxel_size_mm,
+            reference=initial,
+            center=center,
+            relative_poses=[view.relative_pose for view in subset],
+            geometries=[view.geometry for view in subset],
+        )
+
+    # several views: view 0 alone over ``sigmas_px`` and its polish, then all views over ``joint_sigmas_px``
+    # and the polish (AnnealingSettings)
+    smooth = {"first": energy_of(views[:1]), "all": energy_of(views)}
+    sensitivities = {
+        "first": pixel_sensitivity(points_carm=carm, weights=weights, center=center, views=views[:1]),
+        "all": pixel_sensitivity(points_carm=carm, weights=weights, center=center, views=views),
+    }
+    # stages: (which views, HSA blur levels); each stage ends with the BFGS polish
+    stages = [("first", settings.sigmas_px)]
+    if len(views) > 1:
+        stages.append(("all", settings.joint_sigmas_px))
+    total = sum(len(levels) + 1 for _, levels in stages)
     params = np.zeros(6)
     history: list[tuple[float, float]] = []
-    levels = settings.sigmas_px
     value = float("nan")
-    for index, sigma in enumerate(levels):
-        energy.set_level([blurred_mask(mask=view.mask, sigma_px=sigma) for view in views])
-        result = hybrid_annealing(
-            energy=energy,
-            x0=params,
-            scales=sigma / sensitivity,
-            n_trajectories=settings.trajectories_per_level,
-            leapfrog_steps=settings.leapfrog_steps,
-            step_size=settings.step_size,
-            temperature_start=settings.temperature_start,
-            temperature_end=settings.temperature_end,
-            rng=rng,
-        )
-        params, value = result.x, result.energy
-        history.extend(result.history)
-        if progress is not None:
-            progress((index + 1) / (len(levels) + 1))
-    if settings.refine_iterations > 0:
-        energy.set_level([blurred_mask(mask=view.mask, sigma_px=settings.refine_sigma_px) for view in views])
-        value = energy(params)[0]
-        scales = settings.refine_sigma_px / sensitivity
-
-        def scaled(y: np.ndarray) -> tuple[float, np.ndarray]:
-            e, g = energy(y * scales)
-            return e, g * scales
-
-        polished = optimize.minimize(
-            scaled, params / scales, jac=True, method="BFGS", options={"maxiter": int(settings.refine_iterations)}
-        )
-        if polished.fun <= value:
-            params, value = polished.x * scales, float(polished.fun)
+    done = 0
+    for which, levels in stages:
+        subset = views[:1] if which == "first" else views
+        for sigma in levels:
+            smooth[which].set_level([blurred_mask(mask=view.mask, sigma_px=sigma) for view in subset])
+            result = hybrid_annealing(
+                energy=smooth[which],
+                x0=params,
+                scales=sigma / sensitivities[which],
+                n_trajectories=settings.trajectories_per_level,
+                leapfrog_steps=settings.leapfrog_steps,
+                step_size=settings.step_size,
+                temperature_start=settings.temperature_start,
+                temperature_end=settings.temperature_end,
+                rng=rng,
+            )
+            params, value = result.x, result.energy
+            history.extend(result.history)
+            done += 1
+            if progress is not None:
+                progress(done / (total + 1))
+        if settings.refine_iterations > 0:
+            smooth[which].set_level([blurred_mask(mask=view.mask, sigma_px=settings.refine_sigma_px) for view in subset])
+            params, value = _polish(smooth[which], params, settings.refine_sigma_px / sensitivities[which], settings.refine_iterations)
+        done += 1
     transform = rigid_matrix(params=params, center=center) @ initial
     view_transforms = [np.asarray(view.relative_pose, dtype=np.float64) @ transform for view in views]
     energies = [
@@ -194,7 +217,7 @@ def register(
         params=params,
         center=center,
         history=history,
-        n_evaluations=energy.n_evaluations,
+        n_evaluations=sum(e.n_evaluations for e in smooth.values()),
         seconds=time.perf_counter() - start,
         settings=asdict(settings),
         n_points=len(points),
