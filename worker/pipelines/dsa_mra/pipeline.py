@@ -22,7 +22,8 @@ Choices where the contract is silent:
 - *Two registration passes* (``segmentation.refine_selection``, default on): after the first
   registration every DSA selection is re-grown around the registered projection of the MRA vessel
   (:func:`region_growing.refine_to_projection`) and the pose is refined over the three finest
-  blur levels; the report lists both passes.
+  blur levels; the refined pose is kept only when its eq. (1) energy on the re-grown selections
+  is lower than the first pose's; the report lists the passes kept and that decision.
 - *Evaluation* (``params.evaluation``, needs ``params.markers``): A's Table 1 protocol
   (:func:`evaluation.evaluate`) from this job's registered pose as the gold standard, on the final
   DSA selections, one registration pass per start; ``evaluation_plot.png`` is its Fig. 5 plot.
@@ -51,6 +52,7 @@ from worker.imaging.carm import (
 from worker.imaging.fusion import write_png
 from worker.pipelines.base import Artifact, PipelineError, PipelineInput, PipelineResult, Progress
 from worker.pipelines.dsa_mra.extraction import extract_vessel, footprint
+from worker.pipelines.dsa_mra.energy import binary_energy
 from worker.pipelines.dsa_mra.evaluation import evaluate, evaluation_plot
 from worker.pipelines.dsa_mra.metrics import marker_report
 from worker.pipelines.dsa_mra.mip import Mip, VoxelGrid, closest_axis, maximum_intensity_projection
@@ -370,17 +372,20 @@ def _view_summary(
 def _register(
     *, vessel: Reconstruction, views: list[DsaView], segments: list[DsaSegment], params: DsaMraParams,
     growth: GrowthSettings, progress: Progress,
-) -> tuple[list[Registration], list[np.ndarray]]:
+) -> tuple[list[Registration], list[np.ndarray], dict[str, Any]]:
     """Register the vessel to the DSA selections; with ``refine_selection``, re-grow every selection
     around the registered projection (:func:`region_growing.refine_to_projection`) and refine the
-    pose over the three finest blur levels. Returns the passes and the masks of the last one."""
+    pose over the three finest blur levels. The refinement is kept only when its pose has a
+    smaller eq. (1) energy on the re-grown selections (summed over the views) than the first
+    pass' pose; otherwise the first pass and its selections stand. Returns the passes (the last
+    one is the result), the selections it was registered to and what the refinement did."""
     relative = relative_poses(transforms=[v.initial_transform for v in views])
     settings = params.optimizer.settings()
     rng = np.random.default_rng(params.optimizer.random_seed)
-    masks = [s.region.mask for s in segments]
+    first_masks = [s.region.mask for s in segments]
     span = 0.5 if growth.refine_selection else 0.6
 
-    def one_pass(start: np.ndarray, pass_settings, low: float, high: float) -> Registration:
+    def one_pass(start: np.ndarray, masks: list[np.ndarray], pass_settings, low: float, high: float) -> Registration:
         return register(
             vessel=vessel.model,
             views=[View(mask=m, geometry=v.geometry, relative_pose=r) for m, v, r in zip(masks, views, relative, strict=True)],
@@ -390,18 +395,32 @@ def _register(
             progress=lambda f: progress("register", low + (high - low) * f),
         )
 
-    passes = [one_pass(views[0].initial_transform, settings, 0.25, span)]
-    if growth.refine_selection:
-        refined = []
-        for segment, view, transform, mask in zip(segments, views, passes[0].view_transforms, masks, strict=True):
-            projection = binary_projection(vessel=vessel.model, geometry=view.geometry, transform=transform)
-            grown = refine_to_projection(
-                contrast=segment.contrast, projection=projection, seed_level=float(segment.region.levels.min()), settings=growth
-            )
-            refined.append(grown if grown.any() else mask)
-        masks = refined
-        passes.append(one_pass(passes[0].transform, replace(settings, sigmas_px=settings.sigmas_px[-3:]), span, 0.6))
-    return passes, masks
+    first = one_pass(views[0].initial_transform, first_masks, settings, 0.25, span)
+    if not growth.refine_selection:
+        return [first], first_masks, {"applied": False}
+    refined = []
+    for segment, view, transform, mask in zip(segments, views, first.view_transforms, first_masks, strict=True):
+        projection = binary_projection(vessel=vessel.model, geometry=view.geometry, transform=transform)
+        grown = refine_to_projection(
+            contrast=segment.contrast, projection=projection, seed_level=float(segment.region.levels.min()), settings=growth
+        )
+        refined.append(grown if grown.any() else mask)
+    second = one_pass(first.transform, refined, replace(settings, sigmas_px=settings.sigmas_px[-3:]), span, 0.6)
+    before = sum(
+        binary_energy(vessel=vessel.model, mask=m, geometry=v.geometry, transform=t)
+        for m, v, t in zip(refined, views, first.view_transforms, strict=True)
+    )
+    after = int(sum(second.energies))
+    note = {
+        "applied": True,
+        "accepted": after < before,
+        "energy_first_pose": int(before),
+        "energy_refined_pose": after,
+        "refined_pass_seconds": second.seconds,
+    }
+    if after < before:
+        return [first, second], refined, note
+    return [first], first_masks, note
 
 
 def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdir: Path) -> PipelineResult:
@@ -441,7 +460,9 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
             detail = f"the MRA vessel reconstruction is empty: {error}"
             raise PipelineError("empty-vessel", detail, field="params.reconstruction") from error
     with progress.stage("register", 0.25):
-        passes, masks = _register(vessel=vessel, views=views, segments=segments, params=params, growth=growth, progress=progress)
+        passes, masks, refinement = _register(
+            vessel=vessel, views=views, segments=segments, params=params, growth=growth, progress=progress
+        )
         registration = passes[-1]
         transforms = registration.view_transforms
         if params.markers is not None:
@@ -513,6 +534,7 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
                     }
                     for r in passes
                 ],
+                "selection_refinement": refinement,
                 "params_meaning": "per pass: (tx, ty, tz mm, θ, φ, ψ deg) about center_mm (view-0 C-arm) from the pass's start pose",
             },
         }
