@@ -94,6 +94,12 @@ def test_three_views_recover_a_moderate_perturbation_and_write_every_artifact(th
     fractions = [f for _, f in seen]
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
 
+    refinement = report["registration"]["selection_refinement"]
+    assert refinement["applied"] is True
+    assert len(report["registration"]["passes"]) == (2 if refinement["accepted"] else 1)
+    assert sum(v["energy"] for v in result.summary["views"]) == (
+        refinement["energy_refined_pose"] if refinement["accepted"] else sum(report["registration"]["passes"][0]["energies"])
+    )
     assert len(result.summary["views"]) == 3
     for view, entry in zip(case.views, result.summary["views"], strict=True):
         transform = np.asarray(entry["transform"])
