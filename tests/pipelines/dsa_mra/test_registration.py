@@ -116,3 +116,11 @@ def test_evaluation_protocol_reports_success_and_plots(case, tmp_path):
     assert row["successes"] == 2 and row["mean_rms_success_mm"] < 1.0
     png = evaluation_plot(result, path=tmp_path / "fig5.png")
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and (tmp_path / "fig5.png").read_bytes() == png
+
+
+def test_bad_relative_pose_is_refused(case):
+    view = _views(case, 1)[0]
+    bad = View(mask=view.mask, geometry=view.geometry, relative_pose=np.eye(3))
+    with pytest.raises(ValueError, match="relative_pose"):
+        register(vessel=true_vessel_model(case), views=[bad], initial_transform=case.views[0].transform_true,
+                 settings=AnnealingSettings(), rng=np.random.default_rng(0))

@@ -33,7 +33,7 @@ from scipy import ndimage
 import worker.kernels  # noqa: F401  (sets NUMBA_CACHE_DIR before the kernels compile)
 from worker.imaging.carm import CArmGeometry
 from worker.kernels import projection as kernels
-from worker.pipelines.dsa_mra.projection import splat_into
+from worker.pipelines.dsa_mra.projection import footprint_half_extent, splat_into
 from worker.pipelines.dsa_mra.vessel_model import VesselModel
 
 TRUNCATE = 3.0  # Gaussian support in σ: the blur is its own adjoint, so the gradient stays exact
@@ -159,7 +159,8 @@ class SmoothEnergy:
         )
         self._weights = np.ascontiguousarray(weights, dtype=np.float64)
         self._relative = [np.asarray(pose, dtype=np.float64) for pose in relative_poses]
-        self._half_voxel = 0.5 * np.asarray(voxel_size_mm, dtype=np.float64)
+        self._voxel_size = np.asarray(voxel_size_mm, dtype=np.float64)
+        self._half_voxel = 0.5 * self._voxel_size
         self._reference_rot = reference[:3, :3]
         self._intrinsics = []
         for geometry in geometries:
@@ -188,7 +189,7 @@ class SmoothEnergy:
             view_drot = np.einsum("ij,kjl->kil", rel_rot, drot)
             # footprint half extents along C-arm x, y of the voxel box: Σ_k |M[a, k]|·h_k, M = rotation from MRA axes
             to_view = view_rot @ self._reference_rot
-            half_x, half_y = np.abs(to_view[:2]) @ self._half_voxel
+            half_x, half_y, _ = footprint_half_extent(voxel_size_mm=self._voxel_size, transform=to_view)
             d_half = np.sign(to_view[:2])[None] * np.einsum("kij,jl->kil", view_drot[:, :2], self._reference_rot)
             d_half = d_half @ self._half_voxel  # (3 angles, 2 axes) per radian
             pose = (

@@ -21,7 +21,8 @@ def _intrinsics(geometry: CArmGeometry) -> tuple[float, float, float, float]:
 
 
 def footprint_half_extent(*, voxel_size_mm: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    """(3,) half extents (mm) along the C-arm x, y, z axes of one MRA voxel box seen through ``transform``.
+    """(3,) half extents (mm) along the C-arm x, y, z axes of one MRA voxel box seen through ``transform``
+    (4×4 MRA → C-arm, or just its 3×3 rotation).
 
     The voxel box has half sizes ``voxel_size_mm / 2`` along the MRA axes (the model's points are
     in LPS, the MRA grid axes are assumed aligned with LPS up to a rotation absorbed by

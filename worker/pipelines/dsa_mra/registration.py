@@ -78,6 +78,10 @@ def _validate(vessel: VesselModel, views: list[View], initial_transform: np.ndar
         if not np.asarray(view.mask).any():
             msg = f"view {index}: the DSA vessel mask is empty, got 0 pixels"
             raise ValueError(msg)
+        relative = np.asarray(view.relative_pose, dtype=np.float64)
+        if relative.shape != (4, 4) or not np.all(np.isfinite(relative)):
+            msg = f"view {index}: relative_pose must be a finite 4x4 matrix, got shape {relative.shape}"
+            raise ValueError(msg)
     matrix = np.asarray(initial_transform, dtype=np.float64)
     if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
         msg = f"initial_transform must be a finite 4x4 matrix, got shape {matrix.shape}"
