@@ -1,7 +1,9 @@
 """Benchmark of the dsa-mra registration (Table 1 protocol) beside an intensity-based DRR baseline.
 
 Usage: ``python benchmarks/dsa_mra.py [--trees 10] [--starts 20] [--baseline-starts 2]
-[--levels 1 2 3 4] [--seed 100] [--json out.json] [--plot fig5.png]``
+[--levels 1 2 3 4] [--seed 100] [--json out.json] [--plot fig5.png]``; runs over different seed
+ranges (e.g. two processes, ``--seed 100 --trees 5`` and ``--seed 105 --trees 5``) are merged
+with ``--report a.json b.json``.
 
 For each random vessel-tree phantom (``tests.phantoms.vessels.vessel_case``: 128×128×96 MRA at
 0.8 mm, one 512×512 DSA at 0.3 mm, SID 1000 mm, source–isocentre 750 mm, 8 markers):
@@ -143,7 +145,11 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=100)
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--plot", type=Path, default=None)
+    parser.add_argument("--report", type=Path, nargs="+", default=None, help="only merge and report saved --json files")
     args = parser.parse_args()
+    if args.report is not None:
+        report_saved(args.report, args.plot)
+        return
 
     settings = AnnealingSettings()
     print("settings:", json.dumps(asdict(settings)))
@@ -192,11 +198,21 @@ def main() -> None:
             flush=True,
         )
 
-    print(f"\n{args.trees} trees, {args.starts} starts/level (ours), {args.baseline_starts} starts/level (baseline)")
+        if args.json is not None:  # after every tree, so a long run can be stopped and still reported
+            args.json.write_text(json.dumps({"settings": asdict(settings), "numba": kernels, "points": points,
+                                             "ours": ours, "baseline": base}, indent=1))
+    report(ours=ours, base=base, points=points, plot=args.plot)
+
+
+def report(*, ours: dict, base: dict, points: list[int], plot: Path | None) -> None:
+    """Print the per-level table (and write the Fig. 5 plot) from result rows keyed by level."""
+    levels = sorted(ours)
+    trees = len({r["tree"] for rows in ours.values() for r in rows})
+    print(f"\n{trees} trees; registrations per level: ours {len(ours[levels[0]])}, baseline {len(base[levels[0]])}")
     print("times: wall s (CPU s) per registration; the ratio is baseline / ours on wall time (CPU ratio in brackets)")
     print("level  range        | ours: success  RMS(succ) mm  s/reg        | baseline: success  RMS(succ) mm  s/reg          | time ratio")
     summary = {}
-    for level in args.levels:
+    for level in levels:
         mine, theirs = summarise(ours[level]), summarise(base[level])
         ratio = theirs["mean_seconds"] / mine["mean_seconds"] if base[level] else float("nan")
         cpu_ratio = theirs["mean_cpu_seconds"] / mine["mean_cpu_seconds"] if base[level] else float("nan")
@@ -208,18 +224,27 @@ def main() -> None:
             return f"{100 * s['success_rate']:6.1f}%   {mean:>8}    {s['mean_seconds']:6.2f} ({s['mean_cpu_seconds']:5.2f})"
 
         print(f"  {level}    ±{depth:3.0f}mm ±{angle:2.0f}° | {fmt(mine)}  | {fmt(theirs)}  | {ratio:6.1f}× ({cpu_ratio:.1f}×)")
-    every = [r for level in args.levels for r in ours[level]]
+    every = [r for level in levels for r in ours[level]]
     print(f"ours overall: {summarise(every)}; vessel voxels per tree: min {min(points)}, max {max(points)}")
     print(f"ours worst RMS: {sorted(r['rms'] for r in every)[-5:]}")
-    if args.json is not None:
-        args.json.write_text(json.dumps({"settings": asdict(settings), "numba": kernels, "summary": summary,
-                                         "ours": ours, "baseline": base}, indent=1))
-    if args.plot is not None:
+    if plot is not None:
         evaluation_plot(
             {"levels": [{"level": lv, "success_rate": summary[lv]["ours"]["success_rate"],
-                         "mean_rms_success_mm": summary[lv]["ours"]["mean_rms_success_mm"]} for lv in args.levels]},
-            path=args.plot,
+                         "mean_rms_success_mm": summary[lv]["ours"]["mean_rms_success_mm"]} for lv in levels]},
+            path=plot,
         )
+
+
+def report_saved(paths: list[Path], plot: Path | None) -> None:
+    """Merge the JSON files of several runs (different ``--seed`` ranges) and print their joint table."""
+    ours, base, points = {}, {}, []
+    for offset, path in enumerate(paths):
+        saved = json.loads(path.read_text())
+        points += saved["points"]
+        for key, store in (("ours", ours), ("baseline", base)):
+            for level, rows in saved[key].items():
+                store.setdefault(int(level), []).extend({**r, "tree": (offset, r["tree"])} for r in rows)
+    report(ours=ours, base=base, points=points, plot=plot)
 
 
 if __name__ == "__main__":
