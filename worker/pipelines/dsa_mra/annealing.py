@@ -34,7 +34,15 @@ class AnnealingSettings:
     (BFGS on the smooth energy, at most ``refine_iterations`` iterations; 0 turns it off).
     ``joint_sigmas_px``: with several views, view 0 is first registered alone over ``sigmas_px``
     (a large depth error is found there first; in a second, lateral view it is a shift far beyond
-    the blur's reach), then all views together over these levels, then the polish. Defaults were chosen by measurement on the vessel phantom (benchmarks/dsa_mra.py).
+    the blur's reach), then all views together over these levels, then the polish.
+
+    Defaults, measured on the 512×512 vessel phantom (3 trees × 4 Table 1 starts per level, one
+    view, CPU seconds per registration on a shared 2-core machine): 20 trajectories and 30 BFGS
+    iterations: 100 % success, mean RMS 0.33–0.39 mm, 0.78 s; 12 trajectories and 60
+    iterations: 100 %, 0.24–0.31 mm, 0.73 s (chosen); 2000 instead of 3000 points with 20
+    iterations: 100 %, 0.41–0.77 mm, 0.64 s. σ from 24 px (≈ 5 mm at the object) captured every
+    level-4 start tried; a fifth level at 1.5 px cost 0.3 s for no gain over the polish there.
+    The temperatures span the energy differences between nearby poses (~10⁻²…10⁻⁴).
     """
 
     sigmas_px: tuple[float, ...] = (24.0, 12.0, 6.0, 3.0)

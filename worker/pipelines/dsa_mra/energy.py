@@ -36,13 +36,26 @@ from worker.kernels import projection as kernels
 from worker.pipelines.dsa_mra.projection import footprint_half_extent, splat_into
 from worker.pipelines.dsa_mra.vessel_model import VesselModel
 
-TRUNCATE = 3.0  # Gaussian support in σ: the blur is its own adjoint, so the gradient stays exact
+# How the constants were chosen (measured on tests.phantoms.vessels cases, December 2026):
+# TRUNCATE: 3σ rather than scipy's 4σ cuts the blur time by about a quarter; the blur stays
+#   symmetric, so it is its own adjoint and the analytic gradient matched central differences
+#   to 4 significant digits.
+# SATURATION: with the one-sided point score first tried, moving the vessel away from the source
+#   was rewarded (a start at the true pose drifted 150 mm in depth); with the soft binary
+#   projection and κ = 1, 2, 3, 5, a polish started at the truth of 4 trees moved in depth by
+#   (−1.9, −3.7, −20.6, −0.6), (−0.6, 2.8, −9.6, −0.3), (0.1, 5.8, −8.6, −0.1),
+#   (0.8, 4.9, −3.7, −0.1) mm: κ = 3 keeps one voxel's footprint 95 % opaque, between those.
+# CROP_*: windowing the fine levels changed no result of a 16-run check (same RMS to 3 digits)
+#   and made a σ = 1.5 px evaluation several times cheaper; 48 px ≈ 11 mm at the object is far
+#   more than the fine levels ever move. LOST_WEIGHT: a projection entirely off the mask costs
+#   E ≈ 1 + Σ(G*P')²/Σ(G*P)² ≈ 2 when |P'| ≈ |P|, i.e. about 1 per unit of its share.
+TRUNCATE = 3.0  # Gaussian support in σ
 SATURATION = 3.0  # κ of the soft projection 1 − exp(−κ·D)
 
 
 CROP_MAX_FACTOR = 2  # levels on grids this fine work in a window around the DSA mask only
-CROP_MARGIN_PX = 48  # … widened by max(48, 4σ) detector pixels (≈ 11 mm at the object)
-LOST_WEIGHT = 1.0  # energy of the projection falling outside that window, per unit fraction of its area
+CROP_MARGIN_PX = 48  # … widened by max(48, 4σ) detector pixels
+LOST_WEIGHT = 1.0  # energy of the projection falling outside the grid, per unit fraction of its area
 
 
 @dataclass(frozen=True)
