@@ -108,6 +108,7 @@ def run(args: argparse.Namespace) -> None:
         else:
             inputs = {"mra": load(args.mra, 0), "dsa": [load(p, i + 1) for i, p in enumerate(args.dsa)]}
         model = spec.load_params_model().model_validate(params)
+        (scratch / "out").mkdir()
         result = spec.load_run()(inputs, model, Progress(report), scratch / "out")
         report("done", 1.0)
         out.mkdir(parents=True, exist_ok=True)

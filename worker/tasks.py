@@ -120,8 +120,10 @@ def run_job(**payload: Any) -> None:
         progress("loading", 0.0)
         inputs = _load_inputs(ctx, job_id, inputs_json)
         os.chdir(workdir)  # anything that writes into the working directory (elastix) writes into scratch
+        out = workdir / "out"
+        out.mkdir()
         with contextlib.redirect_stdout(console):
-            outcome = spec.load_run()(inputs, params, progress, workdir / "out")
+            outcome = spec.load_run()(inputs, params, progress, out)
         progress("storing", 0.99)
         stored = ctx.store.put_job_artifacts(job_id, [(a.name, a.path, a.media_type) for a in outcome.artifacts])
         with session_scope(ctx.sessionmaker) as session:

@@ -80,6 +80,19 @@ def _resolve_inputs(body: JobCreate, session, tenant: str) -> tuple[dict[str, An
     return dict(body.inputs), links
 
 
+def _check_view_geometry(body: JobCreate, session, tenant: str) -> None:
+    """Each DSA view needs its geometry from DICOM XA/XRF tags or from ``params.geometry``."""
+    if body.pipeline != "dsa-mra" or body.params.get("geometry"):
+        return
+    for index, image_id in enumerate(body.inputs.get("dsa") or []):
+        carm = (image_rows.get(session, tenant, image_id).meta or {}).get("carm") or {}
+        missing = [tag for key, tag in (("source_detector_mm", "DistanceSourceToDetector (0018,1110)"),
+                                        ("imager_pixel_spacing", "ImagerPixelSpacing (0018,1164)")) if carm.get(key) is None]
+        if missing:
+            reason = f"view {index} has no {' and no '.join(missing)}; give params.geometry (one entry per view)"
+            raise ProblemError(422, "missing-geometry", reason, errors=[{"field": f"params.geometry[{index}]", "reason": reason}])
+
+
 def _validate_params(body: JobCreate) -> dict[str, Any]:
     model = PIPELINES[body.pipeline].load_params_model()
     try:
@@ -115,6 +128,7 @@ def create_job(
     """Queue a registration job. The same ``Idempotency-Key`` with the same body returns the same job."""
     inputs, links = _resolve_inputs(body, session, tenant)
     params = _validate_params(body)
+    _check_view_geometry(body, session, tenant)
     if body.callback_url is not None:
         _check_callback(body.callback_url, settings)
     canonical = json.dumps(body.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
