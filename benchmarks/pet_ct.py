@@ -19,6 +19,28 @@ given as ``fov_offset_mm``; 8 validation points inside chamber C2):
 
 Prints one row per case, then a summary per size with the ratios ours / baseline. Settings used
 are printed first (``MiSettings`` defaults of ``worker.pipelines.pet_ct.mutual_information``).
+
+Recorded run (2026-12-13, commit 6739ef2, ``--cases 20 --size half full --jobs 3``, seeds
+1000–1019, thresholds 18/20; settings: working grid 0.5 mm, pyramid shrink (2, 1), 150 + 150
+iterations, 5000 random coordinates, 32 bins, B-spline order 1, 1.5 mm sampling band, refine 150
+iterations; 2-core machine shared with other jobs, load average 5–7, so times are inflated):
+
+========================  =========================  =========================  ==================
+size / method             TRE mean of means (mm)     worst case mean / max      time mean (s)
+========================  =========================  =========================  ==================
+half  mi-3d (masks)       0.124                      0.197 / 0.279 (20/20 ok)   3.1 (0.45× base)
+half  mi-3d + refine      0.042                      0.084 / 0.102 (20/20 ok)   4.1 (0.61× base)
+half  elastix default     0.043                      0.065 / 0.091              6.8
+full  mi-3d (masks)       0.124                      0.261 / 0.338 (19/20 ok)   2.4 (0.075× base)
+full  mi-3d + refine      0.044                      0.085 / 0.107 (20/20 ok)   3.1 (0.095× base)
+full  elastix default     0.052                      0.103 / 0.120              32.5
+========================  =========================  =========================  ==================
+
+mi-slice: in-plane error on the central slice 0.228 mm (half) / 0.221 mm (full), max 0.437 mm;
+the z error it leaves is the case's own residual z shift (mean 2.0 mm, max 3.9 mm). Whole job
+(default params, 3 cases): half 14.9 s, full 70.7 s — at full size the ``resample`` stage
+(cubic B-spline onto the 600×600×300 CT grid and writing ``pet_on_ct.nii.gz``) took 57–62 s of it,
+the ``register`` stage 3–4 s.
 """
 
 from __future__ import annotations

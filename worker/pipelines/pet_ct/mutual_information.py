@@ -55,6 +55,13 @@ _PROGRESS_SPAN = (0.05, 0.6)
 class MiSettings:
     """Tuning of the elastix runs (chosen by measurement with benchmarks/pet_ct.py; see its docstring).
 
+    Measured on phantom 2 (masks only, mean TRE / elastix seconds): a 0.25 mm working grid with
+    three resolutions (4, 2, 1) × 200 iterations and 2000 samples gave 0.215 mm on 6 half-size
+    cases; 5000 samples 0.095 mm (full size: 0.107 mm, 10 s per register() call); a 0.5 mm grid
+    with (2, 1) × 150 iterations and 5000 samples about the same accuracy with the sampling band
+    below, in 2–4 s at full size. ``refine: "intensity"`` on the 0.5 mm grid brought the mean
+    TRE to ≈ 0.04 mm for ≈ 1 s more.
+
     ``working_spacing_mm``: target voxel size of the working grid (mm); ``shrink`` the pyramid
     shrink factor per resolution (coarse first, per axis the same); ``iterations`` per resolution;
     ``samples`` random coordinates per iteration; ``bins`` Mattes histogram bins;
