@@ -40,7 +40,9 @@ class AnnealingSettings:
     view, CPU seconds per registration on a shared 2-core machine): 20 trajectories and 30 BFGS
     iterations: 100 % success, mean RMS 0.33–0.39 mm, 0.78 s; 12 trajectories and 60
     iterations: 100 %, 0.24–0.31 mm, 0.73 s (chosen); 2000 instead of 3000 points with 20
-    iterations: 100 %, 0.41–0.77 mm, 0.64 s. σ from 24 px (≈ 5 mm at the object) captured every
+    iterations: 100 %, 0.41–0.77 mm, 0.64 s; with the chosen defaults on 2 other trees × 3 starts,
+    max_points 1500 / 3000 / all (3–6 thousand): 100 % each, mean RMS per level 0.26–0.46 /
+    0.29–0.41 / 0.35–0.37 mm, 0.56 / 0.67 / 0.78 s — subsampling to 3000 costs no accuracy. σ from 24 px (≈ 5 mm at the object) captured every
     level-4 start tried; a fifth level at 1.5 px cost 0.3 s for no gain over the polish there.
     The temperatures span the energy differences between nearby poses (~10⁻²…10⁻⁴).
     """
