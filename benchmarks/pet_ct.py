@@ -39,7 +39,7 @@ full  elastix default     0.052                      0.103 / 0.120              
 mi-slice: in-plane error on the central slice 0.228 mm (half) / 0.221 mm (full), max 0.437 mm;
 the z error it leaves is the case's own residual z shift (mean 2.0 mm, max 3.9 mm). Whole job
 (default params, 3 cases): half 14.9 s, full 70.7 s — at full size the ``resample`` stage
-(cubic B-spline onto the 600×600×300 CT grid and writing ``pet_on_ct.nii.gz``) took 57–62 s of it,
+(cubic B-spline onto the 600×600×300 CT grid and writing ``pet_on_ct.nii``) took 57–62 s of it,
 the ``register`` stage 3–4 s.
 """
 

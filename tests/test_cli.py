@@ -33,7 +33,7 @@ def test_run_pet_ct_landmarks(tmp_path):
     assert np.abs(np.array(result["transform"]["matrix"]) - pair.matrix).max() < 1e-6
     for name in result["artifacts"]:
         assert (out / name).is_file(), name
-    resampled = sitk.ReadImage(str(out / "pet_on_ct.nii.gz"))
+    resampled = sitk.ReadImage(str(out / "pet_on_ct.nii"))
     assert resampled.GetSize() == pair.ct.GetSize()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["ct.nii.gz", "pet.nii.gz", "landmarks.json", "params.json", "out"])
 

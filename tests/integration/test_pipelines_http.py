@@ -67,7 +67,7 @@ def test_mi_3d_job_on_dicom_series(embedded_stack, tmp_path):
     assert {"MD_x", "MD_y", "MD_z", "MDE_xy", "mean_3d_mm", "max_3d_mm"} <= set(validation)
     assert validation["max_3d_mm"] < 2 * voxel
     files = _decode_all(client, job["id"])
-    for name in ("transform.json", "transform.tfm", "TransformParameters.txt", "pet_on_ct.nii.gz", "mask_ct.png",
+    for name in ("transform.json", "transform.tfm", "TransformParameters.txt", "pet_on_ct.nii", "mask_ct.png",
                  "mask_pet.png", "metric_plot.png", "registration.dcm", "pet_on_ct_dicom.zip", "fusion_montage_sc.dcm"):
         assert name in files, name
     reg = pydicom.dcmread(io.BytesIO(files["registration.dcm"]))

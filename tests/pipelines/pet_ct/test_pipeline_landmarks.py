@@ -28,7 +28,7 @@ CYLINDER_HALF_LENGTH_MM = 10.0
 ARTIFACTS = [
     "transform.json",
     "transform.tfm",
-    "pet_on_ct.nii.gz",
+    "pet_on_ct.nii",
     "fusion_axial.png",
     "fusion_coronal.png",
     "fusion_sagittal.png",
@@ -142,7 +142,7 @@ def test_every_artifact_exists_and_decodes(finished):
         assert artifact.path.is_file()
         assert artifact.path.parent == finished.workdir
     ct = finished.inputs["fixed"].image
-    resampled = sitk.ReadImage(str(artifacts["pet_on_ct.nii.gz"].path))
+    resampled = sitk.ReadImage(str(artifacts["pet_on_ct.nii"].path))
     assert resampled.GetSize() == ct.GetSize()
     assert resampled.GetSpacing() == pytest.approx(ct.GetSpacing())
     assert resampled.GetOrigin() == pytest.approx(ct.GetOrigin())
@@ -162,7 +162,7 @@ def test_every_artifact_exists_and_decodes(finished):
 
 
 def test_pet_on_ct_puts_each_hot_sphere_on_its_ct_position(finished):
-    resampled = sitk.ReadImage(str(finished.workdir / "pet_on_ct.nii.gz"))
+    resampled = sitk.ReadImage(str(finished.workdir / "pet_on_ct.nii"))
     values = sitk.GetArrayFromImage(resampled).ravel()
     points = _grid(resampled.GetSize(), resampled.GetSpacing(), resampled.GetOrigin())
     for centre in SPHERES_MM:
@@ -258,7 +258,7 @@ def test_cancellation_at_a_stage_boundary_stops_the_run(tmp_path):
     truth = _truth()
     with pytest.raises(Cancelled):
         run(_phantom(truth), _params(truth), Progress(report), tmp_path)
-    assert (tmp_path / "pet_on_ct.nii.gz").is_file()
+    assert (tmp_path / "pet_on_ct.nii").is_file()
     assert not (tmp_path / "report.json").exists()
 
 

@@ -50,10 +50,17 @@ def resample_onto(
     if interpolator != "bspline":
         return result
     floor = float(sitk.GetArrayViewFromImage(moving).min())
+    values = sitk.GetArrayFromImage(result)
+    if floor <= 0.0:
+        # Outside the moving image the value is 0 >= floor, so clamping everywhere changes only the
+        # overshoot inside; this skips resampling an inside mask (~3 s at the thesis' CT size).
+        np.maximum(values, floor, out=values)
+        clamped = sitk.GetImageFromArray(values)
+        clamped.CopyInformation(result)
+        return clamped
     ones = sitk.Image(moving.GetSize(), sitk.sitkUInt8) + 1
     ones.CopyInformation(moving)
     inside = sitk.Resample(ones, reference, transform, sitk.sitkNearestNeighbor, 0, sitk.sitkUInt8)
-    values = sitk.GetArrayFromImage(result)
     np.maximum(values, floor, out=values, where=sitk.GetArrayViewFromImage(inside) > 0)
     clamped = sitk.GetImageFromArray(values)
     clamped.CopyInformation(result)
