@@ -120,7 +120,7 @@ def main() -> None:
               f"{'base mean':>9} {'max':>6} {'s':>5} | {'slice xy':>8} {'|dz|':>6} | job s", flush=True)
         for i in range(args.cases):
             case = thesis_phantom(**SIZES[size], rng=np.random.default_rng(args.seed + i))
-            params = PetCtParams(fov_offset_mm=case.fov_offset_mm, thresholds=thresholds)
+            params = PetCtParams(fov_offset_mm=case.fov_offset_mm, thresholds=thresholds, refine="none")
             inputs = {"fixed": as_input(case.ct, modality="CT"), "moving": as_input(case.pet, modality="PT")}
             with tempfile.TemporaryDirectory(prefix="bench-petct-") as tmp:
                 tmp = Path(tmp)
@@ -135,7 +135,7 @@ def main() -> None:
                 if i < args.jobs:
                     progress = Progress()
                     start = time.perf_counter()
-                    run(inputs, params, progress, tmp / "job")
+                    run(inputs, params.model_copy(update={"refine": "intensity"}), progress, tmp / "job")
                     jobs.append((time.perf_counter() - start, dict(progress.stage_seconds)))
                     job = f"{jobs[-1][0]:.1f} " + str({k: round(v, 1) for k, v in jobs[-1][1].items()})
             rows.append((ours["mean_3d_mm"], ours["max_3d_mm"], ours_s, refined["mean_3d_mm"], refined["max_3d_mm"],

@@ -270,7 +270,8 @@ def register(
     workdir = Path(workdir)
     fixed_img, moving_img = fixed.image, moving.image
     method = params.method
-    transform, metric, refine, nonrigid = params.transform, params.metric, params.refine, params.nonrigid
+    transform, metric, nonrigid = params.transform, params.metric, params.nonrigid
+    refine = params.refine if method == "mi-3d" else "none"  # mi-slice is one 2D rigid pass
     steps: list[dict[str, Any]] = []
     lo, hi = _PROGRESS_SPAN
 
@@ -351,7 +352,7 @@ def register(
             # on the images of the last linear pass, with a bending-energy penalty: binary masks say
             # nothing about the interior, and an unpenalised B-spline drifts there
             images = (fixed_w, moving_w) if refine == "intensity" else (fixed_reg, moving_reg)
-            bmap = parameter_map(dimension=3, transform="rigid", metric="mi" if refine else metric,
+            bmap = parameter_map(dimension=3, transform="rigid", metric="mi" if refine == "intensity" else metric,
                                  settings=settings, shrink=(2, 1), iterations=(settings.nonrigid_iterations,) * 2)
             bmap.update({"Registration": "MultiMetricMultiResolutionRegistration",
                          "Metric": [bmap["Metric"], "TransformBendingEnergyPenalty"],

@@ -135,14 +135,18 @@ class PetCtParams(_Frozen):
     transform: Literal["rigid", "similarity", "affine"] = "rigid"
     #: Similarity metric on the binarised volumes: Mattes MI, normalised correlation, mean squares.
     metric: Literal["mi", "ncc", "msd"] = "mi"
-    #: ``"intensity"``: a last rigid MI pass on the (working-grid) original intensities.
-    refine: Literal["intensity"] | None = None
+    #: ``"intensity"`` (default for ``mi-3d``): a last rigid MI pass on the working-grid original
+    #: intensities, after the thesis' pass on the masks; ``"none"``: masks only, as in the thesis.
+    #: Default on because it is what beats elastix's default rigid registration on accuracy
+    #: (benchmarks/pet_ct.py: full size mean TRE 0.044 vs 0.124 mm masks-only, +0.7 s).
+    refine: Literal["intensity", "none"] = "intensity"
     #: A final B-spline step; the 4×4 is then the linear part and the field is an artifact.
     nonrigid: bool = False
 
     @model_validator(mode="after")
     def _slice_is_rigid_2d(self) -> PetCtParams:
-        if self.method == "mi-slice" and (self.transform != "rigid" or self.refine or self.nonrigid):
+        refine_asked = "refine" in self.model_fields_set and self.refine == "intensity"
+        if self.method == "mi-slice" and (self.transform != "rigid" or refine_asked or self.nonrigid):
             msg = (
                 "mi-slice registers a 2D rigid transform on the central slice; transform must be 'rigid' "
                 f"without refine or nonrigid, got transform={self.transform!r}, refine={self.refine!r}, "
