@@ -108,6 +108,7 @@ def write_dicom_series(
     direction: np.ndarray | None = None,
     series_uid: str | None = None,
     study_uid: str | None = None,
+    frame_uid: str | None = None,
     transfer_syntax: UID = ExplicitVRLittleEndian,
     rescale_slope: float = 1.0,
     rescale_intercept: float = 0.0,
@@ -133,7 +134,7 @@ def write_dicom_series(
     directory.mkdir(parents=True, exist_ok=True)
     series_uid = series_uid or generate_uid()
     study_uid = study_uid or generate_uid()
-    frame_of_reference = generate_uid()
+    frame_of_reference = frame_uid or generate_uid()
     paths = []
     for k in range(volume.shape[0]):
         ds = _base_dataset(

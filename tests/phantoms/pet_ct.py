@@ -258,50 +258,20 @@ def as_input(image: sitk.Image, *, modality: str) -> PipelineInput:
 
 
 def write_dicom_series(
-    image: sitk.Image, directory: Path, *, modality: str, study_uid: str, frame_uid: str, patient_id: str = "PHANTOM2"
+    image: sitk.Image, directory: Path, *, modality: str, study_uid: str, frame_uid: str
 ) -> list[Path]:
-    """Write a 3D image as a CT or PT DICOM series (one file per axial slice), sorted by position.
+    """Write a 3D phantom image as a CT or PT DICOM series (one file per axial slice, identity direction).
 
     CT values are stored as int16 HU; PT values as uint16 with a series RescaleSlope.
     """
-    from pydicom.dataset import Dataset, FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+    from tests.phantoms import dicom
 
-    sop_class = {"CT": "1.2.840.10008.5.1.4.1.1.2", "PT": "1.2.840.10008.5.1.4.1.1.128"}[modality]
-    directory.mkdir(parents=True, exist_ok=True)
     arr = sitk.GetArrayFromImage(image).astype(np.float64)
     if modality == "CT":
-        stored, slope, signed = np.round(arr).astype(np.int16), 1.0, 1
+        stored, slope = np.round(arr).astype(np.int16), 1.0
     else:
         slope = max(float(arr.max()), 1e-12) / 65535.0
-        stored, signed = np.round(np.clip(arr, 0, None) / slope).astype(np.uint16), 0
-    series_uid = generate_uid()
-    spacing = image.GetSpacing()
-    paths = []
-    for k in range(stored.shape[0]):
-        meta = FileMetaDataset()
-        meta.MediaStorageSOPClassUID = sop_class
-        meta.MediaStorageSOPInstanceUID = generate_uid()
-        meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds = Dataset()
-        ds.file_meta = meta
-        ds.SOPClassUID, ds.SOPInstanceUID = sop_class, meta.MediaStorageSOPInstanceUID
-        ds.PatientName, ds.PatientID = "Phantom^Two", patient_id
-        ds.StudyInstanceUID, ds.SeriesInstanceUID, ds.FrameOfReferenceUID = study_uid, series_uid, frame_uid
-        ds.Modality, ds.SeriesNumber, ds.InstanceNumber = modality, 1 if modality == "CT" else 2, k + 1
-        ds.ImagePositionPatient = [float(v) for v in image.TransformIndexToPhysicalPoint((0, 0, k))]
-        ds.ImageOrientationPatient = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
-        ds.PixelSpacing = [float(spacing[1]), float(spacing[0])]
-        ds.SliceThickness = float(spacing[2])
-        ds.Rows, ds.Columns = stored.shape[1], stored.shape[2]
-        ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
-        ds.BitsAllocated = ds.BitsStored = 16
-        ds.HighBit, ds.PixelRepresentation = 15, signed
-        ds.RescaleSlope, ds.RescaleIntercept = f"{slope:.10g}", "0"
-        if modality == "PT":
-            ds.Units = "BQML"
-        ds.PixelData = stored[k].tobytes()
-        path = directory / f"{modality}{k + 1:04d}.dcm"
-        ds.save_as(path, enforce_file_format=True)
-        paths.append(path)
-    return paths
+        stored = np.round(np.clip(arr, 0, None) / slope).astype(np.uint16)
+    return dicom.write_dicom_series(stored, directory=directory, modality=modality, spacing=image.GetSpacing(),
+                                    origin=image.GetOrigin(), study_uid=study_uid, frame_uid=frame_uid,
+                                    rescale_slope=slope)
