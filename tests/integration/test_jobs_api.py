@@ -18,11 +18,9 @@ from tests.integration.stack import Stack, free_port, reset_dir, wait_final
 pytestmark = pytest.mark.integration
 
 
-@pytest.fixture(scope="module")
-def images(embedded_stack, tmp_path_factory):
-    pair = pet_ct_pair(np.random.default_rng(3))
-    folder = tmp_path_factory.mktemp("jobs-api")
-    client = embedded_stack.client()
+def upload_pair(client, seed: int, folder) -> tuple:
+    """A landmark CT/PET phantom pair uploaded as NIfTI; returns (pair, {"ct": id, "pet": id})."""
+    pair = pet_ct_pair(np.random.default_rng(seed))
     ids = {}
     for name, image in (("ct", pair.ct), ("pet", pair.pet)):
         path = write_nifti(image, folder / f"{name}.nii.gz")
@@ -30,6 +28,11 @@ def images(embedded_stack, tmp_path_factory):
         assert response.status_code == 201, response.text
         ids[name] = response.json()["id"]
     return pair, ids
+
+
+@pytest.fixture(scope="module")
+def images(embedded_stack, tmp_path_factory):
+    return upload_pair(embedded_stack.client(), 3, tmp_path_factory.mktemp("jobs-api"))
 
 
 def job_body(pair, ids, **extra):
@@ -141,11 +144,7 @@ def test_cancel_queued_job(tmp_path):
     stack.start_api()
     try:
         client = stack.client()
-        pair = pet_ct_pair(np.random.default_rng(5))
-        ids = {}
-        for name, image in (("ct", pair.ct), ("pet", pair.pet)):
-            path = write_nifti(image, tmp_path / f"{name}.nii.gz")
-            ids[name] = client.post("/v1/images", files=[("files", (path.name, path.read_bytes(), "application/gzip"))]).json()["id"]
+        pair, ids = upload_pair(client, 5, tmp_path)
         job = client.post("/v1/jobs", json=job_body(pair, ids)).json()
         assert job["status"] == "queued"
         assert_problem(client.delete(f"/v1/images/{ids['ct']}"), 409, "image-in-use")
@@ -187,11 +186,7 @@ def test_signed_callback_with_retries(tmp_path):
     stack.start_worker()
     try:
         client = stack.client()
-        pair = pet_ct_pair(np.random.default_rng(9))
-        ids = {}
-        for name, image in (("ct", pair.ct), ("pet", pair.pet)):
-            path = write_nifti(image, tmp_path / f"{name}.nii.gz")
-            ids[name] = client.post("/v1/images", files=[("files", (path.name, path.read_bytes(), "application/gzip"))]).json()["id"]
+        pair, ids = upload_pair(client, 9, tmp_path)
         refused = client.post("/v1/jobs", json=job_body(pair, ids, callback_url="http://169.254.169.254/latest"))
         assert_problem(refused, 422, "callback-not-allowed")
         job = client.post("/v1/jobs", json=job_body(pair, ids, callback_url=f"http://127.0.0.1:{port}/hook")).json()
