@@ -35,6 +35,9 @@ class AnnealingSettings:
     ``joint_sigmas_px``: with several views, view 0 is first registered alone over ``sigmas_px``
     (a large depth error is found there first; in a second, lateral view it is a shift far beyond
     the blur's reach), then all views together over these levels, then the polish.
+    ``restart_energy``/``restarts``: when the final smooth energy exceeds ``restart_energy``, the
+    whole schedule is run again (continuing the rng), at most ``restarts`` times; the lowest
+    energy wins.
 
     Defaults, measured on the 512×512 vessel phantom (3 trees × 4 Table 1 starts per level, one
     view, CPU seconds per registration on a shared 2-core machine): 20 trajectories and 30 BFGS
@@ -57,6 +60,8 @@ class AnnealingSettings:
     refine_sigma_px: float = 1.5
     refine_iterations: int = 60
     joint_sigmas_px: tuple[float, ...] = (12.0, 6.0, 3.0)
+    restart_energy: float = 0.03
+    restarts: int = 2
 
     def __post_init__(self) -> None:
         sigmas = tuple(float(s) for s in self.sigmas_px)
@@ -69,6 +74,9 @@ class AnnealingSettings:
                 "refine_sigma_px must be positive and refine_iterations >= 0, "
                 f"got {self.refine_sigma_px} and {self.refine_iterations}"
             )
+            raise ValueError(msg)
+        if not self.restart_energy > 0 or int(self.restarts) < 0:
+            msg = f"restart_energy must be positive and restarts >= 0, got {self.restart_energy} and {self.restarts}"
             raise ValueError(msg)
         joint = tuple(float(s) for s in self.joint_sigmas_px)
         if min(joint, default=1.0) <= 0:

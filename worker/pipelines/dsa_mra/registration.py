@@ -10,7 +10,10 @@ Hybrid Simulated Annealing (``annealing.hybrid_annealing``) minimises the smooth
 views this runs twice: view 0 alone (levels ``sigmas_px``, polish), then all views together
 (levels ``joint_sigmas_px``, polish) — measured on the two-view phantom, starting jointly lost
 the large depth errors of Table 1 (in a lateral second view they are shifts beyond any blur's
-reach). The binary energy of eq. (1) is reported per view at the end.
+reach). When the final smooth energy stays above ``settings.restart_energy`` (a local minimum:
+measured ≈ 0.06 at the failed Table 1 starts of the benchmark against 0.004–0.016 at successes),
+the whole schedule runs again, up to ``settings.restarts`` times, and the lowest energy wins. The
+binary energy of eq. (1) is reported per view at the end.
 
 Parameter scales: one HSA unit of a parameter moves the projected vessel by σ detector pixels
 (weighted RMS over the points) in the view where it moves most (:func:`pixel_sensitivity`). In
@@ -51,7 +54,8 @@ class Registration:
     ``transform``: MRA LPS → view-0 C-arm (4×4). ``view_transforms``: ``relative_pose_k @ transform``
     per view. ``energies``: eq. (1) per view (pixels that differ). ``smooth_energy``: the final
     ``E_σ`` at the finest σ. ``params``: (tx, ty, tz mm, θ, φ, ψ deg) from the initial pose about
-    ``center`` (view-0 C-arm mm). ``history``: (energy, temperature) per HSA trajectory, all levels.
+    ``center`` (view-0 C-arm mm). ``history``: (energy, temperature) per HSA trajectory, all levels
+    and attempts. ``attempts``: 1 + the restarts made (see ``AnnealingSettings.restart_energy``).
     """
 
     transform: np.ndarray
@@ -65,6 +69,7 @@ class Registration:
     seconds: float
     settings: dict = field(default_factory=dict)
     n_points: int = 0
+    attempts: int = 1
 
 
 def _validate(vessel: VesselModel, views: list[View], initial_transform: np.ndarray) -> np.ndarray:
@@ -177,34 +182,45 @@ def register(
     if len(views) > 1:
         stages.append(("all", settings.joint_sigmas_px))
     total = sum(len(levels) + 1 for _, levels in stages)
-    params = np.zeros(6)
     history: list[tuple[float, float]] = []
-    value = float("nan")
-    done = 0
-    for which, levels in stages:
-        subset = views[:1] if which == "first" else views
-        for sigma in levels:
-            smooth[which].set_level([blurred_mask(mask=view.mask, sigma_px=sigma) for view in subset])
-            result = hybrid_annealing(
-                energy=smooth[which],
-                x0=params,
-                scales=sigma / sensitivities[which],
-                n_trajectories=settings.trajectories_per_level,
-                leapfrog_steps=settings.leapfrog_steps,
-                step_size=settings.step_size,
-                temperature_start=settings.temperature_start,
-                temperature_end=settings.temperature_end,
-                rng=rng,
-            )
-            params, value = result.x, result.energy
-            history.extend(result.history)
+
+    def attempt(report: Callable[[float], None] | None) -> tuple[np.ndarray, float]:
+        params, value, done = np.zeros(6), float("nan"), 0
+        for which, levels in stages:
+            subset = views[:1] if which == "first" else views
+            for sigma in levels:
+                smooth[which].set_level([blurred_mask(mask=view.mask, sigma_px=sigma) for view in subset])
+                result = hybrid_annealing(
+                    energy=smooth[which],
+                    x0=params,
+                    scales=sigma / sensitivities[which],
+                    n_trajectories=settings.trajectories_per_level,
+                    leapfrog_steps=settings.leapfrog_steps,
+                    step_size=settings.step_size,
+                    temperature_start=settings.temperature_start,
+                    temperature_end=settings.temperature_end,
+                    rng=rng,
+                )
+                params, value = result.x, result.energy
+                history.extend(result.history)
+                done += 1
+                if report is not None:
+                    report(done / (total + 1))
+            if settings.refine_iterations > 0:
+                smooth[which].set_level([blurred_mask(mask=view.mask, sigma_px=settings.refine_sigma_px) for view in subset])
+                scales = settings.refine_sigma_px / sensitivities[which]
+                params, value = _polish(smooth[which], params, scales, settings.refine_iterations)
             done += 1
-            if progress is not None:
-                progress(done / (total + 1))
-        if settings.refine_iterations > 0:
-            smooth[which].set_level([blurred_mask(mask=view.mask, sigma_px=settings.refine_sigma_px) for view in subset])
-            params, value = _polish(smooth[which], params, settings.refine_sigma_px / sensitivities[which], settings.refine_iterations)
-        done += 1
+        return params, value
+
+    # a final energy above restart_energy marks a local minimum: anneal again from the start
+    params, value = attempt(progress)
+    attempts = 1
+    while value > settings.restart_energy and attempts <= settings.restarts:
+        again, again_value = attempt(None)
+        attempts += 1
+        if again_value < value:
+            params, value = again, again_value
     transform = rigid_matrix(params=params, center=center) @ initial
     view_transforms = [np.asarray(view.relative_pose, dtype=np.float64) @ transform for view in views]
     energies = [
@@ -225,4 +241,5 @@ def register(
         seconds=time.perf_counter() - start,
         settings=asdict(settings),
         n_points=len(points),
+        attempts=attempts,
     )
