@@ -124,3 +124,13 @@ def test_bad_relative_pose_is_refused(case):
     with pytest.raises(ValueError, match="relative_pose"):
         register(vessel=true_vessel_model(case), views=[bad], initial_transform=case.views[0].transform_true,
                  settings=AnnealingSettings(), rng=np.random.default_rng(0))
+
+
+def test_restarts_only_when_the_final_energy_is_high(case):
+    kwargs = dict(vessel=true_vessel_model(case), views=_views(case, 1), initial_transform=_perturbed(case, [0, 0, 5, 1, 1, 1]),
+                  rng=np.random.default_rng(2))
+    quick = dict(sigmas_px=(6.0,), trajectories_per_level=2, refine_iterations=2)
+    never = register(settings=AnnealingSettings(restart_energy=10.0, **quick), **kwargs)
+    always = register(settings=AnnealingSettings(restart_energy=1e-9, restarts=1, **quick), **kwargs)
+    assert never.attempts == 1 and always.attempts == 2
+    assert len(always.history) == 2 * len(never.history)
