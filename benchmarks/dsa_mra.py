@@ -106,7 +106,7 @@ def _ncc(a: np.ndarray, b: np.ndarray) -> float:
 def baseline_register(*, case, view, start: np.ndarray) -> tuple[np.ndarray, float, float, int]:
     """Intensity baseline: Powell on −NCC(MIP DRR of the MRA, −DSA). Returns (transform, wall s, CPU s, DRRs)."""
     began, cpu = time.perf_counter(), time.process_time()
-    target = -block_mean(view.dsa, BASELINE_STRIDE)
+    target = -block_mean(image=view.dsa, factor=BASELINE_STRIDE)
     centre = (start @ np.r_[case.volume_centre_mm, 1.0])[:3]
     count = [0]
 

@@ -87,7 +87,7 @@ class BlurredMask:
         return self.image.shape[0] * ratio, self.image.shape[1] * ratio
 
 
-def block_mean(image: np.ndarray, factor: int) -> np.ndarray:
+def block_mean(*, image: np.ndarray, factor: int) -> np.ndarray:
     """Mean over ``factor``×``factor`` blocks; the image is zero-padded to a multiple of ``factor``."""
     if factor == 1:
         return np.asarray(image, dtype=np.float64)
@@ -119,7 +119,7 @@ def blurred_mask(*, mask: np.ndarray, sigma_px: float) -> BlurredMask:
         binary = binary[lo[0] : hi[0], lo[1] : hi[1]]
         origin = (lo[0], lo[1])
     sigma_grid = sigma_px / factor
-    image = ndimage.gaussian_filter(block_mean(binary, factor), sigma_grid, mode="constant", truncate=TRUNCATE)
+    image = ndimage.gaussian_filter(block_mean(image=binary, factor=factor), sigma_grid, mode="constant", truncate=TRUNCATE)
     return BlurredMask(
         image=image,
         factor=factor,
@@ -131,7 +131,7 @@ def blurred_mask(*, mask: np.ndarray, sigma_px: float) -> BlurredMask:
     )
 
 
-def rotation_derivatives(angles_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _rotation_and_derivatives(angles_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """R = Rz(ψ)·Ry(φ)·Rx(θ) and its (3, 3, 3) derivatives ∂R/∂θ, ∂R/∂φ, ∂R/∂ψ per radian."""
     theta, phi, psi = np.deg2rad(np.asarray(angles_deg, dtype=np.float64))
     ct, st, cp, sp, cs, ss = np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi), np.cos(psi), np.sin(psi)
@@ -194,7 +194,7 @@ class SmoothEnergy:
         """(energy, gradient (6,)) at ``params`` (tx, ty, tz mm, θ, φ, ψ deg)."""
         self.n_evaluations += 1
         values = np.asarray(params, dtype=np.float64)
-        rot, drot = rotation_derivatives(values[3:])
+        rot, drot = _rotation_and_derivatives(values[3:])
         total, gradient = 0.0, np.zeros(6)
         for relative, (fu, fv, cu, cv), target in zip(self._relative, self._intrinsics, self._targets, strict=True):
             rel_rot = relative[:3, :3]
@@ -219,7 +219,7 @@ class SmoothEnergy:
                 self._points, self._weights, *pose, fu, fv, cu_grid, cv_grid, scale, half_x, half_y, density
             )
             soft = -np.expm1(-SATURATION * density)
-            blurred = ndimage.gaussian_filter(block_mean(soft, ratio), target.sigma_grid, mode="constant", truncate=TRUNCATE)
+            blurred = ndimage.gaussian_filter(block_mean(image=soft, factor=ratio), target.sigma_grid, mode="constant", truncate=TRUNCATE)
             residual = target.image - blurred
             total += float(np.sum(residual**2)) / target.norm + LOST_WEIGHT * (1.0 - inside / area if area > 0 else 1.0)
             back = ndimage.gaussian_filter(residual, target.sigma_grid, mode="constant", truncate=TRUNCATE)
