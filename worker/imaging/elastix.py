@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import os
 import re
+import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -85,6 +87,29 @@ def error_lines(log: str, *, limit: int = 20) -> list[str]:
     return [line.strip() for line in log.splitlines() if _ERROR_LINE.search(line)][:limit]
 
 
+@contextmanager
+def _console_into(path: Path) -> Iterator[None]:
+    """Send the process' stdout/stderr file descriptors to ``path`` for the duration of the block.
+
+    elastix's C++ code still prints ("Writing image ...") with console logging off; those lines
+    belong in the job's log, not in the worker's output. File-descriptor level, so it affects the
+    whole process: one registration per worker process at a time is the rule anyway (HAZARDS.md).
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    with path.open("ab") as sink:
+        os.dup2(sink.fileno(), 1)
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            for fd in saved:
+                os.close(fd)
+
+
 def run_elastix(
     *,
     fixed: sitk.Image,
@@ -126,8 +151,10 @@ def run_elastix(
     filt.LogToFileOn()
     log_path = output_dir / "elastix.log"
     start = time.perf_counter()
+    console_path = output_dir / "console.txt"
     try:
-        filt.Execute()
+        with _console_into(console_path):
+            filt.Execute()
     except RuntimeError as exc:
         log = log_path.read_text(errors="replace") if log_path.exists() else ""
         lines = error_lines(log) or [str(exc).strip().splitlines()[-1] if str(exc).strip() else "unknown error"]
@@ -141,6 +168,8 @@ def run_elastix(
     for result in output_dir.glob("result.*"):  # written whatever WriteResultImage says (HAZARDS.md)
         result.unlink()
     log = log_path.read_text(errors="replace") if log_path.exists() else ""
+    if console_path.exists() and console_path.stat().st_size:
+        log += "\n===== console =====\n" + console_path.read_text(errors="replace")
     maps = [{k: tuple(v) for k, v in m.items()} for m in filt.GetTransformParameterMap()]
     paths = sorted(output_dir.glob("TransformParameters.*.txt"), key=lambda p: int(p.stem.split(".")[-1]))
     return ElastixRun(

@@ -162,3 +162,12 @@ def test_other_transforms_and_metrics(tmp_path: Path, transform: str, metric: st
     assert result.transform_type == transform
     assert result.report["metric"]["name"] in {"AdvancedNormalizedCorrelation", "AdvancedMeanSquares"}
     assert (_errors(case, result.matrix) <= 2 * CT_VOXEL).all()
+
+
+def test_elastix_console_output_goes_to_the_run_log_not_stdout(tmp_path: Path, capfd) -> None:
+    case = thesis_phantom(**SMALL, rotation_deg=(1.0, 0.0, 1.0), translation_mm=(0.5, 0.0, 0.0),
+                          z_offset_mm=1.0, rng=np.random.default_rng(8))
+    result = _register(case, tmp_path, refine="none")
+    captured = capfd.readouterr()
+    assert "Writing image" not in captured.out and "Writing image" not in captured.err
+    assert result.report["metric"]["value"] < 0
