@@ -94,16 +94,19 @@ def _dsa_inputs(client, case, tmp_path):
 
 
 def test_dsa_mra_job_recovers_a_perturbation(embedded_stack, tmp_path):
+    """One view, registered from a start 10 mm in depth and 3° about each C-arm axis off."""
     case = small_vessel_case(rng=np.random.default_rng(41))
     client = embedded_stack.client()
     inputs, geometry = _dsa_inputs(client, case, tmp_path)
     truth = case.views[0].transform_true
     centre = truth[:3, :3] @ case.volume_centre_mm + truth[:3, 3]
-    start = rigid_matrix(params=np.array([0.0, 0.0, 15.0, 3.0, -2.0, 2.0]), center=centre) @ truth
+    start = rigid_matrix(params=np.array([0.0, 0.0, 10.0, 3.0, -3.0, 3.0]), center=centre) @ truth
+    starts = [(view.transform_true @ np.linalg.inv(truth) @ start).tolist() for view in case.views]
     body = {"pipeline": "dsa-mra", "inputs": inputs,
-            "params": {"geometry": geometry, "initial_transform": [start.tolist()],
-                       "mra_seed": case.mra_seed_mm.tolist(), "dsa_seed": [case.dsa_seed_px[0].tolist()],
-                       "markers": {"mra_mm": case.markers_mm.tolist(), "dsa_px": [case.views[0].markers_px.tolist()]}}}
+            "params": {"geometry": geometry, "initial_transform": starts,
+                       "mra_seed": case.mra_seed_mm.tolist(), "dsa_seed": [s.tolist() for s in case.dsa_seed_px],
+                       "markers": {"mra_mm": case.markers_mm.tolist(),
+                                   "dsa_px": [view.markers_px.tolist() for view in case.views]}}}
     created = client.post("/v1/jobs", json=body)
     assert created.status_code == 202, created.text
     job = wait_final(client, created.json()["id"], timeout_s=600)
@@ -115,8 +118,14 @@ def test_dsa_mra_job_recovers_a_perturbation(embedded_stack, tmp_path):
                   [0, g.source_detector_mm / g.pixel_spacing_mm[1], g.principal_point_px[1]], [0, 0, 1]])
     assert np.allclose(projection, k @ transform[:3], atol=1e-6)
     report = job["result"]["report"]
-    assert report["markers"]["rms_mm"] < 1.0 and report["markers"]["success"] is True
+    # End to end, through region growing and fuzzy reconstruction of a 1.2 mm MRA: within 2 mm
+    # (the < 1 mm recovery from the true vessel is tests/pipelines/dsa_mra/test_registration.py).
+    before = np.linalg.norm(case.markers_mm @ start[:3, :3].T + start[:3, 3]
+                            - (case.markers_mm @ truth[:3, :3].T + truth[:3, 3]), axis=1)
+    assert before.mean() > 5.0
+    assert report["markers"]["rms_mm"] < 2.0 and report["markers"]["success"] is True
     files = _decode_all(client, job["id"])
+    assert len(job["result"]["views"]) == 1
     for name in ("virtual_dsa_overlay_0.png", "vessel_contour_0.png", "mip_selection.png", "dsa_mask_0.png",
                  "annealing.png", "report.json"):
         assert name in files, name
@@ -128,7 +137,7 @@ def test_dsa_mra_seed_outside_vessels_fails_the_job_with_a_problem(embedded_stac
     inputs, geometry = _dsa_inputs(client, case, tmp_path)
     corner = np.array(case.mra.TransformIndexToPhysicalPoint((1, 1, 1)))
     body = {"pipeline": "dsa-mra", "inputs": inputs,
-            "params": {"geometry": geometry, "initial_transform": [case.views[0].transform_true.tolist()],
+            "params": {"geometry": geometry, "initial_transform": [v.transform_true.tolist() for v in case.views],
                        "mra_seed": corner.tolist()}}
     job = wait_final(client, client.post("/v1/jobs", json=body).json()["id"], timeout_s=300)
     assert job["status"] == "failed"
