@@ -37,7 +37,9 @@ class AnnealingSettings:
     the blur's reach), then all views together over these levels, then the polish.
     ``restart_energy``/``restarts``: when the final smooth energy exceeds ``restart_energy``, the
     whole schedule is run again (continuing the rng), at most ``restarts`` times; the lowest
-    energy wins.
+    energy wins. Off by default: on the 10-tree benchmark (800 single-view registrations) two
+    restarts at 0.03 raised success from 99.5 % to 99.75 % but fired in 20–40 % of the runs
+    (successes above 0.03 too) and raised the mean CPU time from 0.65 s to 1.07 s.
 
     Defaults, measured on the 512×512 vessel phantom (3 trees × 4 Table 1 starts per level, one
     view, CPU seconds per registration on a shared 2-core machine): 20 trajectories and 30 BFGS
@@ -61,7 +63,7 @@ class AnnealingSettings:
     refine_iterations: int = 60
     joint_sigmas_px: tuple[float, ...] = (12.0, 6.0, 3.0)
     restart_energy: float = 0.03
-    restarts: int = 2
+    restarts: int = 0
 
     def __post_init__(self) -> None:
         sigmas = tuple(float(s) for s in self.sigmas_px)

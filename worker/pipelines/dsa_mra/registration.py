@@ -12,7 +12,7 @@ views this runs twice: view 0 alone (levels ``sigmas_px``, polish), then all vie
 the large depth errors of Table 1 (in a lateral second view they are shifts beyond any blur's
 reach). When the final smooth energy stays above ``settings.restart_energy`` (a local minimum:
 measured ≈ 0.06 at the failed Table 1 starts of the benchmark against 0.004–0.016 at successes),
-the whole schedule runs again, up to ``settings.restarts`` times, and the lowest energy wins. The
+the whole schedule runs again, up to ``settings.restarts`` times (default 0), and the lowest energy wins. The
 binary energy of eq. (1) is reported per view at the end.
 
 Parameter scales: one HSA unit of a parameter moves the projected vessel by σ detector pixels
