@@ -254,3 +254,13 @@ def test_one_view_from_a_dicom_cine_uses_its_tags_and_its_opacified_frame(three_
     )
     assert result.summary["report"]["markers"]["rms_mm"] < 1.0
     assert "reconstruction_3d.nii.gz" not in {a.name for a in result.artifacts}
+
+
+def test_every_optimizer_setting_reaches_the_annealing_settings():
+    from worker.pipelines.dsa_mra.annealing import AnnealingSettings
+
+    exposed = set(DsaMraParams.model_fields["optimizer"].annotation.model_fields) - {"random_seed"}
+    assert exposed == {f.name for f in dataclasses.fields(AnnealingSettings)}
+    params = DsaMraParams.model_validate({"optimizer": {"refine_iterations": 0, "restarts": 2, "joint_sigmas_px": [6, 3]}})
+    settings = params.optimizer.settings()
+    assert settings.refine_iterations == 0 and settings.restarts == 2 and settings.joint_sigmas_px == (6.0, 3.0)

@@ -66,14 +66,19 @@ class OptimizerParams(_Frozen):
     temperature_start: Positive | None = None
     temperature_end: Positive | None = None
     max_points: int | None = Field(default=None, ge=1)
-    refine: bool | None = None
+    refine_sigma_px: Positive | None = None
+    refine_iterations: int | None = Field(default=None, ge=0)
+    joint_sigmas_px: list[Positive] | None = Field(default=None, min_length=1)
+    restart_energy: Positive | None = None
+    restarts: int | None = Field(default=None, ge=0)
     random_seed: int = Field(default=0, ge=0)
 
     def settings(self) -> AnnealingSettings:
         """The :class:`AnnealingSettings` these parameters describe."""
         given = self.model_dump(exclude_none=True, exclude={"random_seed"})
-        if "sigmas_px" in given:
-            given["sigmas_px"] = tuple(given["sigmas_px"])
+        for key in ("sigmas_px", "joint_sigmas_px"):
+            if key in given:
+                given[key] = tuple(given[key])
         return AnnealingSettings(**given)
 
     @model_validator(mode="after")
