@@ -32,6 +32,7 @@ class Settings(BaseSettings):
     dev: bool = False
     secret_key: str | None = None  # signs callbacks (per-tenant secrets are derived from it)
 
+    api_threads: int = 32  # threads serving sync routes; the DB pool holds as many connections
     max_upload_bytes: int = 2 * 1024**3
     max_upload_files: int = 4096
     max_zip_ratio: float = 200.0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from contextlib import asynccontextmanager
 
+import anyio.to_thread
 from fastapi import FastAPI
 
 from service.api.routes import health, images, jobs
@@ -33,7 +34,10 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
         settings.ensure_dirs()
         celery = make_celery(settings)
         declare_queue(celery)  # before migrating: workers start once the schema is there
-        engine = make_engine(settings.resolved_database_url)
+        # Sync routes and dependencies run on anyio's thread pool: cap it, and give the engine at
+        # least that many connections (see service.store.db.make_engine).
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.api_threads
+        engine = make_engine(settings.resolved_database_url, pool_size=settings.api_threads)
         upgrade(engine)
         app.state.engine = engine
         app.state.sessionmaker = make_sessionmaker(engine)

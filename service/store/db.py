@@ -17,10 +17,17 @@ from sqlalchemy.orm import Session, sessionmaker
 MIGRATIONS = Path(__file__).resolve().parent.parent / "migrations"
 
 
-def make_engine(url: str) -> Engine:
-    """An engine for ``url``; SQLite connections get WAL, a 30 s busy timeout and foreign keys."""
+def make_engine(url: str, *, pool_size: int = 5) -> Engine:
+    """An engine for ``url`` holding up to ``pool_size`` (+ a few overflow) pooled connections.
+
+    SQLite connections get WAL, a 30 s busy timeout and foreign keys. The API passes a pool at
+    least as large as its thread pool: a request thread waiting for a connection held by a
+    session whose teardown waits for a thread otherwise stalls every request (measured: 100
+    concurrent GETs against 40 threads and 15 connections timed out for minutes).
+    """
+    pool = {"pool_size": pool_size, "max_overflow": 8, "pool_timeout": 30}
     if url.startswith("sqlite"):
-        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
+        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30}, **pool)
 
         @event.listens_for(engine, "connect")
         def _pragmas(dbapi_conn, _record) -> None:  # noqa: ANN001
@@ -32,7 +39,7 @@ def make_engine(url: str) -> Engine:
             cur.close()
 
         return engine
-    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+    return create_engine(url, pool_pre_ping=True, **pool)
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:

@@ -248,3 +248,28 @@ def test_tenant_isolation(embedded_stack, images):
     assert alpha.get(f"/v1/images/{ids['ct']}").status_code == 200
     assert alpha.get(f"/v1/jobs/{job['id']}/artifacts/fusion_axial.png").status_code == 200
     assert alpha.get("/v1/callback-secret").json()["secret"] != beta.get("/v1/callback-secret").json()["secret"]
+
+
+def test_many_concurrent_readers_all_get_answers(embedded_stack, images):
+    """100 concurrent clients reading one job: every answer a 200 (a connection pool smaller than the
+    API's thread pool used to stall them into 30 s pool timeouts and 500s)."""
+    import asyncio
+
+    import httpx
+
+    pair, ids = images
+    client = embedded_stack.client()
+    job = client.post("/v1/jobs", json=job_body(pair, ids)).json()
+    wait_final(client, job["id"])
+
+    async def hammer() -> list[int]:
+        limits = httpx.Limits(max_connections=100)
+        async with httpx.AsyncClient(base_url=embedded_stack.base_url, headers=dict(client.headers), limits=limits,
+                                     timeout=120) as session:
+            async def one(_: int) -> int:
+                return (await session.get(f"/v1/jobs/{job['id']}")).status_code
+
+            return await asyncio.gather(*(one(i) for i in range(600)))
+
+    statuses = asyncio.run(hammer())
+    assert statuses == [200] * 600

@@ -207,6 +207,7 @@ def cancel_job(job_id: str, tenant: TenantDep, session: SessionDep) -> JobPublic
 async def job_events(job_id: str, request: Request, tenant: TenantDep, session: SessionDep) -> StreamingResponse:
     """Server-Sent Events: an ``update`` event per status/progress change, ending after a final status."""
     _owned(session, tenant, job_id)
+    session.close()  # the stream polls with its own short sessions: hold no connection while it lasts
     factory = request.app.state.sessionmaker
     poll = request.app.state.settings.heartbeat_interval_s
 
