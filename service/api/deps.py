@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import AsyncIterator
 from typing import Annotated
 
 from fastapi import Depends, Request
@@ -22,7 +22,14 @@ def get_store(request: Request) -> ArtifactStore:
     return request.app.state.store
 
 
-def get_session(request: Request) -> Iterator[Session]:
+async def get_session(request: Request) -> AsyncIterator[Session]:
+    """The request's session, committed (or rolled back) and closed when the response is done.
+
+    An async dependency on purpose: its teardown runs on the event loop, not on the thread pool, so
+    a finished request returns its connection at once. As a sync generator its teardown queued for
+    a pool thread behind requests waiting for connections — 100 concurrent GETs stalled into 30 s
+    pool timeouts and 500s (measured with benchmarks/uploads.py).
+    """
     with session_scope(request.app.state.sessionmaker) as session:
         yield session
 

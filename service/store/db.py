@@ -21,11 +21,11 @@ def make_engine(url: str, *, pool_size: int = 5) -> Engine:
     """An engine for ``url`` holding up to ``pool_size`` (+ a few overflow) pooled connections.
 
     SQLite connections get WAL, a 30 s busy timeout and foreign keys. The API passes a pool at
-    least as large as its thread pool: a request thread waiting for a connection held by a
+    least as large as its thread pool, with twice that as overflow: a request thread waiting for a connection held by a
     session whose teardown waits for a thread otherwise stalls every request (measured: 100
     concurrent GETs against 40 threads and 15 connections timed out for minutes).
     """
-    pool = {"pool_size": pool_size, "max_overflow": 8, "pool_timeout": 30}
+    pool = {"pool_size": pool_size, "max_overflow": 2 * pool_size, "pool_timeout": 30}
     if url.startswith("sqlite"):
         engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30}, **pool)
 

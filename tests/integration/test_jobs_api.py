@@ -216,6 +216,9 @@ def test_signed_callback_with_retries(tmp_path):
 def test_health_ready_metrics(embedded_stack, images):
     import httpx
 
+    pair, ids = images
+    client = embedded_stack.client()
+    wait_final(client, client.post("/v1/jobs", json=job_body(pair, ids)).json()["id"])
     base = embedded_stack.base_url
     assert httpx.get(f"{base}/healthz").json() == {"status": "ok"}
     ready = httpx.get(f"{base}/readyz").json()
