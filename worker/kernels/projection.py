@@ -95,6 +95,21 @@ def _overlap(centre, half, k):
     return hi - lo, d_centre, d_half
 
 
+@njit(cache=True, inline="always")
+def _footprint(u, v, z, fu, fv, scale, half_x, half_y, rows, cols):
+    """A point's footprint on a grid ``scale`` times the detector's: centre (su, sv) and half widths
+    (hu, hv) in grid pixels, and the clipped pixel range c0..c1 × r0..r1 it may overlap."""
+    su = (u + 0.5) * scale - 0.5
+    sv = (v + 0.5) * scale - 0.5
+    hu = fu * half_x * scale / z
+    hv = fv * half_y * scale / z
+    c0 = max(int(math.floor(su - hu + 0.5)), 0)
+    c1 = min(int(math.floor(su + hu + 0.5)), cols - 1)
+    r0 = max(int(math.floor(sv - hv + 0.5)), 0)
+    r1 = min(int(math.floor(sv + hv + 0.5)), rows - 1)
+    return su, sv, hu, hv, c0, c1, r0, r1
+
+
 @njit(cache=True)
 def splat_density(points, weights, rot, centre, trans, fu, fv, cu, cv, scale, half_x, half_y, density):
     """Add to ``density`` (h, w) the area each point's footprint rectangle covers in every grid pixel.
@@ -116,15 +131,8 @@ def splat_density(points, weights, rot, centre, trans, fu, fv, cu, cv, scale, ha
         x, y, z, u, v = _project(points, i, rot, centre, trans, fu, fv, cu, cv)
         if z <= 0.0:
             continue
-        su = (u + 0.5) * scale - 0.5
-        sv = (v + 0.5) * scale - 0.5
-        hu = fu * half_x * scale / z
-        hv = fv * half_y * scale / z
+        su, sv, hu, hv, c0, c1, r0, r1 = _footprint(u, v, z, fu, fv, scale, half_x, half_y, rows, cols)
         total += weights[i] * 4.0 * hu * hv
-        c0 = max(int(math.floor(su - hu + 0.5)), 0)
-        c1 = min(int(math.floor(su + hu + 0.5)), cols - 1)
-        r0 = max(int(math.floor(sv - hv + 0.5)), 0)
-        r1 = min(int(math.floor(sv + hv + 0.5)), rows - 1)
         for r in range(r0, r1 + 1):
             ov, _, _ = _overlap(sv, hv, r)
             if ov == 0.0:
@@ -153,14 +161,7 @@ def gather_gradient(points, weights, rot, drot, centre, trans, fu, fv, cu, cv, s
         x, y, z, u, v = _project(points, i, rot, centre, trans, fu, fv, cu, cv)
         if z <= 0.0:
             continue
-        su = (u + 0.5) * scale - 0.5
-        sv = (v + 0.5) * scale - 0.5
-        hu = fu * half_x * scale / z
-        hv = fv * half_y * scale / z
-        c0 = max(int(math.floor(su - hu + 0.5)), 0)
-        c1 = min(int(math.floor(su + hu + 0.5)), cols - 1)
-        r0 = max(int(math.floor(sv - hv + 0.5)), 0)
-        r1 = min(int(math.floor(sv + hv + 0.5)), rows - 1)
+        su, sv, hu, hv, c0, c1, r0, r1 = _footprint(u, v, z, fu, fv, scale, half_x, half_y, rows, cols)
         e_su = 0.0
         e_sv = 0.0
         e_hu = 0.0
