@@ -9,7 +9,8 @@ from worker.pipelines.dsa_mra.annealing import AnnealingSettings
 from worker.pipelines.dsa_mra.evaluation import evaluate, evaluation_plot, perturbation, perturbed_start
 from worker.pipelines.dsa_mra.metrics import marker_report
 from worker.pipelines.dsa_mra.multiview import relative_poses, view_separation_deg, view_transforms
-from worker.pipelines.dsa_mra.registration import View, register
+from worker.pipelines.dsa_mra.energy import SmoothEnergy, blurred_mask
+from worker.pipelines.dsa_mra.registration import View, depth_scan, register
 
 
 @pytest.fixture(scope="module")
@@ -134,3 +135,33 @@ def test_restarts_only_when_the_final_energy_is_high(case):
     always = register(settings=AnnealingSettings(restart_energy=1e-9, restarts=1, **quick), **kwargs)
     assert never.attempts == 1 and always.attempts == 2
     assert len(always.history) == 2 * len(never.history)
+
+
+def test_two_views_recover_the_depth_one_view_leaves_free():
+    """On this phantom view 0 alone drifts ~50 mm in depth from a 10 mm start; the joint stage finds it back."""
+    case = small_vessel_case(rng=np.random.default_rng(41), n_views=2)
+    result = register(
+        vessel=true_vessel_model(case), views=_views(case, 2), initial_transform=_perturbed(case, [0, 0, 10, 3, -3, 3]),
+        settings=AnnealingSettings(), rng=np.random.default_rng(0),
+    )
+    assert _rms(case, result, 2) < 1.0
+    centre = np.r_[case.volume_centre_mm, 1.0]
+    assert np.linalg.norm((result.transform @ centre)[:3] - (case.views[0].transform_true @ centre)[:3]) < 2.0
+
+
+def test_depth_scan_slides_along_the_view_0_ray_to_the_lowest_energy(case):
+    views = _views(case, 2)
+    model = true_vessel_model(case)
+    gold = case.views[0].transform_true
+    centre = (gold @ np.r_[case.volume_centre_mm, 1.0])[:3]
+    ray = centre / np.linalg.norm(centre)
+    energy = SmoothEnergy(points_mm=model.points_mm, weights=model.membership.astype(float), voxel_size_mm=model.voxel_size_mm,
+                          reference=gold, center=centre, relative_poses=[v.relative_pose for v in views],
+                          geometries=[v.geometry for v in views])
+    energy.set_level([blurred_mask(mask=v.mask, sigma_px=6.0) for v in views])
+    off = np.r_[40.0 * ray, 0, 0, 0]
+    found, value, evaluations = depth_scan(energy=energy, params=off, step_mm=1.0, range_mm=60.0, source_detector_mm=1000.0)
+    assert evaluations == 122 and value <= energy(off)[0]
+    assert np.linalg.norm(found[:3]) < 1.0 and np.all(found[3:] == 0)
+    same, _, _ = depth_scan(energy=energy, params=np.zeros(6), step_mm=1.0, range_mm=0.0, source_detector_mm=1000.0)
+    np.testing.assert_array_equal(same, np.zeros(6))

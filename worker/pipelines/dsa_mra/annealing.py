@@ -35,6 +35,12 @@ class AnnealingSettings:
     ``joint_sigmas_px``: with several views, view 0 is first registered alone over ``sigmas_px``
     (a large depth error is found there first; in a second, lateral view it is a shift far beyond
     the blur's reach), then all views together over these levels, then the polish.
+    ``depth_scan_mm``: with several views, before the joint levels the pose slides along view 0's
+    ray through the object by up to ± this distance (mm) and the lowest joint energy at the first
+    joint blur is kept (``registration.depth_scan``); 0 turns it off. One view leaves depth nearly
+    free: on the two-view test phantoms (1.2 mm MRA, 0.6 mm pixels) the view-0 stage ended 47–52 mm
+    off in depth from a 10 mm start on 2 of 4 phantoms, and the joint levels alone then stayed 31–38 mm
+    off; 150 mm covers Table 1's ±100 mm level with that drift on top.
     ``restart_energy``/``restarts``: when the final smooth energy exceeds ``restart_energy``, the
     whole schedule is run again (continuing the rng), at most ``restarts`` times; the lowest
     energy wins. Off by default: on the 10-tree benchmark (800 single-view registrations) two
@@ -64,6 +70,7 @@ class AnnealingSettings:
     joint_sigmas_px: tuple[float, ...] = (12.0, 6.0, 3.0)
     restart_energy: float = 0.03
     restarts: int = 0
+    depth_scan_mm: float = 150.0
 
     def __post_init__(self) -> None:
         sigmas = tuple(float(s) for s in self.sigmas_px)
@@ -76,6 +83,9 @@ class AnnealingSettings:
                 "refine_sigma_px must be positive and refine_iterations >= 0, "
                 f"got {self.refine_sigma_px} and {self.refine_iterations}"
             )
+            raise ValueError(msg)
+        if not self.depth_scan_mm >= 0:
+            msg = f"depth_scan_mm must be >= 0, got {self.depth_scan_mm}"
             raise ValueError(msg)
         if not self.restart_energy > 0 or int(self.restarts) < 0:
             msg = f"restart_energy must be positive and restarts >= 0, got {self.restart_energy} and {self.restarts}"

@@ -71,6 +71,7 @@ class OptimizerParams(_Frozen):
     joint_sigmas_px: list[Positive] | None = Field(default=None, min_length=1)
     restart_energy: Positive | None = None
     restarts: int | None = Field(default=None, ge=0)
+    depth_scan_mm: float | None = Field(default=None, ge=0, allow_inf_nan=False)
     random_seed: int = Field(default=0, ge=0)
 
     def settings(self) -> AnnealingSettings:

@@ -10,7 +10,8 @@ Hybrid Simulated Annealing (``annealing.hybrid_annealing``) minimises the smooth
 views this runs twice: view 0 alone (levels ``sigmas_px``, polish), then all views together
 (levels ``joint_sigmas_px``, polish) — measured on the two-view phantom, starting jointly lost
 the large depth errors of Table 1 (in a lateral second view they are shifts beyond any blur's
-reach). When the final smooth energy stays above ``settings.restart_energy`` (a local minimum:
+reach). Between the two, :func:`depth_scan` slides the pose along view 0's ray, where one view
+leaves it nearly free, to the lowest joint energy. When the final smooth energy stays above ``settings.restart_energy`` (a local minimum:
 measured ≈ 0.06 at the failed Table 1 starts of the benchmark against 0.004–0.016 at successes),
 the whole schedule runs again, up to ``settings.restarts`` times (default 0), and the lowest energy wins. The
 binary energy of eq. (1) is reported per view at the end.
@@ -133,6 +134,33 @@ def _polish(energy: SmoothEnergy, params: np.ndarray, scales: np.ndarray, iterat
     return params, float(start_value)
 
 
+def depth_scan(
+    *, energy: SmoothEnergy, params: np.ndarray, step_mm: float, range_mm: float, source_detector_mm: float
+) -> tuple[np.ndarray, float, int]:
+    """Slide the pose along view 0's ray through the rotation centre and keep the best joint energy.
+
+    One view leaves depth nearly free: after the view-0 stage the pose may sit tens of mm off along
+    the ray from view 0's source (the C-arm origin) through the object, which a second, lateral view
+    sees as a shift far beyond the blur. ``energy`` (all views, at a blur level set by the caller)
+    is evaluated at ``params`` moved by ``s·d`` for s in [−range_mm, range_mm] at ``step_mm``
+    (mm; ``d`` the unit ray direction through the moved centre, view-0 C-arm frame), keeping the
+    object's centre between 5 % and 95 % of the source–detector distance. Returns (params, energy,
+    evaluations); the start is kept unless a scanned pose is lower.
+    """
+    moved_centre = energy.center + params[:3]
+    direction = moved_centre / np.linalg.norm(moved_centre)
+    best, best_value = np.asarray(params, dtype=np.float64), energy(params)[0]
+    offsets = np.arange(-range_mm, range_mm + 0.5 * step_mm, step_mm)
+    depths = moved_centre[2] + offsets * direction[2]
+    offsets = offsets[(depths > 0.05 * source_detector_mm) & (depths < 0.95 * source_detector_mm)]
+    for offset in offsets:
+        candidate = np.r_[params[:3] + offset * direction, params[3:]]
+        value = energy(candidate)[0]
+        if value < best_value:
+            best, best_value = candidate, value
+    return best, float(best_value), len(offsets) + 1
+
+
 def register(
     *,
     vessel: VesselModel,
@@ -188,6 +216,14 @@ def register(
         params, value, done = np.zeros(6), float("nan"), 0
         for which, levels in stages:
             subset = views[:1] if which == "first" else views
+            if which == "all" and settings.depth_scan_mm > 0:
+                # the depth left free by view 0: slide along its ray at the first joint blur
+                sigma = levels[0] if levels else settings.refine_sigma_px
+                smooth[which].set_level([blurred_mask(mask=view.mask, sigma_px=sigma) for view in subset])
+                params, value, _ = depth_scan(
+                    energy=smooth[which], params=params, step_mm=0.5 * sigma / sensitivities[which][2],
+                    range_mm=settings.depth_scan_mm, source_detector_mm=views[0].geometry.source_detector_mm,
+                )
             for sigma in levels:
                 smooth[which].set_level([blurred_mask(mask=view.mask, sigma_px=sigma) for view in subset])
                 result = hybrid_annealing(
