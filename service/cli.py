@@ -58,7 +58,10 @@ def worker(args: argparse.Namespace) -> None:
     settings = _settings()
     concurrency = args.concurrency or settings.worker_concurrency
     # Thread count is sticky per process in elastix: set it once, for every pool child (HAZARDS.md).
-    os.environ.setdefault("ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS", str(max(1, (os.cpu_count() or 1) // concurrency)))
+    # numba's parallel kernels (the pet-ct B-spline resampling) get the same share of the cores.
+    threads = str(max(1, (os.cpu_count() or 1) // concurrency))
+    os.environ.setdefault("ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS", threads)
+    os.environ.setdefault("NUMBA_NUM_THREADS", threads)
     os.environ.setdefault("NUMBA_CACHE_DIR", str((settings.data_dir / "numba-cache").resolve()))
     settings.ensure_dirs()
     wait_for_schema(make_engine(settings.resolved_database_url))

@@ -151,3 +151,27 @@ def test_resample_refuses_unknown_interpolators():
     image = _cube_image()
     with pytest.raises(ValueError, match="interpolator"):
         resample_onto(moving=image, reference=image, matrix=np.eye(4), interpolator="cubic")
+
+
+def test_bspline_resampling_matches_itk():
+    """The numba B-spline path gives ITK's sitkBSpline3 values (clamped inside at the minimum), 0 outside."""
+    rng = np.random.default_rng(3)
+    moving = sitk.GetImageFromArray(rng.uniform(2.0, 10.0, size=(9, 14, 12)).astype(np.float32))
+    moving.SetSpacing((1.5, 1.2, 2.5))
+    moving.SetOrigin((-4.0, 3.0, -6.0))
+    moving.SetDirection(sitk.Euler3DTransform((0.0, 0.0, 0.0), 0.1, -0.05, 0.2).GetMatrix())
+    reference = sitk.Image((37, 29, 23), sitk.sitkFloat32)
+    reference.SetSpacing((0.5, 0.7, 1.1))
+    reference.SetOrigin((-8.0, -2.0, -9.0))
+    matrix = sitk_to_matrix(sitk.Euler3DTransform((3.0, 5.0, 1.0), 0.08, 0.04, -0.1, (1.0, -0.5, 2.0)))
+    ours = sitk.GetArrayFromImage(resample_onto(moving=moving, reference=reference, matrix=matrix))
+    transform = matrix_to_sitk(matrix)
+    itk = sitk.GetArrayFromImage(sitk.Resample(moving, reference, transform, sitk.sitkBSpline3, 0.0, sitk.sitkFloat32))
+    ones = sitk.Image(moving.GetSize(), sitk.sitkUInt8) + 1
+    ones.CopyInformation(moving)
+    inside = sitk.GetArrayViewFromImage(
+        sitk.Resample(ones, reference, transform, sitk.sitkNearestNeighbor, 0, sitk.sitkUInt8)) > 0
+    assert 0.2 < inside.mean() < 0.9  # both the inside and the outside rule are exercised
+    np.maximum(itk, sitk.GetArrayViewFromImage(moving).min(), out=itk, where=inside)
+    assert np.max(np.abs(ours - itk)) < 1e-5 * 8.0  # 8 = the moving value range
+    assert np.all(ours[~inside] == 0.0)

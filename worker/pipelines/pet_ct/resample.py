@@ -3,14 +3,26 @@
 Each output voxel centre p (CT physical space, LPS mm) takes the moving image's value at
 ``matrix·p`` (PET physical space) — ITK's resampling convention, so the contract matrix is used
 as is. Voxels whose mapped point falls outside the moving image get 0.
+
+The cubic B-spline path does not go through ``sitk.Resample``: the moving image is prefiltered
+once to its B-spline coefficients (mirror boundary, as ITK's ``BSplineDecompositionImageFilter``)
+and the spline is evaluated at every fixed voxel by the numba kernel
+:func:`worker.kernels.bspline.resample_bspline3`, the continuous moving index being affine in the
+fixed index. Same values as ITK's ``sitkBSpline3`` (tests/pipelines/pet_ct/test_transforms.py
+checks it; at the thesis' size the largest difference was 6e-8 on a 0–3 range). Measured at the
+thesis' CT size (108 M voxels from a 128×128×35 PET, 2 cores, load average ≈ 2 from another job):
+``sitk.Resample`` 20.9 s, this path 2.4–4.6 s.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import SimpleITK as sitk
+from scipy import ndimage
 
+import worker.kernels  # noqa: F401  (sets NUMBA_CACHE_DIR before the kernel compiles)
 from worker.imaging.transforms import matrix_to_sitk
+from worker.kernels.bspline import PAD, resample_bspline3
 
 _INTERPOLATORS = {
     "bspline": sitk.sitkBSpline3,
@@ -44,24 +56,33 @@ def resample_onto(
                 f"{image.GetNumberOfComponentsPerPixel()} components"
             )
             raise ValueError(msg)
-    transform = matrix_to_sitk(matrix)
-    moving = sitk.Cast(moving, sitk.sitkFloat32)
-    result = sitk.Resample(moving, reference, transform, _INTERPOLATORS[interpolator], 0.0, sitk.sitkFloat32)
+    transform = matrix_to_sitk(matrix)  # also refuses a malformed matrix
     if interpolator != "bspline":
-        return result
-    floor = float(sitk.GetArrayViewFromImage(moving).min())
-    values = sitk.GetArrayFromImage(result)
-    if floor <= 0.0:
-        # Outside the moving image the value is 0 >= floor, so clamping everywhere changes only the
-        # overshoot inside; this skips resampling an inside mask (~3 s at the thesis' CT size).
-        np.maximum(values, floor, out=values)
-        clamped = sitk.GetImageFromArray(values)
-        clamped.CopyInformation(result)
-        return clamped
-    ones = sitk.Image(moving.GetSize(), sitk.sitkUInt8) + 1
-    ones.CopyInformation(moving)
-    inside = sitk.Resample(ones, reference, transform, sitk.sitkNearestNeighbor, 0, sitk.sitkUInt8)
-    np.maximum(values, floor, out=values, where=sitk.GetArrayViewFromImage(inside) > 0)
-    clamped = sitk.GetImageFromArray(values)
-    clamped.CopyInformation(result)
-    return clamped
+        return sitk.Resample(sitk.Cast(moving, sitk.sitkFloat32), reference, transform, _INTERPOLATORS[interpolator],
+                             0.0, sitk.sitkFloat32)
+    values = sitk.GetArrayViewFromImage(moving).astype(np.float64)  # [z, y, x]
+    coefficients = np.pad(ndimage.spline_filter(values, order=3, output=np.float64, mode="mirror"), PAD,
+                          mode="reflect")
+    start, steps = _index_map(moving=moving, reference=reference, matrix=np.asarray(matrix, dtype=float))
+    out = np.empty(reference.GetSize()[::-1], dtype=np.float32)
+    resample_bspline3(coefficients, start, steps, np.asarray(moving.GetSize(), dtype=np.float64),
+                      float(values.min()), out)
+    result = sitk.GetImageFromArray(out)
+    result.CopyInformation(reference)
+    return result
+
+
+def _index_map(*, moving: sitk.Image, reference: sitk.Image, matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The affine map reference index (i, j, k) → continuous moving index (x, y, z): ``start + steps · (i, j, k)``.
+
+    A reference index v is at p = O_r + D_r S_r v (LPS mm), maps to q = M p + m in the moving
+    space, which is the continuous moving index (D_m S_m)⁻¹ (q − O_m).
+    """
+    def index_to_point(image: sitk.Image) -> np.ndarray:
+        return np.asarray(image.GetDirection(), dtype=float).reshape(3, 3) * np.asarray(image.GetSpacing())
+
+    to_moving_index = np.linalg.inv(index_to_point(moving))
+    steps = to_moving_index @ matrix[:3, :3] @ index_to_point(reference)
+    start = to_moving_index @ (matrix[:3, :3] @ np.asarray(reference.GetOrigin()) + matrix[:3, 3]
+                               - np.asarray(moving.GetOrigin()))
+    return start, np.ascontiguousarray(steps)
