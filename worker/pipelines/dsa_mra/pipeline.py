@@ -21,8 +21,8 @@ Choices where the contract is silent:
   (:func:`region_growing.automatic_seed`); the summary says ``auto_seed: true``.
 - *Two registration passes* (``segmentation.refine_selection``, default on): after the first
   registration every DSA selection is re-grown around the registered projection of the MRA vessel
-  (:func:`region_growing.refine_to_projection`) and the pose is refined over the three finest
-  blur levels; the refined pose is kept only when its eq. (1) energy on the re-grown selections
+  (:func:`region_growing.refine_to_projection`) and the pose is refined over the finest blur
+  level and the BFGS polish (``SELECTION_PASS_LEVELS``); the refined pose is kept only when its eq. (1) energy on the re-grown selections
   is lower than the first pose's; the report lists the passes kept and that decision.
 - *Evaluation* (``params.evaluation``, needs ``params.markers``): A's Table 1 protocol
   (:func:`evaluation.evaluate`) from this job's registered pose as the gold standard, on the final
@@ -51,7 +51,7 @@ from worker.imaging.carm import (
 )
 from worker.imaging.fusion import write_png
 from worker.pipelines.base import Artifact, PipelineError, PipelineInput, PipelineResult, Progress
-from worker.pipelines.dsa_mra.extraction import extract_vessel, footprint
+from worker.pipelines.dsa_mra.extraction import Extraction, extract_vessel, footprint
 from worker.pipelines.dsa_mra.energy import binary_energy
 from worker.pipelines.dsa_mra.evaluation import evaluate, evaluation_plot
 from worker.pipelines.dsa_mra.metrics import marker_report
@@ -78,6 +78,13 @@ PNG = "image/png"
 SELECTION = (40, 220, 40)  # green: the region-grown selection (DSA mask, MIP selection)
 PROJECTION = (255, 40, 40)  # red: the registered projection of the reconstructed MRA vessel
 OPACIFICATION_PERCENTILE = 99.5
+# HSA levels (the finest of ``sigmas_px``) of the second pass on the re-grown selections, before its
+# polish. Measured after the job's own segmentation (4 trees × 3 starts at Table 1 levels 1 and 4,
+# 512² view, 2-core machine shared with another benchmark): the three finest levels 0.453 mm mean
+# RMS / 0.98 s per registration, two 0.399 mm / 1.03 s, one 0.383 mm / 0.90 s (5 trees: 0.391 mm /
+# 0.84 s); all 100 % success. The first pass' polish stays at 60 iterations (20 gave 0.49 mm,
+# none 0.59 mm), as does the second's (30 gave 0.407 mm on the 5 trees, 15 gave 0.571 mm).
+SELECTION_PASS_LEVELS = 1
 
 
 @dataclass(frozen=True)
@@ -369,16 +376,17 @@ def _view_summary(
     }
 
 
-def _register(
-    *, vessel: Reconstruction, views: list[DsaView], segments: list[DsaSegment], params: DsaMraParams,
-    growth: GrowthSettings, progress: Progress,
+def register_selections(
+    *, vessel: Reconstruction, views: list[DsaView], segments: list[DsaSegment], params: DsaMraParams, progress: Progress,
 ) -> tuple[list[Registration], list[np.ndarray], dict[str, Any]]:
     """Register the vessel to the DSA selections; with ``refine_selection``, re-grow every selection
     around the registered projection (:func:`region_growing.refine_to_projection`) and refine the
-    pose over the three finest blur levels. The refinement is kept only when its pose has a
+    pose over the ``SELECTION_PASS_LEVELS`` finest blur levels and the polish. The refinement is kept only when its pose has a
     smaller eq. (1) energy on the re-grown selections (summed over the views) than the first
     pass' pose; otherwise the first pass and its selections stand. Returns the passes (the last
-    one is the result), the selections it was registered to and what the refinement did."""
+    one is the result), the selections it was registered to and what the refinement did. The
+    start is ``views[0].initial_transform``."""
+    growth = params.segmentation.settings()
     relative = relative_poses(transforms=[v.initial_transform for v in views])
     settings = params.optimizer.settings()
     rng = np.random.default_rng(params.optimizer.random_seed)
@@ -405,7 +413,7 @@ def _register(
             contrast=segment.contrast, projection=projection, seed_level=float(segment.region.levels.min()), settings=growth
         )
         refined.append(grown if grown.any() else mask)
-    second = one_pass(first.transform, refined, replace(settings, sigmas_px=settings.sigmas_px[-3:]), span, 0.6)
+    second = one_pass(first.transform, refined, replace(settings, sigmas_px=settings.sigmas_px[-SELECTION_PASS_LEVELS:]), span, 0.6)
     before = sum(
         binary_energy(vessel=vessel.model, mask=m, geometry=v.geometry, transform=t)
         for m, v, t in zip(refined, views, first.view_transforms, strict=True)
@@ -423,11 +431,30 @@ def _register(
     return [first], first_masks, note
 
 
-def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdir: Path) -> PipelineResult:
-    """Register ``inputs["dsa"]`` (list of projection inputs) to ``inputs["mra"]`` (volume); files go to ``workdir``."""
-    workdir = Path(workdir)
-    mra: PipelineInput = inputs["mra"]
-    dsa: list[PipelineInput] = list(inputs["dsa"])
+@dataclass(frozen=True)
+class Segmentation:
+    """Everything the registration needs from the inputs (stages ``geometry`` … ``fuzzy``): the MRA
+    ``grid`` and ``volume`` ((z, y, x) float), the prepared DSA ``views``, the MIP and its axis,
+    the MIP selection with the MRA seeds used (LPS mm) and whether they were automatic, the DSA
+    selections, the 3D extraction and the fuzzy-connectedness ``vessel``."""
+
+    grid: VoxelGrid
+    volume: np.ndarray
+    views: list[DsaView]
+    mip: Mip
+    axis: int
+    mra_region: Region
+    mra_seeds_mm: np.ndarray
+    mra_auto: bool
+    segments: list[DsaSegment]
+    extraction: Extraction
+    vessel: Reconstruction
+
+
+def segment(*, mra: PipelineInput, dsa: list[PipelineInput], params: DsaMraParams, progress: Progress) -> Segmentation:
+    """Stages ``geometry`` to ``fuzzy``: DSA frames and poses, MIP, region growing on the MIP and on
+    every DSA, 3D extraction and the fuzzy reconstruction of the MRA vessel (``PipelineError`` on
+    bad input or an empty selection)."""
     if not dsa:
         raise PipelineError("invalid-input", "at least one DSA view is needed, got none", field="inputs.dsa")
     if mra.image.GetDimension() != 3:
@@ -435,10 +462,6 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
         raise PipelineError("invalid-input", detail, field="inputs.mra")
     growth = params.segmentation.settings()
     extraction_settings = params.reconstruction.extraction()
-    reconstruction_settings = params.reconstruction.reconstruction()
-    report: dict[str, Any] = {}
-    artifacts: list[Artifact] = []
-
     with progress.stage("geometry", 0.0):
         grid = VoxelGrid.from_image(mra.image)
         volume = sitk.GetArrayFromImage(mra.image).astype(np.float64)
@@ -455,13 +478,31 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
     with progress.stage("fuzzy", 0.2):
         domain = footprint(mip=mip, selection=mra_region.mask, shape=volume.shape, margin_px=extraction_settings.footprint_margin_px)
         try:
-            vessel = reconstruct_vessel(volume=volume, grid=grid, seeds=extraction.mask, domain=domain, settings=reconstruction_settings)
+            vessel = reconstruct_vessel(
+                volume=volume, grid=grid, seeds=extraction.mask, domain=domain, settings=params.reconstruction.reconstruction()
+            )
         except ValueError as error:
             detail = f"the MRA vessel reconstruction is empty: {error}"
             raise PipelineError("empty-vessel", detail, field="params.reconstruction") from error
+    return Segmentation(
+        grid=grid, volume=volume, views=views, mip=mip, axis=axis, mra_region=mra_region, mra_seeds_mm=mra_seeds_mm,
+        mra_auto=mra_auto, segments=segments, extraction=extraction, vessel=vessel,
+    )
+
+
+def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdir: Path) -> PipelineResult:
+    """Register ``inputs["dsa"]`` (list of projection inputs) to ``inputs["mra"]`` (volume); files go to ``workdir``."""
+    workdir = Path(workdir)
+    mra: PipelineInput = inputs["mra"]
+    seg = segment(mra=mra, dsa=list(inputs["dsa"]), params=params, progress=progress)
+    grid, volume, views, mip, vessel, segments = seg.grid, seg.volume, seg.views, seg.mip, seg.vessel, seg.segments
+    mra_region, mra_seeds_mm, mra_auto = seg.mra_region, seg.mra_seeds_mm, seg.mra_auto
+    report: dict[str, Any] = {}
+    artifacts: list[Artifact] = []
+
     with progress.stage("register", 0.25):
-        passes, masks, refinement = _register(
-            vessel=vessel, views=views, segments=segments, params=params, growth=growth, progress=progress
+        passes, masks, refinement = register_selections(
+            vessel=vessel, views=views, segments=segments, params=params, progress=progress
         )
         registration = passes[-1]
         transforms = registration.view_transforms
@@ -507,18 +548,18 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
             "stage_seconds": dict(progress.stage_seconds),
             "parameters": {
                 "dsa_polarity": params.dsa_polarity,
-                "mip_axis": int(axis),
-                "segmentation": growth.to_dict(),
+                "mip_axis": int(seg.axis),
+                "segmentation": params.segmentation.settings().to_dict(),
                 "mra_thresholds": mra_region.thresholds.tolist(),
                 "dsa_thresholds": [s.region.thresholds.tolist() for s in segments],
-                "extraction": extraction_settings.to_dict(),
-                "reconstruction": reconstruction_settings.to_dict(),
+                "extraction": params.reconstruction.extraction().to_dict(),
+                "reconstruction": params.reconstruction.reconstruction().to_dict(),
                 "affinity": vessel.affinity.to_dict(),
                 "optimizer": registration.settings,
                 "random_seed": params.optimizer.random_seed,
             },
             "mra_selection_pixels": int(mra_region.mask.sum()),
-            "extracted_voxels": int(extraction.mask.sum()),
+            "extracted_voxels": int(seg.extraction.mask.sum()),
             "vessel_voxels": int(vessel.mask.sum()),
             "registration": {
                 "passes": [
