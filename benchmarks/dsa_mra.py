@@ -19,7 +19,11 @@ For each random vessel-tree phantom (``tests.phantoms.vessels.vessel_case``: 128
   δθ, δφ, δψ uniform in ± the level's range, about the MRA volume centre, no in-plane
   translation); success = RMS marker re-projection distance < 4 mm; time = its wall time;
 - whole job: ``pipeline.run`` (segmentation, registration, rendering of every artifact and the
-  report; markers given) once per tree from the tree's first level-2 start;
+  report; markers given) once per tree from the tree's first level-2 start, in this process; and
+  ``--service-jobs`` jobs through the real service (``tests.integration.stack.Stack``: API and one
+  Celery worker, embedded broker, SQLite) on tree 0 — NIfTI uploads, ``POST /v1/jobs``, the
+  job's ``created_at`` → ``finished_at`` (queueing, loading inputs, the pipeline, storing every
+  artifact); the first job meets a fresh worker child (numba kernels loaded from the cache);
 - baseline (intensity-based, same process, the first ``--baseline-starts`` of the same starts):
   a conic ray-cast MIP DRR of the whole MRA (numba kernel ``raycast``; rays through every
   second detector pixel, i.e. 256×256, sampled every 0.8 mm = the voxel size), negative NCC
@@ -44,6 +48,7 @@ import sys
 import tempfile
 import time
 from dataclasses import asdict, replace
+from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +57,8 @@ from scipy import optimize
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from tests.integration.stack import Stack, wait_final  # noqa: E402
+from tests.integration.data import write_nifti  # noqa: E402
 from tests.phantoms.vessels import true_vessel_model, vessel_case  # noqa: E402
 from worker.imaging.carm import rigid_matrix  # noqa: E402
 from worker.imaging.io import ImageMeta  # noqa: E402
@@ -200,6 +207,39 @@ def whole_job(case, start: np.ndarray) -> dict:
     return {"seconds": seconds, "stages": report["stage_seconds"], "rms": report["markers"]["rms_mm"]}
 
 
+def service_jobs(case, starts: list[np.ndarray]) -> list[float]:
+    """Seconds from ``created_at`` to ``finished_at`` of one dsa-mra job per start through the real
+    service (API + one worker, embedded broker), run one after the other."""
+    with tempfile.TemporaryDirectory() as root:
+        root = Path(root)
+        stack = Stack(data_dir=root / "data", broker_url="embedded")
+        stack.start_api()
+        stack.start_worker()
+        try:
+            with stack.client() as client:
+                dsa = sitk.GetImageFromArray(case.views[0].dsa.astype(np.float32))
+                ids = []
+                for name, image in (("mra", case.mra), ("dsa", dsa)):
+                    path = write_nifti(image, root / f"{name}.nii.gz")
+                    answer = client.post("/v1/images", files=[("files", (path.name, path.read_bytes(), "application/gzip"))])
+                    answer.raise_for_status()
+                    ids.append(answer.json()["id"])
+                seconds = []
+                for start in starts:
+                    params = job_inputs(case, start, markers=True)[1].model_dump(mode="json", exclude_none=True)
+                    created = client.post("/v1/jobs", json={"pipeline": "dsa-mra", "inputs": {"mra": ids[0], "dsa": [ids[1]]}, "params": params})
+                    created.raise_for_status()
+                    job = wait_final(client, created.json()["id"], timeout_s=600)
+                    if job["status"] != "succeeded":
+                        msg = f"service job {job['id']} ended {job['status']}: {job.get('error')}"
+                        raise RuntimeError(msg)
+                    span = datetime.fromisoformat(job["finished_at"]) - datetime.fromisoformat(job["created_at"])
+                    seconds.append(span.total_seconds())
+        finally:
+            stack.stop()
+    return seconds
+
+
 def summarise(rows: list[dict]) -> dict:
     """Success rate, mean RMS of successes, mean wall/CPU seconds and evaluations of result rows."""
     rms = np.array([r["rms"] for r in rows])
@@ -223,6 +263,7 @@ def main() -> None:
     parser.add_argument("--levels", type=int, nargs="+", default=[1, 2, 3, 4])
     parser.add_argument("--seed", type=int, default=100)
     parser.add_argument("--segmentation", choices=["pipeline", "true"], default="pipeline")
+    parser.add_argument("--service-jobs", type=int, default=4, help="jobs through the real service on tree 0 (0: none)")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--plot", type=Path, default=None)
     parser.add_argument("--report", type=Path, nargs="+", default=None, help="only merge and report saved --json files")
@@ -241,6 +282,15 @@ def main() -> None:
         f"{kernels['first_call_cold_cache_s']:.2f} s, first job from cache {kernels['first_call_warm_cache_s']:.2f} s, "
         f"second job {kernels['second_call_s']:.3f} s"
     )
+    service = []
+    if args.service_jobs > 0:
+        rng = np.random.default_rng(args.seed)
+        case = vessel_case(rng=rng)
+        gold = case.views[0].transform_true
+        starts = [perturbed_start(gold_transform=gold, center_mm=case.volume_centre_mm, params=perturbation(level=2, rng=rng))
+                  for _ in range(args.service_jobs)]
+        service = service_jobs(case, starts)
+        print("service jobs (created → finished, s): " + ", ".join(f"{x:.2f}" for x in service), flush=True)
     ours = {level: [] for level in args.levels}
     base = {level: [] for level in args.levels}
     points, jobs, segmentation_seconds = [], [], []
@@ -282,7 +332,7 @@ def main() -> None:
         )
 
         if args.json is not None:  # after every tree, so a long run can be stopped and still reported
-            args.json.write_text(json.dumps({"settings": asdict(settings), "numba": kernels, "points": points, "jobs": jobs,
+            args.json.write_text(json.dumps({"settings": asdict(settings), "numba": kernels, "points": points, "jobs": jobs, "service": service,
                                              "segmentation_seconds": segmentation_seconds, "ours": ours, "baseline": base}, indent=1))
     report(ours=ours, base=base, points=points, jobs=jobs, segmentation_seconds=segmentation_seconds, plot=args.plot)
 
