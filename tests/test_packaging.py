@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
@@ -35,3 +37,17 @@ def test_constraints_pin_every_dependency_and_keep_plain_simpleitk_out():
 def test_committed_openapi_matches_the_app():
     committed = (ROOT / "openapi" / "openapi.json").read_text()
     assert json.loads(committed) == json.loads(openapi_document()), "run `make openapi` and commit openapi/openapi.json"
+
+
+def test_the_api_validates_every_pipelines_params_without_loading_numba():
+    """The API process imports parameter models only: numba (compiled kernels, threads) stays in the workers."""
+    script = (
+        "import sys\n"
+        "import service.main\n"
+        "from worker.pipelines import PIPELINES\n"
+        "for spec in PIPELINES.values():\n"
+        "    spec.load_params_model().model_validate({})\n"
+        "print(sorted(m for m in ('numba', 'matplotlib') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stderr[-2000:]

@@ -9,15 +9,17 @@ number is known (``PipelineError`` naming the field). Units: mm, degrees, pixels
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from worker.pipelines.dsa_mra.annealing import AnnealingSettings
-from worker.pipelines.dsa_mra.extraction import ExtractionSettings
-from worker.pipelines.dsa_mra.reconstruction import ReconstructionSettings
 from worker.pipelines.dsa_mra.region_growing import GrowthSettings
+
+if TYPE_CHECKING:  # the API validates jobs with this module: it must not load numba or SimpleITK
+    from worker.pipelines.dsa_mra.extraction import ExtractionSettings
+    from worker.pipelines.dsa_mra.reconstruction import ReconstructionSettings
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -120,14 +122,18 @@ class ReconstructionParams(_Frozen):
     homogeneity_scale: Positive | None = None
 
     def extraction(self) -> ExtractionSettings:
-        """The :class:`ExtractionSettings` these parameters describe."""
+        """The :class:`ExtractionSettings` these parameters describe (worker side)."""
+        from worker.pipelines.dsa_mra.extraction import ExtractionSettings  # noqa: PLC0415 (see TYPE_CHECKING)
+
         given = self.model_dump(exclude_none=True, include={"extraction_tolerance", "connectivity", "footprint_margin_px"})
         if "extraction_tolerance" in given:
             given["tolerance"] = given.pop("extraction_tolerance")
         return ExtractionSettings(**given)
 
     def reconstruction(self) -> ReconstructionSettings:
-        """The :class:`ReconstructionSettings` these parameters describe."""
+        """The :class:`ReconstructionSettings` these parameters describe (worker side)."""
+        from worker.pipelines.dsa_mra.reconstruction import ReconstructionSettings  # noqa: PLC0415 (see TYPE_CHECKING)
+
         return ReconstructionSettings(
             **self.model_dump(exclude_none=True, include={"threshold", "feature_scale", "homogeneity_scale"})
         )
