@@ -94,8 +94,11 @@ def _dsa_inputs(client, case, tmp_path):
 
 
 def test_dsa_mra_job_recovers_a_perturbation(embedded_stack, tmp_path):
-    """One view, registered from a start 10 mm in depth and 3° about each C-arm axis off."""
-    case = small_vessel_case(rng=np.random.default_rng(41))
+    """Two views, registered jointly from a start 10 mm in depth and 3° about each C-arm axis off.
+
+    View 0 alone drifts ~50 mm in depth on this phantom (one view hardly sees depth); the second,
+    lateral view must pull it back (registration.depth_scan)."""
+    case = small_vessel_case(rng=np.random.default_rng(41), n_views=2)
     client = embedded_stack.client()
     inputs, geometry = _dsa_inputs(client, case, tmp_path)
     truth = case.views[0].transform_true
@@ -111,23 +114,25 @@ def test_dsa_mra_job_recovers_a_perturbation(embedded_stack, tmp_path):
     assert created.status_code == 202, created.text
     job = wait_final(client, created.json()["id"], timeout_s=600)
     assert job["status"] == "succeeded", job
-    view = job["result"]["views"][0]
-    transform, projection = np.array(view["transform"]), np.array(view["projection_matrix"])
-    g = case.views[0].geometry
-    k = np.array([[g.source_detector_mm / g.pixel_spacing_mm[0], 0, g.principal_point_px[0]],
-                  [0, g.source_detector_mm / g.pixel_spacing_mm[1], g.principal_point_px[1]], [0, 0, 1]])
-    assert np.allclose(projection, k @ transform[:3], atol=1e-6)
+    assert len(job["result"]["views"]) == 2
+    for phantom, view in zip(case.views, job["result"]["views"], strict=True):
+        transform, projection = np.array(view["transform"]), np.array(view["projection_matrix"])
+        g = phantom.geometry
+        k = np.array([[g.source_detector_mm / g.pixel_spacing_mm[0], 0, g.principal_point_px[0]],
+                      [0, g.source_detector_mm / g.pixel_spacing_mm[1], g.principal_point_px[1]], [0, 0, 1]])
+        assert np.allclose(projection, k @ transform[:3], atol=1e-6)
     report = job["result"]["report"]
-    # End to end, through region growing and fuzzy reconstruction of a 1.2 mm MRA: within 2 mm
-    # (the < 1 mm recovery from the true vessel is tests/pipelines/dsa_mra/test_registration.py).
     before = np.linalg.norm(case.markers_mm @ start[:3, :3].T + start[:3, 3]
                             - (case.markers_mm @ truth[:3, :3].T + truth[:3, 3]), axis=1)
     assert before.mean() > 5.0
-    assert report["markers"]["rms_mm"] < 2.0 and report["markers"]["success"] is True
+    # through region growing and fuzzy reconstruction of a 1.2 mm MRA, both views
+    assert report["markers"]["rms_mm"] < 1.0 and report["markers"]["success"] is True
+    registered = np.array(job["result"]["views"][0]["transform"])
+    moved = np.r_[case.volume_centre_mm, 1.0]
+    assert np.linalg.norm((registered @ moved)[:3] - (truth @ moved)[:3]) < 3.0  # depth found too (mm)
     files = _decode_all(client, job["id"])
-    assert len(job["result"]["views"]) == 1
-    for name in ("virtual_dsa_overlay_0.png", "vessel_contour_0.png", "mip_selection.png", "dsa_mask_0.png",
-                 "annealing.png", "report.json"):
+    for name in ("virtual_dsa_overlay_0.png", "virtual_dsa_overlay_1.png", "vessel_contour_0.png", "vessel_contour_1.png",
+                 "mip_selection.png", "dsa_mask_0.png", "dsa_mask_1.png", "annealing.png", "report.json"):
         assert name in files, name
 
 
