@@ -82,6 +82,18 @@ def test_fill_holes_closes_a_tube_open_at_the_z_edges_slice_by_slice() -> None:
     assert filled.sum() == 5 * 25
 
 
+def test_fill_holes_equals_scipys_3d_then_slice_wise_fill_on_random_masks() -> None:
+    from scipy import ndimage
+
+    in_slice = np.zeros((3, 3, 3), dtype=bool)
+    in_slice[1] = ndimage.generate_binary_structure(2, 1)
+    rng = np.random.default_rng(5)
+    for density in (0.3, 0.5, 0.7):
+        mask = rng.random((12, 15, 14)) < density
+        expected = ndimage.binary_fill_holes(ndimage.binary_fill_holes(mask), structure=in_slice)
+        np.testing.assert_array_equal(fill_holes_array(mask), expected)
+
+
 def test_fill_holes_keeps_geometry() -> None:
     mask = _image(np.ones((3, 4, 5), dtype=np.uint8), spacing=(0.5, 0.6, 0.7), origin=(1.0, 2.0, 3.0))
     out = fill_holes(mask=mask)
