@@ -40,15 +40,15 @@ def _plane(flat, p, sy, wx0, wx1, wx2, wx3, wy0, wy1, wy2, wy3):
 
 
 @njit(cache=True, parallel=True)
-def resample_bspline3(coefficients, start, steps, size, floor, out):
+def resample_bspline3(coefficients, start, steps, size, floor, outside, out):
     """Fill ``out`` (nk, nj, ni) float32 with the cubic B-spline of ``coefficients`` at each mapped voxel.
 
     ``coefficients``: (nz + 2·PAD, ny + 2·PAD, nx + 2·PAD) float64, the B-spline coefficients of
     the (nx, ny, nz) source, mirror-padded. ``start`` (3,): the continuous source index (x, y, z)
     of output voxel (0, 0, 0); ``steps`` (3, 3): column ``a`` is the change of that index per unit
     step of output index axis ``a`` (i, j, k). ``size`` (3,): (nx, ny, nz). An output voxel whose
-    continuous index lies outside [−0.5, n − 0.5) on any axis (ITK's inside-buffer rule) gets 0;
-    inside, values below ``floor`` are raised to ``floor``. Rows are split over threads by ``k``.
+    continuous index lies outside [−0.5, n − 0.5) on any axis (ITK's inside-buffer rule) gets
+    ``outside``; inside, values below ``floor`` are raised to ``floor``. Rows are split over threads by ``k``.
     """
     nk, nj, ni = out.shape
     sy = coefficients.shape[2]
@@ -65,7 +65,7 @@ def resample_bspline3(coefficients, start, steps, size, floor, out):
                 y = ry + steps[1, 0] * i
                 z = rz + steps[2, 0] * i
                 if not (-0.5 <= x < hx and -0.5 <= y < hy and -0.5 <= z < hz):
-                    out[k, j, i] = 0.0
+                    out[k, j, i] = outside
                     continue
                 fx, fy, fz = math.floor(x), math.floor(y), math.floor(z)
                 p = (int(fz) + PAD - 1) * sz + (int(fy) + PAD - 1) * sy + int(fx) + PAD - 1

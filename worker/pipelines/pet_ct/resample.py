@@ -2,7 +2,7 @@
 
 Each output voxel centre p (CT physical space, LPS mm) takes the moving image's value at
 ``matrix·p`` (PET physical space) — ITK's resampling convention, so the contract matrix is used
-as is. Voxels whose mapped point falls outside the moving image get 0.
+as is. Voxels whose mapped point falls outside the moving image get ``outside`` (0 by default).
 
 The cubic B-spline path does not go through ``sitk.Resample``: the moving image is prefiltered
 once to its B-spline coefficients (mirror boundary, as ITK's ``BSplineDecompositionImageFilter``)
@@ -37,12 +37,13 @@ def resample_onto(
     reference: sitk.Image,
     matrix: np.ndarray,
     interpolator: str = "bspline",
+    outside: float = 0.0,
 ) -> sitk.Image:
     """``moving`` resampled on ``reference``'s grid (size, spacing, origin, direction) as float32.
 
     ``matrix`` is the 4×4 fixed→moving matrix (LPS mm). ``interpolator`` is ``"bspline"`` (cubic
     B-spline, the thesis' choice), ``"linear"`` or ``"nearest"``. Outside the moving image the
-    value is 0. A cubic B-spline overshoots below sharp edges; inside the moving image such
+    value is ``outside``. A cubic B-spline overshoots below sharp edges; inside the moving image such
     values are clamped at the moving image's minimum so that, e.g., PET activity never turns
     negative. Overshoot above the maximum is left alone (it is bounded and does not change sign).
     """
@@ -59,14 +60,14 @@ def resample_onto(
     transform = matrix_to_sitk(matrix)  # also refuses a malformed matrix
     if interpolator != "bspline":
         return sitk.Resample(sitk.Cast(moving, sitk.sitkFloat32), reference, transform, _INTERPOLATORS[interpolator],
-                             0.0, sitk.sitkFloat32)
+                             float(outside), sitk.sitkFloat32)
     values = sitk.GetArrayViewFromImage(moving).astype(np.float64)  # [z, y, x]
     coefficients = np.pad(ndimage.spline_filter(values, order=3, output=np.float64, mode="mirror"), PAD,
                           mode="reflect")
     start, steps = _index_map(moving=moving, reference=reference, matrix=np.asarray(matrix, dtype=float))
     out = np.empty(reference.GetSize()[::-1], dtype=np.float32)
     resample_bspline3(coefficients, start, steps, np.asarray(moving.GetSize(), dtype=np.float64),
-                      float(values.min()), out)
+                      float(values.min()), float(outside), out)
     result = sitk.GetImageFromArray(out)
     result.CopyInformation(reference)
     return result

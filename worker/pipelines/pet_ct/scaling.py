@@ -18,6 +18,8 @@ from collections.abc import Sequence
 import numpy as np
 import SimpleITK as sitk
 
+from worker.pipelines.pet_ct.resample import resample_onto
+
 
 def _centre(image: sitk.Image) -> np.ndarray:
     """Physical centre (LPS mm) of the image's voxel-centre bounding box."""
@@ -77,9 +79,9 @@ def resample_into(*, moving: sitk.Image, reference: sitk.Image, translation_mm: 
 
     The reference point p takes the moving value at p + ``translation_mm`` (LPS mm): the
     pre-alignment's fixed → moving translation. Outside the moving FOV the value is the moving
-    image's minimum.
+    image's minimum, and so is the floor of the spline's overshoot inside (:func:`.resample.resample_onto`).
     """
-    tx = sitk.TranslationTransform(3, tuple(float(v) for v in translation_mm))
-    moving_f = sitk.Cast(moving, sitk.sitkFloat32)
-    background = float(sitk.GetArrayViewFromImage(moving_f).min())
-    return sitk.Resample(moving_f, reference, tx, sitk.sitkBSpline, background, sitk.sitkFloat32)
+    matrix = np.eye(4)
+    matrix[:3, 3] = translation_mm
+    background = float(sitk.GetArrayViewFromImage(moving).min())
+    return resample_onto(moving=moving, reference=reference, matrix=matrix, outside=background)
