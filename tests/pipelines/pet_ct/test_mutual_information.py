@@ -47,7 +47,8 @@ def test_mi_3d_recovers_a_known_misalignment_within_two_ct_voxels(tmp_path: Path
     steps = [s["step"] for s in result.report["steps"]]
     assert steps == ["prealign", "scaling", "binarisation", "hole_filling", "registration"]
     assert set(result.report["iterations"]) == {"masks", "refine"}  # refine: "intensity" is the default
-    assert len(result.report["iterations"]["masks"]) == 2 and len(result.report["iterations"]["refine"]) == 1
+    assert len(result.report["iterations"]["masks"]) == len(FAST.prepass_shrink)  # the pre-pass before the refine
+    assert len(result.report["iterations"]["refine"]) == 1
     assert result.report["metric"]["value"] < 0  # elastix minimises -MI
 
 

@@ -62,26 +62,50 @@ class MiSettings:
     below, in 2–4 s at full size. ``refine: "intensity"`` on the 0.5 mm grid brought the mean
     TRE to ≈ 0.04 mm for ≈ 1 s more.
 
+    The intensity pass sets the accuracy, so before it the mask pass only has to bring it within
+    reach (``prepass_*``; the full mask schedule stays for ``refine: "none"``, the thesis method,
+    and for ``mi-slice``). ``register()`` at half size (seeds 1000–1002, load average ≈ 2 from
+    another job) took 3.1 s with the full mask schedule before a 150-iteration × 5000-sample
+    whole-grid refine; elastix's automatic step-size estimation alone took 0.85 s of it, mostly
+    its 100 000-sample exact gradient — 10 000 (``exact_gradient_samples``) cut that to 0.05 s,
+    same TRE. A coarser working grid (0.67 or 1 mm) halved the time but lost accuracy (worst case
+    mean 0.08 mm against 0.03 mm). Sampling the refine only in the object and
+    ``refine_margin_mm`` around it (~90 % of the working grid is air, with no information) kept
+    the TRE at 2000 samples; then a mask pre-pass of one coarse level (shrink 2) × 100 iterations
+    × 2000 samples and a 100 × 2000 refine gave, on 20 half-size cases, mean TRE 0.037 mm (worst
+    case mean 0.076, worst point 0.096) in 0.96 s (load ≈ 3); without the coarse level's
+    smoothing (shrink 1, or elastix's shrinking pyramid) 0.043 mm for 0.05–0.1 s less. That
+    pre-pass alone is no thesis method: 0.89 mm mean, one case 2.96 mm off, on 4 cases.
+
     ``working_spacing_mm``: target voxel size of the working grid (mm); ``shrink`` the pyramid
     shrink factor per resolution (coarse first, per axis the same); ``iterations`` per resolution;
-    ``samples`` random coordinates per iteration; ``bins`` Mattes histogram bins;
+    ``samples`` random coordinates per iteration; ``prepass_*`` the same for the mask pass that
+    precedes ``refine: "intensity"``; ``bins`` Mattes histogram bins;
     ``interpolation_order`` of the B-spline interpolator used during optimisation;
     ``boundary_band_mm``: the mask passes sample the metric only within this distance of the CT
     mask's surface (a binary image has no gradient elsewhere; measured on 6 half-size cases it
     halved the TRE: mean 0.197 → 0.111 mm, worst point 0.383 → 0.177 mm); ``None`` samples
-    everywhere; ``refine_*`` the
-    intensity pass (one resolution); ``nonrigid_*`` the B-spline step: control-point spacing (mm),
-    iterations per resolution (two) and the weight of the bending-energy penalty against the metric.
+    everywhere; ``exact_gradient_samples``: samples of the exact gradient in the optimizer's
+    automatic parameter estimation (every pass); ``refine_*`` the intensity pass (one
+    resolution; ``refine_margin_mm`` None samples the whole working grid); ``nonrigid_*`` the
+    B-spline step: control-point spacing (mm), iterations per resolution (two) and the weight of
+    the bending-energy penalty against the metric.
     """
 
     working_spacing_mm: float = 0.5
     shrink: tuple[int, ...] = (2, 1)
     iterations: tuple[int, ...] = (150, 150)
     samples: int = 5000
+    prepass_shrink: tuple[int, ...] = (2,)
+    prepass_iterations: tuple[int, ...] = (100,)
+    prepass_samples: int = 2000
     bins: int = 32
     interpolation_order: int = 1
     boundary_band_mm: float | None = 1.5
-    refine_iterations: int = 150
+    exact_gradient_samples: int = 10000
+    refine_iterations: int = 100
+    refine_samples: int = 2000
+    refine_margin_mm: float | None = 1.5
     nonrigid_grid_spacing_mm: float = 8.0
     nonrigid_iterations: int = 200
     nonrigid_bending_weight: float = 50.0
@@ -95,12 +119,14 @@ def parameter_map(
     settings: MiSettings,
     shrink: Sequence[int] | None = None,
     iterations: Sequence[int] | None = None,
+    samples: int | None = None,
 ) -> dict[str, Any]:
     """An elastix parameter map (plain dict) for one linear registration pass.
 
     Euler/Similarity/Affine transform, AdaptiveStochasticGradientDescent, RandomCoordinate
     sampling, B-spline interpolation, multi-resolution smoothing pyramids with the given shrink
-    factors (per resolution, coarse first).
+    factors (per resolution, coarse first). ``shrink``, ``iterations`` and ``samples`` default to
+    the settings' (full) mask-pass values.
     """
     if transform not in _TRANSFORMS:
         msg = f"transform must be one of {sorted(_TRANSFORMS)}, got {transform!r}"
@@ -129,7 +155,8 @@ def parameter_map(
         "AutomaticParameterEstimation": True,
         "MaximumNumberOfIterations": list(iterations),
         "ImageSampler": "RandomCoordinate",
-        "NumberOfSpatialSamples": settings.samples,
+        "NumberOfSpatialSamples": samples or settings.samples,
+        "NumberOfSamplesForExactGradient": settings.exact_gradient_samples,
         "NewSamplesEveryIteration": True,
         "CheckNumberOfSamples": True,
         "ErodeMask": False,  # a sampling band is thin: do not erode it at coarse levels
@@ -146,19 +173,32 @@ def parameter_map(
     }
 
 
-def _band(mask: sitk.Image, settings: MiSettings) -> sitk.Image | None:
-    """Voxels within ``boundary_band_mm`` of the surface of the mask's largest connected component, or None.
+def _surface_distance(mask: sitk.Image) -> sitk.Image:
+    """Signed distance (mm, negative inside) to the surface of the mask's largest connected component.
 
-    That is where a binary image has gradient; isolated noise voxels are left out so that the
-    band stays compact (elastix samples inside the band's bounding box).
+    Isolated noise voxels are left out so that the band and region stay compact (elastix samples
+    inside a mask's bounding box). One Maurer distance map gives both; it replaced a dilation and an
+    erosion (measured 165 → 58 ms on a 100×100×150 mask, the half-size working grid).
+    """
+    largest = sitk.RelabelComponent(sitk.ConnectedComponent(mask), sortByObjectSize=True) == 1
+    return sitk.SignedMaurerDistanceMap(largest, insideIsPositive=False, squaredDistance=False, useImageSpacing=True)
+
+
+def _band(distance: sitk.Image, settings: MiSettings) -> sitk.Image | None:
+    """Voxels within ``boundary_band_mm`` of the surface (``distance`` from :func:`_surface_distance`), or None.
+
+    That is where a binary image has gradient.
     """
     if settings.boundary_band_mm is None:
         return None
-    radius = [max(1, int(round(settings.boundary_band_mm / s))) for s in mask.GetSpacing()]
-    largest = sitk.RelabelComponent(sitk.ConnectedComponent(mask), sortByObjectSize=True) == 1
-    outer = sitk.BinaryDilate(largest, radius)
-    inner = sitk.BinaryErode(largest, radius)
-    return sitk.And(outer, sitk.Not(inner))
+    return sitk.Abs(distance) <= settings.boundary_band_mm
+
+
+def _region(distance: sitk.Image, settings: MiSettings) -> sitk.Image | None:
+    """The object and its surroundings up to ``refine_margin_mm`` outside its surface, or None (everywhere)."""
+    if settings.refine_margin_mm is None:
+        return None
+    return distance <= settings.refine_margin_mm
 
 
 def _central_slice(image: sitk.Image, k: int) -> sitk.Image:
@@ -329,23 +369,31 @@ def register(
         pmap = parameter_map(dimension=2, transform="rigid", metric=metric, settings=settings)
         run = run_elastix(fixed=_central_slice(fixed_reg, k), moving=_central_slice(moving_reg, k),
                           parameter_maps=[pmap], output_dir=workdir / "elastix" / "slice",
-                          fixed_mask=_band(_central_slice(ct_mask, k), settings))
+                          fixed_mask=_band(_surface_distance(_central_slice(ct_mask, k)), settings))
         runs.append(("slice", run))
         inner = _slice_to_3d(_linear_matrix(run, 2))
         slice_info: dict[str, Any] = {"central_slice_index": k,
                                       "central_slice_z_mm": round(fixed_w.TransformIndexToPhysicalPoint((0, 0, k))[2], 4)}
     else:
-        pmap = parameter_map(dimension=3, transform=transform, metric=metric, settings=settings)
+        if refine == "intensity":  # the mask pass only has to bring the refine within reach
+            schedule = {"shrink": settings.prepass_shrink, "iterations": settings.prepass_iterations,
+                        "samples": settings.prepass_samples}
+        else:
+            schedule = {}
+        pmap = parameter_map(dimension=3, transform=transform, metric=metric, settings=settings, **schedule)
+        distance = _surface_distance(ct_mask)
         run = run_elastix(fixed=fixed_reg, moving=moving_reg, parameter_maps=[pmap],
-                          output_dir=workdir / "elastix" / "masks", fixed_mask=_band(ct_mask, settings))
+                          output_dir=workdir / "elastix" / "masks", fixed_mask=_band(distance, settings))
         runs.append(("masks", run))
         inner = _linear_matrix(run, 3)
         slice_info = {}
         if refine == "intensity":
             rmap = parameter_map(dimension=3, transform="rigid", metric="mi", settings=settings,
-                                 shrink=(1,), iterations=(settings.refine_iterations,))
+                                 shrink=(1,), iterations=(settings.refine_iterations,),
+                                 samples=settings.refine_samples)
             run = run_elastix(fixed=fixed_w, moving=moving_w, parameter_maps=[rmap],
-                              output_dir=workdir / "elastix" / "refine", initial_transform=run.transform_paths[-1])
+                              output_dir=workdir / "elastix" / "refine", initial_transform=run.transform_paths[-1],
+                              fixed_mask=_region(distance, settings))
             runs.append(("refine", run))
             inner = _linear_matrix(run, 3) @ inner
         if nonrigid:
