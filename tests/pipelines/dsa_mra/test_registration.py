@@ -160,8 +160,8 @@ def test_depth_scan_slides_along_the_view_0_ray_to_the_lowest_energy(case):
                           geometries=[v.geometry for v in views])
     energy.set_level([blurred_mask(mask=v.mask, sigma_px=6.0) for v in views])
     off = np.r_[40.0 * ray, 0, 0, 0]
-    found, value, evaluations = depth_scan(energy=energy, params=off, step_mm=1.0, range_mm=60.0, source_detector_mm=1000.0)
-    assert evaluations == 122 and value <= energy(off)[0]
+    found, value = depth_scan(energy=energy, params=off, step_mm=1.0, range_mm=60.0, source_detector_mm=1000.0)
+    assert energy.n_evaluations == 122 and value <= energy(off)[0]
     assert np.linalg.norm(found[:3]) < 1.0 and np.all(found[3:] == 0)
-    same, _, _ = depth_scan(energy=energy, params=np.zeros(6), step_mm=1.0, range_mm=0.0, source_detector_mm=1000.0)
+    same, _ = depth_scan(energy=energy, params=np.zeros(6), step_mm=1.0, range_mm=0.0, source_detector_mm=1000.0)
     np.testing.assert_array_equal(same, np.zeros(6))

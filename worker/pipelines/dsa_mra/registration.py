@@ -11,10 +11,11 @@ views this runs twice: view 0 alone (levels ``sigmas_px``, polish), then all vie
 (levels ``joint_sigmas_px``, polish) — measured on the two-view phantom, starting jointly lost
 the large depth errors of Table 1 (in a lateral second view they are shifts beyond any blur's
 reach). Between the two, :func:`depth_scan` slides the pose along view 0's ray, where one view
-leaves it nearly free, to the lowest joint energy. When the final smooth energy stays above ``settings.restart_energy`` (a local minimum:
-measured ≈ 0.06 at the failed Table 1 starts of the benchmark against 0.004–0.016 at successes),
-the whole schedule runs again, up to ``settings.restarts`` times (default 0), and the lowest energy wins. The
-binary energy of eq. (1) is reported per view at the end.
+leaves it nearly free, to the lowest joint energy. When the final smooth energy stays above
+``settings.restart_energy`` (a local minimum: measured ≈ 0.06 at the failed Table 1 starts of the
+benchmark against 0.004–0.016 at successes), the whole schedule runs again, up to
+``settings.restarts`` times (default 0), and the lowest energy wins. The binary energy of eq. (1)
+is reported per view at the end.
 
 Parameter scales: one HSA unit of a parameter moves the projected vessel by σ detector pixels
 (weighted RMS over the points) in the view where it moves most (:func:`pixel_sensitivity`). In
@@ -136,7 +137,7 @@ def _polish(energy: SmoothEnergy, params: np.ndarray, scales: np.ndarray, iterat
 
 def depth_scan(
     *, energy: SmoothEnergy, params: np.ndarray, step_mm: float, range_mm: float, source_detector_mm: float
-) -> tuple[np.ndarray, float, int]:
+) -> tuple[np.ndarray, float]:
     """Slide the pose along view 0's ray through the rotation centre and keep the best joint energy.
 
     One view leaves depth nearly free: after the view-0 stage the pose may sit tens of mm off along
@@ -144,8 +145,8 @@ def depth_scan(
     sees as a shift far beyond the blur. ``energy`` (all views, at a blur level set by the caller)
     is evaluated at ``params`` moved by ``s·d`` for s in [−range_mm, range_mm] at ``step_mm``
     (mm; ``d`` the unit ray direction through the moved centre, view-0 C-arm frame), keeping the
-    object's centre between 5 % and 95 % of the source–detector distance. Returns (params, energy,
-    evaluations); the start is kept unless a scanned pose is lower.
+    object's centre between 5 % and 95 % of the source–detector distance. Returns (params, energy);
+    the start is kept unless a scanned pose is lower.
     """
     moved_centre = energy.center + params[:3]
     direction = moved_centre / np.linalg.norm(moved_centre)
@@ -158,7 +159,7 @@ def depth_scan(
         value = energy(candidate)[0]
         if value < best_value:
             best, best_value = candidate, value
-    return best, float(best_value), len(offsets) + 1
+    return best, float(best_value)
 
 
 def register(
@@ -220,7 +221,7 @@ def register(
                 # the depth left free by view 0: slide along its ray at the first joint blur
                 sigma = levels[0] if levels else settings.refine_sigma_px
                 smooth[which].set_level([blurred_mask(mask=view.mask, sigma_px=sigma) for view in subset])
-                params, value, _ = depth_scan(
+                params, value = depth_scan(
                     energy=smooth[which], params=params, step_mm=0.5 * sigma / sensitivities[which][2],
                     range_mm=settings.depth_scan_mm, source_detector_mm=views[0].geometry.source_detector_mm,
                 )
