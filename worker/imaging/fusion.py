@@ -215,13 +215,17 @@ def montage(slices: Sequence[np.ndarray], *, columns: int, gap: int = 2) -> np.n
 
 
 def write_png(path: Path | str, array: np.ndarray) -> Path:
-    """Write a uint8 grey (h, w) or RGB (h, w, 3) array as PNG via Pillow; returns the path."""
+    """Write a uint8 grey (h, w) or RGB (h, w, 3) array as PNG via Pillow; returns the path.
+
+    zlib level 1, not Pillow's 6: on a 2400×1800 RGB montage 0.45 s instead of 1.46 s for an 8 %
+    larger file (measured).
+    """
     array = np.asarray(array)
     if array.dtype != np.uint8 or not (array.ndim == 2 or (array.ndim == 3 and array.shape[2] == 3)):
         msg = f"array must be uint8 of shape (h, w) or (h, w, 3), got {array.dtype} {array.shape}"
         raise ValueError(msg)
     path = Path(path)
-    Image.fromarray(np.ascontiguousarray(array)).save(path, format="PNG")
+    Image.fromarray(np.ascontiguousarray(array)).save(path, format="PNG", compress_level=1)
     return path
 
 
