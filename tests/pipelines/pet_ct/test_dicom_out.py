@@ -88,6 +88,9 @@ def test_pet_series_zip_opens_in_the_ct_frame_and_geometry(series: dict, tmp_pat
     assert {h.FrameOfReferenceUID for h in headers} == {series["ct_frame"]}
     assert {h.SOPClassUID for h in headers} == {PET_IMAGE_SOP_CLASS}
     assert len({h.SeriesInstanceUID for h in headers}) == 1
+    assert len({h.SOPInstanceUID for h in headers}) == len(files)  # one header reused: per-slice values still differ
+    assert all(h.file_meta.MediaStorageSOPInstanceUID == h.SOPInstanceUID for h in headers)
+    assert sorted(h.InstanceNumber for h in headers) == list(range(1, len(files) + 1))
     assert headers[0].SeriesInstanceUID not in {pydicom.dcmread(series["pet_files"][0]).SeriesInstanceUID,
                                                  pydicom.dcmread(series["ct_files"][0]).SeriesInstanceUID}
     reader = sitk.ImageSeriesReader()
