@@ -135,3 +135,12 @@ def test_resample_into_follows_the_translation() -> None:
     out = sitk.GetArrayFromImage(resample_into(moving=moving, reference=reference, translation_mm=(3.0, 0.0, -2.0)))
     # reference point p samples moving at p + t: the peak at x=10, z=10 appears at x=7, z=12
     assert np.unravel_index(np.argmax(out), out.shape) == (12, 10, 7)
+
+
+def test_resample_into_fills_outside_the_moving_fov_with_its_minimum() -> None:
+    moving = _image(np.full((6, 6, 6), 7.0, dtype=np.float32))
+    moving[2, 2, 2] = 9.0
+    reference = _image(np.zeros((6, 6, 10), dtype=np.float32))
+    out = sitk.GetArrayFromImage(resample_into(moving=moving, reference=reference, translation_mm=(-3.0, 0.0, 0.0)))
+    assert np.all(out[:, :, :3] == 7.0)  # x < 3 maps to x − 3 < −0.5: outside, the minimum
+    assert out.min() >= 7.0  # the spline's undershoot inside is clamped there too
