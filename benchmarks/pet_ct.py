@@ -14,33 +14,36 @@ given as ``fov_offset_mm``; 8 validation points inside chamber C2):
   nearest neighbour, as ours is, because elastix resamples a result image we discard;
 - ``mi-slice``: in-plane error (mean √(dx²+dy²)) on points of the central CT slice and the mean |dz|
   it cannot correct (the case's residual z misalignment);
-- the whole job (``pipeline.run``: register, resample, fuse, report; no DICOM inputs) on the first
-  ``--jobs`` cases, with its per-stage seconds.
+- the whole job (``pipeline.run``: register, resample, fuse, dicom, report) on the first ``--jobs``
+  cases, its inputs the case written as CT and PT DICOM series and read back as an upload is
+  (``worker.imaging.io.ingest``), with its per-stage seconds.
 
 Prints one row per case, then a summary per size with the ratios ours / baseline. Settings used
 are printed first (``MiSettings`` defaults of ``worker.pipelines.pet_ct.mutual_information``).
 
-Recorded run (2026-12-13, commit 6739ef2, ``--cases 20 --size half full --jobs 3``, seeds
-1000–1019, thresholds 18/20; settings: working grid 0.5 mm, pyramid shrink (2, 1), 150 + 150
-iterations, 5000 random coordinates, 32 bins, B-spline order 1, 1.5 mm sampling band, refine 150
-iterations; 2-core machine shared with other jobs, load average 5–7, so times are inflated):
+Recorded run (commit 34a19ca plus this script's DICOM job inputs, ``--cases 20 --size half full
+--jobs 3``, seeds 1000–1019, thresholds 18/20; settings: working grid 0.5 mm; masks only: pyramid
+shrink (2, 1), 150 + 150 iterations, 5000 random coordinates; before the refine a mask pre-pass of
+shrink (2,) × 100 iterations × 2000 samples; refine 100 iterations × 2000 samples within 1.5 mm of
+the CT object; 32 bins, B-spline order 1, 1.5 mm sampling band, 10 000-sample exact gradient;
+2-core machine shared with another engineer's experiments, load average 1.4–3.2 over the run):
 
-========================  =========================  =========================  ==================
+========================  =========================  =========================  ===================
 size / method             TRE mean of means (mm)     worst case mean / max      time mean (s)
-========================  =========================  =========================  ==================
-half  mi-3d (masks)       0.124                      0.197 / 0.279 (20/20 ok)   3.1 (0.45× base)
-half  mi-3d + refine      0.042                      0.084 / 0.102 (20/20 ok)   4.1 (0.61× base)
-half  elastix default     0.043                      0.065 / 0.091              6.8
-full  mi-3d (masks)       0.124                      0.261 / 0.338 (19/20 ok)   2.4 (0.075× base)
-full  mi-3d + refine      0.044                      0.085 / 0.107 (20/20 ok)   3.1 (0.095× base)
-full  elastix default     0.052                      0.103 / 0.120              32.5
-========================  =========================  =========================  ==================
+========================  =========================  =========================  ===================
+half  mi-3d (masks)       0.116                      0.219 / 0.328 (20/20 ok)   2.1 (0.41× base)
+half  mi-3d + refine      0.037                      0.076 / 0.096 (20/20 ok)   1.1 (0.217× base)
+half  elastix default     0.043                      0.065 / 0.091              5.1
+full  mi-3d (masks)       0.128                      0.210 / 0.328 (20/20 ok)   2.2 (0.061× base)
+full  mi-3d + refine      0.040                      0.079 / 0.087 (20/20 ok)   1.3 (0.035× base)
+full  elastix default     0.052                      0.103 / 0.120              35.9
+========================  =========================  =========================  ===================
 
-mi-slice: in-plane error on the central slice 0.228 mm (half) / 0.221 mm (full), max 0.437 mm;
-the z error it leaves is the case's own residual z shift (mean 2.0 mm, max 3.9 mm). Whole job
-(default params, 3 cases): half 14.9 s, full 70.7 s — at full size the ``resample`` stage
-(cubic B-spline onto the 600×600×300 CT grid and writing ``pet_on_ct.nii``) took 57–62 s of it,
-the ``register`` stage 3–4 s.
+mi-slice: in-plane error on the central slice 0.217 mm (half, max 0.334) / 0.225 mm (full, max
+0.394); the z error it leaves is the case's own residual z shift (mean 2.0 mm, max 3.9 mm). Whole
+job (default params, DICOM inputs, 3 cases): half 2.7 s (max 2.9), full 9.5 s (max 9.8) — at full
+size register 1.4–1.8 s, resample 5.1–5.9 s (the numba B-spline kernel onto 108 M voxels and
+``pet_on_ct.nii``), fuse 0.8–1.0 s, dicom 1.3–1.7 s, report < 0.1 s.
 """
 
 from __future__ import annotations
@@ -57,9 +60,12 @@ import SimpleITK as sitk
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.phantoms.pet_ct import SIZES, as_input, thesis_phantom  # noqa: E402
+from pydicom.uid import generate_uid  # noqa: E402
+
+from tests.phantoms.pet_ct import SIZES, as_input, thesis_phantom, write_dicom_series  # noqa: E402
 from worker.imaging.elastix import run_elastix, transform_map_to_matrix  # noqa: E402
-from worker.pipelines.base import Progress  # noqa: E402
+from worker.imaging.io import ingest  # noqa: E402
+from worker.pipelines.base import PipelineInput, Progress  # noqa: E402
 from worker.pipelines.pet_ct.mutual_information import MiSettings, register  # noqa: E402
 from worker.pipelines.pet_ct.metrics import point_errors  # noqa: E402
 from worker.pipelines.pet_ct.params import PetCtParams  # noqa: E402
@@ -91,6 +97,18 @@ def _slice_errors(case, matrix: np.ndarray) -> tuple[float, float]:
     found = (truth - matrix[:3, 3]) @ np.linalg.inv(matrix[:3, :3]).T  # where mi-slice puts them on the CT
     diff = found - pts
     return float(np.mean(np.hypot(diff[:, 0], diff[:, 1]))), float(np.mean(np.abs(diff[:, 2])))
+
+
+def _dicom_inputs(case, directory: Path) -> dict[str, PipelineInput]:
+    """The case's CT and PET written as DICOM series and ingested as the service ingests an upload."""
+    study = generate_uid()
+    inputs = {}
+    for role, image, modality in (("fixed", case.ct, "CT"), ("moving", case.pet, "PT")):
+        files = write_dicom_series(image, directory / modality, modality=modality, study_uid=study,
+                                   frame_uid=generate_uid())
+        upload = ingest(files, workdir=directory / f"{modality}-ingest")
+        inputs[role] = PipelineInput(image=upload.image, meta=upload.meta, dicom_files=upload.dicom_files)
+    return inputs
 
 
 def _register(case, inputs, params, workdir: Path) -> tuple[dict, float, object]:
@@ -133,9 +151,10 @@ def main() -> None:
                 base = point_errors(fixed_mm=case.points_fixed_mm, moving_mm=case.points_moving_mm, matrix=bm)
                 job = ""
                 if i < args.jobs:
+                    dicom_inputs = _dicom_inputs(case, tmp / "dicom")
                     progress = Progress()
                     start = time.perf_counter()
-                    run(inputs, params.model_copy(update={"refine": "intensity"}), progress, tmp / "job")
+                    run(dicom_inputs, params.model_copy(update={"refine": "intensity"}), progress, tmp / "job")
                     jobs.append((time.perf_counter() - start, dict(progress.stage_seconds)))
                     job = f"{jobs[-1][0]:.1f} " + str({k: round(v, 1) for k, v in jobs[-1][1].items()})
             rows.append((ours["mean_3d_mm"], ours["max_3d_mm"], ours_s, refined["mean_3d_mm"], refined["max_3d_mm"],
