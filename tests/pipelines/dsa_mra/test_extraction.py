@@ -56,3 +56,30 @@ def test_extraction_refuses_bad_settings():
         extract_vessel(volume=volume, mip=mip, selection=mip.image > 250, settings=ExtractionSettings(connectivity=8))
     with pytest.raises(ValueError, match="non-empty"):
         extract_vessel(volume=volume, mip=mip, selection=np.zeros(mip.image.shape, bool), settings=ExtractionSettings())
+
+
+def test_reconstruction_stays_within_wall_voxels_of_the_core_where_the_vessel_touches_bright_tissue():
+    """A tube lying on a slab of bright tissue (a skin shell, say) under the same MIP pixels: the
+    slab is connected to the tube and bright enough to pass, so only the wall limit keeps it out."""
+    rng = np.random.default_rng(5)
+    shape = (20, 16, 24)
+    z, y, x = np.mgrid[: shape[0], : shape[1], : shape[2]]
+    tube = ((z - 8) ** 2 + (y - 8) ** 2 <= 4) & (x >= 2) & (x <= 21)
+    slab = (z >= 11) & (z <= 17) & (np.abs(y - 8) <= 2) & (x >= 2) & (x <= 21) & ~tube
+    volume = rng.normal(100.0, 12.0, size=shape)
+    volume[tube] = 300.0 + rng.normal(0.0, 12.0, tube.sum())
+    volume[slab] = 255.0 + rng.normal(0.0, 12.0, slab.sum())
+    grid = VoxelGrid.from_image(sitk.GetImageFromArray(volume))
+    seeds = tube & ((z - 8) ** 2 + (y - 8) ** 2 <= 1)  # the extracted core
+    domain = np.ones(shape, dtype=bool)
+    loose = reconstruct_vessel(volume=volume, grid=grid, seeds=seeds, domain=domain,
+                               settings=ReconstructionSettings(wall_voxels=50))
+    assert loose.mask[slab].mean() > 0.5  # the slab leaks in without a limit
+    kept = reconstruct_vessel(volume=volume, grid=grid, seeds=seeds, domain=domain,
+                              settings=ReconstructionSettings())
+    assert kept.mask[slab & (z >= 12)].sum() == 0 and kept.mask[tube].mean() > 0.9
+    core_only = reconstruct_vessel(volume=volume, grid=grid, seeds=seeds, domain=domain,
+                                   settings=ReconstructionSettings(wall_voxels=0))
+    np.testing.assert_array_equal(core_only.mask, seeds)
+    with pytest.raises(ValueError, match="wall_voxels"):
+        reconstruct_vessel(volume=volume, grid=grid, seeds=seeds, domain=domain, settings=ReconstructionSettings(wall_voxels=-1))

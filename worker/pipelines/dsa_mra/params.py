@@ -120,6 +120,7 @@ class ReconstructionParams(_Frozen):
     threshold: float | None = Field(default=None, gt=0, le=1)
     feature_scale: Positive | None = None
     homogeneity_scale: Positive | None = None
+    wall_voxels: int | None = Field(default=None, ge=0)
 
     def extraction(self) -> ExtractionSettings:
         """The :class:`ExtractionSettings` these parameters describe (worker side)."""
@@ -135,7 +136,7 @@ class ReconstructionParams(_Frozen):
         from worker.pipelines.dsa_mra.reconstruction import ReconstructionSettings  # noqa: PLC0415 (see TYPE_CHECKING)
 
         return ReconstructionSettings(
-            **self.model_dump(exclude_none=True, include={"threshold", "feature_scale", "homogeneity_scale"})
+            **self.model_dump(exclude_none=True, include={"threshold", "feature_scale", "homogeneity_scale", "wall_voxels"})
         )
 
 

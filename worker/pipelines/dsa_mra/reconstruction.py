@@ -2,16 +2,22 @@
 
 The extracted voxels (:mod:`~worker.pipelines.dsa_mra.extraction`) seed the fuzzy connectedness
 (:mod:`~worker.pipelines.dsa_mra.fuzzy_connectedness`); the vessel is every voxel whose
-connectedness is at least ``threshold`` and that lies under the MIP selection footprint (dilated
-by ``footprint_margin_px``), so the reconstruction refines the selected vessel's wall instead of
-spreading into the rest of the tree.
+connectedness is at least ``threshold``, that lies under the MIP selection footprint (dilated
+by ``footprint_margin_px``) and within ``wall_voxels`` 6-connected steps of the extracted core, so
+the reconstruction refines the selected vessel's wall instead of spreading into the rest of the
+tree or into bright tissue the vessel touches.
 
 Defaults measured on six phantom cases (``tests/phantoms/vessels.vessel_case``, rng seeds 0–5,
 default 128×128×96 at 0.8 mm, the phantom's MRA seed, default region growing): Dice against the
 true vessel voxels under the footprint 0.862–0.897 for the extraction alone and 0.863–0.897 for
 the plain affinity (scales 1, 1, threshold 0.5 — it adds almost nothing: the seed spread is only
 the vessel's bright core), 0.954–0.982 with ``feature_scale`` 3, ``homogeneity_scale`` 4,
-``threshold`` 0.3 (the wall's partial-volume voxels join). The report records the settings used.
+``threshold`` 0.3 (the wall's partial-volume voxels join). ``wall_voxels``: on 10 other trees
+(rng seeds 100–109, the dsa-mra benchmark's) a vessel running along the skin shell leaked into it
+without a limit (Dice 0.778 against the true voxels under the footprint, 2295 voxels farther than
+1.6 mm from any vessel; Table 1 success on that tree 0–10 %); with at most 1, 2, 3 steps from the
+core Dice was 0.933, 0.912, 0.897 there (160, 208, 355 such voxels), and on the nine other trees
+1 step gave Dice 0.953–0.976, never lower than without the limit. The report records the settings used.
 The model's points are the voxel centres in MRA LPS mm (``VoxelGrid.index_to_lps``, i.e. ITK's
 ``origin + direction @ (spacing * index)``).
 """
@@ -21,6 +27,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from worker.pipelines.dsa_mra.fuzzy_connectedness import AffinityParameters, estimate_affinity, fuzzy_connectedness
 from worker.pipelines.dsa_mra.mip import VoxelGrid
@@ -29,11 +36,13 @@ from worker.pipelines.dsa_mra.vessel_model import VesselModel
 
 @dataclass(frozen=True)
 class ReconstructionSettings:
-    """Connectedness ``threshold`` in [0, 1] and the affinity spread multipliers (dimensionless)."""
+    """Connectedness ``threshold`` in [0, 1], the affinity spread multipliers (dimensionless) and
+    ``wall_voxels``, how many 6-connected voxel steps the vessel may extend from the extracted core."""
 
     threshold: float = 0.3
     feature_scale: float = 3.0
     homogeneity_scale: float = 4.0
+    wall_voxels: int = 1
 
     def to_dict(self) -> dict[str, float]:
         """JSON form for the job report."""
@@ -66,6 +75,9 @@ def reconstruct_vessel(
     if not 0.0 < settings.threshold <= 1.0:
         msg = f"threshold must be in (0, 1], got {settings.threshold}"
         raise ValueError(msg)
+    if settings.wall_voxels < 0:
+        msg = f"wall_voxels must be >= 0, got {settings.wall_voxels}"
+        raise ValueError(msg)
     affinity = estimate_affinity(
         volume=volume,
         seeds=seeds,
@@ -74,6 +86,10 @@ def reconstruct_vessel(
     )
     strength = fuzzy_connectedness(volume=volume, seeds=seeds, affinity=affinity, min_strength=settings.threshold)
     mask = (strength >= settings.threshold) & domain
+    if settings.wall_voxels > 0:
+        mask &= ndimage.binary_dilation(seeds, iterations=settings.wall_voxels)
+    else:
+        mask &= seeds
     index = np.argwhere(mask)
     if len(index) == 0:
         msg = f"no voxel reaches the connectedness threshold {settings.threshold}"
