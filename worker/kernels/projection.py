@@ -10,7 +10,11 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+import numpy as np
+from numba import njit, prange
+
+#: Fixed chunks of points :func:`gather_gradient` shares over threads (partial sums added in order).
+GATHER_CHUNKS = 16
 
 
 @njit(cache=True)
@@ -144,7 +148,7 @@ def splat_density(points, weights, rot, centre, trans, fu, fv, cu, cv, scale, ha
     return total, inside
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def gather_gradient(points, weights, rot, drot, centre, trans, fu, fv, cu, cv, scale, half_x, half_y, field, grad):
     """Gradient of ``Σ_pixels field·density`` (density as built by :func:`splat_density`).
 
@@ -153,49 +157,62 @@ def gather_gradient(points, weights, rot, drot, centre, trans, fu, fv, cu, cv, s
     (3, 3, 3) holds ∂rot/∂θ, ∂rot/∂φ, ∂rot/∂ψ (per radian). ``grad`` (8,) receives ∂E/∂(tx, ty,
     tz) per mm, ∂E/∂(θ, φ, ψ) per radian with the footprint sizes held fixed, and ∂E/∂half_x,
     ∂E/∂half_y per mm (the caller adds the footprint's own dependence on the rotation).
+    The points are shared over numba's threads in ``GATHER_CHUNKS`` fixed chunks whose partial
+    sums are added in order, so the result does not depend on the thread count.
     """
     rows, cols = field.shape
+    n = points.shape[0]
+    partial = np.zeros((GATHER_CHUNKS, 8))
+    for chunk in prange(GATHER_CHUNKS):
+        for i in range(chunk * n // GATHER_CHUNKS, (chunk + 1) * n // GATHER_CHUNKS):
+            _gather_point(points, weights, i, rot, drot, centre, trans, fu, fv, cu, cv, scale, half_x, half_y, field,
+                          rows, cols, partial[chunk])
     for k in range(8):
-        grad[k] = 0.0
-    for i in range(points.shape[0]):
-        x, y, z, u, v = _project(points, i, rot, centre, trans, fu, fv, cu, cv)
-        if z <= 0.0:
+        grad[k] = partial[:, k].sum()
+
+
+@njit(cache=True, inline="always")
+def _gather_point(points, weights, i, rot, drot, centre, trans, fu, fv, cu, cv, scale, half_x, half_y, field, rows, cols,
+                  grad):
+    """Add point ``i``'s share of :func:`gather_gradient` to ``grad`` (8,)."""
+    x, y, z, u, v = _project(points, i, rot, centre, trans, fu, fv, cu, cv)
+    if z <= 0.0:
+        return
+    su, sv, hu, hv, c0, c1, r0, r1 = _footprint(u, v, z, fu, fv, scale, half_x, half_y, rows, cols)
+    e_su = 0.0
+    e_sv = 0.0
+    e_hu = 0.0
+    e_hv = 0.0
+    for r in range(r0, r1 + 1):
+        ov, dv_c, dv_h = _overlap(sv, hv, r)
+        if ov == 0.0:
             continue
-        su, sv, hu, hv, c0, c1, r0, r1 = _footprint(u, v, z, fu, fv, scale, half_x, half_y, rows, cols)
-        e_su = 0.0
-        e_sv = 0.0
-        e_hu = 0.0
-        e_hv = 0.0
-        for r in range(r0, r1 + 1):
-            ov, dv_c, dv_h = _overlap(sv, hv, r)
-            if ov == 0.0:
-                continue
-            for c in range(c0, c1 + 1):
-                ou, du_c, du_h = _overlap(su, hu, c)
-                f = field[r, c]
-                e_su += f * du_c * ov
-                e_sv += f * ou * dv_c
-                e_hu += f * du_h * ov
-                e_hv += f * ou * dv_h
-        w = weights[i]
-        e_u = w * e_su * scale
-        e_v = w * e_sv * scale
-        e_hu *= w
-        e_hv *= w
-        gx = e_u * fu / z
-        gy = e_v * fv / z
-        gz = -(e_u * fu * x + e_v * fv * y) / (z * z) - (e_hu * hu + e_hv * hv) / z
-        grad[0] += gx
-        grad[1] += gy
-        grad[2] += gz
-        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
-        for k in range(3):
-            dx = drot[k, 0, 0] * px + drot[k, 0, 1] * py + drot[k, 0, 2] * pz
-            dy = drot[k, 1, 0] * px + drot[k, 1, 1] * py + drot[k, 1, 2] * pz
-            dz = drot[k, 2, 0] * px + drot[k, 2, 1] * py + drot[k, 2, 2] * pz
-            grad[3 + k] += gx * dx + gy * dy + gz * dz
-        grad[6] += e_hu * hu / half_x
-        grad[7] += e_hv * hv / half_y
+        for c in range(c0, c1 + 1):
+            ou, du_c, du_h = _overlap(su, hu, c)
+            f = field[r, c]
+            e_su += f * du_c * ov
+            e_sv += f * ou * dv_c
+            e_hu += f * du_h * ov
+            e_hv += f * ou * dv_h
+    w = weights[i]
+    e_u = w * e_su * scale
+    e_v = w * e_sv * scale
+    e_hu *= w
+    e_hv *= w
+    gx = e_u * fu / z
+    gy = e_v * fv / z
+    gz = -(e_u * fu * x + e_v * fv * y) / (z * z) - (e_hu * hu + e_hv * hv) / z
+    grad[0] += gx
+    grad[1] += gy
+    grad[2] += gz
+    px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+    for k in range(3):
+        dx = drot[k, 0, 0] * px + drot[k, 0, 1] * py + drot[k, 0, 2] * pz
+        dy = drot[k, 1, 0] * px + drot[k, 1, 1] * py + drot[k, 1, 2] * pz
+        dz = drot[k, 2, 0] * px + drot[k, 2, 1] * py + drot[k, 2, 2] * pz
+        grad[3 + k] += gx * dx + gy * dy + gz * dz
+    grad[6] += e_hu * hu / half_x
+    grad[7] += e_hv * hv / half_y
 
 
 @njit(cache=True)

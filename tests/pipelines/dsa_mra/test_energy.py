@@ -2,10 +2,12 @@
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from tests.phantoms.vessels import small_vessel_case, true_vessel_model
 from worker.imaging.carm import invert_rigid, rigid_matrix
-from worker.pipelines.dsa_mra.energy import SmoothEnergy, binary_energy, blurred_mask
+from worker.kernels.smoothing import soft_residual
+from worker.pipelines.dsa_mra.energy import SmoothEnergy, binary_energy, block_mean, blurred_mask, gaussian_weights
 from worker.pipelines.dsa_mra.projection import binary_projection
 
 
@@ -66,3 +68,21 @@ def test_smooth_energy_is_lowest_near_truth_and_moving_away_is_not_rewarded(case
     at_truth = energy(np.zeros(6))[0]
     for params in ([0, 0, 60, 0, 0, 0], [0, 0, -60, 0, 0, 0], [2, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 3], [0, 0, 0, 4, 0, 0]):
         assert energy(np.array(params, float))[0] > at_truth + 0.01
+
+
+@pytest.mark.parametrize("ratio", [1, 2, 4])
+def test_fused_soft_residual_kernel_matches_the_scipy_formula(ratio):
+    rng = np.random.default_rng(ratio)
+    target = ndimage.gaussian_filter(rng.uniform(size=(37, 29)), 2.0)
+    density = np.where(rng.uniform(size=(37 * ratio, 29 * ratio)) < 0.2, rng.uniform(0, 3, (37 * ratio, 29 * ratio)), 0.0)
+    sigma, kappa, scale = 1.7, 3.0, -0.37
+    soft = -np.expm1(-kappa * density)
+    blurred = ndimage.gaussian_filter(block_mean(image=soft, factor=ratio), sigma, mode="constant", truncate=3.0)
+    residual = target - blurred
+    back = ndimage.gaussian_filter(residual, sigma, mode="constant", truncate=3.0)
+    back = np.repeat(np.repeat(back, ratio, axis=0), ratio, axis=1) / ratio**2
+    field = np.empty_like(density)
+    total = soft_residual(density, ratio, kappa, target, gaussian_weights(sigma=sigma), scale, field,
+                          *(np.empty(target.shape) for _ in range(3)))
+    np.testing.assert_allclose(total, np.sum(residual**2), rtol=1e-12)
+    np.testing.assert_allclose(field, scale * back * (1.0 - soft), rtol=1e-10, atol=1e-15)

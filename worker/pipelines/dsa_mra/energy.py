@@ -33,6 +33,7 @@ from scipy import ndimage
 import worker.kernels  # noqa: F401  (sets NUMBA_CACHE_DIR before the kernels compile)
 from worker.imaging.carm import CArmGeometry
 from worker.kernels import projection as kernels
+from worker.kernels import smoothing
 from worker.pipelines.dsa_mra.projection import footprint_half_extent, splat_into
 from worker.pipelines.dsa_mra.vessel_model import VesselModel
 
@@ -46,15 +47,17 @@ from worker.pipelines.dsa_mra.vessel_model import VesselModel
 #   (−1.9, −3.7, −20.6, −0.6), (−0.6, 2.8, −9.6, −0.3), (0.1, 5.8, −8.6, −0.1),
 #   (0.8, 4.9, −3.7, −0.1) mm: κ = 3 keeps one voxel's footprint 95 % opaque, between those.
 # CROP_*: windowing the fine levels changed no result of a 16-run check (same RMS to 3 digits)
-#   and made a σ = 1.5 px evaluation several times cheaper; 48 px ≈ 11 mm at the object is far
-#   more than the fine levels ever move. LOST_WEIGHT: a projection entirely off the mask costs
+#   and made a σ = 1.5 px evaluation several times cheaper. Margin: 48 px (≈ 11 mm at the object)
+#   and 24 px (≈ 5 mm, still several σ of the finest levels) gave 0.434 and 0.439 mm mean RMS after
+#   the job's own segmentation (5 trees × 6 Table 1 starts, all successes) at 0.62 and 0.51 s per
+#   registration: 24. LOST_WEIGHT: a projection entirely off the mask costs
 #   E ≈ 1 + Σ(G*P')²/Σ(G*P)² ≈ 2 when |P'| ≈ |P|, i.e. about 1 per unit of its share.
 TRUNCATE = 3.0  # Gaussian support in σ
 SATURATION = 3.0  # κ of the soft projection 1 − exp(−κ·D)
 
 
 CROP_MAX_FACTOR = 2  # levels on grids this fine work in a window around the DSA mask only
-CROP_MARGIN_PX = 48  # … widened by max(48, 4σ) detector pixels
+CROP_MARGIN_PX = 24  # … widened by max(24, 4σ) detector pixels
 LOST_WEIGHT = 1.0  # energy of the projection falling outside the grid, per unit fraction of its area
 
 
@@ -70,6 +73,7 @@ class BlurredMask:
     ``factor`` itself up to 2, else max(2, factor/4). Fine levels (``factor`` ≤ 2) cover only a
     window around the mask whose first pixel is detector pixel ``origin_px`` = (row, col); the
     share of the projection that falls outside costs ``LOST_WEIGHT`` × that share (no gradient).
+    ``weights``: the 1D Gaussian of ``sigma_grid`` (:func:`gaussian_weights`).
     """
 
     image: np.ndarray
@@ -78,6 +82,7 @@ class BlurredMask:
     sigma_px: float
     sigma_grid: float
     norm: float
+    weights: np.ndarray
     origin_px: tuple[int, int] = (0, 0)
 
     @property
@@ -95,6 +100,13 @@ def block_mean(*, image: np.ndarray, factor: int) -> np.ndarray:
     padded = np.zeros((-(-rows // factor) * factor, -(-cols // factor) * factor))
     padded[:rows, :cols] = image
     return padded.reshape(padded.shape[0] // factor, factor, padded.shape[1] // factor, factor).mean(axis=(1, 3))
+
+
+def gaussian_weights(*, sigma: float) -> np.ndarray:
+    """The normalised 1D Gaussian of ``sigma`` (grid pixels) truncated at ``TRUNCATE``·σ, as scipy.ndimage builds it."""
+    radius = int(TRUNCATE * sigma + 0.5)
+    weights = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+    return weights / weights.sum()
 
 
 def blurred_mask(*, mask: np.ndarray, sigma_px: float) -> BlurredMask:
@@ -119,7 +131,9 @@ def blurred_mask(*, mask: np.ndarray, sigma_px: float) -> BlurredMask:
         binary = binary[lo[0] : hi[0], lo[1] : hi[1]]
         origin = (lo[0], lo[1])
     sigma_grid = sigma_px / factor
-    image = ndimage.gaussian_filter(block_mean(image=binary, factor=factor), sigma_grid, mode="constant", truncate=TRUNCATE)
+    weights = gaussian_weights(sigma=sigma_grid)
+    image = ndimage.correlate1d(block_mean(image=binary, factor=factor), weights, axis=0, mode="constant")
+    image = ndimage.correlate1d(image, weights, axis=1, mode="constant")
     return BlurredMask(
         image=image,
         factor=factor,
@@ -127,6 +141,7 @@ def blurred_mask(*, mask: np.ndarray, sigma_px: float) -> BlurredMask:
         sigma_px=float(sigma_px),
         sigma_grid=sigma_grid,
         norm=float(np.sum(image**2)),
+        weights=weights,
         origin_px=origin,
     )
 
@@ -218,14 +233,13 @@ class SmoothEnergy:
             area, inside = kernels.splat_density(
                 self._points, self._weights, *pose, fu, fv, cu_grid, cv_grid, scale, half_x, half_y, density
             )
-            soft = -np.expm1(-SATURATION * density)
-            blurred = ndimage.gaussian_filter(block_mean(image=soft, factor=ratio), target.sigma_grid, mode="constant", truncate=TRUNCATE)
-            residual = target.image - blurred
-            total += float(np.sum(residual**2)) / target.norm + LOST_WEIGHT * (1.0 - inside / area if area > 0 else 1.0)
-            back = ndimage.gaussian_filter(residual, target.sigma_grid, mode="constant", truncate=TRUNCATE)
-            if ratio > 1:  # adjoint of the block mean: spread each coarse value over its block
-                back = np.repeat(np.repeat(back, ratio, axis=0), ratio, axis=1) / ratio**2
-            field = np.ascontiguousarray((-2.0 * SATURATION / target.norm) * back * (1.0 - soft))
+            # soft projection, block mean, blur, residual and ∂E/∂D on the splat grid in one kernel
+            field = np.empty(target.splat_shape)
+            squares = smoothing.soft_residual(
+                density, ratio, SATURATION, target.image, target.weights, -2.0 * SATURATION / target.norm, field,
+                *(np.empty(target.image.shape) for _ in range(3)),
+            )
+            total += squares / target.norm + LOST_WEIGHT * (1.0 - inside / area if area > 0 else 1.0)
             kernels.gather_gradient(
                 self._points,
                 self._weights,
