@@ -1,8 +1,8 @@
 """Benchmark of the dsa-mra registration (Table 1 protocol) beside an intensity-based DRR baseline.
 
 Usage: ``python benchmarks/dsa_mra.py [--trees 10] [--starts 20] [--baseline-starts 2]
-[--levels 1 2 3 4] [--seed 100] [--segmentation pipeline|true] [--json out.json] [--plot fig5.png]``; runs over different seed
-ranges (e.g. two processes, ``--seed 100 --trees 5`` and ``--seed 105 --trees 5``) are merged
+[--levels 1 2 3 4] [--seed 100] [--segmentation pipeline|true] [--service-jobs 4] [--json out.json]
+[--plot fig5.png]``; runs over different seed ranges (e.g. two processes, ``--seed 100 --trees 5`` and ``--seed 105 --trees 5``) are merged
 with ``--report a.json b.json``.
 
 For each random vessel-tree phantom (``tests.phantoms.vessels.vessel_case``: 128×128×96 MRA at
@@ -35,7 +35,14 @@ For each random vessel-tree phantom (``tests.phantoms.vessels.vessel_case``: 128
 
 Prints per level: success %, mean RMS of successes, mean wall and CPU time per registration,
 for both methods, and the time ratios baseline / ours (the machine may be shared: CPU time is
-the steadier figure).
+the steadier figure; ours runs its energy kernels on all of numba's threads, the baseline on one).
+
+Recorded run (2026-12-13, commit 612ed86, ``--trees 10 --starts 20 --baseline-starts 1``, quiet
+2-core machine, load average below 1.9): success 100 / 100 / 100 / 99.5 %, mean RMS of successes
+0.400 / 0.398 / 0.414 / 0.401 mm, 0.66–0.70 s wall (1.31–1.38 s CPU) per registration; baseline
+60 / 50 / 20 / 0 %, 24.2–26.7 s; ratio 35.1–38.4× wall (17.8–19.5× CPU). Whole job in process
+mean 1.37 s (max 1.77 s); through the service 1.65, 1.14, 1.55 s after a first job of 23.5 s that
+compiled the kernels into an empty cache; numba 16.2 s cold, 0.63 s from the cache.
 """
 
 from __future__ import annotations
