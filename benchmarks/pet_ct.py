@@ -44,6 +44,12 @@ mi-slice: in-plane error on the central slice 0.217 mm (half, max 0.334) / 0.225
 job (default params, DICOM inputs, 3 cases): half 2.7 s (max 2.9), full 9.5 s (max 9.8) — at full
 size register 1.4–1.8 s, resample 5.1–5.9 s (the numba B-spline kernel onto 108 M voxels and
 ``pet_on_ct.nii``), fuse 0.8–1.0 s, dicom 1.3–1.7 s, report < 0.1 s.
+
+The same run on a quiet machine (commit 96147fb, load average < 2): half mi-3d + refine 0.9 s
+against 3.5 s (0.262×), full 1.0 s against 22.5 s (0.044×), TRE as above; whole job full size
+5.9 s (max 6.3 s). Then with ``refine_iterations`` 60 instead of 100 (``--size half --jobs 2``):
+half mi-3d + refine TRE 0.037 mm, worst case mean 0.064 mm, worst point 0.082 mm, 0.9 s against
+3.6 s (0.252×); whole job 2.4 s.
 """
 
 from __future__ import annotations

@@ -75,7 +75,10 @@ class MiSettings:
     × 2000 samples and a 100 × 2000 refine gave, on 20 half-size cases, mean TRE 0.037 mm (worst
     case mean 0.076, worst point 0.096) in 0.96 s (load ≈ 3); without the coarse level's
     smoothing (shrink 1, or elastix's shrinking pyramid) 0.043 mm for 0.05–0.1 s less. That
-    pre-pass alone is no thesis method: 0.89 mm mean, one case 2.96 mm off, on 4 cases.
+    pre-pass alone is no thesis method: 0.89 mm mean, one case 2.96 mm off, on 4 cases. Refine
+    iterations on those 20 cases (quiet machine, same run): 100 → mean 0.037 mm, worst case mean
+    0.076, worst point 0.096 mm; 60 → 0.037, 0.064, 0.082 mm, 0.15 s less; 40 → 0.044, 0.128,
+    0.136 mm; 60 with 1500 samples → 0.047, 0.085, 0.109 mm. 60 it is.
 
     ``working_spacing_mm``: target voxel size of the working grid (mm); ``shrink`` the pyramid
     shrink factor per resolution (coarse first, per axis the same); ``iterations`` per resolution;
@@ -103,7 +106,7 @@ class MiSettings:
     interpolation_order: int = 1
     boundary_band_mm: float | None = 1.5
     exact_gradient_samples: int = 10000
-    refine_iterations: int = 100
+    refine_iterations: int = 60
     refine_samples: int = 2000
     refine_margin_mm: float | None = 1.5
     nonrigid_grid_spacing_mm: float = 8.0
@@ -249,8 +252,9 @@ def _metric_plot(runs: Sequence[tuple[str, ElastixRun]], path: Path) -> Path:
     ax.set_xlabel("iteration (all resolutions in sequence)")
     ax.set_ylabel("metric value (elastix minimises)")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path)
+    # fixed margins rather than tight_layout (~0.05 s of a ~1 s registration at half size); fast zlib
+    fig.subplots_adjust(left=0.12, right=0.98, bottom=0.12, top=0.97)
+    fig.savefig(path, pil_kwargs={"compress_level": 1})
     plt.close(fig)
     return path
 
