@@ -22,8 +22,9 @@ Choices where the contract is silent:
 - *Two registration passes* (``segmentation.refine_selection``, default on): after the first
   registration every DSA selection is re-grown around the registered projection of the MRA vessel
   (:func:`region_growing.refine_to_projection`) and the pose is refined over the finest blur
-  level and the BFGS polish (``SELECTION_PASS_LEVELS``); the refined pose is kept only when its eq. (1) energy on the re-grown selections
-  is lower than the first pose's; the report lists the passes kept and that decision.
+  level and the BFGS polish (``SELECTION_PASS_LEVELS``); the refined pose is kept only when its
+  eq. (1) energy on the re-grown selections is lower than the first pose's; the report lists the
+  passes kept and that decision.
 - *Evaluation* (``params.evaluation``, needs ``params.markers``): A's Table 1 protocol
   (:func:`evaluation.evaluate`) from this job's registered pose as the gold standard, on the final
   DSA selections, one registration pass per start; ``evaluation_plot.png`` is its Fig. 5 plot.
@@ -381,8 +382,8 @@ def register_selections(
 ) -> tuple[list[Registration], list[np.ndarray], dict[str, Any]]:
     """Register the vessel to the DSA selections; with ``refine_selection``, re-grow every selection
     around the registered projection (:func:`region_growing.refine_to_projection`) and refine the
-    pose over the ``SELECTION_PASS_LEVELS`` finest blur levels and the polish. The refinement is kept only when its pose has a
-    smaller eq. (1) energy on the re-grown selections (summed over the views) than the first
+    pose over the ``SELECTION_PASS_LEVELS`` finest blur levels and the polish. The refinement is
+    kept only when its pose has a smaller eq. (1) energy on the re-grown selections (summed over the views) than the first
     pass' pose; otherwise the first pass and its selections stand. Returns the passes (the last
     one is the result), the selections it was registered to and what the refinement did. The
     start is ``views[0].initial_transform``."""
