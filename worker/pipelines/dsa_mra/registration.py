@@ -35,7 +35,7 @@ from scipy import optimize
 
 from worker.imaging.carm import CArmGeometry, rigid_matrix
 from worker.pipelines.dsa_mra.annealing import AnnealingSettings, hybrid_annealing
-from worker.pipelines.dsa_mra.energy import SmoothEnergy, binary_energy, blurred_mask
+from worker.pipelines.dsa_mra.energy import BlurredMask, SmoothEnergy, binary_energy, blurred_mask
 from worker.pipelines.dsa_mra.vessel_model import VesselModel
 
 
@@ -188,6 +188,7 @@ def register(
         points, weights = points[keep], weights[keep] * (len(points) / settings.max_points)
     carm = points @ initial[:3, :3].T + initial[:3, 3]
     center = np.average(carm, axis=0, weights=weights)
+
     def energy_of(subset: list[View]) -> SmoothEnergy:
         return SmoothEnergy(
             points_mm=points,
@@ -199,38 +200,42 @@ def register(
             geometries=[view.geometry for view in subset],
         )
 
-    # several views: view 0 alone over ``sigmas_px`` and its polish, then all views over ``joint_sigmas_px``
-    # and the polish (AnnealingSettings)
-    smooth = {"first": energy_of(views[:1]), "all": energy_of(views)}
-    sensitivities = {
-        "first": pixel_sensitivity(points_carm=carm, weights=weights, center=center, views=views[:1]),
-        "all": pixel_sensitivity(points_carm=carm, weights=weights, center=center, views=views),
-    }
-    # stages: (which views, HSA blur levels); each stage ends with the BFGS polish
-    stages = [("first", settings.sigmas_px)]
-    if len(views) > 1:
-        stages.append(("all", settings.joint_sigmas_px))
-    total = sum(len(levels) + 1 for _, levels in stages)
+    # stages: (views used, their energy, parameter sensitivity, HSA blur levels) — view 0 alone over
+    # ``sigmas_px``, then with several views all of them over ``joint_sigmas_px``; each stage ends
+    # with the BFGS polish (AnnealingSettings)
+    counts = [(1, settings.sigmas_px)] + ([(len(views), settings.joint_sigmas_px)] if len(views) > 1 else [])
+    stages = [
+        (count, energy_of(views[:count]),
+         pixel_sensitivity(points_carm=carm, weights=weights, center=center, views=views[:count]), levels)
+        for count, levels in counts
+    ]
+    total = sum(len(levels) + 1 for *_, levels in stages)
     history: list[tuple[float, float]] = []
+    blurred: dict[tuple[int, float], BlurredMask] = {}  # (view index, σ px): each mask blurred once
+
+    def set_level(energy: SmoothEnergy, count: int, sigma: float) -> None:
+        for index in range(count):
+            if (index, sigma) not in blurred:
+                blurred[index, sigma] = blurred_mask(mask=views[index].mask, sigma_px=sigma)
+        energy.set_level([blurred[index, sigma] for index in range(count)])
 
     def attempt(report: Callable[[float], None] | None) -> tuple[np.ndarray, float]:
         params, value, done = np.zeros(6), float("nan"), 0
-        for which, levels in stages:
-            subset = views[:1] if which == "first" else views
-            if which == "all" and settings.depth_scan_mm > 0:
+        for number, (count, energy, sensitivity, levels) in enumerate(stages):
+            if number > 0 and settings.depth_scan_mm > 0:
                 # the depth left free by view 0: slide along its ray at the first joint blur
                 sigma = levels[0] if levels else settings.refine_sigma_px
-                smooth[which].set_level([blurred_mask(mask=view.mask, sigma_px=sigma) for view in subset])
+                set_level(energy, count, sigma)
                 params, value = depth_scan(
-                    energy=smooth[which], params=params, step_mm=0.5 * sigma / sensitivities[which][2],
+                    energy=energy, params=params, step_mm=0.5 * sigma / sensitivity[2],
                     range_mm=settings.depth_scan_mm, source_detector_mm=views[0].geometry.source_detector_mm,
                 )
             for sigma in levels:
-                smooth[which].set_level([blurred_mask(mask=view.mask, sigma_px=sigma) for view in subset])
+                set_level(energy, count, sigma)
                 result = hybrid_annealing(
-                    energy=smooth[which],
+                    energy=energy,
                     x0=params,
-                    scales=sigma / sensitivities[which],
+                    scales=sigma / sensitivity,
                     n_trajectories=settings.trajectories_per_level,
                     leapfrog_steps=settings.leapfrog_steps,
                     step_size=settings.step_size,
@@ -244,9 +249,8 @@ def register(
                 if report is not None:
                     report(done / (total + 1))
             if settings.refine_iterations > 0:
-                smooth[which].set_level([blurred_mask(mask=view.mask, sigma_px=settings.refine_sigma_px) for view in subset])
-                scales = settings.refine_sigma_px / sensitivities[which]
-                params, value = _polish(smooth[which], params, scales, settings.refine_iterations)
+                set_level(energy, count, settings.refine_sigma_px)
+                params, value = _polish(energy, params, settings.refine_sigma_px / sensitivity, settings.refine_iterations)
             done += 1
         return params, value
 
@@ -274,7 +278,7 @@ def register(
         params=params,
         center=center,
         history=history,
-        n_evaluations=sum(e.n_evaluations for e in smooth.values()),
+        n_evaluations=sum(energy.n_evaluations for _, energy, _, _ in stages),
         seconds=time.perf_counter() - start,
         settings=asdict(settings),
         n_points=len(points),
