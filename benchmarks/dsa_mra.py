@@ -66,10 +66,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tests.integration.stack import Stack, wait_final  # noqa: E402
 from tests.integration.data import write_nifti  # noqa: E402
+from tests.phantoms.pet_ct import as_input  # noqa: E402
 from tests.phantoms.vessels import true_vessel_model, vessel_case  # noqa: E402
 from worker.imaging.carm import rigid_matrix  # noqa: E402
-from worker.imaging.io import ImageMeta  # noqa: E402
-from worker.pipelines.base import PipelineInput, Progress  # noqa: E402
+from worker.pipelines.base import Progress  # noqa: E402
 from worker.pipelines.dsa_mra.annealing import AnnealingSettings  # noqa: E402
 from worker.pipelines.dsa_mra.energy import block_mean  # noqa: E402
 from worker.pipelines.dsa_mra.evaluation import TABLE1_LEVELS, evaluation_plot, perturbation, perturbed_start  # noqa: E402
@@ -147,7 +147,7 @@ def job_inputs(case, start: np.ndarray, markers: bool = False) -> tuple[dict, Ds
     """Pipeline inputs (the phantom's MRA and view 0's DSA) and params (geometry, start, the phantom's seeds)."""
     view = case.views[0]
     dsa = sitk.GetImageFromArray(view.dsa.astype(np.float32))
-    inputs = {"mra": as_pipeline_input(case.mra, "volume", "MR"), "dsa": [as_pipeline_input(dsa, "projection", "XA")]}
+    inputs = {"mra": as_input(case.mra, modality="MR"), "dsa": [as_input(dsa, modality="XA", kind="projection")]}
     given = {
         "geometry": [{"source_detector_mm": view.geometry.source_detector_mm, "pixel_spacing_mm": list(view.geometry.pixel_spacing_mm)}],
         "initial_transform": [np.asarray(start).tolist()],
@@ -157,13 +157,6 @@ def job_inputs(case, start: np.ndarray, markers: bool = False) -> tuple[dict, Ds
     if markers:
         given["markers"] = {"mra_mm": case.markers_mm.tolist(), "dsa_px": [view.markers_px.tolist()]}
     return inputs, DsaMraParams.model_validate(given)
-
-
-def as_pipeline_input(image: sitk.Image, kind: str, modality: str) -> PipelineInput:
-    """A pipeline input as the worker builds it from an upload, for an in-memory image."""
-    meta = ImageMeta(kind=kind, modality=modality, size=image.GetSize(), spacing=image.GetSpacing(),
-                     origin=image.GetOrigin(), direction=image.GetDirection())
-    return PipelineInput(image=image, meta=meta)
 
 
 class Segmented:

@@ -250,9 +250,10 @@ def phantom_volumes_ml() -> dict[str, float]:
     return {k: float(v) * h**3 / 1000.0 for k, v in vols.items()}
 
 
-def as_input(image: sitk.Image, *, modality: str) -> PipelineInput:
-    """Wrap a phantom image as a pipeline input (no DICOM files), metadata taken from the image."""
-    meta = ImageMeta(kind="volume", modality=modality, size=image.GetSize(), spacing=image.GetSpacing(),
+def as_input(image: sitk.Image, *, modality: str, kind: str = "volume") -> PipelineInput:
+    """Wrap a phantom image as a pipeline input (no DICOM files), metadata taken from the image;
+    ``kind`` "volume" or "projection" (a DSA view)."""
+    meta = ImageMeta(kind=kind, modality=modality, size=image.GetSize(), spacing=image.GetSpacing(),
                      origin=image.GetOrigin(), direction=image.GetDirection())
     return PipelineInput(image=image, meta=meta)
 
