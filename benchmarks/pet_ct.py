@@ -21,35 +21,31 @@ given as ``fov_offset_mm``; 8 validation points inside chamber C2):
 Prints one row per case, then a summary per size with the ratios ours / baseline. Settings used
 are printed first (``MiSettings`` defaults of ``worker.pipelines.pet_ct.mutual_information``).
 
-Recorded run (commit 34a19ca plus this script's DICOM job inputs, ``--cases 20 --size half full
---jobs 3``, seeds 1000–1019, thresholds 18/20; settings: working grid 0.5 mm; masks only: pyramid
+Recorded run (``--cases 20``, quiet machine, thresholds 18/20, default ``MiSettings``: working
+grid 0.5 mm; linear ``mi-3d`` passes on the box of both objects plus 5 mm; masks only: pyramid
 shrink (2, 1), 150 + 150 iterations, 5000 random coordinates; before the refine a mask pre-pass of
 shrink (2,) × 100 iterations × 2000 samples; refine 100 iterations × 2000 samples within 1.5 mm of
-the CT object; 32 bins, B-spline order 1, 1.5 mm sampling band, 10 000-sample exact gradient;
-2-core machine shared with another engineer's experiments, load average 1.4–3.2 over the run):
+the CT object; 32 bins, B-spline order 1, 1.5 mm sampling band, 10 000-sample exact gradient):
 
-========================  =========================  =========================  ===================
-size / method             TRE mean of means (mm)     worst case mean / max      time mean (s)
-========================  =========================  =========================  ===================
-half  mi-3d (masks)       0.116                      0.219 / 0.328 (20/20 ok)   2.1 (0.41× base)
-half  mi-3d + refine      0.037                      0.076 / 0.096 (20/20 ok)   1.1 (0.217× base)
-half  elastix default     0.043                      0.065 / 0.091              5.1
-full  mi-3d (masks)       0.128                      0.210 / 0.328 (20/20 ok)   2.2 (0.061× base)
-full  mi-3d + refine      0.040                      0.079 / 0.087 (20/20 ok)   1.3 (0.035× base)
-full  elastix default     0.052                      0.103 / 0.120              35.9
-========================  =========================  =========================  ===================
+==========================  =====================  =========================  ==================
+size, seeds / method        TRE mean of means (mm) worst case mean / max      time mean (s)
+==========================  =====================  =========================  ==================
+half 1000–  mi-3d (masks)   0.122                  0.205 / 0.329 (20/20 ok)   1.2 (0.39× base)
+half 1000–  mi-3d + refine  0.039                  0.080 / 0.099 (20/20 ok)   0.7 (0.208× base)
+half 1000–  elastix default 0.043                  0.065 / 0.091              3.1
+half 2000–  mi-3d (masks)   0.125                  0.377 / 0.568 (19/20 ok)   1.2 (0.40× base)
+half 2000–  mi-3d + refine  0.039                  0.084 / 0.101 (20/20 ok)   0.6 (0.208× base)
+half 2000–  elastix default 0.048                  0.098 / 0.116              3.0
+full 1000–  mi-3d (masks)   0.133                  0.241 / 0.351 (20/20 ok)   1.2 (0.066× base)
+full 1000–  mi-3d + refine  0.039                  0.083 / 0.087 (20/20 ok)   0.7 (0.038× base)
+full 1000–  elastix default 0.052                  0.103 / 0.120              18.1
+==========================  =====================  =========================  ==================
 
 mi-slice: in-plane error on the central slice 0.217 mm (half, max 0.334) / 0.225 mm (full, max
 0.394); the z error it leaves is the case's own residual z shift (mean 2.0 mm, max 3.9 mm). Whole
-job (default params, DICOM inputs, 3 cases): half 2.7 s (max 2.9), full 9.5 s (max 9.8) — at full
-size register 1.4–1.8 s, resample 5.1–5.9 s (the numba B-spline kernel onto 108 M voxels and
-``pet_on_ct.nii``), fuse 0.8–1.0 s, dicom 1.3–1.7 s, report < 0.1 s.
-
-The same run on a quiet machine (commit 96147fb, load average < 2): half mi-3d + refine 0.9 s
-against 3.5 s (0.262×), full 1.0 s against 22.5 s (0.044×), TRE as above; whole job full size
-5.9 s (max 6.3 s). Then with ``refine_iterations`` 60 instead of 100 (``--size half --jobs 2``):
-half mi-3d + refine TRE 0.037 mm, worst case mean 0.064 mm, worst point 0.082 mm, 0.9 s against
-3.6 s (0.252×); whole job 2.4 s.
+job (default params, DICOM inputs): half 2.3 s (max 2.8, 2 cases), full 5.1 s (max 5.6, 3 cases) —
+at full size register 0.7–1.0 s, resample 1.8–2.3 s (the numba B-spline kernel onto 108 M voxels
+and ``pet_on_ct.nii``), fuse 0.8–0.9 s, dicom 1.1–1.5 s, report < 0.1 s.
 """
 
 from __future__ import annotations

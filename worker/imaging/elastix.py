@@ -216,3 +216,50 @@ def transform_map_to_matrix(tmap: Mapping[str, Sequence[str]]) -> np.ndarray:
     out[:dim, :dim] = a
     out[:dim, dim] = np.array(tx.GetTranslation()) + c - a @ c
     return out
+
+
+def write_transform_parameter_file(*, matrix4: np.ndarray, reference: sitk.Image, path: Path) -> Path:
+    """Write ``matrix4`` (fixed → moving, LPS mm) as a self-contained transformix parameter file.
+
+    An ``AffineTransform`` about ``reference``'s centre, with no initial transform, the output grid
+    of ``reference`` (the fixed image) and a cubic B-spline resampler: ``transformix -in moving
+    -tp <path>`` resamples the moving image onto the fixed grid through ``matrix4``, and
+    :func:`transform_map_to_matrix` of the file gives ``matrix4`` back. Returns ``path``.
+    """
+    m = np.asarray(matrix4, dtype=float)
+    a = m[:3, :3]
+    size = np.asarray(reference.GetSize(), dtype=float)
+    centre = np.asarray(reference.TransformContinuousIndexToPhysicalPoint(tuple((size - 1) / 2.0)))
+    translation = m[:3, 3] + a @ centre - centre  # x ↦ A (x − c) + t + c
+    tmap = {
+        "Transform": "AffineTransform",
+        "NumberOfParameters": 12,
+        "TransformParameters": [*a.ravel(), *translation],
+        "CenterOfRotationPoint": list(centre),
+        "InitialTransformParameterFileName": "NoInitialTransform",
+        "HowToCombineTransforms": "Compose",
+        "FixedImageDimension": 3,
+        "MovingImageDimension": 3,
+        "FixedInternalImagePixelType": "float",
+        "MovingInternalImagePixelType": "float",
+        "Size": list(reference.GetSize()),
+        "Index": [0, 0, 0],
+        "Spacing": list(reference.GetSpacing()),
+        "Origin": list(reference.GetOrigin()),
+        "Direction": list(reference.GetDirection()),
+        "UseDirectionCosines": True,
+        "ResampleInterpolator": "FinalBSplineInterpolator",
+        "FinalBSplineInterpolationOrder": 3,
+        "Resampler": "DefaultResampler",
+        "DefaultPixelValue": 0,
+        "ResultImageFormat": "nii",
+        "ResultImagePixelType": "float",
+        "CompressResultImage": False,
+    }
+    pmap = sitk.ParameterMap()
+    for key, value in tmap.items():
+        pmap[key] = _as_strings(value)
+    path = Path(path)
+    sitk.WriteParameterFile(pmap, str(path))
+    return path
+

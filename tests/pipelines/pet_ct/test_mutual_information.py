@@ -10,10 +10,11 @@ import pytest
 import SimpleITK as sitk
 
 from tests.phantoms.pet_ct import SIZES, as_input, thesis_phantom
-from worker.imaging.elastix import run_elastix, transform_map_to_matrix
+from worker.imaging.elastix import run_elastix, transform_map_to_matrix, write_transform_parameter_file
 from worker.pipelines.base import PipelineError
 from worker.pipelines.pet_ct.mutual_information import MiSettings, parameter_map, register
 from worker.pipelines.pet_ct.params import PetCtParams
+from worker.pipelines.pet_ct.resample import resample_onto
 
 SMALL = SIZES["small"]
 CT_VOXEL = np.asarray(SMALL["ct_spacing"])
@@ -73,6 +74,41 @@ def test_mi_3d_with_a_wrong_pet_header_and_scale_is_affine_in_header_space(tmp_p
     header = np.asarray(case.pet.GetSpacing())
     assert (np.abs(mapped - case.points_moving_mm) <= 2 * CT_VOXEL / np.asarray(case.scale)).all()
     assert (np.abs(mapped - case.points_moving_mm)[:, :2] <= 2 * CT_VOXEL[:2] / (0.8 / header[:2])).all()
+    # the elastix artifact is the same matrix, on its own (no initial transform in the job's scratch)
+    tmap = sitk.ReadParameterFile(str(tmp_path / "TransformParameters.txt"))
+    assert tmap["InitialTransformParameterFileName"] == ("NoInitialTransform",)
+    np.testing.assert_allclose(transform_map_to_matrix(tmap), result.matrix, atol=1e-9)
+
+
+def test_transform_parameter_file_resamples_like_the_matrix(tmp_path: Path) -> None:
+    fixed = sitk.Image([16, 20, 12], sitk.sitkFloat32)
+    fixed.SetSpacing((0.7, 0.6, 1.1))
+    fixed.SetOrigin((-3.0, 4.0, 10.0))
+    noise = np.random.default_rng(8).normal(size=(14, 22, 18)).astype(np.float32)
+    moving = sitk.SmoothingRecursiveGaussian(sitk.GetImageFromArray(noise), 1.5)
+    moving.SetSpacing((0.6, 0.65, 1.0))
+    moving.SetOrigin((-3.5, 3.0, 9.5))
+    m = np.eye(4)  # an affine map: rotation with slight scaling
+    m[:3, :3] = np.reshape(sitk.Euler3DTransform((0, 0, 0), 0.05, -0.03, 0.08).GetMatrix(), (3, 3)) @ np.diag([1.03, 0.98, 1.0])
+    m[:3, 3] = (0.4, -0.3, 0.6)
+    path = write_transform_parameter_file(matrix4=m, reference=fixed, path=tmp_path / "TransformParameters.txt")
+    tmap = sitk.ReadParameterFile(str(path))
+    np.testing.assert_allclose(transform_map_to_matrix(tmap), m, atol=1e-12)
+    tfx = sitk.TransformixImageFilter()
+    tfx.SetTransformParameterMap(tmap)
+    tfx.SetMovingImage(moving)
+    tfx.SetOutputDirectory(str(tmp_path))
+    tfx.LogToConsoleOff()
+    tfx.Execute()
+    out = tfx.GetResultImage()
+    assert out.GetSize() == fixed.GetSize() and np.allclose(out.GetOrigin(), fixed.GetOrigin())
+    expected = sitk.GetArrayFromImage(resample_onto(moving=moving, reference=fixed, matrix=m))
+    ones = sitk.Image(moving.GetSize(), sitk.sitkFloat32) + 1.0
+    ones.CopyInformation(moving)
+    inside = sitk.GetArrayFromImage(resample_onto(moving=ones, reference=fixed, matrix=m, interpolator="nearest")) > 0
+    diff = np.abs(sitk.GetArrayFromImage(out) - expected)[inside]
+    assert inside.sum() > 1000
+    assert diff.max() < 1e-3 * np.ptp(sitk.GetArrayFromImage(moving))
 
 
 def test_mi_slice_recovers_an_in_plane_misalignment(tmp_path: Path) -> None:

@@ -8,21 +8,22 @@ Steps, each recorded in the report with its parameters and wall time:
    PET resampled onto it with a cubic B-spline through the initial translation (:mod:`.scaling`);
 3. ``binarisation`` — min–max rescale to 0–255 and thresholds (:mod:`.binarisation`);
 4. ``hole_filling`` — 3D plus slice-wise 2D fill (:mod:`.hole_filling`), when ``fill_holes``;
-5. ``registration`` — SimpleElastix on the two masks: ``mi-3d`` a 3D transform, ``mi-slice`` a 2D
-   rigid transform on the central axial slice applied to every slice (it cannot correct z);
+5. ``registration`` — SimpleElastix on the two masks: ``mi-3d`` a 3D transform (its linear passes
+   see only the box holding both objects plus ``crop_margin_mm``), ``mi-slice`` a 2D rigid
+   transform on the central axial slice applied to every slice (it cannot correct z);
    optional ``refine: "intensity"`` (a last rigid pass on the working-grid intensities) and
    ``nonrigid`` (a B-spline step; the 4×4 is then the linear part and the deformation field is an
    artifact).
 
 The returned ``matrix`` maps fixed (CT) LPS mm to moving (PET) LPS mm in the UPLOADED PET's header
 space: ``header_from_true · T(t0) · M_elastix`` — so a ``scale`` other than 1 makes it affine.
-The elastix ``TransformParameters.txt`` artifact, by contrast, lives in the pre-aligned working
-space (CT working grid → PET resampled through ``t0``); the report says so.
+The ``TransformParameters.txt`` artifact is that matrix as a self-contained transformix file on
+the uploaded CT's grid; the passes' own maps live in the pre-aligned working space (CT working
+grid → PET resampled through ``t0``) and are kept in ``elastix.log``.
 """
 
 from __future__ import annotations
 
-import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -32,7 +33,13 @@ from typing import Any
 import numpy as np
 import SimpleITK as sitk
 
-from worker.imaging.elastix import ElastixRun, final_metric_values, run_elastix, transform_map_to_matrix
+from worker.imaging.elastix import (
+    ElastixRun,
+    final_metric_values,
+    run_elastix,
+    transform_map_to_matrix,
+    write_transform_parameter_file,
+)
 from worker.pipelines.base import Artifact, PipelineInput, Progress
 from worker.pipelines.pet_ct.binarisation import binarise
 from worker.pipelines.pet_ct.hole_filling import fill_holes
@@ -78,7 +85,19 @@ class MiSettings:
     pre-pass alone is no thesis method: 0.89 mm mean, one case 2.96 mm off, on 4 cases. Refine
     iterations on those 20 cases (quiet machine, same run): 100 → mean 0.037 mm, worst case mean
     0.076, worst point 0.096 mm; 60 → 0.037, 0.064, 0.082 mm, 0.15 s less; 40 → 0.044, 0.128,
-    0.136 mm; 60 with 1500 samples → 0.047, 0.085, 0.109 mm. 60 it is.
+    0.136 mm; 60 with 1500 samples → 0.047, 0.085, 0.109 mm. But 60 was tuned on those seeds: on
+    20 fresh ones (2000–2019, with the box below) 60 gave 0.058 mm mean, 80 0.047, 100 0.039, and
+    300 × 5000 samples 0.040 — 100 is where the intensity optimum is reached, so 100 it is.
+
+    The linear ``mi-3d`` passes run on the box holding both objects' largest components plus
+    ``crop_margin_mm`` (at half size 69×78×129 of the 100×100×150 working grid, 46 % fewer voxels):
+    the air around the box only costs pyramid, interpolator and metric set-up. On 5 half-size cases
+    (seeds 1000–1004, quiet machine) it took the elastix time of a ``register()`` call from 0.47 to
+    0.27 s at 60 refine iterations; on 20 (1000–1019) the mean TRE went 0.037 → 0.039 mm. 5 mm
+    exceeds the residual misalignment after pre-alignment on the phantoms (≤ 4 mm and 5° per
+    axis); the masks-only method's worst
+    case moves with the box as it does with any change of the random samples (seed 2000: 0.205 mm
+    on the whole grid, 0.377 mm with a 5 mm box, 0.205 mm from a 20 mm box on).
 
     ``working_spacing_mm``: target voxel size of the working grid (mm); ``shrink`` the pyramid
     shrink factor per resolution (coarse first, per axis the same); ``iterations`` per resolution;
@@ -92,7 +111,8 @@ class MiSettings:
     automatic parameter estimation (every pass); ``refine_*`` the intensity pass (one
     resolution; ``refine_margin_mm`` None samples the whole working grid); ``nonrigid_*`` the
     B-spline step: control-point spacing (mm), iterations per resolution (two) and the weight of
-    the bending-energy penalty against the metric.
+    the bending-energy penalty against the metric; ``crop_margin_mm``: margin of the linear passes'
+    box around the objects (mm).
     """
 
     working_spacing_mm: float = 0.5
@@ -106,9 +126,10 @@ class MiSettings:
     interpolation_order: int = 1
     boundary_band_mm: float | None = 1.5
     exact_gradient_samples: int = 10000
-    refine_iterations: int = 60
+    refine_iterations: int = 100
     refine_samples: int = 2000
     refine_margin_mm: float | None = 1.5
+    crop_margin_mm: float = 5.0
     nonrigid_grid_spacing_mm: float = 8.0
     nonrigid_iterations: int = 200
     nonrigid_bending_weight: float = 50.0
@@ -176,14 +197,39 @@ def parameter_map(
     }
 
 
-def _surface_distance(mask: sitk.Image) -> sitk.Image:
-    """Signed distance (mm, negative inside) to the surface of the mask's largest connected component.
+def _largest_component(mask: sitk.Image) -> sitk.Image:
+    """The mask's largest connected component (0/1 uint8): the object without isolated noise voxels."""
+    return sitk.RelabelComponent(sitk.ConnectedComponent(mask), sortByObjectSize=True) == 1
 
-    Isolated noise voxels are left out so that the band and region stay compact (elastix samples
-    inside a mask's bounding box). One Maurer distance map gives both; it replaced a dilation and an
-    erosion (measured 165 → 58 ms on a 100×100×150 mask, the half-size working grid).
+
+def _object_box(*objects: sitk.Image, margin_mm: float) -> tuple[list[int], list[int]]:
+    """(index, size) of the voxel box holding every ``objects`` mask plus ``margin_mm`` on each side.
+
+    All masks share one grid; the box is clipped to it. An empty union gives the whole grid.
     """
-    largest = sitk.RelabelComponent(sitk.ConnectedComponent(mask), sortByObjectSize=True) == 1
+    union = np.zeros(sitk.GetArrayViewFromImage(objects[0]).shape, dtype=bool)
+    for mask in objects:
+        union |= sitk.GetArrayViewFromImage(mask) > 0
+    grid = objects[0].GetSize()
+    index, size = [], []
+    for axis, (n, spacing) in enumerate(zip(grid, objects[0].GetSpacing(), strict=True)):  # x, y, z
+        occupied = np.flatnonzero(union.any(axis=tuple(a for a in range(3) if a != 2 - axis)))
+        if occupied.size == 0:
+            return [0, 0, 0], list(grid)
+        pad = int(np.ceil(margin_mm / spacing))
+        first, last = max(0, int(occupied[0]) - pad), min(n - 1, int(occupied[-1]) + pad)
+        index.append(first)
+        size.append(last - first + 1)
+    return index, size
+
+
+def _surface_distance(largest: sitk.Image) -> sitk.Image:
+    """Signed distance (mm, negative inside) to the surface of ``largest`` (:func:`_largest_component`).
+
+    Without isolated noise voxels the band and region stay compact (elastix samples inside a mask's
+    bounding box). One Maurer distance map gives both; it replaced a dilation and an erosion
+    (measured 165 → 58 ms on a 100×100×150 mask, the half-size working grid).
+    """
     return sitk.SignedMaurerDistanceMap(largest, insideIsPositive=False, squaredDistance=False, useImageSpacing=True)
 
 
@@ -373,10 +419,10 @@ def register(
         pmap = parameter_map(dimension=2, transform="rigid", metric=metric, settings=settings)
         run = run_elastix(fixed=_central_slice(fixed_reg, k), moving=_central_slice(moving_reg, k),
                           parameter_maps=[pmap], output_dir=workdir / "elastix" / "slice",
-                          fixed_mask=_band(_surface_distance(_central_slice(ct_mask, k)), settings))
+                          fixed_mask=_band(_surface_distance(_largest_component(_central_slice(ct_mask, k))), settings))
         runs.append(("slice", run))
         inner = _slice_to_3d(_linear_matrix(run, 2))
-        slice_info: dict[str, Any] = {"central_slice_index": k,
+        method_info: dict[str, Any] = {"central_slice_index": k,
                                       "central_slice_z_mm": round(fixed_w.TransformIndexToPhysicalPoint((0, 0, k))[2], 4)}
     else:
         if refine == "intensity":  # the mask pass only has to bring the refine within reach
@@ -385,17 +431,20 @@ def register(
         else:
             schedule = {}
         pmap = parameter_map(dimension=3, transform=transform, metric=metric, settings=settings, **schedule)
-        distance = _surface_distance(ct_mask)
-        run = run_elastix(fixed=fixed_reg, moving=moving_reg, parameter_maps=[pmap],
+        ct_object = _largest_component(ct_mask)
+        index, size = _object_box(ct_object, _largest_component(pet_mask), margin_mm=settings.crop_margin_mm)
+        crop = lambda image: sitk.RegionOfInterest(image, size, index)  # noqa: E731  (same LPS mm positions)
+        distance = _surface_distance(crop(ct_object))
+        run = run_elastix(fixed=crop(fixed_reg), moving=crop(moving_reg), parameter_maps=[pmap],
                           output_dir=workdir / "elastix" / "masks", fixed_mask=_band(distance, settings))
         runs.append(("masks", run))
         inner = _linear_matrix(run, 3)
-        slice_info = {}
+        method_info = {"box_voxels": {"index": index, "size": size}}  # working-grid (x, y, z) voxels
         if refine == "intensity":
             rmap = parameter_map(dimension=3, transform="rigid", metric="mi", settings=settings,
                                  shrink=(1,), iterations=(settings.refine_iterations,),
                                  samples=settings.refine_samples)
-            run = run_elastix(fixed=fixed_w, moving=moving_w, parameter_maps=[rmap],
+            run = run_elastix(fixed=crop(fixed_w), moving=crop(moving_w), parameter_maps=[rmap],
                               output_dir=workdir / "elastix" / "refine", initial_transform=run.transform_paths[-1],
                               fixed_mask=_region(distance, settings))
             runs.append(("refine", run))
@@ -423,13 +472,13 @@ def register(
     iterations = {name: [len(v) for levels in r.metric_values for v in levels] for name, r in runs}
     finals = {name: [round(v, 6) for v in final_metric_values(r)] for name, r in runs}
     step("registration", 5, t, method=method, transform=transform if method == "mi-3d" else "rigid-2d",
-         metric=metric, refine=refine, nonrigid=nonrigid, settings=asdict(settings), **slice_info)
+         metric=metric, refine=refine, nonrigid=nonrigid, settings=asdict(settings), **method_info)
 
     # outputs
     artifacts = []
     last = runs[-1][1]
-    shutil.copyfile(last.transform_paths[-1], workdir / "TransformParameters.txt")
-    artifacts.append(Artifact("TransformParameters.txt", workdir / "TransformParameters.txt", "text/plain"))
+    path = write_transform_parameter_file(matrix4=matrix, reference=fixed_img, path=workdir / "TransformParameters.txt")
+    artifacts.append(Artifact("TransformParameters.txt", path, "text/plain"))
     (workdir / "elastix.log").write_text("".join(f"===== {name} =====\n{r.log}\n" for name, r in runs))
     artifacts.append(Artifact("elastix.log", workdir / "elastix.log", "text/plain"))
     artifacts.append(Artifact("mask_ct.png", _save_mask_png(ct_mask, workdir / "mask_ct.png"), "image/png"))
@@ -449,9 +498,11 @@ def register(
                    "final_value_per_pass": finals},
         "iterations": iterations,
         "registration_seconds": round(sum(r.seconds for _, r in runs), 4),
-        "elastix_space": "TransformParameters.txt maps the CT working grid to the PET resampled through "
-                         "the pre-alignment translation (and scale correction); result.matrix is in the "
-                         "uploaded images' physical spaces",
+        "transform_parameter_file": "TransformParameters.txt is result.matrix (the linear part with nonrigid) "
+                                    "for transformix, on the uploaded CT's grid with a cubic B-spline: "
+                                    "transformix -in <uploaded PET> -tp TransformParameters.txt resamples the "
+                                    "PET onto the CT; the passes' own elastix maps (CT working grid → PET "
+                                    "resampled through the pre-alignment) are in elastix.log",
     }
     if nonrigid:
         report["nonrigid"] = ("matrix is the LINEAR part only; deformation_field.nii.gz holds the full "
