@@ -22,30 +22,33 @@ Prints one row per case, then a summary per size with the ratios ours / baseline
 are printed first (``MiSettings`` defaults of ``worker.pipelines.pet_ct.mutual_information``).
 
 Recorded run (``--cases 20``, quiet machine, thresholds 18/20, default ``MiSettings``: working
-grid 0.5 mm; linear ``mi-3d`` passes on the box of both objects plus 5 mm; masks only: pyramid
-shrink (2, 1), 150 + 150 iterations, 5000 random coordinates; before the refine a mask pre-pass of
-shrink (2,) × 100 iterations × 2000 samples; refine 100 iterations × 2000 samples within 1.5 mm of
-the CT object; 32 bins, B-spline order 1, 1.5 mm sampling band, 10 000-sample exact gradient):
+grid 0.5 mm; linear ``mi-3d`` passes on the box of both objects plus 5 mm; first a mask pre-pass
+over the whole box, shrink (2,) × 100 iterations × 2000 samples (300 iterations on the slice for
+mi-slice); then masks only: pyramid shrink (2, 1), 150 + 150 iterations, 5000 random coordinates
+within the 1.5 mm band — or the refine: 100 iterations × 2000 samples within 1.5 mm of the CT
+object; 32 bins, B-spline order 1, 10 000-sample exact gradient):
 
 ==========================  =====================  =========================  ==================
 size, seeds / method        TRE mean of means (mm) worst case mean / max      time mean (s)
 ==========================  =====================  =========================  ==================
-half 1000–  mi-3d (masks)   0.122                  0.205 / 0.329 (20/20 ok)   1.2 (0.39× base)
-half 1000–  mi-3d + refine  0.039                  0.080 / 0.099 (20/20 ok)   0.7 (0.208× base)
+half 1000–  mi-3d (masks)   0.120                  0.198 / 0.312 (20/20 ok)   1.4 (0.47× base)
+half 1000–  mi-3d + refine  0.036                  0.080 / 0.099 (20/20 ok)   0.7 (0.222× base)
 half 1000–  elastix default 0.043                  0.065 / 0.091              3.1
-half 2000–  mi-3d (masks)   0.125                  0.377 / 0.568 (19/20 ok)   1.2 (0.40× base)
-half 2000–  mi-3d + refine  0.039                  0.084 / 0.101 (20/20 ok)   0.6 (0.208× base)
-half 2000–  elastix default 0.048                  0.098 / 0.116              3.0
-full 1000–  mi-3d (masks)   0.133                  0.241 / 0.351 (20/20 ok)   1.2 (0.066× base)
-full 1000–  mi-3d + refine  0.039                  0.083 / 0.087 (20/20 ok)   0.7 (0.038× base)
-full 1000–  elastix default 0.052                  0.103 / 0.120              18.1
+half 2000–  mi-3d (masks)   0.131                  0.346 / 0.520 (19/20 ok)   1.5 (0.47× base)
+half 2000–  mi-3d + refine  0.039                  0.084 / 0.101 (20/20 ok)   0.7 (0.213× base)
+half 2000–  elastix default 0.048                  0.098 / 0.116              3.2
+full 1000–  mi-3d (masks)   0.127                  0.244 / 0.355 (20/20 ok)   1.5 (0.080× base)
+full 1000–  mi-3d + refine  0.039                  0.083 / 0.088 (20/20 ok)   0.7 (0.038× base)
+full 1000–  elastix default 0.052                  0.103 / 0.120              18.7
 ==========================  =====================  =========================  ==================
 
-mi-slice: in-plane error on the central slice 0.217 mm (half, max 0.334) / 0.225 mm (full, max
-0.394); the z error it leaves is the case's own residual z shift (mean 2.0 mm, max 3.9 mm). Whole
-job (default params, DICOM inputs): half 2.3 s (max 2.8, 2 cases), full 5.1 s (max 5.6, 3 cases) —
-at full size register 0.7–1.0 s, resample 1.8–2.3 s (the numba B-spline kernel onto 108 M voxels
-and ``pet_on_ct.nii``), fuse 0.8–0.9 s, dicom 1.1–1.5 s, report < 0.1 s.
+The half-size ratio of the same code was 0.208× in an earlier run (before the whole-box
+pre-pass, which did not change the default's time in a same-process comparison). mi-slice:
+in-plane error on the central slice 0.219 mm (half, max 0.315) / 0.224 mm (full, max 0.404); the
+z error it leaves is the case's own residual z shift (mean 2.0 mm, max 3.9 mm). Whole job (default
+params, DICOM inputs): half 1.7 s (max 1.9, 2 cases), full 5.2 s (max 5.9, 3 cases) — at full size
+register 0.6–0.7 s, resample 2.0–2.5 s (the numba B-spline kernel onto 108 M voxels and
+``pet_on_ct.nii``), fuse 0.8–0.9 s, dicom 1.1–1.7 s, report < 0.1 s.
 """
 
 from __future__ import annotations

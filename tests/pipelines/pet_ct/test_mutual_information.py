@@ -47,10 +47,20 @@ def test_mi_3d_recovers_a_known_misalignment_within_two_ct_voxels(tmp_path: Path
     assert all(a.path.is_file() and a.path.parent == tmp_path for a in result.artifacts)
     steps = [s["step"] for s in result.report["steps"]]
     assert steps == ["prealign", "scaling", "binarisation", "hole_filling", "registration"]
-    assert set(result.report["iterations"]) == {"masks", "refine"}  # refine: "intensity" is the default
-    assert len(result.report["iterations"]["masks"]) == len(FAST.prepass_shrink)  # the pre-pass before the refine
+    assert set(result.report["iterations"]) == {"prepass", "refine"}  # refine: "intensity" is the default
+    assert len(result.report["iterations"]["prepass"]) == len(FAST.prepass_shrink)
     assert len(result.report["iterations"]["refine"]) == 1
     assert result.report["metric"]["value"] < 0  # elastix minimises -MI
+
+
+@pytest.mark.parametrize("refine", ["intensity", "none"])
+def test_mi_3d_captures_a_misalignment_wider_than_the_sampling_band(tmp_path: Path, refine: str) -> None:
+    # 6–10° and 5–7 mm per axis: a mask pass sampled only in the 1.5 mm band sees a constant PET mask
+    case = thesis_phantom(**SMALL, rotation_deg=(8.0, -6.0, 10.0), translation_mm=(6.0, -7.0, 5.0),
+                          z_offset_mm=6.0, rng=np.random.default_rng(0))
+    result = _register(case, tmp_path, refine=refine)
+    assert (_errors(case, result.matrix) <= 2 * CT_VOXEL).all()
+    assert list(result.report["iterations"]) == ["prepass", "refine" if refine == "intensity" else "masks"]
 
 
 def test_mi_3d_without_fov_offset_uses_centres_of_mass(tmp_path: Path) -> None:
@@ -122,6 +132,13 @@ def test_mi_slice_recovers_an_in_plane_misalignment(tmp_path: Path) -> None:
     assert "z is not corrected" in result.report["limitation"]
 
 
+def test_mi_slice_captures_a_wide_in_plane_misalignment(tmp_path: Path) -> None:
+    case = thesis_phantom(**SMALL, rotation_deg=(0.0, 0.0, -10.0), translation_mm=(8.0, -8.0, 0.0),
+                          z_offset_mm=5.0, rng=np.random.default_rng(6))
+    result = _register(case, tmp_path, method="mi-slice")
+    assert (_errors(case, result.matrix) <= 2 * CT_VOXEL).all()
+
+
 def test_mi_slice_cannot_correct_z(tmp_path: Path) -> None:
     case = thesis_phantom(**SMALL, rotation_deg=(0.0, 0.0, 2.0), translation_mm=(1.0, 1.0, 3.0),
                           z_offset_mm=5.0, rng=np.random.default_rng(7))
@@ -180,7 +197,7 @@ def test_refine_and_nonrigid_passes(tmp_path: Path) -> None:
     light = MiSettings(iterations=(100, 100), samples=2000, refine_iterations=60, nonrigid_iterations=20)
     result = _register(case, tmp_path, settings=light, refine="intensity", nonrigid=True)
     assert (_errors(case, result.matrix) <= 2 * CT_VOXEL).all()  # the linear part
-    assert set(result.report["iterations"]) == {"masks", "refine", "nonrigid"}
+    assert set(result.report["iterations"]) == {"prepass", "refine", "nonrigid"}
     assert "LINEAR part" in result.report["nonrigid"]
     field = sitk.ReadImage(str(next(a.path for a in result.artifacts if a.name == "deformation_field.nii.gz")))
     assert field.GetNumberOfComponentsPerPixel() == 3

@@ -10,10 +10,11 @@ Steps, each recorded in the report with its parameters and wall time:
 4. ``hole_filling`` — 3D plus slice-wise 2D fill (:mod:`.hole_filling`), when ``fill_holes``;
 5. ``registration`` — SimpleElastix on the two masks: ``mi-3d`` a 3D transform (its linear passes
    see only the box holding both objects plus ``crop_margin_mm``), ``mi-slice`` a 2D rigid
-   transform on the central axial slice applied to every slice (it cannot correct z);
-   optional ``refine: "intensity"`` (a last rigid pass on the working-grid intensities) and
-   ``nonrigid`` (a B-spline step; the 4×4 is then the linear part and the deformation field is an
-   artifact).
+   transform on the central axial slice applied to every slice (it cannot correct z). A coarse
+   mask pre-pass over the whole box (or slice) first brings the surfaces together; then the mask
+   schedule sampled near the CT surface, or ``refine: "intensity"`` (a rigid pass on the
+   working-grid intensities); optional ``nonrigid`` (a B-spline step; the 4×4 is then the linear
+   part and the deformation field is an artifact).
 
 The returned ``matrix`` maps fixed (CT) LPS mm to moving (PET) LPS mm in the UPLOADED PET's header
 space: ``header_from_true · T(t0) · M_elastix`` — so a ``scale`` other than 1 makes it affine.
@@ -70,9 +71,9 @@ class MiSettings:
     TRE to ≈ 0.04 mm for ≈ 1 s more.
 
     The intensity pass sets the accuracy, so before it the mask pass only has to bring it within
-    reach (``prepass_*``; the full mask schedule stays for ``refine: "none"``, the thesis method,
-    and for ``mi-slice``). ``register()`` at half size (seeds 1000–1002, load average ≈ 2 from
-    another job) took 3.1 s with the full mask schedule before a 150-iteration × 5000-sample
+    reach (``prepass_*``; the full mask schedule follows the pre-pass for ``refine: "none"``, the
+    thesis method, and for ``mi-slice``). ``register()`` at half size (seeds 1000–1002, load
+    average ≈ 2 from another job) took 3.1 s with the full mask schedule before a 150-iteration × 5000-sample
     whole-grid refine; elastix's automatic step-size estimation alone took 0.85 s of it, mostly
     its 100 000-sample exact gradient — 10 000 (``exact_gradient_samples``) cut that to 0.05 s,
     same TRE. A coarser working grid (0.67 or 1 mm) halved the time but lost accuracy (worst case
@@ -99,16 +100,33 @@ class MiSettings:
     case moves with the box as it does with any change of the random samples (seed 2000: 0.205 mm
     on the whole grid, 0.377 mm with a 5 mm box, 0.205 mm from a 20 mm box on).
 
+    The band also limits the capture range to about its width: a mask pass sampled only within
+    1.5 mm of the CT surface sees a constant PET mask once the two surfaces are further apart. On
+    10 half-size cases misaligned by up to 10° and 8 mm per axis (seeds 3000–3009, beyond the
+    benchmark's 5° and 4 mm) the masks-only method ended 4.7 mm off on average (4/10 within
+    0.25 mm), and the default 8/10 within 0.25 mm; with the pre-pass sampling the whole box
+    (``prepass_band_mm`` None) the default got 10/10 (mean 0.037 mm, worst 0.064 / 0.068 mm), and
+    8/10 at 15° and 12 mm (against 3/10 banded). On the benchmark's 20 + 20 cases (seeds 1000– and
+    2000–) it kept the accuracy: mean 0.0365 / 0.0387 mm, worst case 0.080 / 0.084 mm, same time.
+    The same pre-pass before the banded schedule of the masks-only method: 10/10 at 10° and 8 mm
+    (mean 0.095 mm, worst 0.169 / 0.196 mm); on seeds 1000– mean 0.120 mm, worst case 0.198 /
+    0.312 mm (was 0.122, 0.205 / 0.329), for 0.2 s more (1.2 → 1.4 s). ``mi-slice`` at 10° and
+    8 mm in plane had not moved (6 half-size cases, 10.9–12.0 mm off); its 2D pre-pass needs more
+    iterations than the 3D one (``slice_prepass_iterations``): with 100, 4 of those 6 ended within
+    0.3 mm; with 300, 8 of 8 within 0.33 mm, and at 5° and 4 mm 8 of 8 within 0.15 mm.
+
     ``working_spacing_mm``: target voxel size of the working grid (mm); ``shrink`` the pyramid
     shrink factor per resolution (coarse first, per axis the same); ``iterations`` per resolution;
-    ``samples`` random coordinates per iteration; ``prepass_*`` the same for the mask pass that
-    precedes ``refine: "intensity"``; ``bins`` Mattes histogram bins;
+    ``samples`` random coordinates per iteration; ``prepass_*`` the same for the mask pre-pass that
+    starts every ``mi-3d`` and ``mi-slice`` registration; ``bins`` Mattes histogram bins;
     ``interpolation_order`` of the B-spline interpolator used during optimisation;
-    ``boundary_band_mm``: the mask passes sample the metric only within this distance of the CT
-    mask's surface (a binary image has no gradient elsewhere; measured on 6 half-size cases it
-    halved the TRE: mean 0.197 → 0.111 mm, worst point 0.383 → 0.177 mm); ``None`` samples
-    everywhere; ``exact_gradient_samples``: samples of the exact gradient in the optimizer's
-    automatic parameter estimation (every pass); ``refine_*`` the intensity pass (one
+    ``boundary_band_mm``: the full mask schedule (``refine: "none"``, ``mi-slice``) samples the
+    metric only within this distance of the CT mask's surface (a binary image has no gradient
+    elsewhere; measured on 6 half-size cases it halved the TRE: mean 0.197 → 0.111 mm, worst point
+    0.383 → 0.177 mm); ``None`` samples everywhere (in the box); ``prepass_band_mm`` the same for
+    the pre-pass, ``slice_prepass_iterations`` its iterations on the central slice (``mi-slice``);
+    ``exact_gradient_samples``: samples of the exact gradient in the optimizer's automatic
+    parameter estimation (every pass); ``refine_*`` the intensity pass (one
     resolution; ``refine_margin_mm`` None samples the whole working grid); ``nonrigid_*`` the
     B-spline step: control-point spacing (mm), iterations per resolution (two) and the weight of
     the bending-energy penalty against the metric; ``crop_margin_mm``: margin of the linear passes'
@@ -122,6 +140,8 @@ class MiSettings:
     prepass_shrink: tuple[int, ...] = (2,)
     prepass_iterations: tuple[int, ...] = (100,)
     prepass_samples: int = 2000
+    prepass_band_mm: float | None = None
+    slice_prepass_iterations: tuple[int, ...] = (300,)
     bins: int = 32
     interpolation_order: int = 1
     boundary_band_mm: float | None = 1.5
@@ -233,14 +253,14 @@ def _surface_distance(largest: sitk.Image) -> sitk.Image:
     return sitk.SignedMaurerDistanceMap(largest, insideIsPositive=False, squaredDistance=False, useImageSpacing=True)
 
 
-def _band(distance: sitk.Image, settings: MiSettings) -> sitk.Image | None:
-    """Voxels within ``boundary_band_mm`` of the surface (``distance`` from :func:`_surface_distance`), or None.
+def _band(distance: sitk.Image, width_mm: float | None) -> sitk.Image | None:
+    """Voxels within ``width_mm`` of the surface (``distance`` from :func:`_surface_distance`), or None (everywhere).
 
     That is where a binary image has gradient.
     """
-    if settings.boundary_band_mm is None:
+    if width_mm is None:
         return None
-    return sitk.Abs(distance) <= settings.boundary_band_mm
+    return sitk.Abs(distance) <= width_mm
 
 
 def _region(distance: sitk.Image, settings: MiSettings) -> sitk.Image | None:
@@ -271,6 +291,47 @@ def _linear_matrix(run: ElastixRun, dimension: int) -> np.ndarray:
         if tmap["Transform"][0] != "BSplineTransform":
             total = transform_map_to_matrix(tmap) @ total
     return total
+
+
+def _linear_passes(
+    *,
+    masks: tuple[sitk.Image, sitk.Image],
+    intensities: tuple[sitk.Image, sitk.Image] | None,
+    distance: sitk.Image,
+    transform: str,
+    metric: str,
+    settings: MiSettings,
+    output_dir: Path,
+) -> list[tuple[str, ElastixRun]]:
+    """The mask pre-pass, then the banded mask schedule — or, with ``intensities``, the rigid intensity refine.
+
+    ``masks`` and ``intensities`` are (fixed, moving) float images on one grid, 2D or 3D; ``distance``
+    the CT object's signed surface distance on it (:func:`_surface_distance`). The pre-pass
+    (``prepass_*``, sampled over ``prepass_band_mm``) brings the two surfaces together: a pass sampled
+    only in the thin band cannot see a PET surface further away than the band. The pass after it
+    starts from its transform (elastix ``Compose``). Returns the ``(name, run)`` pairs in order:
+    ``prepass`` then ``masks`` or ``refine``.
+    """
+    dimension = masks[0].GetDimension()
+
+    def mask_pass(name: str, band_mm: float | None, initial: Path | None, **schedule: Any) -> ElastixRun:
+        pmap = parameter_map(dimension=dimension, transform=transform, metric=metric, settings=settings,
+                             **schedule)
+        return run_elastix(fixed=masks[0], moving=masks[1], parameter_maps=[pmap], output_dir=output_dir / name,
+                           initial_transform=initial, fixed_mask=_band(distance, band_mm))
+
+    iterations = settings.prepass_iterations if dimension == 3 else settings.slice_prepass_iterations
+    prepass = mask_pass("prepass", settings.prepass_band_mm, None, shrink=settings.prepass_shrink,
+                        iterations=iterations, samples=settings.prepass_samples)
+    start = prepass.transform_paths[-1]
+    if intensities is None:
+        return [("prepass", prepass), ("masks", mask_pass("masks", settings.boundary_band_mm, start))]
+    rmap = parameter_map(dimension=dimension, transform="rigid", metric="mi", settings=settings, shrink=(1,),
+                         iterations=(settings.refine_iterations,), samples=settings.refine_samples)
+    refine = run_elastix(fixed=intensities[0], moving=intensities[1], parameter_maps=[rmap],
+                         output_dir=output_dir / "refine", initial_transform=start,
+                         fixed_mask=_region(distance, settings))
+    return [("prepass", prepass), ("refine", refine)]
 
 
 def _save_mask_png(mask: sitk.Image, path: Path) -> Path:
@@ -411,60 +472,48 @@ def register(
 
     # 5. registration
     t = time.perf_counter()
-    runs: list[tuple[str, ElastixRun]] = []
     fixed_reg = sitk.Cast(ct_mask, sitk.sitkFloat32)
     moving_reg = sitk.Cast(pet_mask, sitk.sitkFloat32)
     if method == "mi-slice":
         k = fixed_w.GetSize()[2] // 2
-        pmap = parameter_map(dimension=2, transform="rigid", metric=metric, settings=settings)
-        run = run_elastix(fixed=_central_slice(fixed_reg, k), moving=_central_slice(moving_reg, k),
-                          parameter_maps=[pmap], output_dir=workdir / "elastix" / "slice",
-                          fixed_mask=_band(_surface_distance(_largest_component(_central_slice(ct_mask, k))), settings))
-        runs.append(("slice", run))
-        inner = _slice_to_3d(_linear_matrix(run, 2))
+        masks = (_central_slice(fixed_reg, k), _central_slice(moving_reg, k))
+        distance = _surface_distance(_largest_component(_central_slice(ct_mask, k)))
+        intensities = None
         method_info: dict[str, Any] = {"central_slice_index": k,
                                       "central_slice_z_mm": round(fixed_w.TransformIndexToPhysicalPoint((0, 0, k))[2], 4)}
     else:
-        if refine == "intensity":  # the mask pass only has to bring the refine within reach
-            schedule = {"shrink": settings.prepass_shrink, "iterations": settings.prepass_iterations,
-                        "samples": settings.prepass_samples}
-        else:
-            schedule = {}
-        pmap = parameter_map(dimension=3, transform=transform, metric=metric, settings=settings, **schedule)
         ct_object = _largest_component(ct_mask)
         index, size = _object_box(ct_object, _largest_component(pet_mask), margin_mm=settings.crop_margin_mm)
         crop = lambda image: sitk.RegionOfInterest(image, size, index)  # noqa: E731  (same LPS mm positions)
+        masks = (crop(fixed_reg), crop(moving_reg))
         distance = _surface_distance(crop(ct_object))
-        run = run_elastix(fixed=crop(fixed_reg), moving=crop(moving_reg), parameter_maps=[pmap],
-                          output_dir=workdir / "elastix" / "masks", fixed_mask=_band(distance, settings))
-        runs.append(("masks", run))
-        inner = _linear_matrix(run, 3)
+        intensities = (crop(fixed_w), crop(moving_w)) if refine == "intensity" else None
         method_info = {"box_voxels": {"index": index, "size": size}}  # working-grid (x, y, z) voxels
-        if refine == "intensity":
-            rmap = parameter_map(dimension=3, transform="rigid", metric="mi", settings=settings,
-                                 shrink=(1,), iterations=(settings.refine_iterations,),
-                                 samples=settings.refine_samples)
-            run = run_elastix(fixed=crop(fixed_w), moving=crop(moving_w), parameter_maps=[rmap],
-                              output_dir=workdir / "elastix" / "refine", initial_transform=run.transform_paths[-1],
-                              fixed_mask=_region(distance, settings))
-            runs.append(("refine", run))
-            inner = _linear_matrix(run, 3) @ inner
-        if nonrigid:
-            # on the images of the last linear pass, with a bending-energy penalty: binary masks say
-            # nothing about the interior, and an unpenalised B-spline drifts there
-            images = (fixed_w, moving_w) if refine == "intensity" else (fixed_reg, moving_reg)
-            bmap = parameter_map(dimension=3, transform="rigid", metric="mi" if refine == "intensity" else metric,
-                                 settings=settings, shrink=(2, 1), iterations=(settings.nonrigid_iterations,) * 2)
-            bmap.update({"Registration": "MultiMetricMultiResolutionRegistration",
-                         "Metric": [bmap["Metric"], "TransformBendingEnergyPenalty"],
-                         "Metric0Weight": 1.0, "Metric1Weight": settings.nonrigid_bending_weight,
-                         "ASGDParameterEstimationMethod": "DisplacementDistribution",  # fast with many parameters
-                         "NoiseCompensation": False,
-                         "Transform": "BSplineTransform",
-                         "FinalGridSpacingInPhysicalUnits": settings.nonrigid_grid_spacing_mm})
-            run = run_elastix(fixed=images[0], moving=images[1], parameter_maps=[bmap],
-                              output_dir=workdir / "elastix" / "nonrigid", initial_transform=run.transform_paths[-1])
-            runs.append(("nonrigid", run))
+    runs = _linear_passes(masks=masks, intensities=intensities, distance=distance,
+                          transform=transform if method == "mi-3d" else "rigid", metric=metric,
+                          settings=settings, output_dir=workdir / "elastix")
+    dimension = masks[0].GetDimension()
+    linear = np.eye(dimension + 1)
+    for _, run in runs:
+        linear = _linear_matrix(run, dimension) @ linear
+    inner = _slice_to_3d(linear) if dimension == 2 else linear
+    if nonrigid:  # mi-3d only (params refuse it with mi-slice)
+        # on the images of the last linear pass, with a bending-energy penalty: binary masks say
+        # nothing about the interior, and an unpenalised B-spline drifts there
+        images = (fixed_w, moving_w) if refine == "intensity" else (fixed_reg, moving_reg)
+        bmap = parameter_map(dimension=3, transform="rigid", metric="mi" if refine == "intensity" else metric,
+                             settings=settings, shrink=(2, 1), iterations=(settings.nonrigid_iterations,) * 2)
+        bmap.update({"Registration": "MultiMetricMultiResolutionRegistration",
+                     "Metric": [bmap["Metric"], "TransformBendingEnergyPenalty"],
+                     "Metric0Weight": 1.0, "Metric1Weight": settings.nonrigid_bending_weight,
+                     "ASGDParameterEstimationMethod": "DisplacementDistribution",  # fast with many parameters
+                     "NoiseCompensation": False,
+                     "Transform": "BSplineTransform",
+                     "FinalGridSpacingInPhysicalUnits": settings.nonrigid_grid_spacing_mm})
+        run = run_elastix(fixed=images[0], moving=images[1], parameter_maps=[bmap],
+                          output_dir=workdir / "elastix" / "nonrigid",
+                          initial_transform=runs[-1][1].transform_paths[-1])
+        runs.append(("nonrigid", run))
     outer = header_from_true(image=moving_img, scale=params.scale)
     pre = np.eye(4)
     pre[:3, 3] = t0
