@@ -31,6 +31,7 @@ os.environ.setdefault("ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS", str(os.cpu_count()
 
 import SimpleITK as sitk  # noqa: E402  (must follow the environment setting above)
 
+from worker.imaging.transforms import matrix_to_sitk  # noqa: E402
 from worker.pipelines.base import PipelineError  # noqa: E402
 
 ParameterMap = Mapping[str, str | float | int | bool | Sequence[str | float | int | bool]]
@@ -221,21 +222,18 @@ def transform_map_to_matrix(tmap: Mapping[str, Sequence[str]]) -> np.ndarray:
 def write_transform_parameter_file(*, matrix4: np.ndarray, reference: sitk.Image, path: Path) -> Path:
     """Write ``matrix4`` (fixed → moving, LPS mm) as a self-contained transformix parameter file.
 
-    An ``AffineTransform`` about ``reference``'s centre, with no initial transform, the output grid
-    of ``reference`` (the fixed image) and a cubic B-spline resampler: ``transformix -in moving
-    -tp <path>`` resamples the moving image onto the fixed grid through ``matrix4``, and
-    :func:`transform_map_to_matrix` of the file gives ``matrix4`` back. Returns ``path``.
+    The ``AffineTransform`` of :func:`worker.imaging.transforms.matrix_to_sitk` (centre 0, the
+    matrix checked there), with no initial transform, the output grid of ``reference`` (the fixed
+    image) and a cubic B-spline resampler: ``transformix -in moving -tp <path>`` resamples the
+    moving image onto the fixed grid through ``matrix4``, and :func:`transform_map_to_matrix` of the
+    file gives ``matrix4`` back. Returns ``path``.
     """
-    m = np.asarray(matrix4, dtype=float)
-    a = m[:3, :3]
-    size = np.asarray(reference.GetSize(), dtype=float)
-    centre = np.asarray(reference.TransformContinuousIndexToPhysicalPoint(tuple((size - 1) / 2.0)))
-    translation = m[:3, 3] + a @ centre - centre  # x ↦ A (x − c) + t + c
+    affine = matrix_to_sitk(matrix4)
     tmap = {
         "Transform": "AffineTransform",
         "NumberOfParameters": 12,
-        "TransformParameters": [*a.ravel(), *translation],
-        "CenterOfRotationPoint": list(centre),
+        "TransformParameters": affine.GetParameters(),
+        "CenterOfRotationPoint": affine.GetFixedParameters(),
         "InitialTransformParameterFileName": "NoInitialTransform",
         "HowToCombineTransforms": "Compose",
         "FixedImageDimension": 3,
