@@ -77,7 +77,8 @@ def run(args: argparse.Namespace) -> None:
 
     from worker.imaging.io import ImageValidationError, ingest
     from worker.pipelines import PIPELINES
-    from worker.pipelines.base import PipelineError, PipelineInput, Progress
+    from worker.pipelines.base import PipelineInput, Progress
+    from worker.pipelines.errors import PipelineError
 
     spec = PIPELINES[args.pipeline]
     params = json.loads(Path(args.params).read_text()) if args.params else {}

@@ -47,7 +47,7 @@ class _Heartbeat(threading.Thread):
 
 
 def _reporter(ctx: WorkerContext, job_id: str):
-    from worker.pipelines.base import Cancelled
+    from worker.pipelines.errors import Cancelled
 
     def report(stage: str, fraction: float) -> None:
         with session_scope(ctx.sessionmaker) as session:
@@ -94,7 +94,8 @@ def _finish(ctx: WorkerContext, job_id: str, **values: Any) -> bool:
 def run_job(**payload: Any) -> None:
     """Run one job by id (payload: :class:`service.schemas.RunJob`)."""
     from worker.pipelines import PIPELINES
-    from worker.pipelines.base import Cancelled, PipelineError, Progress
+    from worker.pipelines.base import Progress
+    from worker.pipelines.errors import Cancelled, PipelineError
 
     job_id = RunJob.model_validate(payload).job_id
     settings = current_app.conf.registrar_settings

@@ -32,7 +32,7 @@ os.environ.setdefault("ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS", str(os.cpu_count()
 import SimpleITK as sitk  # noqa: E402  (must follow the environment setting above)
 
 from worker.imaging.transforms import matrix_to_sitk  # noqa: E402
-from worker.pipelines.base import PipelineError  # noqa: E402
+from worker.pipelines.errors import PipelineError  # noqa: E402
 
 ParameterMap = Mapping[str, str | float | int | bool | Sequence[str | float | int | bool]]
 

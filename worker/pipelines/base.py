@@ -16,6 +16,7 @@ from typing import Any
 import SimpleITK as sitk
 
 from worker.imaging.io import ImageMeta
+from worker.pipelines.errors import Cancelled
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,7 @@ class PipelineResult:
 class Progress:
     """Reports ``(stage, fraction)`` to whoever runs the pipeline and records per-stage wall time.
 
-    ``report`` is called at every stage boundary and may raise :class:`Cancelled` to stop the
+    ``report`` is called at every stage boundary and may raise :class:`~worker.pipelines.errors.Cancelled` to stop the
     pipeline there. ``fraction`` is the overall job fraction in [0, 1].
     """
 
@@ -71,29 +72,3 @@ class Progress:
             yield
         finally:
             self.stage_seconds[name] = self.stage_seconds.get(name, 0.0) + time.perf_counter() - start
-
-
-class Cancelled(Exception):
-    """Raised by a progress reporter when the job was cancelled; the pipeline stops at that boundary."""
-
-
-class PipelineError(Exception):
-    """A failure caused by the inputs or parameters (becomes a 422 problem on the job).
-
-    ``code`` is a short slug used in the problem type URI (e.g. ``"empty-mask"``); ``field`` names the
-    parameter or input at fault when there is one; ``errors`` carries structured details (log lines…).
-    """
-
-    def __init__(
-        self,
-        code: str,
-        detail: str,
-        *,
-        field: str | None = None,
-        errors: list[dict[str, Any]] | None = None,
-    ) -> None:
-        super().__init__(detail)
-        self.code = code
-        self.detail = detail
-        self.field = field
-        self.errors = errors or []

@@ -12,7 +12,8 @@ from tests.phantoms.dicom import write_xa
 from tests.phantoms.vessels import vessel_case
 from worker.imaging.carm import pose_from_positioner, project_points, projection_matrix, rigid_matrix
 from worker.imaging.io import CArmTags, ImageMeta, ingest
-from worker.pipelines.base import PipelineError, PipelineInput, Progress
+from worker.pipelines.base import PipelineInput, Progress
+from worker.pipelines.errors import PipelineError
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.mip import VoxelGrid
 from worker.pipelines.dsa_mra.pipeline import _segment_dsa, opacified_frame, prepare_views, run

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from worker.pipelines.base import PipelineError
+from worker.pipelines.errors import PipelineError
 from worker.pipelines.dsa_mra.region_growing import (
     GrowthSettings,
     automatic_seed,

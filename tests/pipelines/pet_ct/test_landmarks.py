@@ -5,7 +5,7 @@ import pytest
 from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
-from worker.pipelines.base import PipelineError
+from worker.pipelines.errors import PipelineError
 from worker.pipelines.pet_ct.landmarks import fit_affine, fit_rigid, registration_errors
 from worker.pipelines.pet_ct.params import PetCtParams, degeneracy
 

@@ -11,7 +11,7 @@ import SimpleITK as sitk
 
 from tests.phantoms.pet_ct import SIZES, as_input, thesis_phantom
 from worker.imaging.elastix import run_elastix, transform_map_to_matrix, write_transform_parameter_file
-from worker.pipelines.base import PipelineError
+from worker.pipelines.errors import PipelineError
 from worker.pipelines.pet_ct.mutual_information import MiSettings, parameter_map, register
 from worker.pipelines.pet_ct.params import PetCtParams
 from worker.pipelines.pet_ct.resample import resample_onto

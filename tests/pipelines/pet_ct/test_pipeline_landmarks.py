@@ -15,7 +15,8 @@ from scipy.spatial.transform import Rotation
 
 from worker.imaging.io import ImageMeta
 from worker.imaging.transforms import apply_matrix, sitk_to_matrix
-from worker.pipelines.base import Artifact, Cancelled, PipelineError, PipelineInput, Progress
+from worker.pipelines.base import Artifact, PipelineInput, Progress
+from worker.pipelines.errors import Cancelled, PipelineError
 from worker.pipelines.pet_ct.params import PetCtParams
 from worker.pipelines.pet_ct.pipeline import Registration, run
 

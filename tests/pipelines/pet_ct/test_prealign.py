@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 
-from worker.pipelines.base import PipelineError
+from worker.pipelines.errors import PipelineError
 from worker.pipelines.pet_ct.prealign import bounds_mm, centre_of_mass_mm, initial_translation, overlap_fraction
 
 

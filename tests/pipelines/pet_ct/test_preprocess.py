@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 
-from worker.pipelines.base import PipelineError
+from worker.pipelines.errors import PipelineError
 from worker.pipelines.pet_ct.binarisation import binarise, otsu_255, rescale_255
 from worker.pipelines.pet_ct.hole_filling import fill_holes, fill_holes_array
 from worker.pipelines.pet_ct.scaling import apply_scale, header_from_true, resample_into, working_grid

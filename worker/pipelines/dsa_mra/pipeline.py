@@ -51,7 +51,8 @@ from worker.imaging.carm import (
     view_direction_in_volume,
 )
 from worker.imaging.fusion import write_png
-from worker.pipelines.base import Artifact, PipelineError, PipelineInput, PipelineResult, Progress
+from worker.pipelines.base import Artifact, PipelineInput, PipelineResult, Progress
+from worker.pipelines.errors import PipelineError
 from worker.pipelines.dsa_mra.extraction import Extraction, extract_vessel, footprint
 from worker.pipelines.dsa_mra.energy import binary_energy
 from worker.pipelines.dsa_mra.evaluation import evaluate, evaluation_plot

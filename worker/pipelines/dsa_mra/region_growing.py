@@ -63,7 +63,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy import ndimage
 
-from worker.pipelines.base import PipelineError
+from worker.pipelines.errors import PipelineError
 
 _EIGHT = np.ones((3, 3), dtype=bool)
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import SimpleITK as sitk
 
-from worker.pipelines.base import PipelineError
+from worker.pipelines.errors import PipelineError
 
 #: The thesis' thresholds on the 0–255 rescaled range.
 THESIS_THRESHOLDS = {"ct": 18.0, "pet": 20.0}

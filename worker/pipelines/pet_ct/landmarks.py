@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from worker.pipelines.base import PipelineError
+from worker.pipelines.errors import PipelineError
 from worker.pipelines.pet_ct.params import degeneracy
 
 _FIELD = "params.landmarks"

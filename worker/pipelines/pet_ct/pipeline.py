@@ -34,7 +34,8 @@ import SimpleITK as sitk
 
 from worker.imaging import fusion
 from worker.imaging.transforms import write_itk_transform
-from worker.pipelines.base import Artifact, PipelineError, PipelineInput, PipelineResult, Progress
+from worker.pipelines.base import Artifact, PipelineInput, PipelineResult, Progress
+from worker.pipelines.errors import PipelineError
 from worker.pipelines.pet_ct.landmarks import fit_affine, fit_rigid, registration_errors
 from worker.pipelines.pet_ct.metrics import point_errors
 from worker.pipelines.pet_ct.params import FusionParams, PetCtParams

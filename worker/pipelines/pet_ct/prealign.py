@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import numpy as np
 import SimpleITK as sitk
 
-from worker.pipelines.base import PipelineError
+from worker.pipelines.errors import PipelineError
 
 
 def bounds_mm(image: sitk.Image) -> tuple[np.ndarray, np.ndarray]:
