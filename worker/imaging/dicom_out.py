@@ -1,8 +1,7 @@
 """DICOM outputs of a registration: Spatial Registration, the resampled PET series, a fusion Secondary Capture.
 
 - :func:`write_spatial_registration` — a Spatial Registration object (SOP Class
-  1.2.840.10008.5.1.4.1.1.66.1) built with pydicom (neither pydicom nor highdicom builds REG;
-  HAZARDS.md). Its Frame of Reference is the CT's. The RegistrationSequence holds one item per
+  1.2.840.10008.5.1.4.1.1.66.1) built with pydicom (neither pydicom nor highdicom builds REG). Its Frame of Reference is the CT's. The RegistrationSequence holds one item per
   frame of reference: the CT's with the identity, the PET's with the PET → CT matrix. DICOM's
   FrameOfReferenceTransformationMatrix maps coordinates of the item's (registered, PET) frame into
   the REG object's frame (the CT's), so it is the INVERSE of the contract matrix (which maps CT
@@ -12,6 +11,13 @@
   frame of reference (new series UID, CT study and patient), one file per CT slice, zipped.
 - :func:`write_secondary_capture` — an RGB Secondary Capture (highdicom ``sc.SCImage``) of a
   fusion image, in the CT's study.
+
+What a PACS accepts: every object carries the 128-byte preamble and file meta (pydicom 3 writes
+neither unless asked), joins the study of its source (same StudyInstanceUID, Patient and General
+Study modules copied — Type 2 attributes written empty when the source lacks them) with a new
+series, and formats Decimal Strings to at most 16 characters. Checked with ``dciodvfy``
+(dicom3tools): an output reports no Error its source objects do not already carry (a derived PET
+cannot invent the source's ``CountsSource``; it copies what the source has).
 """
 
 from __future__ import annotations
@@ -28,16 +34,37 @@ import pydicom
 import SimpleITK as sitk
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.sequence import Sequence as DicomSequence
-from pydicom.uid import ExplicitVRLittleEndian, PYDICOM_IMPLEMENTATION_UID, generate_uid
+from pydicom.uid import PYDICOM_IMPLEMENTATION_UID, ExplicitVRLittleEndian, generate_uid
+from pydicom.valuerep import format_number_as_ds
 
 SPATIAL_REGISTRATION_SOP_CLASS = "1.2.840.10008.5.1.4.1.1.66.1"
 PET_IMAGE_SOP_CLASS = "1.2.840.10008.5.1.4.1.1.128"
 MANUFACTURER = "Registrar"
-_PATIENT_STUDY_TAGS = ("PatientName", "PatientID", "PatientBirthDate", "PatientSex", "StudyInstanceUID",
-                       "StudyDate", "StudyTime", "StudyID", "AccessionNumber", "ReferringPhysicianName")
-#: PET-specific attributes carried over from the source PET series when present.
-_PET_TAGS = ("Units", "SeriesType", "CorrectedImage", "DecayCorrection", "RadiopharmaceuticalInformationSequence",
-             "CountsSource", "PatientWeight", "AcquisitionDate", "AcquisitionTime", "SeriesDate", "SeriesTime")
+#: Patient and General Study attributes every output copies from its source; Type 2 ones are written empty when the
+#: source lacks them (an empty Type 2 value is conformant, a missing one is not), Type 3 ones only when present.
+_PATIENT_STUDY_TYPE2 = ("PatientName", "PatientID", "PatientBirthDate", "PatientSex", "StudyDate", "StudyTime",
+                        "ReferringPhysicianName", "StudyID", "AccessionNumber")
+_PATIENT_STUDY_TYPE3 = ("StudyInstanceUID", "IssuerOfPatientID", "OtherPatientIDsSequence", "PatientAge", "PatientSize",
+                        "PatientWeight", "EthnicGroup", "PatientComments", "StudyDescription", "PatientIdentityRemoved",
+                        "DeidentificationMethod")
+#: PET Series / PET Isotope / NM-PET Patient Orientation / PET Image attributes carried over from the source PET. The
+#: Type 2 ones are written empty when the source lacks them; Type 1 ones (Units, CountsSource, SeriesType,
+#: DecayCorrection, SeriesDate/Time — the decay-correction origin —, FrameReferenceTime) cannot be invented and are
+#: copied only when the source has them. PatientPosition is left out: it may not accompany the (Type 2, always
+#: written) PatientOrientationCodeSequence of a PET.
+_PET_TYPE2 = ("CorrectedImage", "CollimatorType", "RadiopharmaceuticalInformationSequence",
+              "PatientOrientationCodeSequence", "PatientGantryRelationshipCodeSequence", "AcquisitionDate",
+              "AcquisitionTime", "ActualFrameDuration")
+_PET_TYPE1 = ("Units", "CountsSource", "SeriesType", "DecayCorrection", "SeriesDate", "SeriesTime",
+              "FrameReferenceTime", "ReconstructionMethod", "AttenuationCorrectionMethod",
+              "DecayFactor", "DoseCalibrationFactor", "ScatterFractionFactor", "DeadTimeFactor", "PatientWeight",
+              "PatientSize")
+#: Registration Type codes (DICOM CID 7100), per item of the RegistrationSequence.
+REGISTRATION_TYPES = {
+    "identity": ("125021", "Frame of Reference Identity"),
+    "image": ("125024", "Image Content-based Alignment"),
+    "fiducials": ("125022", "Fiducial Alignment"),
+}
 _MATRIX_TYPES = {"rigid": "RIGID", "similarity": "RIGID_SCALE", "affine": "AFFINE"}
 
 
@@ -55,17 +82,39 @@ def _new_dataset(sop_class: str, sop_instance: str) -> Dataset:
     ds.file_meta = meta
     ds.SOPClassUID = sop_class
     ds.SOPInstanceUID = sop_instance
-    now = dt.datetime.now(dt.timezone.utc)
+    now = dt.datetime.now(dt.UTC)
     ds.InstanceCreationDate = ds.ContentDate = now.strftime("%Y%m%d")
     ds.InstanceCreationTime = ds.ContentTime = now.strftime("%H%M%S")
     ds.Manufacturer = MANUFACTURER
     return ds
 
 
-def _copy(src: Dataset, dst: Dataset, keywords: Sequence[str]) -> None:
+def _copy(src: Dataset, dst: Dataset, keywords: Sequence[str], *, empty_if_absent: bool = False) -> None:
+    """Copy ``keywords`` from ``src``; with ``empty_if_absent`` write the absent ones empty (for Type 2)."""
     for kw in keywords:
         if kw in src:
             setattr(dst, kw, src.data_element(kw).value)
+        elif empty_if_absent:
+            setattr(dst, kw, DicomSequence() if kw.endswith("Sequence") else None)
+
+
+def _copy_patient_study(src: Dataset, dst: Dataset) -> None:
+    """Patient and General Study modules of ``src`` (the output joins its study)."""
+    _copy(src, dst, _PATIENT_STUDY_TYPE2, empty_if_absent=True)
+    _copy(src, dst, _PATIENT_STUDY_TYPE3)
+
+
+def ds_values(values: Sequence[float]) -> list[str]:
+    """Decimal String values of at most 16 characters (``repr`` of a float64 can take 24)."""
+    return [format_number_as_ds(float(v)) for v in values]
+
+
+def _code(value: str, meaning: str, scheme: str = "DCM") -> Dataset:
+    item = Dataset()
+    item.CodeValue = value
+    item.CodingSchemeDesignator = scheme
+    item.CodeMeaning = meaning
+    return item
 
 
 def _series_reference(headers: Sequence[Dataset]) -> Dataset:
@@ -81,11 +130,14 @@ def _series_reference(headers: Sequence[Dataset]) -> Dataset:
     return item
 
 
-def _registration_item(frame_uid: str, matrix: np.ndarray, matrix_type: str, headers: Sequence[Dataset]) -> Dataset:
+def _registration_item(
+    frame_uid: str, matrix: np.ndarray, matrix_type: str, headers: Sequence[Dataset], registration_type: str
+) -> Dataset:
     m = Dataset()
     m.FrameOfReferenceTransformationMatrixType = matrix_type
-    m.FrameOfReferenceTransformationMatrix = [float(v) for v in np.asarray(matrix, dtype=float).reshape(16)]
+    m.FrameOfReferenceTransformationMatrix = ds_values(np.asarray(matrix, dtype=float).reshape(16))
     reg = Dataset()
+    reg.RegistrationTypeCodeSequence = DicomSequence([_code(*REGISTRATION_TYPES[registration_type])])
     reg.MatrixSequence = DicomSequence([m])
     item = Dataset()
     item.FrameOfReferenceUID = frame_uid
@@ -107,14 +159,21 @@ def write_spatial_registration(
     matrix: np.ndarray,
     transform_type: str,
     path: Path,
+    registration_type: str = "image",
 ) -> Path:
     """Write the REG object for a fixed (CT) → moving (PET) contract ``matrix`` (4×4, LPS mm).
 
     ``transform_type`` ("rigid" | "similarity" | "affine") sets FrameOfReferenceTransformationMatrixType
-    (RIGID, RIGID_SCALE, AFFINE). The PET item carries ``inv(matrix)`` (PET frame → CT frame).
+    (RIGID, RIGID_SCALE, AFFINE). The PET item carries ``inv(matrix)`` (PET frame → CT frame), its
+    RegistrationTypeCodeSequence says how it was found: ``registration_type`` "image" (image
+    content-based, e.g. mutual information) or "fiducials" (landmarks); the CT item is the identity.
+    Matrix values are Decimal Strings of at most 16 characters (about 1e-15 relative precision).
     """
     if transform_type not in _MATRIX_TYPES:
         msg = f"transform_type must be one of {sorted(_MATRIX_TYPES)}, got {transform_type!r}"
+        raise ValueError(msg)
+    if registration_type not in ("image", "fiducials"):
+        msg = f"registration_type must be 'image' or 'fiducials', got {registration_type!r}"
         raise ValueError(msg)
     m = np.asarray(matrix, dtype=float)
     if m.shape != (4, 4) or not np.all(np.isfinite(m)) or abs(np.linalg.det(m[:3, :3])) < 1e-12:
@@ -126,7 +185,7 @@ def write_spatial_registration(
         msg = f"both series need at least one DICOM file, got {len(ct)} CT and {len(pet)} PET"
         raise ValueError(msg)
     ds = _new_dataset(SPATIAL_REGISTRATION_SOP_CLASS, generate_uid())
-    _copy(ct[0], ds, _PATIENT_STUDY_TAGS)
+    _copy_patient_study(ct[0], ds)
     ds.Modality = "REG"
     ds.SeriesInstanceUID = generate_uid()
     ds.SeriesNumber = 9001
@@ -137,8 +196,9 @@ def write_spatial_registration(
     ds.ContentDescription = "PET registered to CT by Registrar (pet-ct)"
     ds.ContentCreatorName = ""
     ds.RegistrationSequence = DicomSequence([
-        _registration_item(ct[0].FrameOfReferenceUID, np.eye(4), "RIGID", ct),
-        _registration_item(pet[0].FrameOfReferenceUID, np.linalg.inv(m), _MATRIX_TYPES[transform_type], pet),
+        _registration_item(ct[0].FrameOfReferenceUID, np.eye(4), "RIGID", ct, "identity"),
+        _registration_item(pet[0].FrameOfReferenceUID, np.linalg.inv(m), _MATRIX_TYPES[transform_type], pet,
+                           registration_type),
     ])
     same_study, other_studies = [], {}
     for headers in (ct, pet):
@@ -198,8 +258,9 @@ def write_pet_series_zip(
     spacing = pet_on_ct.GetSpacing()
     slices = values.shape[0]
     ds = _new_dataset(PET_IMAGE_SOP_CLASS, "")  # for every slice: its own attributes are set before each save
-    _copy(ct0, ds, _PATIENT_STUDY_TAGS)
-    _copy(pet0, ds, _PET_TAGS)
+    _copy_patient_study(ct0, ds)
+    _copy(pet0, ds, _PET_TYPE1)
+    _copy(pet0, ds, _PET_TYPE2, empty_if_absent=True)
     ds.Modality = "PT"
     ds.SeriesInstanceUID = generate_uid()
     ds.SeriesNumber = 9002
@@ -207,17 +268,17 @@ def write_pet_series_zip(
     ds.NumberOfSlices = slices
     ds.FrameOfReferenceUID = ct0.FrameOfReferenceUID
     ds.PositionReferenceIndicator = ""
-    ds.ImageType = ["DERIVED", "SECONDARY"]
-    ds.ImageOrientationPatient = [float(v) for v in np.concatenate([direction[:, 0], direction[:, 1]])]
-    ds.PixelSpacing = [float(spacing[1]), float(spacing[0])]  # row spacing (y) first
-    ds.SliceThickness = float(spacing[2])
+    ds.ImageType = ["DERIVED", "PRIMARY"]  # the PET Image module allows only PRIMARY as value 2
+    ds.ImageOrientationPatient = ds_values(np.concatenate([direction[:, 0], direction[:, 1]]))
+    ds.PixelSpacing = ds_values([spacing[1], spacing[0]])  # row spacing (y) first
+    ds.SliceThickness = format_number_as_ds(float(spacing[2]))
     ds.Rows, ds.Columns = int(values.shape[1]), int(values.shape[2])
     ds.SamplesPerPixel = 1
     ds.PhotometricInterpretation = "MONOCHROME2"
     ds.BitsAllocated = ds.BitsStored = 16
     ds.HighBit = 15
     ds.PixelRepresentation = 0
-    ds.RescaleSlope = f"{slope:.10g}"
+    ds.RescaleSlope = format_number_as_ds(slope)
     ds.RescaleIntercept = "0"
     if "Units" not in ds:
         ds.Units = pet0.get("Units", "CNTS")
@@ -225,7 +286,7 @@ def write_pet_series_zip(
         for k in range(slices):
             ds.SOPInstanceUID = ds.file_meta.MediaStorageSOPInstanceUID = generate_uid()
             ds.InstanceNumber = ds.ImageIndex = k + 1
-            ds.ImagePositionPatient = [float(v) for v in pet_on_ct.TransformIndexToPhysicalPoint((0, 0, k))]
+            ds.ImagePositionPatient = ds_values(pet_on_ct.TransformIndexToPhysicalPoint((0, 0, k)))
             stored = np.round(np.clip(values[k].astype(np.float64), 0.0, None) / slope).astype(np.uint16)
             ds.PixelData = stored.tobytes()
             buf = io.BytesIO()
