@@ -42,6 +42,7 @@ class ImagePublic(BaseModel):
     direction: list[float]
     sha256: str
     series_instance_uid: str | None = None
+    study_instance_uid: str | None = None
     number_of_frames: int = 1
     carm: dict[str, Any] | None = Field(
         default=None,
@@ -53,6 +54,11 @@ class ImagePublic(BaseModel):
     @field_serializer("created_at")
     def _ts(self, value: datetime) -> str | None:
         return rfc3339(value)
+
+
+class ImagesPublic(BaseModel):
+    data: list[ImagePublic]
+    next_cursor: str | None = None
 
 
 class JobCreate(BaseModel):

@@ -19,6 +19,7 @@ class Base(DeclarativeBase):
 
 class Image(Base):
     __tablename__ = "images"
+    __table_args__ = (Index("ix_images_tenant_created", "tenant", "created_at", "id"),)
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
     tenant: Mapped[str] = mapped_column(String(128), index=True)
@@ -29,6 +30,7 @@ class Image(Base):
     size_bytes: Mapped[int] = mapped_column(BigInteger)
     n_files: Mapped[int] = mapped_column(Integer)
     series_instance_uid: Mapped[str | None] = mapped_column(String(64))
+    study_instance_uid: Mapped[str | None] = mapped_column(String(64), index=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 

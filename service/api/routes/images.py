@@ -1,14 +1,15 @@
-"""``/v1/images``: upload (streamed, validated), read and delete image records."""
+"""``/v1/images``: upload (streamed, validated), list, read and delete image records."""
 
 from __future__ import annotations
 
 import shutil
+from typing import Annotated
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Query, Request, Response
 
 from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
 from service.problems import ProblemError
-from service.schemas import ImagePublic, Problem
+from service.schemas import ImagePublic, ImagesPublic, Problem
 from service.store import images as image_rows
 from service.store.models import Image
 from service.uploads import ingest_upload, receive
@@ -50,6 +51,7 @@ def to_public(row: Image) -> ImagePublic:
         direction=list(meta["direction"]),
         sha256=row.sha256,
         series_instance_uid=row.series_instance_uid,
+        study_instance_uid=row.study_instance_uid,
         number_of_frames=int(meta.get("number_of_frames", 1)),
         carm=meta.get("carm"),
         created_at=row.created_at,
@@ -79,6 +81,7 @@ async def upload_image(request: Request, tenant: TenantDep, session: SessionDep,
         size_bytes=staged.total_bytes,
         n_files=stored.n_files,
         series_instance_uid=meta.series_instance_uid,
+        study_instance_uid=meta.study_instance_uid,
     )
     try:
         session.add(row)
@@ -88,6 +91,27 @@ async def upload_image(request: Request, tenant: TenantDep, session: SessionDep,
         store.delete_image(stored.image_id)
         raise
     return to_public(row)
+
+
+@router.get("", response_model=ImagesPublic, responses=PROBLEMS, operation_id="list_images")
+def list_images(
+    tenant: TenantDep,
+    session: SessionDep,
+    study_instance_uid: Annotated[str | None, Query(max_length=64)] = None,
+    series_instance_uid: Annotated[str | None, Query(max_length=64)] = None,
+    modality: Annotated[str | None, Query(max_length=16)] = None,
+    cursor: str | None = None,
+    limit: Annotated[int, Query(ge=1, le=100)] = 20,
+) -> ImagesPublic:
+    """The caller's images, newest first; pass ``next_cursor`` back as ``cursor`` for the next page."""
+    try:
+        rows, next_cursor = image_rows.list_page(
+            session, tenant, study_instance_uid=study_instance_uid, series_instance_uid=series_instance_uid,
+            modality=modality, cursor=cursor, limit=limit,
+        )
+    except ValueError as exc:
+        raise ProblemError(422, "invalid-cursor", f"cursor: {exc}", errors=[{"field": "cursor", "reason": str(exc)}]) from exc
+    return ImagesPublic(data=[to_public(row) for row in rows], next_cursor=next_cursor)
 
 
 def _owned(session, tenant: str, image_id: str) -> Image:
