@@ -52,6 +52,27 @@ class Settings(BaseSettings):
     callback_backoff_s: float = 2.0
     callback_timeout_s: float = 10.0
 
+    # --- DICOM and PACS: storage SCP (off unless dicom_port is set) -----------------------------------------------
+    dicom_port: int | None = None
+    dicom_host: str = "127.0.0.1"
+    dicom_ae: str = "REGISTRAR"
+    dicom_peers: str = ""  # calling AE titles accepted and the tenant each stores into: AE:tenant,AE:tenant
+    dicom_stable_s: float = 5.0  # a received series becomes an image once no instance arrived for this long
+
+    @cached_property
+    def dicom_peer_tenants(self) -> dict[str, str]:
+        """``{calling AE title: tenant}`` from ``dicom_peers``."""
+        peers: dict[str, str] = {}
+        for item in filter(None, (part.strip() for part in self.dicom_peers.split(","))):
+            ae, sep, tenant = item.rpartition(":")
+            if not sep or not ae.strip() or not tenant.strip() or len(ae.strip()) > 16:
+                msg = f"REGISTRAR_DICOM_PEERS entries must be AE:tenant (AE title at most 16 characters), got {item!r}"
+                raise ValueError(msg)
+            peers[ae.strip()] = tenant.strip()
+        return peers
+
+    # --- end of DICOM and PACS ----------------------------------------------------------------------------------
+
     dev_key: str = Field(default_factory=lambda: secrets.token_urlsafe(24), exclude=True)
 
     @model_validator(mode="after")
@@ -61,6 +82,9 @@ class Settings(BaseSettings):
             raise ValueError(msg)
         if not self.dev and not self.secret_key:
             msg = "REGISTRAR_SECRET_KEY must be set outside development mode (it signs job callbacks)"
+            raise ValueError(msg)
+        if self.dicom_port is not None and not self.dicom_peer_tenants:
+            msg = "REGISTRAR_DICOM_PORT is set but REGISTRAR_DICOM_PEERS lists no calling AE titles (AE:tenant,…)"
             raise ValueError(msg)
         if self.job_max_attempts < 1:
             msg = f"job_max_attempts must be at least 1, got {self.job_max_attempts}"

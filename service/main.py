@@ -11,6 +11,7 @@ from fastapi import FastAPI
 from service.api.routes import health, images, jobs
 from service.auth import KeyRing
 from service.config import Settings
+from service.dicom.scp import StorageSCP
 from service.problems import install_handlers
 from service.reaper import Reaper
 from service.store.artifacts import ArtifactStore
@@ -50,9 +51,16 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
         reaper = Reaper(app.state.sessionmaker, settings, app.state.enqueue, notify) if run_reaper else None
         if reaper:
             reaper.start()
+        scp = None
+        if settings.dicom_port is not None:
+            scp = StorageSCP(settings, app.state.sessionmaker, app.state.store)
+            scp.start()
+        app.state.dicom_scp = scp
         try:
             yield
         finally:
+            if scp:
+                scp.stop()
             if reaper:
                 reaper.stopped.set()
             engine.dispose()

@@ -2,16 +2,48 @@
 
 from __future__ import annotations
 
-from sqlalchemy import and_, or_, select
+from typing import Any
+
 from sqlalchemy import delete as sql_delete
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.store.jobs import decode_cursor, encode_cursor
+from service.store.artifacts import ArtifactStore
+from service.store.jobs import keyset_page
 from service.store.models import Image, Job, JobInput
 
 
 def get(session: Session, tenant: str, image_id: str) -> Image | None:
     return session.scalar(select(Image).where(Image.id == image_id, Image.tenant == tenant))
+
+
+def new(
+    *, image_id: str, tenant: str, meta: Any, meta_json: dict[str, Any], sha256: str, size_bytes: int, n_files: int
+) -> Image:
+    """The row of a validated image; ``meta`` is its ImageMeta (kind, modality, series and study UIDs)."""
+    return Image(
+        id=image_id,
+        tenant=tenant,
+        kind=meta.kind,
+        modality=meta.modality,
+        meta=meta_json,
+        sha256=sha256,
+        size_bytes=size_bytes,
+        n_files=n_files,
+        series_instance_uid=meta.series_instance_uid,
+        study_instance_uid=meta.study_instance_uid,
+    )
+
+
+def commit_new(session: Session, row: Image, store: ArtifactStore) -> None:
+    """Insert and commit ``row``; on failure roll back and delete its stored image folder (nothing half-written)."""
+    try:
+        session.add(row)
+        session.commit()
+    except BaseException:
+        session.rollback()
+        store.delete_image(row.id)
+        raise
 
 
 def list_page(
@@ -35,12 +67,7 @@ def list_page(
         query = query.where(Image.series_instance_uid == series_instance_uid)
     if modality:
         query = query.where(Image.modality == modality)
-    if cursor:
-        created, image_id = decode_cursor(cursor)
-        query = query.where(or_(Image.created_at < created, and_(Image.created_at == created, Image.id < image_id)))
-    rows = list(session.scalars(query.order_by(Image.created_at.desc(), Image.id.desc()).limit(limit + 1)))
-    next_cursor = encode_cursor(rows[limit - 1]) if len(rows) > limit else None
-    return rows[:limit], next_cursor
+    return keyset_page(session, query, Image, cursor=cursor, limit=limit)
 
 
 def in_use(session: Session, image_id: str) -> bool:

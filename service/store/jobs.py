@@ -100,10 +100,18 @@ def list_page(
         query = query.where(Job.status == status)
     if pipeline:
         query = query.where(Job.pipeline == pipeline)
+    return keyset_page(session, query, Job, cursor=cursor, limit=limit)
+
+
+def keyset_page(session: Session, query: Any, model: Any, *, cursor: str | None, limit: int) -> tuple[list[Any], str | None]:
+    """One page of ``query`` over ``model`` (a table with ``created_at`` and ``id``), newest first.
+
+    Raises ``ValueError`` on a cursor this service did not issue.
+    """
     if cursor:
-        created, job_id = decode_cursor(cursor)
-        query = query.where(or_(Job.created_at < created, and_(Job.created_at == created, Job.id < job_id)))
-    rows = list(session.scalars(query.order_by(Job.created_at.desc(), Job.id.desc()).limit(limit + 1)))
+        created, row_id = decode_cursor(cursor)
+        query = query.where(or_(model.created_at < created, and_(model.created_at == created, model.id < row_id)))
+    rows = list(session.scalars(query.order_by(model.created_at.desc(), model.id.desc()).limit(limit + 1)))
     next_cursor = encode_cursor(rows[limit - 1]) if len(rows) > limit else None
     return rows[:limit], next_cursor
 

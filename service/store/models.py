@@ -107,3 +107,27 @@ class Delivery(Base):
     delivered: Mapped[bool] = mapped_column(Boolean, default=False)
     sent_at: Mapped[datetime] = mapped_column(default=utcnow)
     seconds: Mapped[float] = mapped_column(Float, default=0.0)
+
+
+class ReceivedSeries(Base):
+    """A series arriving over DIMSE C-STORE: instances gather in a staging folder until the series is stable.
+
+    ``status``: ``receiving`` (instances may still arrive), ``stored`` (it became ``image_id``) or ``failed``
+    (the series failed the upload validation; ``error`` says why and nothing was kept).
+    """
+
+    __tablename__ = "received_series"
+    __table_args__ = (Index("ix_received_series_status_last", "status", "last_received_at"),)
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    tenant: Mapped[str] = mapped_column(String(128))
+    calling_ae: Mapped[str] = mapped_column(String(16))
+    study_instance_uid: Mapped[str] = mapped_column(String(64), index=True)
+    series_instance_uid: Mapped[str] = mapped_column(String(64))
+    status: Mapped[str] = mapped_column(String(16), default="receiving")
+    instances: Mapped[int] = mapped_column(Integer, default=0)
+    size_bytes: Mapped[int] = mapped_column(BigInteger, default=0)
+    image_id: Mapped[str | None] = mapped_column(String(36))
+    error: Mapped[str | None] = mapped_column(Text)
+    first_received_at: Mapped[datetime] = mapped_column(default=utcnow)
+    last_received_at: Mapped[datetime] = mapped_column(default=utcnow)

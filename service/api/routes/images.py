@@ -70,26 +70,9 @@ async def upload_image(request: Request, tenant: TenantDep, session: SessionDep,
         stored = await ingest_upload(staged, settings=settings, store=store)
     finally:
         shutil.rmtree(staged.folder, ignore_errors=True)
-    meta = stored.meta
-    row = Image(
-        id=stored.image_id,
-        tenant=tenant,
-        kind=meta.kind,
-        modality=meta.modality,
-        meta=meta_to_json(meta),
-        sha256=staged.sha256,
-        size_bytes=staged.total_bytes,
-        n_files=stored.n_files,
-        series_instance_uid=meta.series_instance_uid,
-        study_instance_uid=meta.study_instance_uid,
-    )
-    try:
-        session.add(row)
-        session.commit()
-    except BaseException:
-        session.rollback()
-        store.delete_image(stored.image_id)
-        raise
+    row = image_rows.new(image_id=stored.image_id, tenant=tenant, meta=stored.meta, meta_json=meta_to_json(stored.meta),
+                         sha256=staged.sha256, size_bytes=staged.total_bytes, n_files=stored.n_files)
+    image_rows.commit_new(session, row, store)
     return to_public(row)
 
 

@@ -1,0 +1,1 @@
+"""DICOM networking adapters: the storage SCP, STOW-RS parsing and received instances → image records."""

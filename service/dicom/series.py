@@ -1,0 +1,132 @@
+"""Received DICOM instances → image records, through exactly the validation an upload gets.
+
+Two steps, for the storage SCP and STOW-RS alike:
+
+- :func:`check_instance` — one received file on its own: readable DICOM, Study/Series/SOP Instance
+  UIDs present, its SOP class the one it was sent as, and the upload validation passed on the file
+  alone (pixel module, decodable pixel data, geometry). A refused instance raises
+  :class:`InstanceRejected`; the caller deletes the file.
+- :func:`store_series` — the files of one series through ``service.uploads.ingest_upload`` (the
+  upload path itself: series-level checks, canonical image, DICOM originals kept) and one image row
+  of the tenant. On any failure nothing is kept.
+
+:func:`validate` is the one place this package calls the upload validation directly.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import pydicom
+from pydicom.errors import InvalidDicomError
+from sqlalchemy.orm import Session
+
+from service.config import Settings
+from service.store import images as image_rows
+from service.store.artifacts import ArtifactStore, sha256_file
+from service.store.models import Image
+from service.uploads import StagedUpload, ingest_upload
+from worker.imaging.io import ImageValidationError, UploadLimits, ingest, meta_to_json
+
+_UID = re.compile(r"[0-9]+(\.[0-9]+)*")
+
+
+class InstanceRejected(Exception):
+    """A received instance that cannot be kept: ``code`` a slug, ``detail`` the reason (sent back to the sender)."""
+
+    def __init__(self, code: str, detail: str) -> None:
+        super().__init__(detail)
+        self.code = code
+        self.detail = detail
+
+
+@dataclass(frozen=True)
+class Instance:
+    """A received instance that passed :func:`check_instance`; ``size`` in bytes."""
+
+    path: Path
+    sop_class_uid: str
+    sop_instance_uid: str
+    study_instance_uid: str
+    series_instance_uid: str
+    modality: str
+    study_description: str
+    size: int
+
+
+def validate(paths: list[Path], *, workdir: Path, settings: Settings) -> None:
+    """The upload validation on ``paths`` (raises ``ImageValidationError``); scratch files go in ``workdir``."""
+    limits = UploadLimits(
+        max_files=settings.max_upload_files,
+        max_total_bytes=settings.max_upload_bytes,
+        max_zip_ratio=settings.max_zip_ratio,
+        max_voxels=settings.max_voxels,
+    )
+    ingest(paths, workdir=workdir, limits=limits)
+
+
+def check_instance(path: Path, *, settings: Settings, workdir: Path, sop_class_uid: str | None = None) -> Instance:
+    """Check one received file (see the module docstring); ``sop_class_uid`` is the class it was sent as, if known."""
+    try:
+        header = pydicom.dcmread(path, stop_before_pixels=True)
+    except (InvalidDicomError, OSError, ValueError, EOFError) as exc:
+        raise InstanceRejected("not-dicom", f"not a readable DICOM instance: {exc}") from exc
+    uids = {}
+    for keyword in ("SOPClassUID", "SOPInstanceUID", "StudyInstanceUID", "SeriesInstanceUID"):
+        value = str(header.get(keyword, "") or "").strip().rstrip("\0")
+        if not value:
+            raise InstanceRejected("missing-uid", f"the instance has no {keyword}")
+        if len(value) > 64 or not _UID.fullmatch(value):
+            raise InstanceRejected("bad-uid", f"{keyword} {value[:64]!r} is not a DICOM UID")
+        uids[keyword] = value
+    if sop_class_uid is not None and uids["SOPClassUID"] != sop_class_uid:
+        raise InstanceRejected(
+            "sop-class-mismatch", f"sent as SOP class {sop_class_uid} but the data set says {uids['SOPClassUID']}"
+        )
+    workdir.mkdir(parents=True, exist_ok=True)
+    try:
+        validate([path], workdir=workdir, settings=settings)
+    except ImageValidationError as exc:
+        raise InstanceRejected(exc.code, exc.detail) from exc
+    return Instance(
+        path=path,
+        sop_class_uid=uids["SOPClassUID"],
+        sop_instance_uid=uids["SOPInstanceUID"],
+        study_instance_uid=uids["StudyInstanceUID"],
+        series_instance_uid=uids["SeriesInstanceUID"],
+        modality=str(header.get("Modality", "") or ""),
+        study_description=str(header.get("StudyDescription", "") or ""),
+        size=path.stat().st_size,
+    )
+
+
+async def store_series(
+    files: list[Path], *, folder: Path, tenant: str, settings: Settings, store: ArtifactStore, session: Session
+) -> Image:
+    """Validate ``files`` (the instances of one series) as an upload and commit the tenant's image row.
+
+    ``folder`` is scratch space for the upload path (its ``extracted``/``prepared`` subfolders); the
+    caller removes it and the instance files. Raises ``ProblemError`` when the series fails validation.
+    The record's ``sha256`` is the upload's: over the sorted SHA-256 digests of the files.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    staged = StagedUpload(
+        folder=folder,
+        files=list(files),
+        digests=[sha256_file(f) for f in files],
+        total_bytes=sum(f.stat().st_size for f in files),
+    )
+    stored = await ingest_upload(staged, settings=settings, store=store)
+    row = image_rows.new(
+        image_id=stored.image_id,
+        tenant=tenant,
+        meta=stored.meta,
+        meta_json=meta_to_json(stored.meta),
+        sha256=staged.sha256,
+        size_bytes=staged.total_bytes,
+        n_files=stored.n_files,
+    )
+    image_rows.commit_new(session, row, store)
+    return row
