@@ -16,7 +16,7 @@ given as ``fov_offset_mm``; 8 validation points inside chamber C2):
   it cannot correct (the case's residual z misalignment);
 - the whole job (``pipeline.run``: register, resample, fuse, dicom, report) on the first ``--jobs``
   cases, its inputs the case written as CT and PT DICOM series and read back as an upload is
-  (``worker.imaging.io.ingest``), with its per-stage seconds.
+  (``worker.imaging.ingest.ingest``), with its per-stage seconds.
 
 Prints one row per case, then a summary per size with the ratios ours / baseline. Settings used
 are printed first (``MiSettings`` defaults of ``worker.pipelines.pet_ct.mutual_information``).
@@ -69,7 +69,7 @@ from pydicom.uid import generate_uid  # noqa: E402
 
 from tests.phantoms.pet_ct import SIZES, as_input, thesis_phantom, write_dicom_series  # noqa: E402
 from worker.imaging.elastix import run_elastix, transform_map_to_matrix  # noqa: E402
-from worker.imaging.io import ingest  # noqa: E402
+from worker.imaging.ingest import ingest  # noqa: E402
 from worker.pipelines.base import PipelineInput, Progress  # noqa: E402
 from worker.pipelines.pet_ct.mutual_information import MiSettings, register  # noqa: E402
 from worker.pipelines.pet_ct.metrics import point_errors  # noqa: E402

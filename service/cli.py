@@ -75,7 +75,8 @@ def run(args: argparse.Namespace) -> None:
     from pydantic import ValidationError
     from tqdm import tqdm
 
-    from worker.imaging.io import ImageValidationError, ingest
+    from worker.imaging.errors import ImageValidationError
+    from worker.imaging.ingest import ingest
     from worker.pipelines import PIPELINES
     from worker.pipelines.base import PipelineInput, Progress
     from worker.pipelines.errors import PipelineError

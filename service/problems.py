@@ -60,6 +60,19 @@ def problem_response(status: int, body: dict[str, Any], request: Request | None 
     return JSONResponse(body, status_code=status, media_type=PROBLEM_MEDIA_TYPE, headers=headers)
 
 
+# HTTP status of each ImageValidationError code (worker.imaging.errors names codes, never statuses):
+# 400 malformed or unreadable files, 413 over a limit, 422 readable files that cannot be used.
+IMAGE_PROBLEM_STATUS = {
+    **dict.fromkeys(("not-dicom", "truncated-dicom", "not-an-image", "corrupt-zip", "zip-slip"), 400),
+    **dict.fromkeys(("zip-bomb", "too-many-files", "too-large"), 413),
+}
+
+
+def image_problem_status(code: str) -> int:
+    """The HTTP status for an image validation ``code``: 400, 413, else 422."""
+    return IMAGE_PROBLEM_STATUS.get(code, 422)
+
+
 _HTTP_CODES = {404: "not-found", 405: "method-not-allowed", 401: "unauthorized", 413: "too-large", 415: "unsupported-media-type"}
 
 

@@ -2,7 +2,7 @@
 
 ``receive`` parses ``multipart/form-data`` as it arrives (python-multipart's push parser), keeps only
 parts named ``files``, refuses a body over the size limit the moment it crosses it, and hashes as it
-writes. ``ingest_upload`` then validates the staged files (worker.imaging.io) and moves the result
+writes. ``ingest_upload`` then validates the staged files (worker.imaging.ingest) and moves the result
 into the store; on any failure the staging folder is removed and no row is written.
 """
 
@@ -20,7 +20,7 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.concurrency import run_in_threadpool
 
 from service.config import Settings
-from service.problems import ProblemError
+from service.problems import ProblemError, image_problem_status
 from service.store.artifacts import ArtifactStore
 
 ACCEPTED_PART_TYPES = frozenset(
@@ -174,7 +174,8 @@ class StoredImage:
 
 async def ingest_upload(staged: StagedUpload, *, settings: Settings, store: ArtifactStore) -> StoredImage:
     """Validate the staged files and move the canonical image (and DICOM originals) into the store."""
-    from worker.imaging.io import ImageValidationError, UploadLimits, ingest, save_canonical
+    from worker.imaging.errors import ImageValidationError, UploadLimits
+    from worker.imaging.ingest import ingest_to
 
     limits = UploadLimits(
         max_files=settings.max_upload_files,
@@ -188,19 +189,12 @@ async def ingest_upload(staged: StagedUpload, *, settings: Settings, store: Arti
     def work():
         extracted = staged.folder / "extracted"
         extracted.mkdir()
-        result = ingest(list(staged.files), workdir=extracted, limits=limits)
-        prepared.mkdir()
-        save_canonical(result.image, prepared / "image.mha")
-        if result.dicom_files:
-            (prepared / "dicom").mkdir()
-            for index, path in enumerate(result.dicom_files):
-                shutil.move(str(path), prepared / "dicom" / f"{index:05d}.dcm")
-        return result
+        return ingest_to(list(staged.files), dest=prepared, workdir=extracted, limits=limits)
 
     try:
-        result = await run_in_threadpool(work)
+        meta = await run_in_threadpool(work)
     except ImageValidationError as exc:
-        raise ProblemError(exc.status, exc.code, exc.detail,
+        raise ProblemError(image_problem_status(exc.code), exc.code, exc.detail,
                            errors=exc.errors or [{"field": exc.field, "reason": exc.detail}]) from exc
     store.commit_image_dir(image_id, prepared)
-    return StoredImage(image_id=image_id, meta=result.meta, n_files=len(staged.files))
+    return StoredImage(image_id=image_id, meta=meta, n_files=len(staged.files))

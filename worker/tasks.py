@@ -59,7 +59,8 @@ def _reporter(ctx: WorkerContext, job_id: str):
 
 
 def _load_inputs(ctx: WorkerContext, job_id: str, job_inputs: dict[str, Any]):
-    from worker.imaging.io import load_canonical, meta_from_json
+    from worker.imaging.canonical import load_canonical
+    from worker.imaging.meta import meta_from_json
     from worker.pipelines.base import PipelineInput
 
     with session_scope(ctx.sessionmaker) as session:

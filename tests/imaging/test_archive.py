@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import random
+import re
 import stat
 import zipfile
 from pathlib import Path
@@ -11,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from worker.imaging.archive import extract_zip
-from worker.imaging.io import ImageValidationError, UploadLimits
+from worker.imaging.errors import ImageValidationError, UploadLimits
 
 
 def _zip(path: Path, members: dict[str, bytes], *, compression: int = zipfile.ZIP_DEFLATED) -> Path:
@@ -21,10 +22,10 @@ def _zip(path: Path, members: dict[str, bytes], *, compression: int = zipfile.ZI
     return path
 
 
-def _refused(zip_path: Path, dest: Path, *, code: str, status: int, limits: UploadLimits = UploadLimits()):
+def _refused(zip_path: Path, dest: Path, *, code: str, limits: UploadLimits = UploadLimits()):
     with pytest.raises(ImageValidationError) as caught:
         extract_zip(zip_path, dest=dest, limits=limits)
-    assert (caught.value.code, caught.value.status) == (code, status), caught.value.detail
+    assert caught.value.code == code, caught.value.detail
     return caught.value
 
 
@@ -68,7 +69,7 @@ def test_extracts_files_and_skips_junk(tmp_path):
 def test_zip_slip_names_refused(tmp_path, name):
     archive = _zip(tmp_path / "slip.zip", {"ok.dcm": b"fine", name: b"evil"})
     dest = tmp_path / "out"
-    _refused(archive, dest, code="zip-slip", status=400)
+    _refused(archive, dest, code="zip-slip")
     assert not dest.exists() or list(dest.iterdir()) == []
     assert not (tmp_path / "evil.dcm").exists()
 
@@ -79,14 +80,14 @@ def test_symlink_member_refused(tmp_path):
     link.external_attr = (stat.S_IFLNK | 0o777) << 16
     with zipfile.ZipFile(tmp_path / "link.zip", "w") as handle:
         handle.writestr(link, "/etc/passwd")
-    _refused(tmp_path / "link.zip", tmp_path / "out", code="zip-slip", status=400)
+    _refused(tmp_path / "link.zip", tmp_path / "out", code="zip-slip")
 
 
 def test_zip_bomb_refused_by_ratio(tmp_path):
     archive = _zip(tmp_path / "bomb.zip", {"zeros.dcm": bytes(4 * 1024 * 1024)})
     info = zipfile.ZipFile(archive).infolist()[0]
     assert info.file_size / info.compress_size > 200
-    _refused(archive, tmp_path / "out", code="zip-bomb", status=413)
+    _refused(archive, tmp_path / "out", code="zip-bomb")
     assert not (tmp_path / "out" / "zeros.dcm").exists()
 
 
@@ -101,14 +102,14 @@ def test_lying_size_header_cannot_pass(tmp_path):
     (tmp_path / "lying.zip").write_bytes(bytes(patched))
     assert zipfile.ZipFile(tmp_path / "lying.zip").getinfo("liar.dcm").file_size == 100
     dest = tmp_path / "out"
-    _refused(tmp_path / "lying.zip", dest, code="corrupt-zip", status=400)
+    _refused(tmp_path / "lying.zip", dest, code="corrupt-zip")
     assert list(dest.iterdir()) == []
 
 
 def test_limits_on_total_size_and_file_count(tmp_path):
     archive = _zip(tmp_path / "many.zip", {f"{k}.dcm": bytes(range(256)) * 4 for k in range(3)})
-    _refused(archive, tmp_path / "a", code="too-many-files", status=413, limits=UploadLimits(max_files=2))
-    _refused(archive, tmp_path / "b", code="too-large", status=413, limits=UploadLimits(max_total_bytes=2048))
+    _refused(archive, tmp_path / "a", code="too-many-files", limits=UploadLimits(max_files=2))
+    _refused(archive, tmp_path / "b", code="too-large", limits=UploadLimits(max_total_bytes=2048))
 
 
 def test_nested_zip_refused_by_name_and_by_content(tmp_path):
@@ -116,9 +117,9 @@ def test_nested_zip_refused_by_name_and_by_content(tmp_path):
     with zipfile.ZipFile(inner, "w") as handle:
         handle.writestr("x.dcm", b"x")
     by_name = _zip(tmp_path / "n1.zip", {"inner.zip": inner.getvalue()})
-    _refused(by_name, tmp_path / "a", code="nested-zip", status=422)
+    _refused(by_name, tmp_path / "a", code="nested-zip")
     by_content = _zip(tmp_path / "n2.zip", {"sub/first.dcm": b"fine", "sub/inner.dcm": inner.getvalue()})
-    _refused(by_content, tmp_path / "b", code="nested-zip", status=422)
+    _refused(by_content, tmp_path / "b", code="nested-zip")
     assert list((tmp_path / "b").iterdir()) == []  # first.dcm and sub/ were removed again
 
 
@@ -127,21 +128,21 @@ def test_encrypted_member_refused(tmp_path):
     data = _patch(data, b"PK\x03\x04", 6, b"\x01\x00")  # general-purpose flag bit 0: encrypted
     data = _patch(data, b"PK\x01\x02", 8, b"\x01\x00")
     (tmp_path / "enc.zip").write_bytes(data)
-    _refused(tmp_path / "enc.zip", tmp_path / "out", code="encrypted-zip", status=422)
+    _refused(tmp_path / "enc.zip", tmp_path / "out", code="encrypted-zip")
 
 
 def test_corrupt_and_duplicate_archives_refused(tmp_path):
     (tmp_path / "junk.zip").write_bytes(b"this is no zip" * 10)
-    _refused(tmp_path / "junk.zip", tmp_path / "a", code="corrupt-zip", status=400)
+    _refused(tmp_path / "junk.zip", tmp_path / "a", code="corrupt-zip")
     good = _zip(tmp_path / "good.zip", {"a.dcm": bytes(range(256)) * 64}).read_bytes()
     data = _patch(good, b"PK\x03\x04", 30 + len("a.dcm") + 10, b"\xff" * 8)  # damage the deflate stream
     (tmp_path / "damaged.zip").write_bytes(data)
-    _refused(tmp_path / "damaged.zip", tmp_path / "b", code="corrupt-zip", status=400)
+    _refused(tmp_path / "damaged.zip", tmp_path / "b", code="corrupt-zip")
     with zipfile.ZipFile(tmp_path / "dup.zip", "w") as handle:
         handle.writestr("a.dcm", b"1")
         with pytest.warns(UserWarning, match="Duplicate name"):
             handle.writestr("a.dcm", b"2")
-    _refused(tmp_path / "dup.zip", tmp_path / "c", code="corrupt-zip", status=400)
+    _refused(tmp_path / "dup.zip", tmp_path / "c", code="corrupt-zip")
 
 
 def test_refusal_keeps_files_that_were_already_in_dest(tmp_path):
@@ -149,7 +150,7 @@ def test_refusal_keeps_files_that_were_already_in_dest(tmp_path):
     dest.mkdir()
     (dest / "keep.txt").write_text("mine")
     archive = _zip(tmp_path / "bad.zip", {"sub/a.dcm": b"fine", "b.dcm": b"PK\x03\x04 nested"})
-    _refused(archive, dest, code="nested-zip", status=422)
+    _refused(archive, dest, code="nested-zip")
     assert [p.name for p in dest.iterdir()] == ["keep.txt"]
 
 
@@ -171,5 +172,5 @@ def test_damaged_archives_only_ever_raise_validation_errors_and_leave_nothing(tm
         try:
             extract_zip(damaged, dest=dest, limits=UploadLimits())
         except ImageValidationError as error:
-            assert error.status in (400, 413, 422)
+            assert re.fullmatch(r"[a-z]+(-[a-z]+)*", error.code) and error.detail
             assert not dest.exists() or list(dest.iterdir()) == []

@@ -6,7 +6,9 @@ import gzip
 import io
 import sqlite3
 import struct
+import tempfile
 import zipfile
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -22,10 +24,10 @@ def _nifti_bytes(array: np.ndarray, spacing=(1.0, 1.0, 1.0)) -> bytes:
     image = sitk.GetImageFromArray(array)
     if image.GetDimension() == 3:
         image.SetSpacing(spacing)
-    path = "/tmp/_registrar_bad.nii"
-    sitk.WriteImage(image, path)
-    with open(path, "rb") as fh:
-        return fh.read()
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "image.nii"
+        sitk.WriteImage(image, str(path))
+        return path.read_bytes()
 
 
 def _with_pixdim(raw: bytes, index: int, value: float) -> bytes:

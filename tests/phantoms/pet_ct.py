@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import SimpleITK as sitk
 
-from worker.imaging.io import ImageMeta
+from worker.imaging.meta import ImageMeta
 from worker.pipelines.base import PipelineInput
 
 HU_AIR, HU_PE, HU_WATER = -1000.0, -90.0, 0.0

@@ -2,7 +2,7 @@
 
 Every member name is checked before anything is written (absolute paths, drive letters, ``..``
 components and symbolic links are ``zip-slip``); declared sizes are checked against
-:class:`~worker.imaging.io.UploadLimits` before extraction, and the bytes actually produced are
+:class:`~worker.imaging.errors.UploadLimits` before extraction, and the bytes actually produced are
 counted again while streaming, so a member whose header lies about its size is stopped too.
 Directories, ``__MACOSX/`` and dotfiles (``.DS_Store``…) are skipped. On any refusal every
 file and folder this call created is removed again.
@@ -15,7 +15,7 @@ import stat
 import zipfile
 from pathlib import Path, PurePosixPath
 
-from worker.imaging.io import ImageValidationError, UploadLimits
+from worker.imaging.errors import ImageValidationError, UploadLimits
 
 _DRIVE = re.compile(r"^[A-Za-z]:")
 _ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06", b"PK\x07\x08")
@@ -23,10 +23,10 @@ _CHUNK = 1 << 20
 
 
 def _relative_path(info: zipfile.ZipInfo) -> PurePosixPath:
-    """The member's path below the destination; refuse anything that could leave it (400)."""
+    """The member's path below the destination; refuse anything that could leave it."""
     name = info.filename
     if not name:
-        raise ImageValidationError("corrupt-zip", "a zip member has no name", status=400)
+        raise ImageValidationError("corrupt-zip", "a zip member has no name")
     normal = name.replace("\\", "/")
     parts = normal.split("/")
     if (
@@ -37,7 +37,7 @@ def _relative_path(info: zipfile.ZipInfo) -> PurePosixPath:
         or stat.S_ISLNK(info.external_attr >> 16)
     ):
         raise ImageValidationError(
-            "zip-slip", f"zip member {name!r} points outside the archive or is a link", status=400
+            "zip-slip", f"zip member {name!r} points outside the archive or is a link"
         )
     return PurePosixPath(*[part for part in parts if part not in ("", ".")])
 
@@ -66,7 +66,7 @@ def _plan(archive: zipfile.ZipFile, *, label: str, limits: UploadLimits) -> list
             raise ImageValidationError("nested-zip", f"zip member {info.filename!r} is itself a zip; nest no archives")
         if relative in seen:
             raise ImageValidationError(
-                "corrupt-zip", f"{label} holds member {info.filename!r} twice", status=400
+                "corrupt-zip", f"{label} holds member {info.filename!r} twice"
             )
         seen.add(relative)
         ratio = info.file_size / max(info.compress_size, 1)
@@ -74,17 +74,16 @@ def _plan(archive: zipfile.ZipFile, *, label: str, limits: UploadLimits) -> list
             raise ImageValidationError(
                 "zip-bomb",
                 f"zip member {info.filename!r} expands {ratio:.0f} times, more than {limits.max_zip_ratio:g}",
-                status=413,
             )
         members.append((info, relative))
     if len(members) > limits.max_files:
         raise ImageValidationError(
-            "too-many-files", f"{label} holds {len(members)} files, more than {limits.max_files}", status=413
+            "too-many-files", f"{label} holds {len(members)} files, more than {limits.max_files}"
         )
     declared = sum(info.file_size for info, _ in members)
     if declared > limits.max_total_bytes:
         raise ImageValidationError(
-            "too-large", f"{label} expands to {declared} bytes, more than {limits.max_total_bytes}", status=413
+            "too-large", f"{label} expands to {declared} bytes, more than {limits.max_total_bytes}"
         )
     return members
 
@@ -113,11 +112,11 @@ def _copy_member(
             # counting here keeps the limits independent of that behaviour.
             if written > info.file_size:
                 raise ImageValidationError(
-                    "zip-bomb", f"zip member {info.filename!r} expands beyond its declared size", status=413
+                    "zip-bomb", f"zip member {info.filename!r} expands beyond its declared size"
                 )
             if total > limits.max_total_bytes:
                 raise ImageValidationError(
-                    "too-large", f"the zip expands to more than {limits.max_total_bytes} bytes", status=413
+                    "too-large", f"the zip expands to more than {limits.max_total_bytes} bytes"
                 )
             sink.write(chunk)
     return total
@@ -146,9 +145,9 @@ def _remove(created: list[Path]) -> None:
 def extract_zip(zip_path: Path, *, dest: Path, limits: UploadLimits) -> list[Path]:
     """Extract the regular files of ``zip_path`` below ``dest`` and return their paths in archive order.
 
-    Raises :class:`~worker.imaging.io.ImageValidationError`: ``corrupt-zip`` (400, also for CRC
-    errors and unsupported compression methods), ``zip-slip`` (400), ``encrypted-zip`` and
-    ``nested-zip`` (422), ``zip-bomb``, ``too-many-files`` and ``too-large`` (413). ``dest`` is
+    Raises :class:`~worker.imaging.errors.ImageValidationError`: ``corrupt-zip`` (also for CRC
+    errors and unsupported compression methods), ``zip-slip``, ``encrypted-zip``,
+    ``nested-zip``, ``zip-bomb``, ``too-many-files`` and ``too-large``. ``dest`` is
     created if needed; files already in it are never overwritten.
     """
     label = zip_path.name
@@ -156,7 +155,7 @@ def extract_zip(zip_path: Path, *, dest: Path, limits: UploadLimits) -> list[Pat
         archive = zipfile.ZipFile(zip_path)
     # zipfile raises BadZipFile, but also OSError, ValueError, NotImplementedError… on hostile bytes.
     except Exception as error:
-        raise ImageValidationError("corrupt-zip", f"{label} is not a readable zip file", status=400) from error
+        raise ImageValidationError("corrupt-zip", f"{label} is not a readable zip file") from error
     created: list[Path] = []
     extracted = []
     with archive:
@@ -170,7 +169,7 @@ def extract_zip(zip_path: Path, *, dest: Path, limits: UploadLimits) -> list[Pat
                 _make_parents(target, dest, created)
                 if not target.resolve().is_relative_to(root):  # a link already inside dest
                     raise ImageValidationError(
-                        "zip-slip", f"zip member {info.filename!r} points outside the archive", status=400
+                        "zip-slip", f"zip member {info.filename!r} points outside the archive"
                     )
                 try:
                     total = _copy_member(archive, info, target, created=created, total=total, limits=limits)
@@ -181,7 +180,7 @@ def extract_zip(zip_path: Path, *, dest: Path, limits: UploadLimits) -> list[Pat
                     # an OSError's text names server paths: give only its reason
                     reason = error.strerror if isinstance(error, OSError) and error.strerror else str(error)
                     raise ImageValidationError(
-                        "corrupt-zip", f"zip member {info.filename!r} cannot be extracted: {reason}", status=400
+                        "corrupt-zip", f"zip member {info.filename!r} cannot be extracted: {reason}"
                     ) from error
                 extracted.append(target)
         except BaseException:

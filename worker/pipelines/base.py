@@ -15,7 +15,7 @@ from typing import Any
 
 import SimpleITK as sitk
 
-from worker.imaging.io import ImageMeta
+from worker.imaging.meta import ImageMeta
 from worker.pipelines.errors import Cancelled
 
 

@@ -61,7 +61,7 @@ def to_public(row: Image) -> ImagePublic:
 async def upload_image(request: Request, tenant: TenantDep, session: SessionDep, settings: SettingsDep,
                        store: StoreDep) -> ImagePublic:
     """Upload one image: a NIfTI, the DICOM files of one series, or a zip of them (multipart field ``files``)."""
-    from worker.imaging.io import meta_to_json
+    from worker.imaging.meta import meta_to_json
 
     staged = await receive(request, settings=settings, store=store)
     try:

@@ -11,7 +11,8 @@ from PIL import Image
 from tests.phantoms.dicom import write_xa
 from tests.phantoms.vessels import vessel_case
 from worker.imaging.carm import pose_from_positioner, project_points, projection_matrix, rigid_matrix
-from worker.imaging.io import CArmTags, ImageMeta, ingest
+from worker.imaging.ingest import ingest
+from worker.imaging.meta import CArmTags, ImageMeta
 from worker.pipelines.base import PipelineInput, Progress
 from worker.pipelines.errors import PipelineError
 from worker.pipelines.dsa_mra.params import DsaMraParams

@@ -119,7 +119,7 @@ def test_secondary_capture_opens_as_rgb(series: dict, tmp_path: Path) -> None:
 
 def test_mi_pipeline_on_dicom_inputs_writes_the_dicom_outputs(tmp_path: Path) -> None:
     from tests.phantoms.pet_ct import SIZES, thesis_phantom
-    from worker.imaging.io import ImageMeta
+    from worker.imaging.meta import ImageMeta
     from worker.pipelines.base import PipelineInput, Progress
     from worker.pipelines.pet_ct.params import PetCtParams
     from worker.pipelines.pet_ct.pipeline import run

@@ -13,7 +13,7 @@ from pydantic import ValidationError
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
-from worker.imaging.io import ImageMeta
+from worker.imaging.meta import ImageMeta
 from worker.imaging.transforms import apply_matrix, sitk_to_matrix
 from worker.pipelines.base import Artifact, PipelineInput, Progress
 from worker.pipelines.errors import Cancelled, PipelineError

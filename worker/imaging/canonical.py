@@ -1,0 +1,97 @@
+"""The validated image and the store's canonical copy of it.
+
+- ``Ingested``: what reading an upload gives (image, ``ImageMeta``, the sorted DICOM files).
+- ``image_meta``: an ``ImageMeta`` from an image's own geometry.
+- ``save_canonical(image, path)`` / ``load_canonical(path)``: the lossless copy (.mha) jobs read.
+- ``select_frame(image, *, frame)``: one 2D frame of a multi-frame projection.
+
+Geometry is ITK/LPS patient coordinates (mm) throughout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import SimpleITK as sitk
+
+from worker.imaging.meta import CArmTags, ImageMeta
+
+
+@dataclass(frozen=True)
+class Ingested:
+    """A validated upload.
+
+    ``image`` is scalar, float32 or its original integer type, in ITK/LPS geometry: a 3D volume,
+    a 2D projection, or — for a multi-frame projection (XA/XRF cine) — a 3D stack of shape
+    (columns, rows, frames) whose third axis is the frame index (spacing 1, no physical meaning;
+    use :func:`select_frame`). ``meta`` always describes one frame for a projection.
+    ``dicom_files`` are the series' DICOM files sorted by slice position (empty for NIfTI).
+    """
+
+    image: sitk.Image
+    meta: ImageMeta
+    dicom_files: tuple[Path, ...] = ()
+
+
+def image_meta(
+    image: sitk.Image,
+    *,
+    kind: str,
+    modality: str,
+    series: str | None = None,
+    study: str | None = None,
+    frame_of_reference: str | None = None,
+    carm: CArmTags | None = None,
+    number_of_frames: int = 1,
+    extra: dict[str, Any],
+) -> ImageMeta:
+    """``ImageMeta`` with ``image``'s size, spacing (mm), origin (LPS mm) and direction."""
+    return ImageMeta(
+        kind=kind,
+        modality=modality,
+        size=tuple(int(s) for s in image.GetSize()),
+        spacing=tuple(float(s) for s in image.GetSpacing()),
+        origin=tuple(float(o) for o in image.GetOrigin()),
+        direction=tuple(float(d) for d in image.GetDirection()),
+        series_instance_uid=series,
+        study_instance_uid=study,
+        frame_of_reference_uid=frame_of_reference,
+        carm=carm,
+        number_of_frames=number_of_frames,
+        extra=extra,
+    )
+
+
+def select_frame(image: sitk.Image, *, frame: int) -> sitk.Image:
+    """Frame ``frame`` (0-based) of a projection as a 2D image (pixel spacing (du, dv) mm).
+
+    A 2D image is its own frame 0; a 3D multi-frame stack (columns, rows, frames) gives its
+    ``frame``-th plane.
+    """
+    frames = 1 if image.GetDimension() == 2 else image.GetSize()[2]
+    if not 0 <= frame < frames:
+        msg = f"frame must be in [0, {frames - 1}], got {frame}"
+        raise ValueError(msg)
+    return image if image.GetDimension() == 2 else image[:, :, frame]
+
+
+def save_canonical(image: sitk.Image, path: Path) -> None:
+    """Store ``image`` losslessly as MetaImage (``.mha``: full direction, raw pixels).
+
+    Uncompressed on purpose: zlib on the canonical copy took ~60 s and ~1.8× the voxel data in extra
+    memory for a 1 GiB noisy upload (benchmarks/uploads.py), and the copy is read back by every job.
+    Written to a sibling temporary file and renamed, so a crash never leaves a partial copy.
+    """
+    if path.suffix.lower() != ".mha":
+        msg = f"the canonical copy must be a .mha file, got {path.name}"
+        raise ValueError(msg)
+    partial = path.with_name(f".{path.stem}.partial.mha")
+    sitk.WriteImage(image, str(partial), useCompression=False)
+    partial.replace(path)
+
+
+def load_canonical(path: Path) -> sitk.Image:
+    """Read a copy written by :func:`save_canonical`."""
+    return sitk.ReadImage(str(path))

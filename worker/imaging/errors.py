@@ -1,0 +1,62 @@
+"""Why an upload cannot become an image: ``ImageValidationError`` and the ``UploadLimits`` it enforces.
+
+Dependency-free. The error carries a ``code`` slug, never an HTTP status: the service maps codes
+to statuses (``service.problems.IMAGE_PROBLEM_STATUS``), a DICOM gateway to its own failure reasons.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class UploadLimits:
+    """Resource limits for one upload.
+
+    ``max_total_bytes`` bounds the uncompressed total (after zip extraction or gzip
+    decompression); ``max_zip_ratio`` bounds each zip member's uncompressed/compressed size;
+    ``max_voxels`` bounds the number of voxels (all frames, all components) of the image.
+    """
+
+    max_files: int = 4096
+    max_total_bytes: int = 2 * 1024**3
+    max_zip_ratio: float = 200.0
+    max_voxels: int = 1024**3
+
+
+class ImageValidationError(Exception):
+    """An upload that cannot become an image.
+
+    ``code`` is a slug naming the reason; ``detail`` a sentence for the client (it never holds a
+    server path); ``field`` names the request field; ``errors`` carries structured details
+    (files, UIDs…).
+
+    Codes, by kind —
+    malformed or unreadable: ``not-dicom``, ``truncated-dicom`` (cut short or damaged),
+    ``not-an-image``, ``corrupt-zip``, ``zip-slip``;
+    over a limit: ``zip-bomb``, ``too-many-files``, ``too-large``;
+    readable but unusable: ``empty-upload``, ``mixed-upload`` (NIfTI or zip together with other
+    files), ``mixed-series``, ``multiple-projections``, ``inconsistent-orientation`` (also a tilted
+    stack), ``inconsistent-spacing``, ``inconsistent-size``, ``slice-gap``, ``duplicate-slice``,
+    ``unsupported-dimension`` (4D, vector, colour), ``non-finite-voxels``, ``bad-spacing``,
+    ``bad-geometry`` (malformed geometry attributes), ``unsupported-transfer-syntax``,
+    ``missing-pixel-data``, ``encrypted-zip``, ``nested-zip``.
+    """
+
+    def __init__(
+        self,
+        code: str,
+        detail: str,
+        *,
+        field: str = "files",
+        errors: list[dict[str, Any]] | None = None,
+    ) -> None:
+        super().__init__(detail)
+        self.code = code
+        self.detail = detail
+        self.field = field
+        self.errors = errors or []
+
+    def __reduce__(self):  # keyword arguments survive pickling (the ingest runs in a child process)
+        return type(self), (self.code, self.detail), {"field": self.field, "errors": self.errors}
