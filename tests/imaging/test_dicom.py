@@ -76,7 +76,7 @@ def test_gap_in_series_refused_naming_where(tmp_path, series):
     assert error.errors[0]["step_mm"] == pytest.approx(4.0, abs=1e-4)
 
 
-def test_duplicate_positionrefused(tmp_path, series):
+def test_duplicate_position_refused(tmp_path, series):
     copy = tmp_path / "copy.dcm"
     shutil.copy(series[1], copy)
     edit(copy, SOPInstanceUID=generate_uid())
@@ -90,7 +90,7 @@ def test_mixed_series_refused_listing_uids(tmp_path, series, volume):
     assert found == {pydicom.dcmread(series[0]).SeriesInstanceUID, pydicom.dcmread(other[0]).SeriesInstanceUID}
 
 
-def test_inconsistent_orientation_spacing_size_and_tiltrefused(tmp_path, series, volume):
+def test_inconsistent_orientation_spacing_size_and_tilt_refused(tmp_path, series, volume):
     edit(series[3], ImageOrientationPatient=[0, 1, 0, 1, 0, 0])
     refused(series, tmp_path, code="inconsistent-orientation")
     spacing = write_dicom_series(volume, directory=tmp_path / "spacing")
@@ -106,7 +106,7 @@ def test_inconsistent_orientation_spacing_size_and_tiltrefused(tmp_path, series,
     refused(tilted, tmp_path, code="inconsistent-orientation")
 
 
-def test_malformed_geometry_attributesrefused(tmp_path, series, volume):
+def test_malformed_geometry_attributes_refused(tmp_path, series, volume):
     edit(series[1], ImagePositionPatient=[1.0, 2.0])
     refused(series, tmp_path, code="bad-geometry")
     path = write_enhanced_volume(volume, path=tmp_path / "enhanced.dcm")
@@ -129,7 +129,7 @@ def test_missing_pixel_spacing_is_bad_spacing(tmp_path, series):
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")  # pydicom warns about malformed input
-def test_truncated_dicomrefused(tmp_path, series, volume):
+def test_truncated_dicom_refused(tmp_path, series, volume):
     data = series[2].read_bytes()
     series[2].write_bytes(data[:-50])  # native pixel data cut short
     refused(series, tmp_path, code="truncated-dicom")
@@ -142,7 +142,7 @@ def test_truncated_dicomrefused(tmp_path, series, volume):
         refused([header], tmp_path, code="truncated-dicom")
 
 
-def test_non_dicomrefused(tmp_path, series):
+def test_non_dicom_refused(tmp_path, series):
     text = tmp_path / "notes.txt"
     text.write_text("hello\n" * 100)
     error = refused([*series, text], tmp_path, code="not-dicom")
@@ -183,7 +183,7 @@ def test_pydicom_shipped_compressed_files(tmp_path):
     np.testing.assert_array_equal(sitk.GetArrayFromImage(jpeg2000.image), reference)
 
 
-def test_undecodable_transfer_syntaxesrefused(tmp_path, volume):
+def test_undecodable_transfer_syntaxes_refused(tmp_path, volume):
     lossy = tmp_path / "lossy.dcm"
     shutil.copy(get_testdata_file("JPEG-lossy.dcm"), lossy)  # no installed decoder reads it
     refused([lossy], tmp_path, code="unsupported-transfer-syntax")
@@ -194,7 +194,7 @@ def test_undecodable_transfer_syntaxesrefused(tmp_path, volume):
     refused([mpeg], tmp_path, code="unsupported-transfer-syntax")
 
 
-def test_missing_pixel_data_and_colourrefused(tmp_path, series):
+def test_missing_pixel_data_and_colour_refused(tmp_path, series):
     ds = pydicom.dcmread(series[0])
     for keyword in ("PixelData", "Rows", "Columns", "BitsAllocated", "BitsStored", "HighBit"):
         delattr(ds, keyword)
@@ -306,7 +306,7 @@ def test_monochrome1_projection_reads_like_monochrome2(tmp_path):
     assert plain.meta.extra["inverted_monochrome1"] is False
 
 
-def test_two_projection_filesrefused(tmp_path):
+def test_two_projection_files_refused(tmp_path):
     image = np.zeros((6, 7), np.uint8)
     first = write_xa(image, path=tmp_path / "a.dcm")
     second = write_xa(image, path=tmp_path / "b.dcm")

@@ -70,12 +70,12 @@ def _patched_pixdim(path: Path, axis: int, value: float) -> Path:
 
 
 @pytest.mark.parametrize("value", [0.0, -2.0, float("nan"), float("inf")])
-def test_nifti_bad_spacingrefused(tmp_path, value):
+def test_nifti_bad_spacing_refused(tmp_path, value):
     path = write_nifti(np.zeros((3, 4, 5), np.float32), path=tmp_path / "v.nii", spacing=(1, 2, 3), origin=(0, 0, 0))
     refused([_patched_pixdim(path, 2, value)], tmp_path, code="bad-spacing")
 
 
-def test_nifti_4d_vector_and_rgbrefused(tmp_path):
+def test_nifti_4d_vector_and_rgb_refused(tmp_path):
     four = sitk.GetImageFromArray(np.zeros((2, 3, 4, 5), np.float32), isVector=False)
     sitk.WriteImage(four, str(tmp_path / "four.nii"))
     refused([tmp_path / "four.nii"], tmp_path, code="unsupported-dimension")
@@ -85,7 +85,7 @@ def test_nifti_4d_vector_and_rgbrefused(tmp_path):
 
 
 @pytest.mark.parametrize(("value", "dtype"), [(np.nan, np.float32), (np.inf, np.float32), (-np.inf, np.float64)])
-def test_nifti_non_finite_voxelsrefused(tmp_path, value, dtype):
+def test_nifti_non_finite_voxels_refused(tmp_path, value, dtype):
     """ITK would read NaN as 0, so the file itself is scanned."""
     array = np.ones((3, 4, 5), dtype)
     array[1, 2, 3] = value
@@ -93,7 +93,7 @@ def test_nifti_non_finite_voxelsrefused(tmp_path, value, dtype):
     refused([path], tmp_path, code="non-finite-voxels")
 
 
-def test_nifti_unreadable_filesrefused(tmp_path):
+def test_nifti_unreadable_files_refused(tmp_path):
     good = write_nifti(np.ones((3, 4, 5), np.float32), path=tmp_path / "good.nii", spacing=(1, 1, 1), origin=(0, 0, 0))
     (tmp_path / "empty.nii.gz").write_bytes(b"")
     (tmp_path / "cut.nii.gz").write_bytes(gzip.compress(good.read_bytes())[:-40])
@@ -105,7 +105,7 @@ def test_nifti_unreadable_filesrefused(tmp_path):
         assert name in error.detail and str(tmp_path) not in error.detail
 
 
-def test_nifti_over_limitsrefused(tmp_path):
+def test_nifti_over_limits_refused(tmp_path):
     zeros = np.zeros((20, 20, 20), np.float32)
     path = write_nifti(zeros, path=tmp_path / "z.nii.gz", spacing=(1, 1, 1), origin=(0, 0, 0))
     assert path.stat().st_size < 4000  # zeros compress well: only the decompressed count catches it
