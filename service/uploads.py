@@ -1,20 +1,24 @@
 """Streaming multipart uploads: parts go to a staging folder in 1 MiB chunks, never into memory.
 
-``receive`` parses ``multipart/form-data`` as it arrives (python-multipart's push parser), keeps only
-parts named ``files``, refuses a body over the size limit the moment it crosses it, and hashes as it
-writes. ``ingest_upload`` then validates the staged files (worker.imaging.ingest) and moves the result
-into the store; on any failure the staging folder is removed and no row is written.
+``receive`` parses ``multipart/form-data`` as it arrives (python-multipart's push parser, fed on a
+worker thread so file writes never block the event loop), keeps only parts named ``files``,
+refuses a body over the size limit the moment it crosses it, and hashes as it writes. Staged
+files are named by position and suffix only (``00001.nii.gz``): the client's file names (often a
+patient's) are never stored, logged or echoed. ``ingest_upload`` then validates the staged files
+and writes the canonical copy in a disposable child process (``worker.imaging.sandbox``: a
+crashing decoder kills only that child), at most ``INGEST_SLOTS`` at a time, and moves the result
+into the store; on any failure the caller removes the staging folder and no row is written.
 """
 
 from __future__ import annotations
 
 import hashlib
-import re
 import shutil
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import anyio
 from fastapi import Request
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.concurrency import run_in_threadpool
@@ -22,6 +26,8 @@ from starlette.concurrency import run_in_threadpool
 from service.config import Settings
 from service.problems import ProblemError, image_problem_status
 from service.store.artifacts import ArtifactStore
+from worker.imaging.errors import ImageValidationError, UploadLimits
+from worker.imaging.sandbox import ingest_isolated
 
 ACCEPTED_PART_TYPES = frozenset(
     {
@@ -37,7 +43,14 @@ ACCEPTED_PART_TYPES = frozenset(
         "image/x-nifti",
     }
 )
-_SAFE = re.compile(r"[^A-Za-z0-9._-]+")
+_KEPT_SUFFIXES = (".nii.gz", ".nii", ".zip", ".dcm")  # what ingest reads from a name; the rest is dropped
+_FEED_BYTES = 1 << 20  # body bytes handed to the parser (and its file writes) per worker-thread call
+INGEST_SLOTS = 2  # ingest child processes at a time, API-wide (each may need memory for a whole image)
+# An ingest child is killed after 30 s plus 1 s per 4 MiB uploaded (a 1 GiB volume took about a minute;
+# a junk JPEG 2000 box makes a decoder spin forever, holding a slot until then).
+INGEST_BASE_TIMEOUT_S = 30.0
+INGEST_BYTES_PER_S = 4 * 1024**2
+_slots = anyio.Semaphore(INGEST_SLOTS)
 
 
 @dataclass
@@ -55,10 +68,11 @@ class StagedUpload:
         return hashlib.sha256("".join(sorted(self.digests)).encode()).hexdigest()
 
 
-def _safe_name(raw: str, index: int) -> str:
-    base = raw.replace("\\", "/").rsplit("/", 1)[-1]
-    cleaned = _SAFE.sub("_", base).lstrip(".") or "part"
-    return f"{index:05d}_{cleaned[:128]}"
+def _staged_name(raw: str, index: int) -> str:
+    """``NNNNN`` plus the client name's suffix when ingest needs it (``.nii.gz``, ``.nii``, ``.zip``)."""
+    lower = raw.lower()
+    suffix = next((s for s in _KEPT_SUFFIXES if lower.endswith(s)), "")
+    return f"{index:05d}{suffix}"
 
 
 class _Receiver:
@@ -98,21 +112,21 @@ class _Receiver:
         name = options.get(b"name", b"").decode("utf-8", "replace")
         filename = options.get(b"filename")
         if name != "files":
-            raise ProblemError(422, "unexpected-field", f"only multipart field 'files' is accepted, got {name!r}",
-                               errors=[{"field": name or "(unnamed)", "reason": "unexpected field"}])
+            raise ProblemError(422, "unexpected-field", f"only multipart field 'files' is accepted, got {name[:100]!r}",
+                               errors=[{"field": name[:100] or "(unnamed)", "reason": "unexpected field"}])
         if filename is None:
             raise ProblemError(422, "missing-filename", "each 'files' part needs a filename",
                                errors=[{"field": "files", "reason": "missing filename"}])
         content_type = parse_options_header(self._headers.get("content-type", ""))[0].decode("latin-1").lower()
         if content_type not in ACCEPTED_PART_TYPES:
             raise ProblemError(415, "unsupported-media-type",
-                               f"part {filename.decode('utf-8', 'replace')!r} has content type {content_type!r}; "
+                               f"part {len(self.staged.files) + 1} has content type {content_type[:100]!r}; "
                                "send DICOM, NIfTI or zip as application/octet-stream, application/dicom, "
                                "application/gzip or application/zip",
                                errors=[{"field": "files", "reason": f"content type {content_type}"}])
         if len(self.staged.files) >= self.max_files:
             raise ProblemError(413, "too-many-files", f"at most {self.max_files} files per upload")
-        path = self.staged.folder / _safe_name(filename.decode("utf-8", "replace"), len(self.staged.files))
+        path = self.staged.folder / _staged_name(filename.decode("utf-8", "replace"), len(self.staged.files))
         self.staged.files.append(path)
         self._fh = path.open("wb")
         self._hash = hashlib.sha256()
@@ -143,23 +157,28 @@ async def receive(request: Request, *, settings: Settings, store: ArtifactStore)
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > settings.max_upload_bytes + 1024 * 1024:
         raise ProblemError(413, "too-large", f"upload exceeds the limit of {settings.max_upload_bytes} bytes")
-    staged = StagedUpload(folder=store.new_staging_dir())
+    staged = StagedUpload(folder=await run_in_threadpool(store.new_staging_dir))
     receiver = _Receiver(staged, max_bytes=settings.max_upload_bytes, max_files=settings.max_upload_files)
     try:
         parser = MultipartParser(options[b"boundary"], receiver.callbacks())
+        pending = bytearray()
         async for chunk in request.stream():
-            parser.write(chunk)
+            pending += chunk
+            if len(pending) >= _FEED_BYTES:
+                await run_in_threadpool(parser.write, bytes(pending))
+                pending.clear()
+        await run_in_threadpool(parser.write, bytes(pending))
         parser.finalize()
     except ProblemError:
         receiver.close()
-        shutil.rmtree(staged.folder, ignore_errors=True)
+        await run_in_threadpool(shutil.rmtree, staged.folder, True)
         raise
     except Exception as exc:
         receiver.close()
-        shutil.rmtree(staged.folder, ignore_errors=True)
-        raise ProblemError(400, "malformed-multipart", f"the multipart body could not be parsed: {exc}") from exc
+        await run_in_threadpool(shutil.rmtree, staged.folder, True)
+        raise ProblemError(400, "malformed-multipart", "the multipart body could not be parsed") from exc
     if not staged.files or staged.total_bytes == 0:
-        shutil.rmtree(staged.folder, ignore_errors=True)
+        await run_in_threadpool(shutil.rmtree, staged.folder, True)
         raise ProblemError(422, "empty-upload", "no file content was sent in field 'files'",
                            errors=[{"field": "files", "reason": "empty"}])
     return staged
@@ -173,10 +192,13 @@ class StoredImage:
 
 
 async def ingest_upload(staged: StagedUpload, *, settings: Settings, store: ArtifactStore) -> StoredImage:
-    """Validate the staged files and move the canonical image (and DICOM originals) into the store."""
-    from worker.imaging.errors import ImageValidationError, UploadLimits
-    from worker.imaging.ingest import ingest_to
+    """Validate the staged files and move the canonical image (and DICOM originals) into the store.
 
+    The ingest runs in a child process (``worker.imaging.sandbox``), at most ``INGEST_SLOTS`` at a
+    time; a refusal, a crashed decoder (``undecodable-pixel-data``) or an overrun
+    (``ingest-timeout``) becomes a problem response with the status
+    :func:`service.problems.image_problem_status` gives its code.
+    """
     limits = UploadLimits(
         max_files=settings.max_upload_files,
         max_total_bytes=settings.max_upload_bytes,
@@ -185,16 +207,15 @@ async def ingest_upload(staged: StagedUpload, *, settings: Settings, store: Arti
     )
     image_id = str(uuid.uuid4())
     prepared = staged.folder / "prepared"
-
-    def work():
-        extracted = staged.folder / "extracted"
-        extracted.mkdir()
-        return ingest_to(list(staged.files), dest=prepared, workdir=extracted, limits=limits)
-
+    timeout_s = INGEST_BASE_TIMEOUT_S + staged.total_bytes / INGEST_BYTES_PER_S
     try:
-        meta = await run_in_threadpool(work)
+        async with _slots:
+            meta = await run_in_threadpool(
+                lambda: ingest_isolated(list(staged.files), dest=prepared, workdir=staged.folder / "extracted",
+                                        limits=limits, timeout_s=timeout_s)
+            )
     except ImageValidationError as exc:
         raise ProblemError(image_problem_status(exc.code), exc.code, exc.detail,
                            errors=exc.errors or [{"field": exc.field, "reason": exc.detail}]) from exc
-    store.commit_image_dir(image_id, prepared)
+    await run_in_threadpool(store.commit_image_dir, image_id, prepared)
     return StoredImage(image_id=image_id, meta=meta, n_files=len(staged.files))

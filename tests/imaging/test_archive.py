@@ -52,9 +52,9 @@ def test_extracts_files_and_skips_junk(tmp_path):
         },
     )
     dest = tmp_path / "out"
-    paths = extract_zip(archive, dest=dest, limits=UploadLimits())
-    assert paths == [dest / "study" / "one.dcm", dest / "study" / "sub" / "two.dcm"]
-    assert paths[1].read_bytes() == b"second" * 10
+    members = extract_zip(archive, dest=dest, limits=UploadLimits())
+    assert members == [(dest / "study" / "one.dcm", "zip member 2"), (dest / "study" / "sub" / "two.dcm", "zip member 3")]
+    assert members[1][0].read_bytes() == b"second" * 10
     assert sorted(p.relative_to(dest).as_posix() for p in dest.rglob("*")) == [
         "study",
         "study/one.dcm",
@@ -110,6 +110,37 @@ def test_limits_on_total_size_and_file_count(tmp_path):
     archive = _zip(tmp_path / "many.zip", {f"{k}.dcm": bytes(range(256)) * 4 for k in range(3)})
     _refused(archive, tmp_path / "a", code="too-many-files", limits=UploadLimits(max_files=2))
     _refused(archive, tmp_path / "b", code="too-large", limits=UploadLimits(max_total_bytes=2048))
+
+
+def test_entry_count_read_from_the_central_directory_before_zipfile(tmp_path, monkeypatch):
+    """Directories count; the refusal comes before zipfile builds a ZipInfo per entry."""
+    archive = _zip(tmp_path / "dirs.zip", {**{f"d{k}/": b"" for k in range(5)}, "a.dcm": b"x"})
+    monkeypatch.setattr(zipfile, "ZipFile", None)  # any use of it would raise TypeError → corrupt-zip
+    _refused(archive, tmp_path / "a", code="too-many-files", limits=UploadLimits(max_files=5))
+    monkeypatch.undo()
+    assert len(extract_zip(archive, dest=tmp_path / "b", limits=UploadLimits(max_files=6))) == 1
+    data = archive.read_bytes()
+    (tmp_path / "prefixed.zip").write_bytes(b"#!/bin/sh\n" * 10 + data)  # self-extracting style prefix
+    assert len(extract_zip(tmp_path / "prefixed.zip", dest=tmp_path / "c", limits=UploadLimits(max_files=6))) == 1
+    (tmp_path / "cut.zip").write_bytes(data[: data.rfind(b"PK\x01\x02") + 10] + data[data.rfind(b"PK\x05\x06") :])
+    _refused(tmp_path / "cut.zip", tmp_path / "d", code="corrupt-zip")
+
+
+@pytest.mark.parametrize(
+    "name", ["A" * 300 + "/x.dcm", "a/" * 40 + "x.dcm", ("abcdefgh/" * 120) + "x.dcm", "é" * 200 + ".dcm"]
+)
+def test_long_or_deep_names_refused_before_any_mkdir(tmp_path, name):
+    archive = _zip(tmp_path / "long.zip", {"ok/one.dcm": b"fine", name: b"data"})
+    dest = tmp_path / "out"
+    error = _refused(archive, dest, code="bad-member-name")
+    assert "zip member 2" in error.detail and name[:20] not in error.detail
+    assert not dest.exists()
+
+
+def test_messages_name_members_by_position_not_by_name(tmp_path):
+    archive = _zip(tmp_path / "n.zip", {"DOE^JOHN/a.dcm": b"x", "DOE^JOHN/inner.zip": b"PK"})
+    error = _refused(archive, tmp_path / "out", code="nested-zip")
+    assert error.detail == "zip member 2 is itself a zip; nest no archives"
 
 
 def test_nested_zip_refused_by_name_and_by_content(tmp_path):

@@ -72,7 +72,7 @@ def test_single_slice_is_a_one_slice_volume(tmp_path, series):
 
 def test_gap_in_series_refused_naming_where(tmp_path, series):
     error = refused(series[:3] + series[4:], tmp_path, code="slice-gap")
-    assert "slice_002.dcm" in error.detail and "slice_004.dcm" in error.detail
+    assert "between file 3 and file 4" in error.detail and "slice_" not in error.detail
     assert error.errors[0]["step_mm"] == pytest.approx(4.0, abs=1e-4)
 
 
@@ -146,7 +146,7 @@ def test_non_dicom_refused(tmp_path, series):
     text = tmp_path / "notes.txt"
     text.write_text("hello\n" * 100)
     error = refused([*series, text], tmp_path, code="not-dicom")
-    assert "notes.txt" in error.detail
+    assert error.detail == "file 7 is not a DICOM file"
     (tmp_path / "empty.dcm").write_bytes(b"")
     refused([tmp_path / "empty.dcm"], tmp_path, code="not-dicom")
 

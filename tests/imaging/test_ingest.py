@@ -52,7 +52,7 @@ def test_zip_with_non_dicom_member_refused_and_cleaned(tmp_path, series):
         handle.writestr("study/readme.txt", "not an image")
     workdir = tmp_path / "work"
     error = refused([archive], workdir, code="not-dicom")
-    assert "study/readme.txt" in error.detail
+    assert error.detail == f"zip member {len(series) + 1} is not a DICOM file"
     assert list(workdir.iterdir()) == []
 
 

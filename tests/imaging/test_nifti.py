@@ -102,7 +102,7 @@ def test_nifti_unreadable_files_refused(tmp_path):
     (tmp_path / "text.nii.gz").write_bytes(gzip.compress(b"not an image\n" * 40))
     for name in ("empty.nii.gz", "cut.nii.gz", "cut.nii", "text.nii", "text.nii.gz"):
         error = refused([tmp_path / name], tmp_path, code="not-an-image")
-        assert name in error.detail and str(tmp_path) not in error.detail
+        assert error.detail.startswith("file 1 ") and name not in error.detail and str(tmp_path) not in error.detail
 
 
 def test_nifti_over_limits_refused(tmp_path):

@@ -2,7 +2,8 @@
 
 ``write_dicom_series`` (one file per slice, any transfer syntax pydicom can encode),
 ``write_enhanced_volume`` (one enhanced multi-frame file), ``write_xa`` (XA/XRF, single frame
-or cine) and ``write_nifti``. Every writer takes pixel values as the *stored* values (integer
+or cine), ``write_encapsulated`` (one slice with the compressed fragments given, valid or not)
+and ``write_nifti``. Every writer takes pixel values as the *stored* values (integer
 arrays for DICOM) and geometry in LPS mm, the frame ITK and DICOM use. Patient attributes are
 the fixed placeholders ``PHANTOM^TEST`` / ``PHANTOM``.
 """
@@ -15,11 +16,12 @@ from pathlib import Path
 import numpy as np
 import SimpleITK as sitk
 from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.encaps import encapsulate
 from pydicom.uid import (
+    PYDICOM_IMPLEMENTATION_UID,
     UID,
     ExplicitVRLittleEndian,
     ImplicitVRLittleEndian,
-    PYDICOM_IMPLEMENTATION_UID,
     generate_uid,
 )
 
@@ -277,4 +279,40 @@ def write_nifti(
     image.SetOrigin([float(o) for o in origin])
     image.SetDirection(matrix.ravel().tolist())
     sitk.WriteImage(image, str(path))
+    return path
+
+
+def write_encapsulated(
+    path: Path,
+    *,
+    fragments: Sequence[bytes],
+    transfer_syntax: UID,
+    rows: int = 64,
+    columns: int = 64,
+    bits_allocated: int = 16,
+) -> Path:
+    """Write one CT slice whose encapsulated pixel data is ``fragments`` as given, one frame.
+
+    Nothing checks that the fragments are a valid ``transfer_syntax`` codestream: this is how a
+    test builds hostile compressed pixel data (junk JPEG 2000, lying Rows/Columns…). Geometry:
+    1 mm pixels at the LPS origin, identity orientation.
+    """
+    ds = _base_dataset(sop_class=_SOP_CLASS["CT"], modality="CT", study_uid=generate_uid(), series_uid=generate_uid())
+    ds.FrameOfReferenceUID = generate_uid()
+    ds.InstanceNumber = 1
+    ds.ImagePositionPatient = ["0", "0", "0"]
+    ds.ImageOrientationPatient = ["1", "0", "0", "0", "1", "0"]
+    ds.PixelSpacing = ["1", "1"]
+    ds.SliceThickness = "1"
+    ds.SamplesPerPixel = 1
+    ds.PhotometricInterpretation = "MONOCHROME2"
+    ds.Rows, ds.Columns = rows, columns
+    ds.BitsAllocated = bits_allocated
+    ds.BitsStored = bits_allocated
+    ds.HighBit = bits_allocated - 1
+    ds.PixelRepresentation = 0
+    ds.PixelData = encapsulate(list(fragments))
+    ds["PixelData"].VR = "OB"
+    ds.file_meta.TransferSyntaxUID = transfer_syntax
+    ds.save_as(path, enforce_file_format=True)
     return path

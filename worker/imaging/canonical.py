@@ -4,6 +4,7 @@
 - ``image_meta``: an ``ImageMeta`` from an image's own geometry.
 - ``save_canonical(image, path)`` / ``load_canonical(path)``: the lossless copy (.mha) jobs read.
 - ``select_frame(image, *, frame)``: one 2D frame of a multi-frame projection.
+- ``all_finite(array)``: the NaN/infinity check every reader applies to float pixels.
 
 Geometry is ITK/LPS patient coordinates (mm) throughout.
 """
@@ -14,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import SimpleITK as sitk
 
 from worker.imaging.meta import CArmTags, ImageMeta
@@ -62,6 +64,15 @@ def image_meta(
         number_of_frames=number_of_frames,
         extra=extra,
     )
+
+
+def all_finite(array: np.ndarray) -> bool:
+    """No NaN or infinity in ``array`` (any shape), checked 1 Mi values at a time to bound the scratch."""
+    flat = array.reshape(-1)
+    if flat.dtype.kind != "f":
+        return True
+    step = 1 << 20
+    return all(np.isfinite(flat[start : start + step]).all() for start in range(0, flat.size, step))
 
 
 def select_frame(image: sitk.Image, *, frame: int) -> sitk.Image:

@@ -212,12 +212,16 @@ def read_dicom_series(files: list[tuple[Path, str]], *, limits: UploadLimits) ->
                 "multiple-projections",
                 f"got {len(datasets)} projection files ({modality}); upload one projection file per image",
             )
-        return _projection(datasets[0], path=files[0][0], label=labels[0], shape=shapes[0], modality=modality)
+        return _projection(
+            datasets[0], path=files[0][0], label=labels[0], shape=shapes[0], modality=modality, limits=limits
+        )
     flat = [plane for group in planes for plane in group]
-    return _volume(datasets, files=files, planes=flat, shapes=shapes, modality=modality)
+    return _volume(datasets, files=files, planes=flat, shapes=shapes, modality=modality, limits=limits)
 
 
-def _projection(ds: Dataset, *, path: Path, label: str, shape: tuple[int, int, int], modality: str) -> Ingested:
+def _projection(
+    ds: Dataset, *, path: Path, label: str, shape: tuple[int, int, int], modality: str, limits: UploadLimits
+) -> Ingested:
     """A 2D X-ray image (or a multi-frame stack of them) in detector pixel geometry.
 
     Spacing is (du, dv) from ImagerPixelSpacing (the detector plane, which the C-arm model
@@ -229,12 +233,11 @@ def _projection(ds: Dataset, *, path: Path, label: str, shape: tuple[int, int, i
     """
     frames, rows, columns = shape
     slope, intercept = rescale_of(ds, label=label)
-    raw = decode_frames(ds, label=label, frames=frames, rows=rows, columns=columns)
+    raw = decode_frames(ds, label=label, frames=frames, rows=rows, columns=columns, limits=limits)
     pixels = finite(rescaled(raw, np.full(frames, slope), np.full(frames, intercept)), label=label)
     inverted = code_of(ds, "PhotometricInterpretation") == "MONOCHROME1"
-    if inverted:  # low + high - v stays inside [low, high], so the pixel type holds it
-        low, high = pixels.min(), pixels.max()
-        pixels = (low.astype(np.float64) + high - pixels).astype(pixels.dtype)
+    if inverted:
+        _invert_in_place(pixels)
     imager = numbers_of(ds, "ImagerPixelSpacing", label=label, count=2)
     calibrated = numbers_of(ds, "PixelSpacing", label=label, count=2)
     spacing_source = "ImagerPixelSpacing" if imager else "PixelSpacing" if calibrated else "none"
@@ -279,6 +282,17 @@ def _projection(ds: Dataset, *, path: Path, label: str, shape: tuple[int, int, i
         extra=extra,
     )
     return Ingested(image=image, meta=meta, dicom_files=(path,))
+
+
+def _invert_in_place(pixels: np.ndarray) -> None:
+    """Mirror ``pixels`` within their value range, v -> low + high - v, without a copy.
+
+    The result stays inside [low, high], so the pixel type holds it; integer steps may wrap in
+    between (numpy array arithmetic is modular), which leaves the final values exact.
+    """
+    low, high = pixels.min(), pixels.max()
+    np.subtract(pixels, low, out=pixels)
+    np.subtract(high, pixels, out=pixels)
 
 
 def _dicom_extra(ds: Dataset) -> dict[str, Any]:
@@ -388,6 +402,7 @@ def _volume(
     planes: list[_Plane],
     shapes: list[tuple[int, int, int]],
     modality: str,
+    limits: UploadLimits,
 ) -> Ingested:
     """Stack tomographic planes into a 3D image with the geometry ITK's ImageSeriesReader gives.
 
@@ -407,7 +422,7 @@ def _volume(
     slot = {(plane.file, plane.frame): k for k, plane in enumerate(ordered)}
     raw = None
     for i, (ds, (_, label), shape) in enumerate(zip(datasets, files, shapes, strict=True)):
-        frames = decode_frames(ds, label=label, frames=shape[0], rows=rows, columns=columns)
+        frames = decode_frames(ds, label=label, frames=shape[0], rows=rows, columns=columns, limits=limits)
         for keyword in PIXEL_KEYWORDS:  # hold one encoded and one decoded copy of the series, not two
             if keyword in ds:
                 delattr(ds, keyword)

@@ -19,7 +19,8 @@ from pydicom.multival import MultiValue
 from pydicom.pixels import get_decoder
 from pydicom.uid import UID, ExplicitVRBigEndian, ExplicitVRLittleEndian, ImplicitVRLittleEndian
 
-from worker.imaging.errors import ImageValidationError
+from worker.imaging.canonical import all_finite
+from worker.imaging.errors import ImageValidationError, UploadLimits
 
 _RAW_DATASET_STARTS = (b"\x02\x00", b"\x08\x00", b"\x00\x02", b"\x00\x08")  # group 0002/0008, no preamble
 MEDIA_DIRECTORY = UID("1.2.840.10008.1.3.10")  # DICOMDIR: an index of a CD's files, no image
@@ -139,12 +140,44 @@ def rescale_of(ds: Dataset | None, *, label: str) -> tuple[float, float]:
     return (slope[0] if slope else 1.0), (intercept[0] if intercept else 0.0)
 
 
-def decode_frames(ds: Dataset, *, label: str, frames: int, rows: int, columns: int) -> np.ndarray:
+def _check_encoded_size(ds: Dataset, *, syntax: UID, label: str, pixels: int, limits: UploadLimits) -> None:
+    """Refuse pixel data that cannot hold ``pixels`` values, before any decoder allocates for them.
+
+    Native data must be at least ``pixels`` × BitsAllocated / 8 bytes (``truncated-dicom``);
+    encapsulated data may expand at most ``max_zip_ratio`` times beyond ``ratio_exempt_bytes``
+    (``decompression-bomb``): a few KB of JPEG-LS, JPEG 2000 or RLE would otherwise decode to
+    whatever Rows × Columns × frames says.
+    """
+    bits = count_of(ds, "BitsAllocated", label=label, default=0)
+    if bits not in (1, 8, 16, 32, 64):
+        raise ImageValidationError("bad-geometry", f"{label} has BitsAllocated {bits}; it must be 1, 8, 16, 32 or 64")
+    decoded = -(-pixels * bits // 8)
+    keyword = next(k for k in PIXEL_KEYWORDS if k in ds)
+    encoded = len(ds[keyword].value or b"")
+    if not syntax.is_encapsulated:
+        if encoded < decoded:
+            raise ImageValidationError(
+                "truncated-dicom", f"{label}: its pixel data holds {encoded} bytes, the header needs {decoded}"
+            )
+    elif decoded > max(limits.max_zip_ratio * encoded, limits.ratio_exempt_bytes):
+        raise ImageValidationError(
+            "decompression-bomb",
+            f"{label}: {encoded} bytes of {syntax.name} pixel data would decode to {decoded} bytes, "
+            f"more than {limits.max_zip_ratio:g} times as many",
+        )
+
+
+def decode_frames(
+    ds: Dataset, *, label: str, frames: int, rows: int, columns: int, limits: UploadLimits
+) -> np.ndarray:
     """Decode the pixel data to a (frames, rows, columns) array, detecting cut-short data.
 
     Encapsulated (compressed) syntaxes are decoded by the installed pydicom plugins (pylibjpeg,
     GDCM, Pillow); one that none of them handles is ``unsupported-transfer-syntax``. Native
-    pixel data shorter than Rows x Columns x frames is ``truncated-dicom``.
+    pixel data shorter than Rows x Columns x frames is ``truncated-dicom``; encapsulated data is
+    bounded by ``limits.max_zip_ratio`` (see :func:`_check_encoded_size`). A decoder may still
+    crash the process on hostile data (GDCM aborts on some junk JPEG 2000): callers run this in a
+    disposable process.
     """
     text = uid_of(ds.file_meta, "TransferSyntaxUID")
     if text is None or not UID(text).is_transfer_syntax:
@@ -160,6 +193,7 @@ def decode_frames(ds: Dataset, *, label: str, frames: int, rows: int, columns: i
         raise ImageValidationError(
             "unsupported-transfer-syntax", f"{label} uses {syntax.name}, which no installed decoder reads"
         )
+    _check_encoded_size(ds, syntax=syntax, label=label, pixels=frames * rows * columns, limits=limits)
     try:
         # the decoder, unlike Dataset.pixel_array, keeps no decoded copy inside the data set
         array, _ = decoder.as_array(ds)
@@ -177,15 +211,17 @@ def decode_frames(ds: Dataset, *, label: str, frames: int, rows: int, columns: i
         raise ImageValidationError(
             "truncated-dicom", f"{label}: decoded {array.size} pixels, the header says {frames * rows * columns}",
         )
-    # native byte order: SimpleITK refuses big-endian arrays
-    return array.reshape(frames, rows, columns).astype(array.dtype.newbyteorder("="), copy=False)
+    # native byte order (SimpleITK refuses big-endian arrays), and writable for in-place rescaling
+    array = array.reshape(frames, rows, columns).astype(array.dtype.newbyteorder("="), copy=False)
+    return array if array.flags.writeable else array.copy()
 
 
 def rescaled(raw: np.ndarray, slopes: np.ndarray, intercepts: np.ndarray) -> np.ndarray:
     """Apply per-plane RescaleSlope/Intercept to ``raw`` (planes, rows, columns).
 
     The result keeps an integer type (the stored one, else int16, else int32) when slopes and
-    intercepts are integers and the rescaled range fits; otherwise it is float32.
+    intercepts are integers and the rescaled range fits; otherwise it is float32. ``raw`` is
+    rescaled in place when the type stays (the caller owns it), else into one new array.
     """
     if np.all(slopes == 1) and np.all(intercepts == 0) and raw.dtype != np.float64:
         return raw
@@ -202,13 +238,16 @@ def rescaled(raw: np.ndarray, slopes: np.ndarray, intercepts: np.ndarray) -> np.
 
 
 def _affine(raw: np.ndarray, slopes: np.ndarray, intercepts: np.ndarray, dtype: np.dtype) -> np.ndarray:
-    """``raw * slope + intercept`` per plane, computed in ``dtype``."""
+    """``raw * slope + intercept`` per plane, computed in ``dtype``: in place when ``raw`` is ``dtype`` already."""
     shape = (-1, 1, 1)
-    return raw.astype(dtype) * slopes.astype(dtype).reshape(shape) + intercepts.astype(dtype).reshape(shape)
+    out = raw.astype(dtype, copy=False)
+    out *= slopes.astype(dtype).reshape(shape)
+    out += intercepts.astype(dtype).reshape(shape)
+    return out
 
 
 def finite(array: np.ndarray, *, label: str) -> np.ndarray:
-    if array.dtype.kind == "f" and not np.isfinite(array).all():
+    if not all_finite(array):
         raise ImageValidationError("non-finite-voxels", f"{label} holds NaN or infinite pixel values")
     return array
 

@@ -17,12 +17,16 @@ class UploadLimits:
     ``max_total_bytes`` bounds the uncompressed total (after zip extraction or gzip
     decompression); ``max_zip_ratio`` bounds each zip member's uncompressed/compressed size;
     ``max_voxels`` bounds the number of voxels (all frames, all components) of the image.
+    ``max_zip_ratio`` also bounds decoded ÷ encoded bytes of a ``.nii.gz`` and of each DICOM
+    file's compressed pixel data, once they decode to more than ``ratio_exempt_bytes``: a small
+    near-uniform image compresses far better than 200:1 and costs nothing to decode.
     """
 
     max_files: int = 4096
     max_total_bytes: int = 2 * 1024**3
     max_zip_ratio: float = 200.0
     max_voxels: int = 1024**3
+    ratio_exempt_bytes: int = 64 * 1024**2
 
 
 class ImageValidationError(Exception):
@@ -34,14 +38,16 @@ class ImageValidationError(Exception):
 
     Codes, by kind —
     malformed or unreadable: ``not-dicom``, ``truncated-dicom`` (cut short or damaged),
-    ``not-an-image``, ``corrupt-zip``, ``zip-slip``;
-    over a limit: ``zip-bomb``, ``too-many-files``, ``too-large``;
+    ``not-an-image``, ``corrupt-zip``, ``zip-slip``, ``bad-member-name`` (too long or deep);
+    over a limit: ``zip-bomb``, ``decompression-bomb`` (gzip or compressed pixel data), ``too-many-files``,
+    ``too-large``;
     readable but unusable: ``empty-upload``, ``mixed-upload`` (NIfTI or zip together with other
     files), ``mixed-series``, ``multiple-projections``, ``inconsistent-orientation`` (also a tilted
     stack), ``inconsistent-spacing``, ``inconsistent-size``, ``slice-gap``, ``duplicate-slice``,
     ``unsupported-dimension`` (4D, vector, colour), ``non-finite-voxels``, ``bad-spacing``,
     ``bad-geometry`` (malformed geometry attributes), ``unsupported-transfer-syntax``,
-    ``missing-pixel-data``, ``encrypted-zip``, ``nested-zip``.
+    ``missing-pixel-data``, ``encrypted-zip``, ``nested-zip``, ``undecodable-pixel-data`` (the decoder
+    crashed: raised by whatever runs the ingest in a disposable process, not by the readers).
     """
 
     def __init__(

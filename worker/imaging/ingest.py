@@ -34,8 +34,9 @@ def _is_zip(path: Path) -> bool:
 def ingest(paths: Sequence[Path], *, workdir: Path, limits: UploadLimits = UploadLimits()) -> Ingested:
     """Validate an upload and read it into an ITK/LPS image plus its metadata.
 
-    ``paths`` are the uploaded files as staged on disk; their names are the client's filenames
-    and are what error messages mention. Accepted: exactly one NIfTI (``.nii``/``.nii.gz``, 2D or
+    ``paths`` are the uploaded files as staged on disk; only their suffixes matter (``.nii``,
+    ``.nii.gz``, ``.zip``). Messages name a file by its position ("file 2", "zip member 5"), never
+    by its name: file names are the client's, and often a patient's. Accepted: exactly one NIfTI (``.nii``/``.nii.gz``, 2D or
     3D scalar; a 3D NIfTI one voxel deep becomes a 2D projection), or the DICOM files of one
     series (any names), or one ``.zip`` of such DICOM files, extracted into a fresh folder inside
     ``workdir`` that is removed again if the upload is refused. Anything else raises
@@ -62,10 +63,10 @@ def ingest(paths: Sequence[Path], *, workdir: Path, limits: UploadLimits = Uploa
             f"got {len(niftis)} NIfTI, {len(zips)} zip and {len(paths) - len(niftis) - len(zips)} other files",
         )
     if niftis:
-        return read_nifti(niftis[0], label=niftis[0].name, limits=limits)
+        return read_nifti(niftis[0], label="file 1", workdir=workdir, limits=limits)
     if zips:
         return _ingest_zip(zips[0], workdir=workdir, limits=limits)
-    return read_dicom_series([(p, p.name) for p in paths], limits=limits)
+    return read_dicom_series([(p, f"file {i + 1}") for i, p in enumerate(paths)], limits=limits)
 
 
 def _ingest_zip(zip_path: Path, *, workdir: Path, limits: UploadLimits) -> Ingested:
@@ -75,8 +76,8 @@ def _ingest_zip(zip_path: Path, *, workdir: Path, limits: UploadLimits) -> Inges
     try:
         members = extract_zip(zip_path, dest=dest, limits=limits)
         if not members:
-            raise ImageValidationError("empty-upload", f"{zip_path.name} holds no files")
-        return read_dicom_series([(p, p.relative_to(dest).as_posix()) for p in members], limits=limits)
+            raise ImageValidationError("empty-upload", "the zip holds no files")
+        return read_dicom_series(members, limits=limits)
     except BaseException:
         shutil.rmtree(dest, ignore_errors=True)
         raise
@@ -92,7 +93,7 @@ def ingest_to(
     ``workdir`` receives extracted zip members. On a refusal ``dest`` is not created.
     """
     result = ingest(paths, workdir=workdir, limits=limits)
-    dest.mkdir()
+    dest.mkdir(parents=True)
     save_canonical(result.image, dest / "image.mha")
     if result.dicom_files:
         (dest / "dicom").mkdir()

@@ -12,12 +12,11 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
 
 import numpy as np
 import SimpleITK as sitk
 
-from worker.imaging.canonical import Ingested, image_meta
+from worker.imaging.canonical import Ingested, all_finite, image_meta
 from worker.imaging.errors import ImageValidationError, UploadLimits
 
 _NIFTI2_MAGIC = b"n+2\0\r\n\x1a\n"
@@ -30,22 +29,60 @@ def is_nifti_name(path: Path) -> bool:
     return path.name.lower().endswith((".nii", ".nii.gz"))
 
 
+# bits per voxel of each NIfTI datatype code (nifti1.h); 1 (binary) and 0 (unknown) are refused
+_DATATYPE_BITS = {
+    2: 8,  # uint8
+    4: 16,  # int16
+    8: 32,  # int32
+    16: 32,  # float32
+    32: 64,  # complex64
+    64: 64,  # float64
+    128: 24,  # RGB24
+    256: 8,  # int8
+    512: 16,  # uint16
+    768: 32,  # uint32
+    1024: 64,  # int64
+    1280: 64,  # uint64
+    1536: 128,  # float128
+    1792: 128,  # complex128
+    2048: 256,  # complex256
+    2304: 32,  # RGBA32
+}
+_FLOAT_TYPES = {16: "f4", 64: "f8"}
+_QUATERNION_TOLERANCE = 1e-2  # b² + c² + d² may exceed 1 by this much (rounding in writers)
+
+
 @dataclass(frozen=True)
 class _NiftiHeader:
+    """The fields of a NIfTI-1/-2 header that decide how many bytes follow and where they lie.
+
+    ``quatern``/``qoffset`` are the qform's (b, c, d) and offset (RAS mm), ``srow`` the sform's
+    three rows (RAS mm); each form is used by a reader only when its code is positive.
+    """
+
     dims: tuple[int, ...]  # dim[1..dim[0]]
     datatype: int
-    bitpix: int
     pixdim: tuple[float, ...]  # pixdim[1..dim[0]]
     vox_offset: int
     endian: str  # "<" or ">", as struct and numpy spell it
+    qform_code: int
+    sform_code: int
+    quatern: tuple[float, float, float]
+    qoffset: tuple[float, float, float]
+    srow: tuple[float, ...]  # 12 values, row-major
 
     @property
     def voxels(self) -> int:
         return math.prod(self.dims)
 
     @property
+    def voxel_bytes(self) -> int:
+        """Bytes per voxel, from the datatype (the header's bitpix has been checked against it)."""
+        return _DATATYPE_BITS[self.datatype] // 8
+
+    @property
     def expected_bytes(self) -> int:
-        return self.vox_offset + self.voxels * self.bitpix // 8
+        return self.vox_offset + self.voxels * self.voxel_bytes
 
 
 def _parse_nifti_header(raw: bytes, *, label: str) -> _NiftiHeader:
@@ -66,97 +103,163 @@ def _parse_nifti_header(raw: bytes, *, label: str) -> _NiftiHeader:
             datatype, bitpix = struct.unpack_from(endian + "2h", raw, 70)
             pixdim = struct.unpack_from(endian + "8f", raw, 76)
             vox_offset = struct.unpack_from(endian + "f", raw, 108)[0]
+            qform_code, sform_code = struct.unpack_from(endian + "2h", raw, 252)
+            quatern_offset = struct.unpack_from(endian + "6f", raw, 256)
+            srow = struct.unpack_from(endian + "12f", raw, 280)
             break
         if sizeof_hdr == 540 and len(raw) >= 540 and raw[4:12] == _NIFTI2_MAGIC:
             datatype, bitpix = struct.unpack_from(endian + "2h", raw, 12)
             ndim = struct.unpack_from(endian + "8q", raw, 16)
             pixdim = struct.unpack_from(endian + "8d", raw, 104)
             vox_offset = struct.unpack_from(endian + "q", raw, 168)[0]
+            qform_code, sform_code = struct.unpack_from(endian + "2i", raw, 344)
+            quatern_offset = struct.unpack_from(endian + "6d", raw, 352)
+            srow = struct.unpack_from(endian + "12d", raw, 400)
             break
     else:
         raise not_nifti
     rank = ndim[0]
-    if not 1 <= rank <= 7 or any(d < 1 for d in ndim[1 : rank + 1]) or bitpix <= 0 or bitpix % 8:
+    if not 1 <= rank <= 7 or any(d < 1 for d in ndim[1 : rank + 1]):
+        raise ImageValidationError("not-an-image", f"{label} has an invalid NIfTI header (dim {list(ndim)})")
+    if datatype not in _DATATYPE_BITS:
+        raise ImageValidationError("not-an-image", f"{label} has an unsupported NIfTI datatype {datatype}")
+    if bitpix != _DATATYPE_BITS[datatype]:
         raise ImageValidationError(
-            "not-an-image", f"{label} has an invalid NIfTI header (dim {ndim}, bitpix {bitpix})"
+            "not-an-image",
+            f"{label} has bitpix {bitpix}, but its NIfTI datatype {datatype} has {_DATATYPE_BITS[datatype]} bits",
         )
     if not math.isfinite(vox_offset) or vox_offset < 0:
         raise ImageValidationError("not-an-image", f"{label} has an invalid vox_offset, got {vox_offset}")
     return _NiftiHeader(
         dims=tuple(int(d) for d in ndim[1 : rank + 1]),
         datatype=int(datatype),
-        bitpix=int(bitpix),
         pixdim=tuple(float(p) for p in pixdim[1 : rank + 1]),
         vox_offset=int(vox_offset),
         endian=endian,
+        qform_code=int(qform_code),
+        sform_code=int(sform_code),
+        quatern=tuple(float(v) for v in quatern_offset[:3]),
+        qoffset=tuple(float(v) for v in quatern_offset[3:]),
+        srow=tuple(float(v) for v in srow),
     )
 
 
-def _open_nifti(path: Path) -> IO[bytes]:
-    return gzip.open(path, "rb") if path.name.lower().endswith(".gz") else path.open("rb")
+def _check_orientation(header: _NiftiHeader, *, label: str) -> None:
+    """Refuse a qform or sform (whichever the header declares) that is non-finite or degenerate.
 
-
-def _check_nifti_finite(path: Path, header: _NiftiHeader, *, label: str) -> None:
-    """Refuse NaN/Inf float voxels by scanning the file: ITK's reader silently turns NaN into 0."""
-    dtype = {16: "f4", 64: "f8"}.get(header.datatype)
-    if dtype is None:
-        return
-    dtype = np.dtype(header.endian + dtype)
-    remaining = header.voxels
-    with _open_nifti(path) as stream:
-        stream.seek(header.vox_offset)
-        while remaining:
-            count = min(remaining, _CHUNK // dtype.itemsize)
-            if not np.isfinite(np.frombuffer(stream.read(count * dtype.itemsize), dtype=dtype)).all():
-                raise ImageValidationError("non-finite-voxels", f"{label} holds NaN or infinite voxel values")
-            remaining -= count
-
-
-def _nifti_header_and_size(path: Path, *, label: str, limits: UploadLimits) -> tuple[bytes, int]:
-    """Return the first 540 bytes and the (decompressed) size of ``path``; refuse bad gzip or bombs.
-
-    A ``.nii.gz`` is decompressed in full while counting, so an empty, truncated or corrupt gzip
-    stream is refused here (``not-an-image``) and more than ``max_total_bytes`` is ``too-large``.
+    ITK silently substitutes a default orientation for such a form, so the image would land in
+    the wrong place: the qform needs finite values and b² + c² + d² ≤ 1 (a unit quaternion), the
+    sform a finite, non-singular 3x3 matrix.
     """
-    if not path.name.lower().endswith(".gz"):
-        with path.open("rb") as handle:
-            return handle.read(540), path.stat().st_size
-    head = b""
-    size = 0
+    if header.qform_code > 0:
+        if not all(math.isfinite(v) for v in (*header.quatern, *header.qoffset)):
+            raise ImageValidationError("bad-geometry", f"{label} has a non-finite qform (quaternion or offset)")
+        if sum(v * v for v in header.quatern) > 1 + _QUATERNION_TOLERANCE:
+            raise ImageValidationError("bad-geometry", f"{label} has a degenerate qform: b² + c² + d² exceeds 1")
+    if header.sform_code > 0:
+        if not all(math.isfinite(v) for v in header.srow):
+            raise ImageValidationError("bad-geometry", f"{label} has a non-finite sform")
+        matrix = np.reshape(header.srow, (3, 4))[:, :3]
+        norms = np.linalg.norm(matrix, axis=0)
+        if not norms.all() or abs(np.linalg.det(matrix)) <= 1e-6 * float(np.prod(norms)):
+            raise ImageValidationError("bad-geometry", f"{label} has a degenerate (singular) sform")
+
+
+def _check_finite_voxels(path: Path, header: _NiftiHeader, *, label: str) -> None:
+    """Refuse NaN/Inf float voxels by scanning the file: ITK's reader silently turns NaN into 0."""
+    code = _FLOAT_TYPES.get(header.datatype)
+    if code is None:
+        return
+    voxels = np.memmap(path, dtype=np.dtype(header.endian + code), mode="r", offset=header.vox_offset,
+                       shape=(header.voxels,))
+    step = _CHUNK // voxels.itemsize
+    for start in range(0, header.voxels, step):
+        if not np.isfinite(voxels[start : start + step]).all():
+            raise ImageValidationError("non-finite-voxels", f"{label} holds NaN or infinite voxel values")
+
+
+def _gzip_error(label: str, error: BaseException) -> ImageValidationError:
+    return ImageValidationError("not-an-image", f"{label} is not a complete gzip stream ({type(error).__name__})")
+
+
+def _head(path: Path, *, label: str) -> bytes:
+    """The first 540 bytes of the (decompressed) file: room for a NIfTI-1 or NIfTI-2 header."""
     try:
-        with _open_nifti(path) as stream:
-            while chunk := stream.read(_CHUNK):
-                if len(head) < 540:
-                    head += chunk[: 540 - len(head)]
-                size += len(chunk)
-                if size > limits.max_total_bytes:
-                    raise ImageValidationError(
-                        "too-large",
-                        f"{label} decompresses to more than {limits.max_total_bytes} bytes",
-                    )
+        with gzip.open(path, "rb") if _is_gzip(path) else path.open("rb") as stream:
+            return stream.read(540)
     except (EOFError, OSError, zlib.error) as error:  # gzip.BadGzipFile is an OSError
+        raise _gzip_error(label, error) from error
+
+
+def _is_gzip(path: Path) -> bool:
+    return path.name.lower().endswith(".gz")
+
+
+def _decompress(path: Path, *, needed: int, workdir: Path, label: str, limits: UploadLimits) -> Path:
+    """Decompress the first ``needed`` bytes of a ``.nii.gz`` once, into ``workdir``; return the plain file.
+
+    The header has already bounded ``needed`` (``max_voxels``, ``max_total_bytes``). Expanding
+    more than ``max_zip_ratio`` times the compressed size beyond ``ratio_exempt_bytes`` is
+    ``decompression-bomb``; an empty, truncated or corrupt stream ends short (the caller's size
+    check) or is ``not-an-image``.
+    """
+    ratio_limit = max(limits.max_zip_ratio * path.stat().st_size, limits.ratio_exempt_bytes)
+    if needed > ratio_limit:
         raise ImageValidationError(
-            "not-an-image", f"{label} is not a complete gzip stream ({error})"
-        ) from error
-    return head, size
+            "decompression-bomb",
+            f"{label} declares {needed} bytes, more than {limits.max_zip_ratio:g} times its compressed size",
+        )
+    workdir.mkdir(parents=True, exist_ok=True)
+    target = workdir / "decompressed.nii"
+    try:
+        with gzip.open(path, "rb") as stream, target.open("xb") as sink:
+            remaining = needed
+            while remaining and (chunk := stream.read(min(_CHUNK, remaining))):
+                sink.write(chunk)
+                remaining -= len(chunk)
+    except (EOFError, OSError, zlib.error) as error:
+        target.unlink(missing_ok=True)
+        raise _gzip_error(label, error) from error
+    except BaseException:
+        target.unlink(missing_ok=True)
+        raise
+    return target
 
 
-def read_nifti(path: Path, *, label: str, limits: UploadLimits) -> Ingested:
+def read_nifti(path: Path, *, label: str, workdir: Path, limits: UploadLimits) -> Ingested:
     """Read one NIfTI file, refusing what ITK would read silently wrong.
 
-    ITK zero-fills truncated voxel data, replaces zero/negative/NaN pixdim and turns NaN voxels
-    into 0, so the header, the byte count and float voxels are checked here before ITK reads.
+    ITK zero-fills truncated voxel data, sizes the data from the datatype whatever bitpix says,
+    replaces zero/negative/NaN pixdim and non-finite or degenerate qform/sform, and turns NaN
+    voxels into 0, so the header, the byte count and float voxels are checked here before ITK
+    reads (and allocates). A ``.nii.gz`` is decompressed once — only as many bytes as its checked
+    header declares — into ``workdir``, and that copy is removed again.
     """
-    head, size = _nifti_header_and_size(path, label=label, limits=limits)
-    header = _parse_nifti_header(head, label=label)
+    header = _parse_nifti_header(_head(path, label=label), label=label)
+    _check_header(header, label=label, limits=limits)
+    plain = path
+    if _is_gzip(path):
+        plain = _decompress(path, needed=header.expected_bytes, workdir=workdir, label=label, limits=limits)
+    try:
+        size = plain.stat().st_size
+        if size < header.expected_bytes:
+            raise ImageValidationError(
+                "not-an-image", f"{label} is truncated: {size} bytes, the header needs {header.expected_bytes}"
+            )
+        _check_finite_voxels(plain, header, label=label)
+        return _read_with_itk(plain, label=label)
+    finally:
+        if plain != path:
+            plain.unlink(missing_ok=True)
+
+
+def _check_header(header: _NiftiHeader, *, label: str, limits: UploadLimits) -> None:
+    """Everything the header alone decides: size limits, dimensions, spacing, orientation."""
     if header.voxels > limits.max_voxels:
+        raise ImageValidationError("too-large", f"{label} holds {header.voxels} voxels, more than {limits.max_voxels}")
+    if header.expected_bytes > limits.max_total_bytes:
         raise ImageValidationError(
-            "too-large", f"{label} holds {header.voxels} voxels, more than {limits.max_voxels}"
-        )
-    if size < header.expected_bytes:
-        raise ImageValidationError(
-            "not-an-image",
-            f"{label} is truncated: {size} bytes, the header needs {header.expected_bytes}",
+            "too-large", f"{label} declares {header.expected_bytes} bytes, more than {limits.max_total_bytes}"
         )
     if len(header.dims) < 2 or header.datatype in _NIFTI_VECTOR_TYPES or any(d > 1 for d in header.dims[3:]):
         raise ImageValidationError(
@@ -169,7 +272,10 @@ def read_nifti(path: Path, *, label: str, limits: UploadLimits) -> Ingested:
     spatial = header.pixdim[: 3 if len(header.dims) >= 3 and header.dims[2] > 1 else 2]
     if not all(math.isfinite(p) and p > 0 for p in spatial):
         raise ImageValidationError("bad-spacing", f"{label} has voxel spacing {spatial}; it must be positive")
-    _check_nifti_finite(path, header, label=label)
+    _check_orientation(header, label=label)
+
+
+def _read_with_itk(path: Path, *, label: str) -> Ingested:
     reader = sitk.ImageFileReader()
     reader.SetImageIO("NiftiImageIO")
     reader.SetFileName(str(path))
@@ -179,9 +285,7 @@ def read_nifti(path: Path, *, label: str, limits: UploadLimits) -> Ingested:
         image = reader.Execute()
     except RuntimeError as error:
         reason = str(error).replace(str(path), label).strip().splitlines()[-1][:300]
-        raise ImageValidationError(
-            "not-an-image", f"{label} could not be read as NIfTI: {reason}"
-        ) from error
+        raise ImageValidationError("not-an-image", f"{label} could not be read as NIfTI: {reason}") from error
     if image.GetNumberOfComponentsPerPixel() != 1 or image.GetDimension() > 3:
         raise ImageValidationError(
             "unsupported-dimension", f"{label} must be a 2D or 3D scalar image, got {image.GetPixelIDTypeAsString()}"
@@ -220,7 +324,7 @@ def _as_float32_if_float(image: sitk.Image, *, label: str) -> sitk.Image:
         return image
     if image.GetPixelID() == sitk.sitkFloat64:
         image = sitk.Cast(image, sitk.sitkFloat32)
-    if not np.isfinite(sitk.GetArrayViewFromImage(image)).all():
+    if not all_finite(sitk.GetArrayViewFromImage(image)):
         raise ImageValidationError("non-finite-voxels", f"{label} holds NaN or infinite voxel values")
     return image
 
