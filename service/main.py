@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from contextlib import asynccontextmanager
 
@@ -53,7 +54,7 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
             reaper.start()
         scp = None
         if settings.dicom_port is not None:
-            scp = StorageSCP(settings, app.state.sessionmaker, app.state.store)
+            scp = StorageSCP(settings, app.state.sessionmaker, app.state.store, asyncio.get_running_loop())
             scp.start()
         app.state.dicom_scp = scp
         try:

@@ -102,8 +102,12 @@ def _move(source: Path, target: Path) -> None:
 class StorageSCP:
     """The SCP and its sweeper thread; :meth:`start` binds, :meth:`stop` shuts both down."""
 
-    def __init__(self, settings: Settings, sessions: sessionmaker[Session], store: ArtifactStore) -> None:
+    def __init__(
+        self, settings: Settings, sessions: sessionmaker[Session], store: ArtifactStore, loop: asyncio.AbstractEventLoop
+    ) -> None:
+        """``loop`` is the API's event loop: series are stored on it, through the upload path's ingest slots."""
         self.settings = settings
+        self.loop = loop
         self.sessions = sessions
         self.store = store
         self.peers = settings.dicom_peer_tenants
@@ -164,17 +168,16 @@ class StorageSCP:
             instance = check_instance(
                 path, settings=self.settings, workdir=scratch, sop_class_uid=str(event.request.AffectedSOPClassUID)
             )
+            self._keep(instance, tenant=tenant, calling=calling)
         except InstanceRejected as exc:
             log.info("refused an instance from %s: %s (%s)", calling, exc.detail, exc.code)
             status = STATUS_MISMATCH if exc.code == "sop-class-mismatch" else STATUS_CANNOT_UNDERSTAND
             return _failure(status, exc.detail)
-        finally:
-            shutil.rmtree(scratch, ignore_errors=True)
-        try:
-            self._keep(instance, tenant=tenant, calling=calling)
         except OSError as exc:
             log.exception("could not keep an instance from %s", calling)
             return _failure(STATUS_OUT_OF_RESOURCES, f"could not store the instance: {exc.strerror}")
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
         return 0x0000
 
     def _keep(self, instance: Instance, *, tenant: str, calling: str) -> None:
@@ -242,16 +245,15 @@ class StorageSCP:
         status, image_id, error = "failed", None, None
         with self.sessions() as session:
             try:
-                image = asyncio.run(
-                    store_series(
-                        files,
-                        folder=folder / "upload",
-                        tenant=row.tenant,
-                        settings=self.settings,
-                        store=self.store,
-                        session=session,
-                    )
+                stored = store_series(
+                    files,
+                    folder=folder / "upload",
+                    tenant=row.tenant,
+                    settings=self.settings,
+                    store=self.store,
+                    session=session,
                 )
+                image = asyncio.run_coroutine_threadsafe(stored, self.loop).result()
                 status, image_id = "stored", image.id
             except ProblemError as exc:
                 error = exc.body["detail"]

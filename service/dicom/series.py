@@ -4,8 +4,8 @@ Two steps, for the storage SCP and STOW-RS alike:
 
 - :func:`check_instance` — one received file on its own: readable DICOM, Study/Series/SOP Instance
   UIDs present, its SOP class the one it was sent as, and the upload validation passed on the file
-  alone (pixel module, decodable pixel data, geometry). A refused instance raises
-  :class:`InstanceRejected`; the caller deletes the file.
+  alone (pixel module, decodable pixel data, geometry) in the upload's disposable child process. A
+  refused instance raises :class:`InstanceRejected`; nothing of it is kept.
 - :func:`store_series` — the files of one series through ``service.uploads.ingest_upload`` (the
   upload path itself: series-level checks, canonical image, DICOM originals kept) and one image row
   of the tenant. On any failure nothing is kept.
@@ -27,8 +27,10 @@ from service.config import Settings
 from service.store import images as image_rows
 from service.store.artifacts import ArtifactStore, sha256_file
 from service.store.models import Image
-from service.uploads import StagedUpload, ingest_upload
-from worker.imaging.io import ImageValidationError, UploadLimits, ingest, meta_to_json
+from service.uploads import INGEST_BASE_TIMEOUT_S, INGEST_BYTES_PER_S, StagedUpload, ingest_upload
+from worker.imaging.errors import ImageValidationError, UploadLimits
+from worker.imaging.meta import meta_to_json
+from worker.imaging.sandbox import ingest_isolated
 
 _UID = re.compile(r"[0-9]+(\.[0-9]+)*")
 
@@ -56,19 +58,30 @@ class Instance:
     size: int
 
 
-def validate(paths: list[Path], *, workdir: Path, settings: Settings) -> None:
-    """The upload validation on ``paths`` (raises ``ImageValidationError``); scratch files go in ``workdir``."""
+def validate(paths: list[Path], *, workdir: Path, settings: Settings) -> Path:
+    """The upload validation on ``paths``, in the upload's disposable child process (raises ``ImageValidationError``).
+
+    The files are moved into ``workdir/prepared/dicom/NNNNN.dcm`` (slice order) beside the canonical
+    ``image.mha``; returns ``workdir/prepared``.
+    """
     limits = UploadLimits(
         max_files=settings.max_upload_files,
         max_total_bytes=settings.max_upload_bytes,
         max_zip_ratio=settings.max_zip_ratio,
         max_voxels=settings.max_voxels,
     )
-    ingest(paths, workdir=workdir, limits=limits)
+    timeout_s = INGEST_BASE_TIMEOUT_S + sum(p.stat().st_size for p in paths) / INGEST_BYTES_PER_S
+    prepared = workdir / "prepared"
+    ingest_isolated(paths, dest=prepared, workdir=workdir / "extracted", limits=limits, timeout_s=timeout_s)
+    return prepared
 
 
 def check_instance(path: Path, *, settings: Settings, workdir: Path, sop_class_uid: str | None = None) -> Instance:
-    """Check one received file (see the module docstring); ``sop_class_uid`` is the class it was sent as, if known."""
+    """Check one received file (see the module docstring); ``sop_class_uid`` is the class it was sent as, if known.
+
+    The checked file is moved into ``workdir`` (a fresh folder the caller removes); the returned
+    ``Instance.path`` is where it now is.
+    """
     try:
         header = pydicom.dcmread(path, stop_before_pixels=True)
     except (InvalidDicomError, OSError, ValueError, EOFError) as exc:
@@ -87,18 +100,18 @@ def check_instance(path: Path, *, settings: Settings, workdir: Path, sop_class_u
         )
     workdir.mkdir(parents=True, exist_ok=True)
     try:
-        validate([path], workdir=workdir, settings=settings)
+        checked = validate([path], workdir=workdir, settings=settings) / "dicom" / "00000.dcm"
     except ImageValidationError as exc:
         raise InstanceRejected(exc.code, exc.detail) from exc
     return Instance(
-        path=path,
+        path=checked,
         sop_class_uid=uids["SOPClassUID"],
         sop_instance_uid=uids["SOPInstanceUID"],
         study_instance_uid=uids["StudyInstanceUID"],
         series_instance_uid=uids["SeriesInstanceUID"],
         modality=str(header.get("Modality", "") or ""),
         study_description=str(header.get("StudyDescription", "") or ""),
-        size=path.stat().st_size,
+        size=checked.stat().st_size,
     )
 
 
