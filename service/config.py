@@ -9,10 +9,86 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 EMBEDDED_BROKER = "embedded"
+
+
+# --- DICOM and PACS: the shapes of REGISTRAR_PACS_NODES and REGISTRAR_ROUTES -------------------------------------
+class PacsNode(BaseModel):
+    """A PACS the service talks to: DICOMweb (``dicomweb_url``, preferred) and/or DIMSE (``ae_title``, ``host``,
+    ``port``); usable only by the ``tenants`` it lists."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=64)
+    tenants: list[str] = Field(min_length=1)
+    dicomweb_url: str | None = None
+    ae_title: str | None = Field(default=None, min_length=1, max_length=16)
+    host: str | None = None
+    port: int | None = Field(default=None, ge=1, le=65535)
+
+    @model_validator(mode="after")
+    def _reachable(self) -> PacsNode:
+        dimse = (self.ae_title, self.host, self.port)
+        if any(dimse) and not all(dimse):
+            msg = f"PACS node {self.name!r}: DIMSE needs ae_title, host and port together"
+            raise ValueError(msg)
+        if not self.dicomweb_url and not all(dimse):
+            msg = f"PACS node {self.name!r} needs dicomweb_url or ae_title/host/port"
+            raise ValueError(msg)
+        if self.dicomweb_url and not self.dicomweb_url.startswith(("http://", "https://")):
+            msg = f"PACS node {self.name!r}: dicomweb_url must be an http(s) URL"
+            raise ValueError(msg)
+        return self
+
+
+class RouteMatch(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    modalities: list[str] = Field(min_length=1)
+    calling_ae: str | None = None
+    study_description_regex: str | None = None
+
+
+class RouteRule(BaseModel):
+    """An automatic job: when a received study is stable and matches, one job per (rule, study)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=64)
+    tenant: str = Field(min_length=1)
+    match: RouteMatch
+    pipeline: str
+    params: dict[str, Any] = Field(default_factory=dict)
+    export: list[str] | None = None
+    callback_url: str | None = None
+
+
+def _json_list(value: str, model: type[BaseModel], variable: str) -> list[Any]:
+    """Parse inline JSON (starting with ``[``) or the JSON file ``value`` names into a list of ``model``."""
+    text = value.strip()
+    if not text:
+        return []
+    if not text.startswith("["):
+        try:
+            text = Path(text).read_text()
+        except OSError as exc:
+            msg = f"{variable}: cannot read {value!r} ({exc.strerror})"
+            raise ValueError(msg) from exc
+    try:
+        items = TypeAdapter(list[model]).validate_json(text)
+    except ValidationError as exc:
+        reasons = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+        msg = f"{variable} is not a valid list: {reasons}"
+        raise ValueError(msg) from None
+    names = [item.name for item in items]
+    if len(set(names)) != len(names):
+        msg = f"{variable}: names must be unique, got {names}"
+        raise ValueError(msg)
+    return items
+# --- end of DICOM and PACS shapes --------------------------------------------------------------------------------
 
 
 class Settings(BaseSettings):
@@ -71,6 +147,22 @@ class Settings(BaseSettings):
             peers[ae.strip()] = tenant.strip()
         return peers
 
+    pacs_nodes: str = ""  # inline JSON or a path to a JSON file: [{name, tenants, dicomweb_url?, ae_title?, host?, port?}]
+    routes: str = ""  # inline JSON or a path: [{name, tenant, match: {modalities, calling_ae?, study_description_regex?},
+    #                   pipeline, params, export?, callback_url?}]
+
+    @cached_property
+    def pacs_node_list(self) -> list[PacsNode]:
+        return _json_list(self.pacs_nodes, PacsNode, "REGISTRAR_PACS_NODES")
+
+    @cached_property
+    def route_list(self) -> list[RouteRule]:
+        return _json_list(self.routes, RouteRule, "REGISTRAR_ROUTES")
+
+    def pacs_node(self, name: str, tenant: str) -> PacsNode | None:
+        """The node ``name`` if ``tenant`` may use it (else ``None``: unknown and forbidden look the same)."""
+        return next((n for n in self.pacs_node_list if n.name == name and tenant in n.tenants), None)
+
     # --- end of DICOM and PACS ----------------------------------------------------------------------------------
 
     dev_key: str = Field(default_factory=lambda: secrets.token_urlsafe(24), exclude=True)
@@ -83,6 +175,7 @@ class Settings(BaseSettings):
         if not self.dev and not self.secret_key:
             msg = "REGISTRAR_SECRET_KEY must be set outside development mode (it signs job callbacks)"
             raise ValueError(msg)
+        _ = self.pacs_node_list, self.route_list  # refuse malformed PACS nodes and routes at start
         if self.dicom_port is not None and not self.dicom_peer_tenants:
             msg = "REGISTRAR_DICOM_PORT is set but REGISTRAR_DICOM_PEERS lists no calling AE titles (AE:tenant,…)"
             raise ValueError(msg)

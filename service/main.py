@@ -9,7 +9,7 @@ from contextlib import asynccontextmanager
 import anyio.to_thread
 from fastapi import FastAPI
 
-from service.api.routes import dicomweb, health, images, jobs
+from service.api.routes import dicomweb, health, images, jobs, pacs
 from service.auth import KeyRing
 from service.config import Settings
 from service.dicom.scp import StorageSCP
@@ -73,5 +73,6 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
     app.include_router(images.router)
     app.include_router(jobs.router)
     app.include_router(dicomweb.router)
+    app.include_router(pacs.router)
     app.include_router(health.router)
     return app

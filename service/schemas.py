@@ -61,6 +61,22 @@ class ImagesPublic(BaseModel):
     next_cursor: str | None = None
 
 
+class PacsNodePublic(BaseModel):
+    """A PACS node the caller may use; ``status`` ∈ online, degraded (some probes failed), offline."""
+
+    name: str
+    dicomweb_url: str | None = None
+    ae_title: str | None = None
+    host: str | None = None
+    port: int | None = None
+    status: Literal["online", "degraded", "offline"]
+    checks: list[str] = Field(default_factory=list, description="each probe's outcome (QIDO-RS, C-ECHO)")
+
+
+class PacsNodesPublic(BaseModel):
+    data: list[PacsNodePublic]
+
+
 class JobCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
