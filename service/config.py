@@ -147,6 +147,7 @@ class Settings(BaseSettings):
             peers[ae.strip()] = tenant.strip()
         return peers
 
+    pacs_timeout_s: float = 120.0  # one STOW-RS request or C-STORE association to a PACS node
     pacs_nodes: str = ""  # inline JSON or a path to a JSON file: [{name, tenants, dicomweb_url?, ae_title?, host?, port?}]
     routes: str = ""  # inline JSON or a path: [{name, tenant, match: {modalities, calling_ae?, study_description_regex?},
     #                   pipeline, params, export?, callback_url?}]

@@ -12,6 +12,7 @@ from fastapi import FastAPI
 from service.api.routes import dicomweb, health, images, jobs, pacs
 from service.auth import KeyRing
 from service.config import Settings
+from service.dicom.routing import route_received
 from service.dicom.scp import StorageSCP
 from service.problems import install_handlers
 from service.reaper import Reaper
@@ -54,7 +55,8 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
             reaper.start()
         scp = None
         if settings.dicom_port is not None:
-            scp = StorageSCP(settings, app.state.sessionmaker, app.state.store, asyncio.get_running_loop())
+            scp = StorageSCP(settings, app.state.sessionmaker, app.state.store, asyncio.get_running_loop(),
+                             on_study_stable=lambda tenant, study, ae: route_received(app.state, tenant, study, ae))
             scp.start()
         app.state.dicom_scp = scp
         try:

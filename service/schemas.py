@@ -88,6 +88,27 @@ class JobCreate(BaseModel):
     callback_url: str | None = Field(
         default=None, description="POSTed the job record, HMAC-signed, on each final status (host must be allowed)"
     )
+    export: list[str] | None = Field(
+        default=None, description="PACS nodes (GET /v1/pacs) the job's DICOM outputs are sent to after success"
+    )
+
+
+class ExportRecord(BaseModel):
+    """The job's DICOM outputs sent to one PACS node (STOW-RS or C-STORE), retried with backoff."""
+
+    node: str
+    status: Literal["pending", "sending", "sent", "retrying", "failed"]
+    attempts: int
+    sop_instance_uids: list[str] = Field(default_factory=list, description="instances the node stored")
+    error: str | None = None
+
+
+class ExportRequest(BaseModel):
+    """``POST /v1/jobs/{id}/export``: send again to ``nodes`` (default: the job's failed exports)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    nodes: list[str] | None = None
 
 
 class JobProgress(BaseModel):
@@ -123,6 +144,10 @@ class JobPublic(BaseModel):
     error: Problem | None = None
     callback_url: str | None = None
     deliveries: list[DeliveryPublic] = Field(default_factory=list)
+    export: list[str] | None = None
+    exports: list[ExportRecord] = Field(default_factory=list)
+    route: str | None = Field(default=None, description="the routing rule that created the job")
+    study_instance_uid: str | None = Field(default=None, description="the study a routed job ran on")
 
     @field_serializer("created_at", "started_at", "finished_at")
     def _ts(self, value: datetime | None) -> str | None:
@@ -181,4 +206,12 @@ def job_public(job: Any, deliveries: Any = ()) -> JobPublic:
                            delivered=d.delivered, sent_at=d.sent_at)
             for d in deliveries
         ],
+        export=job.export,
+        exports=[
+            ExportRecord(node=e.node, status=e.status, attempts=e.attempts, sop_instance_uids=e.sop_instance_uids,
+                         error=e.error)
+            for e in job.export_rows
+        ],
+        route=job.route,
+        study_instance_uid=job.study_instance_uid,
     )

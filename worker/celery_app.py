@@ -22,7 +22,7 @@ def make_celery(settings: Settings) -> Celery:
     app = Celery("registrar", set_as_current=True)
     app.conf.update(settings.celery_config())
     app.conf.registrar_settings = settings
-    app.conf.imports = ("worker.tasks",)
+    app.conf.imports = ("worker.tasks", "worker.pacs")
     return app
 
 

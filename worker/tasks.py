@@ -25,6 +25,7 @@ from service.store import jobs as job_rows
 from service.store.db import session_scope
 from service.store.models import ArtifactRow, Image, JobInput, utcnow
 from worker.context import WorkerContext, context
+from worker.pacs import export_results
 
 log = logging.getLogger("registrar.worker")
 
@@ -108,6 +109,7 @@ def run_job(**payload: Any) -> None:
             log.info("job %s not claimable (taken, finished, cancelled or out of attempts); message dropped", job_id)
             return
         pipeline, inputs_json, params_json, attempt = job.pipeline, job.inputs, job.params, job.attempts
+        export = bool(job.export)
     log.info("job %s attempt %d: %s", job_id, attempt, pipeline)
     beat = _Heartbeat(ctx, job_id)
     beat.start()
@@ -137,6 +139,8 @@ def run_job(**payload: Any) -> None:
         result = {**outcome.summary, "artifacts": [f.name for f in stored]}
         finished = _finish(ctx, job_id, status="succeeded", result=result, log=console.getvalue()[-200_000:],
                            stage_seconds=progress.stage_seconds)
+        if finished and export:
+            export_results.delay(job_id=job_id)
     except Cancelled:
         finished = _finish(ctx, job_id, status="cancelled", log=console.getvalue()[-200_000:])
     except PipelineError as exc:

@@ -24,6 +24,7 @@ import shutil
 import socket
 import threading
 import uuid
+from collections.abc import Callable
 from datetime import timedelta
 from pathlib import Path
 
@@ -103,11 +104,21 @@ class StorageSCP:
     """The SCP and its sweeper thread; :meth:`start` binds, :meth:`stop` shuts both down."""
 
     def __init__(
-        self, settings: Settings, sessions: sessionmaker[Session], store: ArtifactStore, loop: asyncio.AbstractEventLoop
+        self,
+        settings: Settings,
+        sessions: sessionmaker[Session],
+        store: ArtifactStore,
+        loop: asyncio.AbstractEventLoop,
+        on_study_stable: Callable[[str, str, str], None] | None = None,
     ) -> None:
-        """``loop`` is the API's event loop: series are stored on it, through the upload path's ingest slots."""
+        """``loop`` is the API's event loop: series are stored on it, through the upload path's ingest slots.
+
+        ``on_study_stable(tenant, study_instance_uid, calling_ae)`` is called once a stored series leaves
+        its study with nothing still being received (the routing rules run there).
+        """
         self.settings = settings
         self.loop = loop
+        self.on_study_stable = on_study_stable
         self.sessions = sessions
         self.store = store
         self.peers = settings.dicom_peer_tenants
@@ -224,7 +235,10 @@ class StorageSCP:
                 log.exception("DICOM sweep failed; the next pass tries again")
 
     def sweep(self) -> list[ReceivedSeries]:
-        """Store every series stable for ``dicom_stable_s``; returns their rows (``stored`` or ``failed``)."""
+        """Store every series stable for ``dicom_stable_s``; returns their rows (``stored`` or ``failed``).
+
+        A study with nothing left receiving or storing is then handed to ``on_study_stable``.
+        """
         cutoff = utcnow() - timedelta(seconds=self.settings.dicom_stable_s)
         with self._lock, self.sessions() as session:
             rows = list(
@@ -237,7 +251,21 @@ class StorageSCP:
             for row in rows:
                 row.status = "storing"  # later instances of the series start a new row
             session.commit()
-        return [self._store(row) for row in rows]
+        done = [self._store(row) for row in rows]
+        studies = {(r.tenant, r.study_instance_uid, r.calling_ae) for r in done if r.status == "stored"}
+        for tenant, study, calling_ae in sorted(studies):
+            if self.on_study_stable is not None and not self._receiving(tenant, study):
+                self.on_study_stable(tenant, study, calling_ae)
+        return done
+
+    def _receiving(self, tenant: str, study: str) -> bool:
+        with self.sessions() as session:
+            query = select(ReceivedSeries.id).where(
+                ReceivedSeries.tenant == tenant,
+                ReceivedSeries.study_instance_uid == study,
+                ReceivedSeries.status.in_(("receiving", "storing")),
+            )
+            return session.scalar(query.limit(1)) is not None
 
     def _store(self, row: ReceivedSeries) -> ReceivedSeries:
         folder = self.root / row.id

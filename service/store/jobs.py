@@ -37,6 +37,9 @@ class NewJob:
     idempotency_key: str | None
     request_hash: str
     max_attempts: int
+    export: list[str] | None = None
+    route: str | None = None
+    study_instance_uid: str | None = None
 
 
 def create(session: Session, job_id: str, new: NewJob) -> tuple[Job, bool]:
@@ -61,6 +64,9 @@ def create(session: Session, job_id: str, new: NewJob) -> tuple[Job, bool]:
         idempotency_key=new.idempotency_key,
         request_hash=new.request_hash,
         max_attempts=new.max_attempts,
+        export=new.export,
+        route=new.route,
+        study_instance_uid=new.study_instance_uid,
         created_at=now,
         enqueued_at=now,
         updated_at=now,

@@ -6,7 +6,7 @@ from datetime import datetime, timezone
 from typing import Any
 
 from sqlalchemy import JSON, BigInteger, Boolean, DateTime, Float, ForeignKey, Index, Integer, String, Text, UniqueConstraint
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 
 def utcnow() -> datetime:
@@ -66,6 +66,11 @@ class Job(Base):
     heartbeat_at: Mapped[datetime | None]
     finished_at: Mapped[datetime | None]
     updated_at: Mapped[datetime] = mapped_column(default=utcnow)
+    # PACS: the nodes its DICOM outputs go to, the routing rule that made it and the study it ran on
+    export: Mapped[list[Any] | None] = mapped_column(JSON)
+    route: Mapped[str | None] = mapped_column(String(64))
+    study_instance_uid: Mapped[str | None] = mapped_column(String(64), index=True)
+    export_rows: Mapped[list[ExportRow]] = relationship(lazy="selectin", order_by="ExportRow.node", viewonly=True)
 
 
 class JobInput(Base):
@@ -131,3 +136,18 @@ class ReceivedSeries(Base):
     error: Mapped[str | None] = mapped_column(Text)
     first_received_at: Mapped[datetime] = mapped_column(default=utcnow)
     last_received_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class ExportRow(Base):
+    """One job's DICOM outputs sent to one PACS node: ``status`` ``pending``, ``sending``, ``sent``, ``retrying``
+    (a later attempt is scheduled) or ``failed`` (attempts exhausted); ``sop_instance_uids`` the node stored."""
+
+    __tablename__ = "exports"
+
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
+    node: Mapped[str] = mapped_column(String(64), primary_key=True)
+    status: Mapped[str] = mapped_column(String(16), default="pending")
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    sop_instance_uids: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    error: Mapped[str | None] = mapped_column(Text)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow)

@@ -7,6 +7,7 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
+from service.dicom.routing import route_received
 from service.dicom.stow import DICOM_JSON, receive_instances, remove, store_instances, stow_response
 from service.schemas import Problem
 
@@ -48,6 +49,8 @@ async def _stow(
         )
     finally:
         await run_in_threadpool(remove, folder)
+    for study in sorted(outcome.studies):  # the series of one request are complete: its studies are stable
+        await run_in_threadpool(route_received, request.app.state, tenant, study, None)
     status, body = stow_response(outcome)
     return JSONResponse(body, status_code=status, media_type=DICOM_JSON)
 

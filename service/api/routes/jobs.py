@@ -22,6 +22,7 @@ from service.schemas import (
     ArtifactPublic,
     ArtifactsPublic,
     CallbackSecretPublic,
+    ExportRequest,
     JobCreate,
     JobPublic,
     JobsPublic,
@@ -29,6 +30,7 @@ from service.schemas import (
     Problem,
     job_public,
 )
+from service.store import exports as export_rows
 from service.store import images as image_rows
 from service.store import jobs as job_rows
 from service.store.models import ArtifactRow, Job
@@ -115,22 +117,34 @@ def _validate_params(body: JobCreate) -> dict[str, Any]:
     return params.model_dump(mode="json", exclude_unset=True)
 
 
-@router.post("/jobs", status_code=202, response_model=JobPublic, responses=PROBLEMS, operation_id="create_job")
-def create_job(
+def _check_export(nodes: list[str] | None, settings: Settings, tenant: str) -> None:
+    """Every export node must be one the tenant may use (an unknown and a forbidden node answer alike)."""
+    for index, name in enumerate(nodes or []):
+        if settings.pacs_node(name, tenant) is None:
+            raise _invalid(f"export[{index}]", f"no PACS node {name!r} (see GET /v1/pacs)", "unknown-pacs-node")
+
+
+def submit(
     body: JobCreate,
-    request: Request,
-    response: Response,
-    tenant: TenantDep,
-    session: SessionDep,
-    settings: SettingsDep,
-    idempotency_key: Annotated[str | None, Header(max_length=255)] = None,
-) -> JobPublic:
-    """Queue a registration job. The same ``Idempotency-Key`` with the same body returns the same job."""
+    *,
+    session,
+    settings: Settings,
+    tenant: str,
+    enqueue,
+    idempotency_key: str | None = None,
+    route: str | None = None,
+    study_instance_uid: str | None = None,
+) -> Job:
+    """Validate ``body`` and queue the job (a ``POST /v1/jobs``, or a routing rule's job); returns its row.
+
+    The same ``idempotency_key`` with the same body returns the first job; ``enqueue(job_id)`` sends it.
+    """
     inputs, links = _resolve_inputs(body, session, tenant)
     params = _validate_params(body)
     _check_view_geometry(body, session, tenant)
     if body.callback_url is not None:
         _check_callback(body.callback_url, settings)
+    _check_export(body.export, settings, tenant)
     canonical = json.dumps(body.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
     new = job_rows.NewJob(
         tenant=tenant,
@@ -142,18 +156,62 @@ def create_job(
         idempotency_key=idempotency_key,
         request_hash=hashlib.sha256(canonical.encode()).hexdigest(),
         max_attempts=settings.job_max_attempts,
+        export=body.export,
+        route=route,
+        study_instance_uid=study_instance_uid,
     )
     try:
         job, created = job_rows.create(session, str(uuid.uuid4()), new)
+        if created and body.export:
+            export_rows.request(session, job.id, list(dict.fromkeys(body.export)))
         session.commit()
     except job_rows.IdempotencyConflict as exc:
         raise ProblemError(409, "idempotency-conflict", "this Idempotency-Key was used with a different request") from exc
     if created:
         try:
-            request.app.state.enqueue(job.id)
+            enqueue(job.id)
         except Exception:  # noqa: BLE001 - the job stays queued; the reaper enqueues it again
             log.exception("could not enqueue job %s; the reaper will retry", job.id)
+    return job
+
+
+@router.post("/jobs", status_code=202, response_model=JobPublic, responses=PROBLEMS, operation_id="create_job")
+def create_job(
+    body: JobCreate,
+    request: Request,
+    response: Response,
+    tenant: TenantDep,
+    session: SessionDep,
+    settings: SettingsDep,
+    idempotency_key: Annotated[str | None, Header(max_length=255)] = None,
+) -> JobPublic:
+    """Queue a registration job. The same ``Idempotency-Key`` with the same body returns the same job."""
+    job = submit(body, session=session, settings=settings, tenant=tenant, enqueue=request.app.state.enqueue,
+                 idempotency_key=idempotency_key)
     response.headers["Location"] = f"/v1/jobs/{job.id}"
+    return job_public(job, job_rows.deliveries(session, job.id))
+
+
+@router.post("/jobs/{job_id}/export", status_code=202, response_model=JobPublic, responses=PROBLEMS,
+             operation_id="export_job")
+def export_job(job_id: str, body: ExportRequest, request: Request, tenant: TenantDep, session: SessionDep,
+               settings: SettingsDep) -> JobPublic:
+    """Send a succeeded job's DICOM outputs again: to ``nodes``, or by default to its failed exports."""
+    job = _owned(session, tenant, job_id)
+    if job.status != "succeeded":
+        raise ProblemError(409, "job-not-succeeded", f"job {job_id} is {job.status}; only a succeeded job exports")
+    if body.nodes is None:
+        nodes = [row.node for row in job.export_rows if row.status == "failed"]
+    else:
+        _check_export(body.nodes, settings, tenant)
+        nodes = list(dict.fromkeys(body.nodes))
+    if not nodes:
+        raise ProblemError(409, "nothing-to-export", f"job {job_id} has no failed export; name nodes to send to")
+    export_rows.request(session, job.id, nodes)
+    session.commit()
+    request.app.state.celery.send_task("registrar.export_results", kwargs={"job_id": job.id, "nodes": nodes},
+                                       queue="registrar")
+    session.refresh(job)
     return job_public(job, job_rows.deliveries(session, job.id))
 
 

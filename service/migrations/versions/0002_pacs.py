@@ -1,4 +1,5 @@
-"""PACS integration: images carry their StudyInstanceUID, images listed newest first; series received over DIMSE
+"""PACS integration: images carry their StudyInstanceUID, images listed newest first; series received over DIMSE;
+jobs' export nodes, route and study; export records
 
 Revision ID: 0002_pacs
 Revises: 0001
@@ -40,7 +41,32 @@ def upgrade() -> None:
         batch_op.create_index(batch_op.f("ix_received_series_study_instance_uid"), ["study_instance_uid"], unique=False)
 
 
+    with op.batch_alter_table("jobs", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("export", sa.JSON(), nullable=True))
+        batch_op.add_column(sa.Column("route", sa.String(length=64), nullable=True))
+        batch_op.add_column(sa.Column("study_instance_uid", sa.String(length=64), nullable=True))
+        batch_op.create_index(batch_op.f("ix_jobs_study_instance_uid"), ["study_instance_uid"], unique=False)
+    op.create_table(
+        "exports",
+        sa.Column("job_id", sa.String(length=36), nullable=False),
+        sa.Column("node", sa.String(length=64), nullable=False),
+        sa.Column("status", sa.String(length=16), nullable=False),
+        sa.Column("attempts", sa.Integer(), nullable=False),
+        sa.Column("sop_instance_uids", sa.JSON(), nullable=False),
+        sa.Column("error", sa.Text(), nullable=True),
+        sa.Column("updated_at", sa.DateTime(timezone=True), nullable=False),
+        sa.ForeignKeyConstraint(["job_id"], ["jobs.id"], ondelete="CASCADE"),
+        sa.PrimaryKeyConstraint("job_id", "node"),
+    )
+
+
 def downgrade() -> None:
+    op.drop_table("exports")
+    with op.batch_alter_table("jobs", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_jobs_study_instance_uid"))
+        batch_op.drop_column("study_instance_uid")
+        batch_op.drop_column("route")
+        batch_op.drop_column("export")
     op.drop_table("received_series")
     with op.batch_alter_table("images", schema=None) as batch_op:
         batch_op.drop_index("ix_images_tenant_created")

@@ -1,0 +1,158 @@
+"""Routing rules (``REGISTRAR_ROUTES``) and role assignment by modality: automatic jobs, as a PACS router makes.
+
+When a study received over DIMSE or STOW-RS is stable, :func:`route_study` creates one job per
+matching rule: the rule's tenant is the receiving tenant, the study holds every modality of
+``match.modalities``, ``match.calling_ae`` (if set) is the AE that sent it over DIMSE (a STOW-RS
+study has none), and ``match.study_description_regex`` (if set) is found in its StudyDescription.
+Roles come from :func:`assign_roles`. The job's Idempotency-Key is ``route:<rule>:<study UID>``, so
+a study routes once per rule whatever happens later (a late series does not make a second job).
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from collections.abc import Callable
+from typing import Any
+
+import pydicom
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.api.routes.jobs import submit
+from service.config import RouteRule, Settings
+from service.problems import ProblemError
+from service.schemas import JobCreate
+from service.store.artifacts import ArtifactStore
+from service.store.models import Image
+
+log = logging.getLogger("registrar.routing")
+
+#: pipeline → role → (modalities, image kind, many)
+ROLE_MODALITIES: dict[str, dict[str, tuple[frozenset[str], str, bool]]] = {
+    "pet-ct": {"fixed": (frozenset({"CT"}), "volume", False), "moving": (frozenset({"PT"}), "volume", False)},
+    "dsa-mra": {"mra": (frozenset({"MR"}), "volume", False), "dsa": (frozenset({"XA", "RF"}), "projection", True)},
+}
+
+
+class AmbiguousStudy(Exception):
+    """The study does not give one image per role: ``candidates`` lists, per role, the images that could fill it."""
+
+    def __init__(self, detail: str, candidates: list[dict[str, Any]]) -> None:
+        super().__init__(detail)
+        self.detail = detail
+        self.candidates = candidates
+
+
+def _candidate(role: str, image: Image) -> dict[str, Any]:
+    return {
+        "role": role,
+        "image_id": image.id,
+        "modality": image.modality,
+        "series_instance_uid": image.series_instance_uid,
+    }
+
+
+def assign_roles(pipeline: str, images: list[Image]) -> dict[str, str | list[str]]:
+    """Inputs for ``pipeline`` from a study's images by modality: pet-ct CT → fixed, PT → moving; dsa-mra MR →
+    mra, every XA/RF → dsa in acquisition order (the order the series were stored). Raises :class:`AmbiguousStudy`."""
+    inputs: dict[str, str | list[str]] = {}
+    problems, candidates = [], []
+    for role, (modalities, kind, many) in ROLE_MODALITIES[pipeline].items():
+        found = sorted((i for i in images if i.modality in modalities and i.kind == kind), key=lambda i: i.created_at)
+        candidates += [_candidate(role, i) for i in found]
+        if not found:
+            problems.append(f"no {'/'.join(sorted(modalities))} {kind} for {role}")
+        elif many:
+            inputs[role] = [i.id for i in found]
+        elif len(found) > 1:
+            problems.append(f"{len(found)} {'/'.join(sorted(modalities))} series could be {role}")
+        else:
+            inputs[role] = found[0].id
+    if problems:
+        raise AmbiguousStudy("; ".join(problems), candidates)
+    return inputs
+
+
+def _study_description(store: ArtifactStore, images: list[Image]) -> str:
+    for image in images:
+        files = store.image_dicom_files(image.id)
+        if files:
+            return str(pydicom.dcmread(files[0], stop_before_pixels=True).get("StudyDescription", "") or "")
+    return ""
+
+
+def matches(rule: RouteRule, *, tenant: str, calling_ae: str | None, modalities: set[str], description: str) -> bool:
+    match = rule.match
+    return (
+        rule.tenant == tenant
+        and set(match.modalities) <= modalities
+        and (match.calling_ae is None or match.calling_ae == calling_ae)
+        and (match.study_description_regex is None or re.search(match.study_description_regex, description) is not None)
+    )
+
+
+def route_study(
+    session: Session,
+    *,
+    settings: Settings,
+    store: ArtifactStore,
+    tenant: str,
+    study_instance_uid: str,
+    calling_ae: str | None,
+    enqueue: Callable[[str], None],
+) -> list[str]:
+    """Create the jobs the rules ask for on a stable study; returns their ids (existing ones included)."""
+    rules = [r for r in settings.route_list if r.tenant == tenant]
+    if not rules:
+        return []
+    images = list(
+        session.scalars(select(Image).where(Image.tenant == tenant, Image.study_instance_uid == study_instance_uid))
+    )
+    modalities = {i.modality for i in images}
+    description = _study_description(store, images)
+    jobs = []
+    for rule in rules:
+        if not matches(rule, tenant=tenant, calling_ae=calling_ae, modalities=modalities, description=description):
+            continue
+        try:
+            body = JobCreate(
+                pipeline=rule.pipeline,
+                inputs=assign_roles(rule.pipeline, images),
+                params=rule.params,
+                callback_url=rule.callback_url,
+                export=rule.export,
+            )
+            job = submit(
+                body,
+                session=session,
+                settings=settings,
+                tenant=tenant,
+                enqueue=enqueue,
+                idempotency_key=f"route:{rule.name}:{study_instance_uid}",
+                route=rule.name,
+                study_instance_uid=study_instance_uid,
+            )
+        except AmbiguousStudy as exc:
+            log.warning("route %s: study %s not routed: %s", rule.name, study_instance_uid, exc.detail)
+            continue
+        except ProblemError as exc:
+            session.rollback()
+            log.warning("route %s: study %s not routed: %s", rule.name, study_instance_uid, exc.body["detail"])
+            continue
+        jobs.append(job.id)
+    return jobs
+
+
+def route_received(state: Any, tenant: str, study_instance_uid: str, calling_ae: str | None) -> list[str]:
+    """:func:`route_study` with the application's ``state`` (sessions, settings, store, enqueue)."""
+    with state.sessionmaker() as session:
+        return route_study(
+            session,
+            settings=state.settings,
+            store=state.store,
+            tenant=tenant,
+            study_instance_uid=study_instance_uid,
+            calling_ae=calling_ae,
+            enqueue=state.enqueue,
+        )
