@@ -1,0 +1,219 @@
+"""Registrar and a real Orthanc, both inside a private network namespace (Orthanc listens on every interface).
+
+A generated PET/CT study is STOWed into Orthanc and into Registrar, registered with ``export`` and
+its REG, resampled PT series and Secondary Capture land in Orthanc in the same study (the REG's
+matrix the job's); Orthanc C-STOREs another study to Registrar's SCP, the routing rule makes exactly
+one job and its results come back to Orthanc; an unknown calling AE is refused; another tenant
+cannot use the node. The outer test re-runs this module inside the namespace (``ip netns``).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pydicom
+import pytest
+from pydicom.uid import generate_uid
+
+from tests.integration.stack import Stack, free_port, wait_final
+from tests.pacs import dimse, stow
+from tests.pacs.orthanc import NAMESPACE_VARIABLE, Orthanc, available, in_private_network
+from tests.phantoms.pet_ct import SIZES, thesis_phantom, write_dicom_series
+from worker.imaging.dicom_out import registration_matrix
+
+INSIDE = os.environ.get(NAMESPACE_VARIABLE)
+pytestmark = pytest.mark.skipif(available() is not None, reason=available() or "")
+inside = pytest.mark.skipif(not INSIDE, reason="runs inside the private network namespace")
+
+
+def test_registrar_and_orthanc_in_a_private_network() -> None:
+    if INSIDE:
+        pytest.skip("this is the inner run")
+    run = in_private_network(__file__)
+    assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-3000:]
+    assert " passed" in run.stdout and "skipped" not in run.stdout.replace("1 skipped", ""), run.stdout[-3000:]
+
+
+def _case(directory: Path, seed: int) -> dict:
+    case = thesis_phantom(**SIZES["small"], rng=np.random.default_rng(seed))
+    study = generate_uid()
+    files = {
+        modality: write_dicom_series(
+            image, directory / modality, modality=modality, study_uid=study, frame_uid=generate_uid()
+        )
+        for modality, image in (("CT", case.ct), ("PT", case.pet))
+    }
+    params = {
+        "method": "landmarks",
+        "landmark_transform": "rigid",
+        "landmarks": {"fixed_mm": case.points_fixed_mm.tolist(), "moving_mm": case.points_moving_mm.tolist()},
+    }
+    return {"study": study, "files": files, "params": params}
+
+
+@pytest.fixture(scope="module")
+def cases(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("studies")
+    return {"stow": _case(root / "stow", 1), "routed": _case(root / "routed", 2)}
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory, cases):
+    scp_port = free_port()
+    orthanc = Orthanc(modalities={"registrar": ["REGISTRAR", "127.0.0.1", scp_port]})
+    nodes = [
+        {
+            "name": "orthanc",
+            "tenants": ["alpha"],
+            "dicomweb_url": orthanc.dicomweb_url,
+            "ae_title": orthanc.ae_title,
+            "host": "127.0.0.1",
+            "port": orthanc.dicom_port,
+        }
+    ]
+    routes = [
+        {
+            "name": "petct-orthanc",
+            "tenant": "alpha",
+            "pipeline": "pet-ct",
+            "export": ["orthanc"],
+            "match": {"modalities": ["CT", "PT"], "calling_ae": orthanc.ae_title},
+            "params": cases["routed"]["params"],
+        }
+    ]
+    stack = Stack(
+        data_dir=tmp_path_factory.mktemp("registrar") / "data",
+        broker_url="embedded",
+        extra_env={
+            "REGISTRAR_DICOM_PORT": str(scp_port),
+            "REGISTRAR_DICOM_PEERS": f"{orthanc.ae_title}:alpha",
+            "REGISTRAR_DICOM_STABLE_S": "1",
+            "REGISTRAR_PACS_NODES": json.dumps(nodes),
+            "REGISTRAR_ROUTES": json.dumps(routes),
+        },
+    )
+    try:
+        stack.start_api()
+        stack.start_worker()
+        yield {"orthanc": orthanc, "stack": stack, "scp_port": scp_port}
+    finally:
+        stack.stop()
+        orthanc.stop()
+
+
+def _stow(url: str, files: list[Path], headers: dict | None = None) -> int:
+    content, content_type = stow.body(files)
+    return httpx.post(
+        f"{url}/studies", content=content, headers={**(headers or {}), "Content-Type": content_type}, timeout=120
+    ).status_code
+
+
+def _exported(client, job_id: str, timeout_s: float = 120) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if all(e["status"] in ("sent", "failed") for e in job["exports"]) or time.monotonic() > deadline:
+            return job
+        time.sleep(0.3)
+
+
+def _check_results_in_orthanc(orthanc: Orthanc, case: dict, job: dict) -> None:
+    series = orthanc.series(case["study"])
+    inputs = {pydicom.dcmread(files[0]).SeriesInstanceUID for files in case["files"].values()}
+    new = [s for s in series if s["series_instance_uid"] not in inputs]
+    assert sorted(s["modality"] for s in new) == ["OT", "PT", "REG"], series  # same study, new series
+    pt = next(s for s in new if s["modality"] == "PT")
+    assert len(pt["instances"]) == len(case["files"]["CT"])  # the PET on the CT grid
+    reg_instance = next(s for s in new if s["modality"] == "REG")["instances"][0]
+    reg = pydicom.dcmread(io.BytesIO(orthanc.instance_file(reg_instance)))
+    assert reg.StudyInstanceUID == case["study"]
+    pet_frame = pydicom.dcmread(case["files"]["PT"][0]).FrameOfReferenceUID
+    np.testing.assert_allclose(
+        np.linalg.inv(registration_matrix(reg, pet_frame)), np.array(job["result"]["transform"]["matrix"]), atol=1e-9
+    )
+
+
+@inside
+def test_pacs_node_status_and_tenants(world) -> None:
+    stack = world["stack"]
+    with stack.client("alpha") as alpha, stack.client("beta") as beta:
+        nodes = alpha.get("/v1/pacs").json()["data"]
+        assert [(n["name"], n["status"]) for n in nodes] == [("orthanc", "online")], nodes
+        assert beta.get("/v1/pacs").json()["data"] == []
+        refused = beta.post(
+            "/v1/jobs", json={"pipeline": "pet-ct", "inputs": {"fixed": "x", "moving": "y"}, "export": ["orthanc"]}
+        )
+        assert refused.status_code == 422
+    assert dimse.echo(world["scp_port"], calling="STRANGER") is None
+    assert dimse.echo(world["scp_port"], calling=world["orthanc"].ae_title) == 0
+
+
+@inside
+def test_stow_job_with_export_lands_in_the_study(world, cases) -> None:
+    orthanc, stack, case = world["orthanc"], world["stack"], cases["stow"]
+    files = case["files"]["CT"] + case["files"]["PT"]
+    assert _stow(orthanc.dicomweb_url, files) == 200
+    with stack.client("alpha") as client:
+        content, content_type = stow.body(files)
+        assert (
+            client.post("/v1/dicomweb/studies", content=content, headers={"Content-Type": content_type}).status_code
+            == 200
+        )
+        images = {
+            i["modality"]: i["id"]
+            for i in client.get("/v1/images", params={"study_instance_uid": case["study"]}).json()["data"]
+        }
+        created = client.post(
+            "/v1/jobs",
+            json={
+                "pipeline": "pet-ct",
+                "params": case["params"],
+                "export": ["orthanc"],
+                "inputs": {"fixed": images["CT"], "moving": images["PT"]},
+            },
+        )
+        assert created.status_code == 202, created.text
+        job = wait_final(client, created.json()["id"])
+        assert job["status"] == "succeeded", job.get("error")
+        job = _exported(client, job["id"])
+    export = job["exports"][0]
+    assert export["status"] == "sent" and export["node"] == "orthanc", export
+    assert len(export["sop_instance_uids"]) == 1 + len(case["files"]["CT"]) + 1
+    _check_results_in_orthanc(orthanc, case, job)
+
+
+@inside
+def test_orthanc_c_store_routes_exactly_one_job_and_results_come_back(world, cases) -> None:
+    orthanc, stack, case = world["orthanc"], world["stack"], cases["routed"]
+    assert _stow(orthanc.dicomweb_url, case["files"]["CT"] + case["files"]["PT"]) == 200
+    try:
+        orthanc.send("registrar", [orthanc.study_id(case["study"])])
+    except RuntimeError as exc:
+        raise AssertionError(f"{exc}\n{stack.log('api')[-3000:]}") from None
+    with stack.client("alpha") as client:
+        deadline = time.monotonic() + 120
+        while (
+            not (
+                routed := [j for j in client.get("/v1/jobs").json()["data"] if j["study_instance_uid"] == case["study"]]
+            )
+            and time.monotonic() < deadline
+        ):
+            time.sleep(0.3)
+        assert len(routed) == 1 and routed[0]["route"] == "petct-orthanc"
+        job = wait_final(client, routed[0]["id"])
+        assert job["status"] == "succeeded", job.get("error")
+        job = _exported(client, job["id"])
+        assert job["exports"][0]["status"] == "sent", job["exports"]
+        _check_results_in_orthanc(orthanc, case, job)
+        inputs = {pydicom.dcmread(files[0]).SeriesInstanceUID for files in case["files"].values()}
+        originals = [x["id"] for x in orthanc.series(case["study"]) if x["series_instance_uid"] in inputs]
+        orthanc.send("registrar", originals)  # the study sent again: still one job for the rule
+        time.sleep(4)
+        again = [j for j in client.get("/v1/jobs").json()["data"] if j["study_instance_uid"] == case["study"]]
+        assert [j["id"] for j in again] == [job["id"]]
