@@ -3,9 +3,13 @@
 Two steps, for the storage SCP and STOW-RS alike:
 
 - :func:`check_instance` — one received file on its own: readable DICOM, Study/Series/SOP Instance
-  UIDs present, its SOP class the one it was sent as, and the upload validation passed on the file
-  alone (pixel module, decodable pixel data, geometry) in the upload's disposable child process. A
-  refused instance raises :class:`InstanceRejected`; nothing of it is kept.
+  UIDs present, its SOP class the one it was sent as, and its pixels usable. Encapsulated
+  (compressed) or deflated pixel data goes through the upload validation on the file alone in the
+  upload's disposable child process (a decoder may crash on hostile input); native pixel data,
+  which nothing decodes, is checked in process: greyscale, a pixel module, and a Pixel Data element
+  as long as Rows × Columns × frames × BitsAllocated needs (a fork per instance cost ~0.2 s on a
+  loaded machine, 4 instances/s). A refused instance raises :class:`InstanceRejected`; nothing of
+  it is kept. Geometry and the series as a whole are checked by :func:`store_series`.
 - :func:`store_series` — the files of one series through ``service.uploads.ingest_upload`` (the
   upload path itself: series-level checks, canonical image, DICOM originals kept) and one image row
   of the tenant. On any failure nothing is kept.
@@ -32,6 +36,7 @@ from worker.imaging.errors import ImageValidationError, UploadLimits
 from worker.imaging.meta import meta_to_json
 from worker.imaging.sandbox import ingest_isolated
 
+_DEFER_BYTES = 64 * 1024  # elements larger than this (Pixel Data) are not read when checking an instance
 _UID = re.compile(r"[0-9]+(\.[0-9]+)*")
 
 
@@ -83,7 +88,7 @@ def check_instance(path: Path, *, settings: Settings, workdir: Path, sop_class_u
     ``Instance.path`` is where it now is.
     """
     try:
-        header = pydicom.dcmread(path, stop_before_pixels=True)
+        header = pydicom.dcmread(path, defer_size=_DEFER_BYTES)
     except (InvalidDicomError, OSError, ValueError, EOFError) as exc:
         raise InstanceRejected("not-dicom", f"not a readable DICOM instance: {exc}") from exc
     uids = {}
@@ -98,11 +103,16 @@ def check_instance(path: Path, *, settings: Settings, workdir: Path, sop_class_u
         raise InstanceRejected(
             "sop-class-mismatch", f"sent as SOP class {sop_class_uid} but the data set says {uids['SOPClassUID']}"
         )
-    workdir.mkdir(parents=True, exist_ok=True)
-    try:
-        checked = validate([path], workdir=workdir, settings=settings) / "dicom" / "00000.dcm"
-    except ImageValidationError as exc:
-        raise InstanceRejected(exc.code, exc.detail) from exc
+    syntax = header.file_meta.get("TransferSyntaxUID")
+    if syntax is not None and not syntax.is_compressed and not syntax.is_deflated and "PixelData" in header:
+        _check_native_pixels(header)
+        checked = path
+    else:
+        workdir.mkdir(parents=True, exist_ok=True)
+        try:
+            checked = validate([path], workdir=workdir, settings=settings) / "dicom" / "00000.dcm"
+        except ImageValidationError as exc:
+            raise InstanceRejected(exc.code, exc.detail) from exc
     return Instance(
         path=checked,
         sop_class_uid=uids["SOPClassUID"],
@@ -113,6 +123,32 @@ def check_instance(path: Path, *, settings: Settings, workdir: Path, sop_class_u
         study_description=str(header.get("StudyDescription", "") or ""),
         size=checked.stat().st_size,
     )
+
+
+def _check_native_pixels(header: pydicom.Dataset) -> None:
+    """Native (uncompressed) Pixel Data: greyscale, a pixel module, and at least as many bytes as it declares."""
+    counts = {}
+    for keyword in ("Rows", "Columns", "BitsAllocated", "SamplesPerPixel"):
+        value = header.get(keyword)
+        if not isinstance(value, int) or value < 1:
+            raise InstanceRejected("missing-pixel-data", f"the instance has no valid {keyword}")
+        counts[keyword] = value
+    if counts["SamplesPerPixel"] != 1:
+        raise InstanceRejected(
+            "unsupported-dimension",
+            f"a colour image ({counts['SamplesPerPixel']} samples per pixel); only greyscale is supported",
+        )
+    if counts["BitsAllocated"] not in (8, 16, 32):
+        raise InstanceRejected("missing-pixel-data", f"BitsAllocated {counts['BitsAllocated']} is not 8, 16 or 32")
+    frames = header.get("NumberOfFrames", 1) or 1
+    try:
+        frames = int(frames)
+    except (TypeError, ValueError):
+        raise InstanceRejected("missing-pixel-data", f"NumberOfFrames {frames!r} is not a number") from None
+    needed = counts["Rows"] * counts["Columns"] * frames * counts["BitsAllocated"] // 8
+    length = header.get_item(0x7FE00010, keep_deferred=True).length  # the raw element: Pixel Data is not read
+    if length < needed:
+        raise InstanceRejected("truncated-dicom", f"Pixel Data holds {length} bytes, the image needs {needed}")
 
 
 async def store_series(

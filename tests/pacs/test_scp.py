@@ -199,3 +199,15 @@ def test_the_scp_needs_peers_and_well_formed_ones(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="AE:tenant"):
         make_settings(tmp_path, dicom_port=0, dicom_peers="NOTENANT")
     assert make_settings(tmp_path, dicom_peers="A:x, B:y").dicom_peer_tenants == {"A": "x", "B": "y"}
+
+
+def test_large_native_slices_are_checked_without_reading_their_pixels(scp: TestClient, tmp_path: Path) -> None:
+    """Pixel Data above the deferred-read size (512 x 512 int16) is measured, not read, and a short one refused."""
+    values = np.zeros((2, 512, 512), dtype=np.int16)
+    files = phantom.write_dicom_series(values, directory=tmp_path / "big", modality="CT")
+    short = pydicom.dcmread(files[1])
+    short.SOPInstanceUID = short.file_meta.MediaStorageSOPInstanceUID = generate_uid()
+    short.InstanceNumber, short.PixelData = 3, short.PixelData[:-2048]
+    short.save_as(tmp_path / "short.dcm", enforce_file_format=True)
+    assert dimse.store(_port(scp), [*files, tmp_path / "short.dcm"], calling="MODALITY") == [0, 0, 0xC000]
+    assert _images(scp)[0]["size"] == [512, 512, 2]
