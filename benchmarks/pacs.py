@@ -25,6 +25,14 @@ per slice, explicit VR little endian), and measures, each against a baseline run
 
 The client runs on the same machine and competes for the same cores: the load average is printed
 at start and end.
+
+Recorded run (2 cores shared by six developers, load average 19-23): 300 slices of 512² int16
+(157.6 MB): C-STORE 5.53 s = 54.2 instances/s, 28.5 MB/s (bare pynetdicom SCP 4.26 s: ratio 1.30),
+image record 18.2 s after the association started; STOW-RS 13.94 s = 11.3 MB/s (POST /v1/images
+9.06 s: ratio 1.54); a routed 99-instance PET/CT phantom study (landmarks) from Orthanc's last
+C-STORE to REG, PT and SC in Orthanc: 27.2 s (the job's resample stage 13.9 s of it). Before native
+instances were checked in process (a sandboxed ingest per instance): 40 slices of 256², 4.4
+instances/s, ratio 10.1 to the bare SCP.
 """
 
 from __future__ import annotations
@@ -46,10 +54,10 @@ from pynetdicom import AE
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.integration.stack import Stack, free_port, wait_final  # noqa: E402
-from tests.pacs import stow  # noqa: E402
-from tests.pacs.fake_pacs import FakePacs  # noqa: E402
-from tests.phantoms.dicom import write_dicom_series  # noqa: E402
+from tests.integration.stack import Stack, free_port, wait_final
+from tests.pacs import stow
+from tests.pacs.fake_pacs import FakePacs
+from tests.phantoms.dicom import write_dicom_series
 
 INNER = "REGISTRAR_BENCH_NETNS"
 
