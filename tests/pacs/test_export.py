@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
+import pydicom
 import pytest
 import SimpleITK as sitk
 from fastapi.testclient import TestClient
@@ -18,9 +20,9 @@ from tests.pacs import stow
 from tests.pacs.conftest import auth, make_settings
 from tests.pacs.fake_pacs import FakePacs
 from tests.pacs.series import study_files
-from worker.context import context
+from worker.context import WorkerContext
 from worker.imaging import dicom_out
-from worker.pacs import export_job
+from worker.pacs import dicom_outputs, export_job
 
 
 @pytest.fixture
@@ -94,6 +96,12 @@ def _succeed(api: TestClient, job_id: str, ids: dict[str, str], tmp_path: Path) 
         session.commit()
 
 
+def _context(api: TestClient) -> WorkerContext:
+    """A worker's context on the API's database and store (``worker.context.context`` is cached per process)."""
+    state = api.app.state
+    return WorkerContext(settings=state.settings, sessionmaker=state.sessionmaker, store=state.store, worker_id="test")
+
+
 def _job(api: TestClient, job_id: str) -> dict:
     return api.get(f"/v1/jobs/{job_id}", headers=auth("alpha")).json()
 
@@ -106,7 +114,7 @@ def test_outputs_reach_the_node_in_the_inputs_study_and_failures_are_retried(api
     job_id = created.json()["id"]
     assert {e["node"]: e["status"] for e in created.json()["exports"]} == {"archive": "pending", "dead": "pending"}
     _succeed(api, job_id, ids, tmp_path)
-    ctx = context(api.app.state.settings)
+    ctx = _context(api)
 
     assert export_job(ctx, job_id) == ["dead"]  # the dead node is retried
     exports = {e["node"]: e for e in _job(api, job_id)["exports"]}
@@ -138,3 +146,50 @@ def test_export_nodes_are_checked_per_tenant(api, tmp_path: Path) -> None:
     job_id = api.post("/v1/jobs", json=body, headers=auth("alpha")).json()["id"]
     assert api.post(f"/v1/jobs/{job_id}/export", json={}, headers=auth("alpha")).status_code == 409  # not succeeded
     assert api.post(f"/v1/jobs/{job_id}/export", json={}, headers=auth("beta")).status_code == 404
+
+
+def test_dsa_mra_overlays_become_secondary_captures_in_the_mra_study(api, tmp_path: Path) -> None:
+    from PIL import Image as PilImage
+
+    from tests.imaging.test_dicom_conformance import LATERALITY_QUIRK, dciodvfy_errors
+
+    study, series = study_files(tmp_path, modalities=("MR",))
+    content, content_type = stow.body(series["MR"])
+    assert (
+        api.post(
+            "/v1/dicomweb/studies", content=content, headers={**auth("alpha"), "Content-Type": content_type}
+        ).status_code
+        == 200
+    )
+    mra = api.get("/v1/images", headers=auth("alpha")).json()["data"][0]["id"]
+    with api.app.state.sessionmaker() as session:
+        session.add(
+            Job(
+                id="dsa-job",
+                tenant="alpha",
+                pipeline="dsa-mra",
+                status="succeeded",
+                inputs={"mra": mra, "dsa": ["x"]},
+                params={},
+                request_hash="h",
+                max_attempts=1,
+                result={"artifacts": ["virtual_dsa_overlay_0.png", "vessel_contour_0.png", "annealing.png"]},
+            )
+        )
+        session.commit()
+    pngs = []
+    for name in ("virtual_dsa_overlay_0.png", "vessel_contour_0.png", "annealing.png"):
+        PilImage.fromarray(np.full((12, 20, 3), 80, np.uint8)).save(tmp_path / name)
+        pngs.append((name, tmp_path / name, "image/png"))
+    api.app.state.store.put_job_artifacts("dsa-job", pngs)
+    with api.app.state.sessionmaker() as session:
+        job = session.get(Job, "dsa-job")
+        out = tmp_path / "sc"
+        out.mkdir()
+        files = dicom_outputs(_context(api), job, out)
+    assert sorted(f.name for f in files) == ["vessel_contour_0.dcm", "virtual_dsa_overlay_0.dcm"]  # overlays only
+    for path in files:
+        ds = pydicom.dcmread(path)
+        assert ds.StudyInstanceUID == study and ds.PhotometricInterpretation == "RGB"
+        if shutil.which("dciodvfy"):
+            assert dciodvfy_errors(path) <= dciodvfy_errors(series["MR"][0]) | {LATERALITY_QUIRK}
