@@ -8,7 +8,8 @@ from contextlib import asynccontextmanager
 import anyio.to_thread
 from fastapi import FastAPI
 
-from service.api.routes import health, images, jobs
+from service.api.job_results import VolumeCache
+from service.api.routes import health, images, jobs, navigation, slices, ui
 from service.auth import KeyRing
 from service.config import Settings
 from service.problems import install_handlers
@@ -60,8 +61,12 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
     app = FastAPI(title="Registrar", version="1.0.0", description=DESCRIPTION, lifespan=lifespan)
     app.state.settings = settings
     app.state.keyring = KeyRing(settings.tenant_keys)
+    app.state.volumes = VolumeCache()  # loaded volumes of the viewer endpoints, per job
     install_handlers(app)
     app.include_router(images.router)
     app.include_router(jobs.router)
     app.include_router(health.router)
+    app.include_router(slices.router)
+    app.include_router(navigation.router)
+    app.include_router(ui.router)
     return app

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from datetime import datetime, timezone
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_serializer
+from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
@@ -159,4 +159,80 @@ def job_public(job: Any, deliveries: Any = ()) -> JobPublic:
                            delivered=d.delivered, sent_at=d.sent_at)
             for d in deliveries
         ],
+    )
+
+
+# -- viewer: slices and navigation ----------------------------------------------------------------
+
+
+class SlicePlane(BaseModel):
+    count: int = Field(description="slices in this plane: the CT size along the plane's normal index axis")
+    centre: int = Field(description="slice index through the fusion centre (what fusion_<plane>.png shows)")
+    url: str = Field(description="URL template of one slice; replace {index}")
+
+
+class SlicesPublic(BaseModel):
+    """What ``/v1/jobs/{id}/slices/{plane}/{index}`` can show for this pet-ct job."""
+
+    planes: dict[str, SlicePlane]
+    layers: list[str]
+    alpha_ct: float
+    alpha_pet: float
+
+
+Pixel = Annotated[list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=2, max_length=2)]
+
+
+class NavigateCreate(BaseModel):
+    """A pixel ``[u, v]`` (column, row; 0-based, centres at integers) of DSA view ``view``, optionally its match in ``match_view``.
+
+    ``match_px`` is one pixel ``[u, v]`` (``[[u, v]]`` is accepted too); ``match_view`` may be left out
+    when the job has exactly two views.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    view: int = Field(ge=0)
+    point_px: Pixel
+    match_px: Pixel | Annotated[list[Pixel], Field(min_length=1, max_length=1)] | None = None
+    match_view: int | None = Field(default=None, ge=0)
+
+    @field_validator("match_px")
+    @classmethod
+    def _one_pixel(cls, value: list | None) -> list[float] | None:
+        return value[0] if value and isinstance(value[0], list) else value
+
+
+class EpipolarLine(BaseModel):
+    """Line ``a·u + b·v + c = 0`` in view ``view``'s pixels, ``a² + b² = 1`` (so ``|a·u + b·v + c|`` is a distance in pixels)."""
+
+    view: int
+    a: float
+    b: float
+    c: float
+
+
+class ViewPixel(BaseModel):
+    view: int
+    u: float
+    v: float
+
+
+class NavigatePublic(BaseModel):
+    """Where a DSA pixel leads: its epipolar line in every other view, the MRA point along its ray, the triangulated match."""
+
+    epipolar_lines: list[EpipolarLine]
+    mra_point_mm: list[float] | None = Field(
+        default=None, description="most intense MRA voxel along the pixel's ray (LPS mm); absent when the ray misses the MRA"
+    )
+    mra_point_index: list[float] | None = Field(default=None, description="that point as a continuous MRA voxel index (i, j, k)")
+    mra_point_px: list[ViewPixel] | None = Field(default=None, description="that point projected into every view")
+    mra_point_mip_px: list[float] | None = Field(
+        default=None, description="that point on the job's MIP (mip_selection.png), [u, v] pixels"
+    )
+    triangulated_mm: list[float] | None = Field(
+        default=None, description="DLT triangulation of point_px and match_px (LPS mm)"
+    )
+    residual_px: list[float] | None = Field(
+        default=None, description="re-projection error of triangulated_mm in view and match_view (pixels)"
     )

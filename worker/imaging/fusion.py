@@ -18,6 +18,7 @@ PNG of an anisotropic volume is not squashed.
 
 from __future__ import annotations
 
+import io
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -220,13 +221,21 @@ def write_png(path: Path | str, array: np.ndarray) -> Path:
     zlib level 1, not Pillow's 6: on a 2400×1800 RGB montage 0.45 s instead of 1.46 s for an 8 %
     larger file (measured).
     """
+    data = encode_png(array)
+    path = Path(path)
+    path.write_bytes(data)
+    return path
+
+
+def encode_png(array: np.ndarray) -> bytes:
+    """The PNG bytes of a uint8 grey (h, w) or RGB (h, w, 3) array (zlib level 1, see :func:`write_png`)."""
     array = np.asarray(array)
     if array.dtype != np.uint8 or not (array.ndim == 2 or (array.ndim == 3 and array.shape[2] == 3)):
         msg = f"array must be uint8 of shape (h, w) or (h, w, 3), got {array.dtype} {array.shape}"
         raise ValueError(msg)
-    path = Path(path)
-    Image.fromarray(np.ascontiguousarray(array)).save(path, format="PNG", compress_level=1)
-    return path
+    buffer = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(array)).save(buffer, format="PNG", compress_level=1)
+    return buffer.getvalue()
 
 
 def _lps_axes(volume: sitk.Image) -> list[tuple[int, bool]]:

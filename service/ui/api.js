@@ -1,0 +1,83 @@
+// The API as the viewer uses it: bearer key from sessionStorage, problem documents as errors,
+// images as blob: URLs (an <img> cannot send a header) and Server-Sent Events read through fetch.
+const KEY = "registrar.apiKey";
+
+export const keyStore = {
+  get: () => sessionStorage.getItem(KEY),
+  set: (key) => sessionStorage.setItem(KEY, key),
+  clear: () => sessionStorage.removeItem(KEY),
+};
+
+/** A failed request; `problem` is the RFC 9457 document when the API sent one. */
+export class ApiError extends Error {
+  constructor(status, problem) {
+    super(problem?.detail || `HTTP ${status}`);
+    this.status = status;
+    this.problem = problem;
+  }
+}
+
+function headers(extra = {}) {
+  const key = keyStore.get();
+  return key ? { Authorization: `Bearer ${key}`, ...extra } : extra;
+}
+
+async function request(path, options = {}) {
+  const response = await fetch(path, { ...options, headers: headers(options.headers), credentials: "omit" });
+  if (!response.ok) {
+    let problem = null;
+    try { problem = await response.json(); } catch { /* not JSON */ }
+    throw new ApiError(response.status, problem);
+  }
+  return response;
+}
+
+export async function getJson(path) {
+  return (await request(path)).json();
+}
+
+export async function postJson(path, body) {
+  const response = await request(path, {
+    method: "POST", body: JSON.stringify(body), headers: { "Content-Type": "application/json" },
+  });
+  return response.json();
+}
+
+/** An object URL of the file at `path` (revoke it when the image goes away). */
+export async function blobUrl(path, signal) {
+  const response = await request(path, { signal });
+  return URL.createObjectURL(await response.blob());
+}
+
+/** Save the file at `path` under `name` (a download the browser can show). */
+export async function download(path, name) {
+  const url = await blobUrl(path);
+  const link = document.createElement("a");
+  link.href = url;
+  link.download = name;
+  document.body.append(link);
+  link.click();
+  link.remove();
+  setTimeout(() => URL.revokeObjectURL(url), 10_000);
+}
+
+/** Call `onEvent(data)` for every `update` event of a job's SSE stream until it ends or `signal` aborts. */
+export async function followJob(jobId, onEvent, signal) {
+  const response = await request(`/v1/jobs/${encodeURIComponent(jobId)}/events`, {
+    signal, headers: { Accept: "text/event-stream" },
+  });
+  const reader = response.body.pipeThrough(new TextDecoderStream()).getReader();
+  let buffer = "";
+  for (;;) {
+    const { value, done } = await reader.read();
+    if (done) return;
+    buffer += value;
+    let end;
+    while ((end = buffer.indexOf("\n\n")) >= 0) {
+      const block = buffer.slice(0, end);
+      buffer = buffer.slice(end + 2);
+      const data = block.split("\n").filter((l) => l.startsWith("data:")).map((l) => l.slice(5).trim()).join("\n");
+      if (data) onEvent(JSON.parse(data));
+    }
+  }
+}

@@ -1,0 +1,250 @@
+"""The viewer in a real headless Chromium (Debian's ``chromium``, driven by Playwright; no browser download).
+
+Against the real stack with real jobs (tests/integration/viewer_jobs.py): the job list, a pet-ct
+page (images load, the slice browser changes the slice by keyboard and wheel), a two-view dsa-mra
+page (a click draws the epipolar line in the other view and the MRA point on the MIP), a failed
+job's problem. Every test also checks that the page logged no console error and that no request
+left 127.0.0.1. Screenshots go to ``docs/screenshots`` (or ``$REGISTRAR_SCREENSHOTS``).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from tests.integration.viewer_jobs import stop_shared, viewer_jobs
+
+playwright = pytest.importorskip("playwright.sync_api")
+pytestmark = pytest.mark.integration
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+SCREENSHOTS = Path(
+    os.environ.get("REGISTRAR_SCREENSHOTS", Path(__file__).resolve().parents[2] / "docs" / "screenshots")
+)
+KEY = "key-alpha-0123456789"  # tests.integration.stack.KEYS["alpha"]
+
+
+@pytest.fixture(scope="session")
+def jobs(tmp_path_factory):
+    yield viewer_jobs(tmp_path_factory)
+    stop_shared()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"Debian's chromium is needed at {CHROMIUM} (apt-get install chromium)")
+    with playwright.sync_playwright() as p:
+        launched = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=["--no-sandbox"])
+        yield launched
+        launched.close()
+
+
+class Page:
+    """A fresh tab at 1280×800 that records console errors and every request's URL."""
+
+    def __init__(self, browser, base_url: str, viewport=(1280, 800)) -> None:
+        self.base_url = base_url
+        self.context = browser.new_context(viewport={"width": viewport[0], "height": viewport[1]})
+        self.context.route(lambda url: not url.startswith(base_url), lambda route: route.abort())
+        self.page = self.context.new_page()
+        self.errors: list[str] = []
+        self.urls: list[str] = []
+        self.page.on("console", lambda m: self.errors.append(m.text) if m.type == "error" else None)
+        self.page.on("pageerror", lambda e: self.errors.append(str(e)))
+        self.page.on("request", lambda r: self.urls.append(r.url))
+
+    def login(self, fragment: str = "#/") -> None:
+        self.page.goto(f"{self.base_url}/ui/{fragment}")
+        self.page.fill("#api-key", KEY)
+        self.page.click("#key-form button[type=submit]")
+
+    def check_clean(self) -> None:
+        assert self.errors == []
+        outside = [u for u in self.urls if not (u.startswith(self.base_url) or u.startswith(f"blob:{self.base_url}"))]
+        assert outside == []
+        assert self.context.cookies() == []
+
+    def screenshot(self, name: str, height: int | None = None) -> None:
+        """The viewport, or the top ``height`` px of the whole page, palette-reduced to keep the committed PNG small."""
+        SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+        self.page.evaluate("window.scrollTo(0, 0)")
+        shot = Image.open(io.BytesIO(self.page.screenshot(full_page=height is not None))).convert("RGB")
+        if height is not None:
+            shot = shot.crop((0, 0, shot.width, min(shot.height, height)))
+        shot.quantize(colors=256).save(SCREENSHOTS / f"{name}.png", optimize=True)
+
+
+@pytest.fixture
+def tab(browser, jobs):
+    page = Page(browser, jobs.stack.base_url)
+    yield page
+    page.context.close()
+
+
+def _natural_sizes(page, selector: str) -> list[list[int]]:
+    page.wait_for_function(
+        "s => [...document.querySelectorAll(s)].length > 0 && [...document.querySelectorAll(s)].every(i => i.complete && i.naturalWidth > 0)",
+        arg=selector,
+    )
+    return page.eval_on_selector_all(selector, "imgs => imgs.map(i => [i.naturalWidth, i.naturalHeight])")
+
+
+def test_job_list_shows_the_jobs_newest_first_and_filters(tab, jobs):
+    tab.login()
+    page = tab.page
+    page.wait_for_selector("#job-rows tr[data-job]")
+    ids = page.eval_on_selector_all("#job-rows tr[data-job]", "rows => rows.map(r => r.dataset.job)")
+    # created in this order: pet-ct, dsa-mra, the failing dsa-mra
+    assert ids[:3] == [jobs.failed_job["id"], jobs.dsa_job["id"], jobs.pet_job["id"]]
+    assert "succeeded" in page.inner_text(f"tr[data-job='{jobs.pet_job['id']}']")
+    assert "failed" in page.inner_text(f"tr[data-job='{jobs.failed_job['id']}']")
+    assert page.evaluate("sessionStorage.getItem('registrar.apiKey')") == KEY
+    tab.screenshot("job-list")
+    page.select_option("#filter-pipeline", "pet-ct")
+    page.wait_for_function(
+        "() => { const rows = [...document.querySelectorAll('#job-rows tr[data-job]')];"
+        " return rows.length > 0 && rows.every(r => r.innerText.includes('pet-ct')); }"
+    )
+    assert page.eval_on_selector_all("#job-rows tr[data-job]", "rows => rows.map(r => r.dataset.job)") == [
+        jobs.pet_job["id"]
+    ]
+    page.select_option("#filter-status", "failed")
+    page.wait_for_selector("#job-rows td[colspan]")  # no failed pet-ct job
+    tab.check_clean()
+
+
+def test_pet_ct_page_shows_images_and_the_slice_browser_moves(tab, jobs):
+    tab.login(f"#/jobs/{jobs.pet_job['id']}")
+    page = tab.page
+    sizes = _natural_sizes(page, "#fused-images img")
+    assert len(sizes) == 4 and all(w > 0 and h > 0 for w, h in sizes)
+    rendered = page.eval_on_selector_all("#fused-images img", "imgs => imgs.map(i => i.getBoundingClientRect().width)")
+    assert all(w > 50 for w in rendered)
+    page.wait_for_function("() => document.querySelector('#slice-image').naturalWidth > 0")
+    first = page.get_attribute("#slice-image", "data-index")
+    first_src = page.get_attribute("#slice-image", "src")
+    page.focus("#slice-viewport")
+    page.keyboard.press("ArrowUp")
+    page.wait_for_function(
+        "i => document.querySelector('#slice-image').dataset.index === String(i)", arg=int(first) + 1
+    )
+    assert page.get_attribute("#slice-image", "src") != first_src
+    page.hover("#slice-viewport")
+    page.mouse.wheel(0, 120)  # scroll down: one slice back
+    page.wait_for_function("i => document.querySelector('#slice-image').dataset.index === String(i)", arg=int(first))
+    assert page.input_value("#slice-index") == first
+    page.select_option("#slice-plane", "coronal")
+    page.wait_for_function("() => document.querySelector('#slice-image').dataset.plane === 'coronal'")
+    text = page.inner_text("main")
+    for label in ("MD x (eq. 2.4)", "MDE xy (eq. 2.7)", "mean 3D distance", "register", "total", "transform.json"):
+        assert label in text, label
+    _natural_sizes(page, "figure img[alt='metric per iteration'], figure img[alt='CT mask']")
+    page.select_option("#slice-plane", "axial")
+    page.wait_for_function("() => document.querySelector('#slice-image').dataset.plane === 'axial'")
+    tab.screenshot("pet-ct", height=1500)
+    tab.check_clean()
+
+
+def _canvas_colour_count(page, selector: str, rgb: tuple[int, int, int]) -> int:
+    return page.evaluate(
+        """([s, rgb]) => { const c = document.querySelector(s); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+           let n = 0; for (let i = 0; i < d.length; i += 4) if (d[i+3] > 200 && Math.abs(d[i]-rgb[0]) < 40 && Math.abs(d[i+1]-rgb[1]) < 40 && Math.abs(d[i+2]-rgb[2]) < 40) n++;
+           return n; }""",
+        [selector, list(rgb)],
+    )
+
+
+def test_dsa_mra_click_draws_the_epipolar_line_and_the_mra_point(tab, jobs):
+    case = jobs.dsa_case
+    tab.login(f"#/jobs/{jobs.dsa_job['id']}")
+    page = tab.page
+    page.wait_for_selector("#view-0-canvas[data-ready='1']")
+    page.wait_for_selector("#view-1-canvas[data-ready='1']")
+    _natural_sizes(page, "#views img")
+    page.evaluate("document.querySelector('#views').scrollIntoView()")
+    box = page.locator("#view-0-canvas").bounding_box()
+    height, width = case.views[0].dsa.shape
+    u, v = case.views[0].markers_px[0]
+    page.mouse.click(box["x"] + (u + 0.5) * box["width"] / width, box["y"] + (v + 0.5) * box["height"] / height)
+    page.wait_for_selector("#view-1-canvas[data-epipolar-lines='1']")
+    cyan = _canvas_colour_count(page, "#view-1-canvas", (0, 229, 255))
+    assert cyan > width / 2  # a line across the view
+    # the drawn line passes near the marker's true pixel in view 1
+    u1, v1 = np.rint(case.views[1].markers_px[0]).astype(int)
+    near = page.evaluate(
+        """([u, v]) => { const c = document.querySelector('#view-1-canvas'); const d = c.getContext('2d').getImageData(u - 4, v - 4, 9, 9).data;
+           let n = 0; for (let i = 0; i < d.length; i += 4) if (d[i+3] > 200 && d[i] < 60 && d[i+1] > 180 && d[i+2] > 200) n++; return n; }""",
+        [int(u1), int(v1)],
+    )
+    assert near > 0
+    page.wait_for_selector("#mip-canvas[data-point='1']")
+    assert "MRA point" in page.inner_text("#nav-readout")
+    # keyboard: focus view 1, move and press Enter: the line appears in view 0
+    page.focus("#view-1-canvas")
+    page.keyboard.press("ArrowRight")
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#view-0-canvas[data-epipolar-lines='1']")
+    # Shift+click on view 0 sets the match of view 1's pixel: triangulation
+    page.locator("#view-0-canvas").click(position={"x": box["width"] / 2, "y": box["height"] / 2}, modifiers=["Shift"])
+    page.wait_for_selector("#triangulated")
+    text = page.inner_text("main")
+    for label in ("RMS", "view 0 distance (mm)", "Hybrid Simulated Annealing", "annealing.png"):
+        assert label in text, label
+    page.locator("#view-1-canvas").click(
+        position={"x": box["width"] * (u1 + 0.5) / width, "y": box["height"] * (v1 + 0.5) / height}
+    )
+    page.wait_for_selector("#view-0-canvas[data-epipolar-lines='1']")
+    tab.screenshot("dsa-mra", height=1300)
+    tab.check_clean()
+
+
+def test_failed_job_shows_its_problem(tab, jobs):
+    tab.login(f"#/jobs/{jobs.failed_job['id']}")
+    page = tab.page
+    page.wait_for_selector(".problem")
+    text = page.inner_text(".problem")
+    assert "urn:registrar:problem:seed-outside-vessel" in text and "params.mra_seed" in text and "422" in text
+    tab.screenshot("failed-job")
+    tab.check_clean()
+
+
+def test_every_control_is_reachable_by_keyboard(tab, jobs):
+    tab.login(f"#/jobs/{jobs.pet_job['id']}")
+    page = tab.page
+    page.wait_for_function("() => document.querySelector('#slice-image')?.naturalWidth > 0")
+    page.wait_for_selector("#downloads button")
+    wanted = {"slice-viewport", "slice-plane", "slice-layer", "slice-index", "slice-opacity", "api-key"}
+    seen, downloads = set(), 0
+    page.focus("body")
+    for _ in range(80):
+        page.keyboard.press("Tab")
+        active = page.evaluate(
+            "() => [document.activeElement.id, document.activeElement.closest('#downloads') !== null]"
+        )
+        seen.add(active[0])
+        downloads += active[1]
+    assert wanted <= seen, wanted - seen
+    assert downloads > 0
+    tab.check_clean()
+
+
+def test_usable_on_a_tablet(browser, jobs):
+    tab = Page(browser, jobs.stack.base_url, viewport=(820, 1180))
+    try:
+        for fragment in ("#/", f"#/jobs/{jobs.pet_job['id']}", f"#/jobs/{jobs.dsa_job['id']}"):
+            tab.login(fragment)
+            tab.page.wait_for_selector("#job-rows tr, #slice-image, #view-0-canvas[data-ready='1']")
+            overflow = tab.page.evaluate(
+                "() => document.documentElement.scrollWidth - document.documentElement.clientWidth"
+            )
+            assert overflow <= 0, fragment
+        tab.check_clean()
+    finally:
+        tab.context.close()
