@@ -10,6 +10,7 @@ left 127.0.0.1. Screenshots go to ``docs/screenshots`` (or ``$REGISTRAR_SCREENSH
 from __future__ import annotations
 
 import io
+import json
 import os
 import shutil
 from pathlib import Path
@@ -101,8 +102,9 @@ def test_job_list_shows_the_jobs_newest_first_and_filters(tab, jobs):
     page = tab.page
     page.wait_for_selector("#job-rows tr[data-job]")
     ids = page.eval_on_selector_all("#job-rows tr[data-job]", "rows => rows.map(r => r.dataset.job)")
-    # created in this order: pet-ct, dsa-mra, the failing dsa-mra
-    assert ids[:3] == [jobs.failed_job["id"], jobs.dsa_job["id"], jobs.pet_job["id"]]
+    # created in this order: pet-ct, dsa-mra, the failing dsa-mra (later tests may add newer jobs)
+    ours = [jobs.failed_job["id"], jobs.dsa_job["id"], jobs.pet_job["id"]]
+    assert [i for i in ids if i in ours] == ours
     assert "succeeded" in page.inner_text(f"tr[data-job='{jobs.pet_job['id']}']")
     assert "failed" in page.inner_text(f"tr[data-job='{jobs.failed_job['id']}']")
     assert page.evaluate("sessionStorage.getItem('registrar.apiKey')") == KEY
@@ -149,6 +151,11 @@ def test_pet_ct_page_shows_images_and_the_slice_browser_moves(tab, jobs):
     page.select_option("#slice-plane", "axial")
     page.wait_for_function("() => document.querySelector('#slice-image').dataset.plane === 'axial'")
     tab.screenshot("pet-ct", height=1500)
+    with page.expect_download() as download:
+        page.click("#downloads button:text-is('report.json')")
+    assert download.value.suggested_filename == "report.json"
+    saved = json.loads(Path(download.value.path()).read_text())
+    assert saved["validation"] == jobs.pet_job["result"]["report"]["validation"]
     tab.check_clean()
 
 
@@ -248,3 +255,26 @@ def test_usable_on_a_tablet(browser, jobs):
         tab.check_clean()
     finally:
         tab.context.close()
+
+
+def test_job_list_follows_a_running_job_live(tab, jobs):
+    """A new job appears queued or running and turns succeeded in place, through its event stream (no reload)."""
+    with jobs.stack.client() as client:
+        created = client.post(
+            "/v1/jobs", json={"pipeline": "pet-ct", "inputs": jobs.pet_job["inputs"], "params": jobs.pet_job["params"]}
+        )
+        assert created.status_code == 202, created.text
+    job_id = created.json()["id"]
+    tab.login()
+    page = tab.page
+    row = f"#job-rows tr[data-job='{job_id}']"
+    page.wait_for_selector(row)
+    first = page.inner_text(f"{row} .cell-status")
+    page.evaluate("window.__sameDocument = true")
+    page.wait_for_function(
+        "s => document.querySelector(s + ' .cell-status').innerText.includes('succeeded')", arg=row, timeout=600_000
+    )
+    assert first.strip() in ("queued", "running")
+    assert page.evaluate("window.__sameDocument") is True
+    assert page.evaluate(f'document.querySelector("{row} progress").value') == 1.0
+    tab.check_clean()

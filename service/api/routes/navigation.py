@@ -32,15 +32,26 @@ from worker.pipelines.dsa_mra.navigation import epipolar_line, fundamental_matri
 router = APIRouter(prefix="/v1", tags=["viewer"])
 
 
-class Mra:
-    """The MRA input as the ray search reads it: voxels (z, y, x) float32 and their grid."""
+class JobScene:
+    """What navigation reads once per job: the MRA voxels (z, y, x) float32 and grid, each DSA view's (H, W)."""
 
-    def __init__(self, image: sitk.Image) -> None:
-        self.volume = sitk.GetArrayFromImage(image).astype(np.float32)
-        self.grid = VoxelGrid.from_image(image)
+    def __init__(self, mra: sitk.Image, shapes: list[tuple[int, int]]) -> None:
+        self.volume = sitk.GetArrayFromImage(mra).astype(np.float32)
+        self.grid = VoxelGrid.from_image(mra)
+        self.shapes = shapes
 
     def nbytes(self) -> int:
         return int(self.volume.nbytes)
+
+
+def _load_scene(session, store, job, n_views: int) -> JobScene:
+    shapes = []
+    for index in range(n_views):
+        row, _ = input_image(session, store, job, f"dsa[{index}]")
+        width, height = row.meta["size"][:2]
+        shapes.append((int(height), int(width)))
+    _, mra_path = input_image(session, store, job, "mra")
+    return JobScene(sitk.ReadImage(str(mra_path)), shapes)
 
 
 def _invalid(field: str, reason: str) -> ProblemError:
@@ -75,6 +86,48 @@ def _check_pixel(field: str, pixel: list[float], shape: tuple[int, int]) -> np.n
     return np.asarray(pixel, dtype=np.float64)
 
 
+def _match_view(body: NavigateCreate, n_views: int) -> int | None:
+    """The view ``match_px`` belongs to (``None`` without a match); it may be left out with two views."""
+    if body.match_px is None:
+        return None
+    match_view = body.match_view
+    if match_view is None:
+        if n_views != 2:
+            raise _invalid("match_view", f"required with {n_views} views: which view match_px belongs to")
+        match_view = 1 - body.view
+    if match_view >= n_views or match_view == body.view:
+        reason = f"must be another view of 0…{n_views - 1} than view {body.view}, got {match_view}"
+        raise _invalid("match_view", reason)
+    return match_view
+
+
+def _mra_point(
+    answer: NavigatePublic, *, scene: JobScene, view: dict, projections: list, pixel, shape, mip_axis
+) -> None:
+    """Fill the MRA point fields of ``answer``: the most intense voxel along the pixel's ray, when it meets the MRA."""
+    geometry = ray_geometry(projection=np.asarray(view["projection_matrix"]), transform=view["transform"], shape=shape)
+    try:
+        point, _ = ray_maximum(
+            pixel=pixel,
+            geometry=geometry,
+            transform=view["transform"],
+            volume=scene.volume,
+            grid=scene.grid,
+            step_mm=float(scene.grid.spacing.min()) / 2.0,
+        )
+    except ValueError:
+        return  # the ray misses the MRA volume
+    index_zyx = scene.grid.lps_to_index(point[None])[0]
+    answer.mra_point_mm = point.tolist()
+    answer.mra_point_index = index_zyx[::-1].tolist()
+    answer.mra_point_px = [
+        ViewPixel(view=k, u=u, v=v) for k, (u, v) in enumerate(_project(p, point) for p in projections)
+    ]
+    if mip_axis is not None:
+        row, col = np.delete(index_zyx, int(mip_axis))
+        answer.mra_point_mip_px = [float(col), float(row)]
+
+
 @router.post(
     "/jobs/{job_id}/navigate",
     response_model=NavigatePublic,
@@ -91,13 +144,14 @@ def navigate(
     n_views = len(views)
     if body.view >= n_views:
         raise _invalid("view", f"the job has {n_views} view(s): 0…{n_views - 1}, got {body.view}")
+    match_view = _match_view(body, n_views)
+    scene = request.app.state.volumes.get(
+        ("dsa-mra", job.id), lambda: _load_scene(session, store, job, n_views), JobScene.nbytes
+    )
+    pixel = _check_pixel("point_px", body.point_px, scene.shapes[body.view])
+    match = None if match_view is None else _check_pixel("match_px", body.match_px, scene.shapes[match_view])
     projections = [np.asarray(v["projection_matrix"], dtype=np.float64) for v in views]
-    shapes = []
-    for index in range(n_views):
-        row, _ = input_image(session, store, job, f"dsa[{index}]")
-        width, height = row.meta["size"][:2]
-        shapes.append((int(height), int(width)))
-    pixel = _check_pixel("point_px", body.point_px, shapes[body.view])
+
     lines = []
     for other in range(n_views):
         if other != body.view:
@@ -105,46 +159,17 @@ def navigate(
             a, b, c = epipolar_line(fundamental=fundamental, pixel=pixel)
             lines.append(EpipolarLine(view=other, a=a, b=b, c=c))
     answer = NavigatePublic(epipolar_lines=lines)
-
-    _, mra_path = input_image(session, store, job, "mra")
-    mra = request.app.state.volumes.get(("dsa-mra", job.id), lambda: Mra(sitk.ReadImage(str(mra_path))), Mra.nbytes)
-    geometry = ray_geometry(
-        projection=projections[body.view], transform=views[body.view]["transform"], shape=shapes[body.view]
+    mip_axis = (job.result.get("report", {}).get("parameters") or {}).get("mip_axis")
+    _mra_point(
+        answer,
+        scene=scene,
+        view=views[body.view],
+        projections=projections,
+        pixel=pixel,
+        shape=scene.shapes[body.view],
+        mip_axis=mip_axis,
     )
-    try:
-        point, _ = ray_maximum(
-            pixel=pixel,
-            geometry=geometry,
-            transform=views[body.view]["transform"],
-            volume=mra.volume,
-            grid=mra.grid,
-            step_mm=float(mra.grid.spacing.min()) / 2.0,
-        )
-    except ValueError:
-        point = None  # the ray misses the MRA volume
-    if point is not None:
-        index_zyx = mra.grid.lps_to_index(point[None])[0]
-        answer.mra_point_mm = point.tolist()
-        answer.mra_point_index = index_zyx[::-1].tolist()
-        answer.mra_point_px = [
-            ViewPixel(view=k, u=u, v=v) for k, (u, v) in enumerate(_project(p, point) for p in projections)
-        ]
-        mip_axis = (job.result.get("report", {}).get("parameters") or {}).get("mip_axis")
-        if mip_axis is not None:
-            row_col = np.delete(index_zyx, int(mip_axis))
-            answer.mra_point_mip_px = [float(row_col[1]), float(row_col[0])]
-
-    if body.match_px is not None:
-        match_view = body.match_view
-        if match_view is None:
-            if n_views != 2:
-                raise _invalid("match_view", f"required with {n_views} views: which view match_px belongs to")
-            match_view = 1 - body.view
-        if match_view >= n_views or match_view == body.view:
-            raise _invalid(
-                "match_view", f"must be another view of 0…{n_views - 1} than view {body.view}, got {match_view}"
-            )
-        match = _check_pixel("match_px", body.match_px, shapes[match_view])
+    if match is not None:
         pair = [projections[body.view], projections[match_view]]
         try:
             point = triangulate(projections=pair, pixels=np.array([pixel, match]))
