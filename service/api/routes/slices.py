@@ -21,8 +21,8 @@ from worker.imaging import fusion
 from worker.imaging.slices import LAYERS, FusionVolumes, render_slice
 
 router = APIRouter(prefix="/v1", tags=["viewer"])
-Plane = Literal["axial", "coronal", "sagittal"]
-Layer = Literal["fused", "fixed", "moving", "checkerboard"]
+Plane = Literal[tuple(fusion.PLANES)]
+Layer = Literal[LAYERS]
 
 
 def _volumes(request: Request, session, store, tenant: str, job_id: str) -> tuple[dict, FusionVolumes]:
@@ -33,13 +33,22 @@ def _volumes(request: Request, session, store, tenant: str, job_id: str) -> tupl
     pet_path = artifact_file(store, job, "pet_on_ct.nii")
 
     def load() -> FusionVolumes:
+        ct, pet = sitk.ReadImage(str(ct_path)), sitk.ReadImage(str(pet_path))
+        # A report without windows (none is written without them today) falls back to the pipeline's percentiles.
+        windows = [
+            fused.get(key) or fusion.percentile_window(sitk.GetArrayViewFromImage(image), percentiles=percentiles)
+            for key, image, percentiles in (
+                ("ct_window", ct, fusion.CT_PERCENTILES),
+                ("pet_window", pet, fusion.PET_PERCENTILES),
+            )
+        ]
         return FusionVolumes(
-            ct=sitk.ReadImage(str(ct_path)),
-            pet=sitk.ReadImage(str(pet_path)),
-            ct_window=tuple(fused["ct_window"]),
-            pet_window=tuple(fused["pet_window"]),
-            alpha_ct=float(fused["alpha_ct"]),
-            alpha_pet=float(fused["alpha_pet"]),
+            ct=ct,
+            pet=pet,
+            ct_window=tuple(windows[0]),
+            pet_window=tuple(windows[1]),
+            alpha_ct=float(fused.get("alpha_ct", 0.4)),
+            alpha_pet=float(fused.get("alpha_pet", 0.6)),
         )
 
     return fused, request.app.state.volumes.get(("pet-ct", job.id), load, FusionVolumes.nbytes)
