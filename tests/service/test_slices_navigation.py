@@ -9,12 +9,15 @@ from __future__ import annotations
 import io
 import subprocess
 import sys
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
 import SimpleITK as sitk
 from PIL import Image
 
+from tests.integration.stack import wait_final
 from tests.integration.viewer_jobs import stop_shared, viewer_jobs
 from worker.imaging import fusion
 
@@ -37,6 +40,13 @@ def _png(response) -> np.ndarray:
     assert response.status_code == 200, response.text
     assert response.headers["content-type"] == "image/png"
     return np.asarray(Image.open(io.BytesIO(response.content)))
+
+
+def _nifti(image: sitk.Image) -> bytes:
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "image.nii.gz"
+        sitk.WriteImage(image, str(path))
+        return path.read_bytes()
 
 
 def _problem(response, status: int) -> dict:
@@ -274,3 +284,26 @@ def test_ui_files_carry_a_strict_policy(jobs):
         assert c.get("/ui", follow_redirects=False).headers["location"] == "/ui/"
         for bad in ("/ui/../main.py", "/ui/%2e%2e/main.py", "/ui/nothing.js", "/ui/dsamra.py"):
             assert c.get(bad).status_code == 404, bad
+
+
+def test_a_deleted_input_is_gone_for_the_viewer(jobs, client):
+    """After its CT is deleted, a finished job's slices answer 410 (the cached volumes are not served)."""
+    case = jobs.pet_case
+    inputs = {
+        "fixed": client.post(
+            "/v1/images", files=[("files", ("ct.nii.gz", _nifti(case.ct), "application/gzip"))]
+        ).json()["id"],
+        "moving": jobs.pet_job["inputs"]["moving"],
+    }
+    landmarks = {"fixed_mm": case.points_fixed_mm.tolist(), "moving_mm": case.points_moving_mm.tolist()}
+    created = client.post(
+        "/v1/jobs",
+        json={"pipeline": "pet-ct", "inputs": inputs, "params": {"method": "landmarks", "landmarks": landmarks}},
+    )
+    assert created.status_code == 202, created.text
+    job = wait_final(client, created.json()["id"])
+    assert job["status"] == "succeeded", job
+    assert client.get(f"/v1/jobs/{job['id']}/slices/axial/10").status_code == 200
+    assert client.delete(f"/v1/images/{inputs['fixed']}").status_code == 204
+    assert _problem(client.get(f"/v1/jobs/{job['id']}/slices/axial/10"), 410)["type"].endswith("input-deleted")
+    _problem(client.get(f"/v1/jobs/{job['id']}/slices"), 410)

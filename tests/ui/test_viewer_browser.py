@@ -198,16 +198,23 @@ def test_dsa_mra_click_draws_the_epipolar_line_and_the_mra_point(tab, jobs):
     page.keyboard.press("ArrowRight")
     page.keyboard.press("Enter")
     page.wait_for_selector("#view-0-canvas[data-epipolar-lines='1']")
-    # Shift+click on view 0 sets the match of view 1's pixel: triangulation
-    page.locator("#view-0-canvas").click(position={"x": box["width"] / 2, "y": box["height"] / 2}, modifiers=["Shift"])
-    page.wait_for_selector("#triangulated")
     text = page.inner_text("main")
     for label in ("RMS", "view 0 distance (mm)", "Hybrid Simulated Annealing", "annealing.png"):
         assert label in text, label
-    page.locator("#view-1-canvas").click(
-        position={"x": box["width"] * (u1 + 0.5) / width, "y": box["height"] * (v1 + 0.5) / height}
-    )
-    page.wait_for_selector("#view-0-canvas[data-epipolar-lines='1']")
+
+    # a click on the vessel (its seed pixel) in view 0, then Shift+click on the same vessel point in view 1:
+    # the line in view 1 and the triangulated point, whose residuals are small
+    def click(view, pixel, **options):
+        canvas = page.locator(f"#view-{view}-canvas")
+        size = canvas.bounding_box()
+        position = {"x": size["width"] * (pixel[0] + 0.5) / width, "y": size["height"] * (pixel[1] + 0.5) / height}
+        canvas.click(position=position, **options)
+
+    click(0, case.dsa_seed_px[0])
+    page.wait_for_selector("#view-1-canvas[data-epipolar-lines='1']")
+    click(1, case.dsa_seed_px[1], modifiers=["Shift"])
+    page.wait_for_selector("#triangulated")
+    assert "Triangulated with view 1" in page.inner_text("#triangulated")
     tab.screenshot("dsa-mra", height=1300)
     tab.check_clean()
 

@@ -44,13 +44,12 @@ class JobScene:
         return int(self.volume.nbytes)
 
 
-def _load_scene(session, store, job, n_views: int) -> JobScene:
+def _load_scene(session, store, job, n_views: int, mra_path) -> JobScene:
     shapes = []
     for index in range(n_views):
         row, _ = input_image(session, store, job, f"dsa[{index}]")
         width, height = row.meta["size"][:2]
         shapes.append((int(height), int(width)))
-    _, mra_path = input_image(session, store, job, "mra")
     return JobScene(sitk.ReadImage(str(mra_path)), shapes)
 
 
@@ -145,8 +144,9 @@ def navigate(
     if body.view >= n_views:
         raise _invalid("view", f"the job has {n_views} view(s): 0…{n_views - 1}, got {body.view}")
     match_view = _match_view(body, n_views)
+    _, mra_path = input_image(session, store, job, "mra")  # every time: a deleted MRA is not answered from the cache
     scene = request.app.state.volumes.get(
-        ("dsa-mra", job.id), lambda: _load_scene(session, store, job, n_views), JobScene.nbytes
+        ("dsa-mra", job.id), lambda: _load_scene(session, store, job, n_views, mra_path), JobScene.nbytes
     )
     pixel = _check_pixel("point_px", body.point_px, scene.shapes[body.view])
     match = None if match_view is None else _check_pixel("match_px", body.match_px, scene.shapes[match_view])
