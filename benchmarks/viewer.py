@@ -17,6 +17,11 @@ phantom (CT 96×96×64) and a two-view dsa-mra job on the small vessel phantom (
 
 Latency is send → body read (ms), percentiles by numpy's linear interpolation. The load average at
 start and end is printed: on a shared machine compare the endpoints with the baseline, not across runs.
+
+Recorded run (2 cores shared with other developers' jobs, load average 12.8 → 18.0; 300 requests,
+20 warm-up): cold navigate 79 ms, cold slice 83 ms; navigate p50 8.0 / p95 19.9 ms, slice p50 8.0 /
+p95 15.4 ms, baseline GET job p50 6.3 / p95 15.2 ms (navigate ×1.27 / ×1.31 the baseline, slice
+×1.26 / ×1.01).
 """
 
 from __future__ import annotations
