@@ -261,6 +261,19 @@ def test_navigation_errors_are_problems(jobs, client):
     assert _problem(
         client.post(f"/v1/jobs/{jobs.failed_job['id']}/navigate", json={"view": 0, "point_px": [1, 1]}), 409
     )["type"].endswith("job-not-succeeded")
+    # a ray that misses the MRA (the DSA corner, outside the MRA box's projection): lines, but no MRA point
+    projection = np.array(jobs.dsa_job["result"]["views"][0]["projection_matrix"])
+    size = jobs.dsa_case.mra.GetSize()
+    box = [
+        jobs.dsa_case.mra.TransformIndexToPhysicalPoint([int(c) for c in (i, j, k)])
+        for i in (0, size[0] - 1)
+        for j in (0, size[1] - 1)
+        for k in (0, size[2] - 1)
+    ]
+    projected = np.array([(projection @ np.r_[p, 1.0]) for p in box])
+    assert (projected[:, :2] / projected[:, 2:]).min() > 1.0
+    corner = _navigate(client, dsa, {"view": 0, "point_px": [0, 0]})
+    assert len(corner["epipolar_lines"]) == 1 and "mra_point_mm" not in corner and "mra_point_px" not in corner
     # the match of a two-view job may leave out match_view; [[u, v]] is accepted as well as [u, v]
     answer = _navigate(client, dsa, {"view": 1, "point_px": [100, 120], "match_px": [[110, 130]]})
     assert "triangulated_mm" in answer
