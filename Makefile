@@ -1,14 +1,17 @@
 # `make run`: fresh machine -> .venv -> API + embedded worker on 127.0.0.1:8000 (dev key printed).
-# `make test`: the same environment, then the whole suite.
+# `make test`: the same environment, then the whole suite; `make test-fast`: the tests below the
+# integration stacks (under a minute). `make lint` / `make typecheck`: ruff, import-linter, mypy.
 PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: run test openapi bench clean
+.PHONY: run test test-fast lint typecheck lock openapi bench clean
 
-$(STAMP): pyproject.toml constraints.txt
+# The lock (requirements.lock, with hashes) pins every package; the project itself goes on top, unpinned deps off.
+$(STAMP): pyproject.toml constraints.txt requirements.lock
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[test]'
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check --require-hashes -r requirements.lock
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check --no-deps -e .
 	$(VENV)/bin/python -c 'import SimpleITK, sys; sys.exit(0 if hasattr(SimpleITK, "ElastixImageFilter") else "SimpleITK lacks ElastixImageFilter: plain SimpleITK replaced SimpleITK-SimpleElastix")'
 	touch $@
 
@@ -17,6 +20,23 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q
+
+test-fast: $(STAMP)
+	$(VENV)/bin/python -m pytest -q -m "not integration and not slow" -p no:cacheprovider
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports
+
+# mypy over service/ and worker/; errors already in mypy-baseline.txt are tolerated, new ones fail.
+typecheck: $(STAMP)
+	$(VENV)/bin/mypy | $(VENV)/bin/mypy-baseline filter --allow-unsynced --hide-stats
+
+# Regenerate requirements.lock after changing dependencies in pyproject.toml.
+lock: $(STAMP)
+	$(VENV)/bin/pip-compile --quiet --generate-hashes --pip-args "--pre" --extra test --extra dev \
+	    -c constraints.txt -o requirements.lock pyproject.toml
 
 openapi: $(STAMP)
 	$(VENV)/bin/registrar openapi --out openapi/openapi.json

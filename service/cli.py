@@ -13,32 +13,21 @@ import tempfile
 from pathlib import Path
 
 
-def _settings():
-    from pydantic import ValidationError
-
-    from service.config import Settings
-
-    try:
-        return Settings()
-    except ValidationError as exc:
-        messages = "; ".join(err["msg"].removeprefix("Value error, ") for err in exc.errors())
-        sys.exit(f"registrar: refusing to start: {messages}")
-
-
 def serve(args: argparse.Namespace) -> None:
     """The API; with the embedded broker (and no --no-worker) also one real worker process beside it."""
     import uvicorn
 
+    from service.config import load_settings
     from service.main import create_app
 
-    settings = _settings()
+    settings = load_settings()
     host, port = args.host or settings.host, args.port or settings.port
     if settings.dev and not settings.api_keys:
         print(f"registrar: development mode; API key for tenant 'dev': {settings.dev_key}", flush=True)
     os.environ["REGISTRAR_DEV_KEY"] = settings.dev_key  # the embedded worker signs callbacks with the same secret
     worker = None
     if settings.embedded_broker and not args.no_worker:
-        worker = subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=os.environ.copy())
+        worker = subprocess.Popen([sys.executable, "-m", "worker"], env=os.environ.copy())
     try:
         uvicorn.run(create_app(settings), host=host, port=port, log_level="info", access_log=False)
     finally:
@@ -51,23 +40,10 @@ def serve(args: argparse.Namespace) -> None:
 
 
 def worker(args: argparse.Namespace) -> None:
-    """A Celery worker: ``--concurrency`` processes, each running one registration at a time."""
-    from service.store.db import make_engine, wait_for_schema
-    from worker.celery_app import make_celery
-
-    settings = _settings()
-    concurrency = args.concurrency or settings.worker_concurrency
-    # Thread count is sticky per process in elastix: set it once, for every pool child (HAZARDS.md).
-    # numba's parallel kernels (the pet-ct B-spline resampling) get the same share of the cores.
-    threads = str(max(1, (os.cpu_count() or 1) // concurrency))
-    os.environ.setdefault("ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS", threads)
-    os.environ.setdefault("NUMBA_NUM_THREADS", threads)
-    os.environ.setdefault("NUMBA_CACHE_DIR", str((settings.data_dir / "numba-cache").resolve()))
-    settings.ensure_dirs()
-    wait_for_schema(make_engine(settings.resolved_database_url))
-    app = make_celery(settings)
-    app.worker_main(["worker", "--loglevel", args.loglevel, "-Q", "registrar", "--concurrency", str(concurrency),
-                     "--without-gossip", "--without-mingle"])
+    """A Celery worker: ``python -m worker`` in this process's place (the API side never imports the worker's tasks)."""
+    argv = ["--loglevel", args.loglevel] + (["--concurrency", str(args.concurrency)] if args.concurrency else [])
+    sys.stdout.flush()
+    os.execv(sys.executable, [sys.executable, "-m", "worker", *argv])
 
 
 def run(args: argparse.Namespace) -> None:
@@ -131,6 +107,21 @@ def run(args: argparse.Namespace) -> None:
     print(json.dumps(summary.get("transform", summary.get("views")), indent=2))
 
 
+def migrate(args: argparse.Namespace) -> None:
+    """Apply pending Alembic migrations to ``REGISTRAR_DATABASE_URL`` (the API also does this when it starts)."""
+    from service.config import load_settings
+    from service.store.db import make_engine, upgrade
+
+    settings = load_settings()
+    settings.ensure_dirs()
+    engine = make_engine(settings.resolved_database_url)
+    try:
+        upgrade(engine)
+    finally:
+        engine.dispose()
+    print("registrar: database schema is current", flush=True)
+
+
 def openapi_document() -> str:
     from service.config import Settings
     from service.main import create_app
@@ -173,6 +164,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--params", help="JSON file of pipeline params")
     p.add_argument("--out", required=True, help="folder for the artifacts and result.json")
     p.set_defaults(func=run)
+    p = sub.add_parser("migrate", help="apply pending database migrations")
+    p.set_defaults(func=migrate)
     p = sub.add_parser("openapi", help="print the OpenAPI document")
     p.add_argument("--out", help="write to this file instead of stdout")
     p.set_defaults(func=openapi)

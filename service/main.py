@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import logging
 from contextlib import asynccontextmanager
+from functools import partial
 
 import anyio.to_thread
 from fastapi import FastAPI
 
 from service.api.routes import health, images, jobs
 from service.auth import KeyRing
+from service.broker import declare_queue, make_celery, send_callback, send_run
 from service.config import Settings
 from service.problems import install_handlers
 from service.reaper import Reaper
@@ -28,9 +30,6 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        from worker.celery_app import declare_queue, make_celery
-        from worker.tasks import enqueue
-
         settings.ensure_dirs()
         celery = make_celery(settings)
         declare_queue(celery)  # before migrating: workers start once the schema is there
@@ -43,10 +42,8 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
         app.state.sessionmaker = make_sessionmaker(engine)
         app.state.store = ArtifactStore(settings.data_dir)
         app.state.celery = celery
-        app.state.enqueue = lambda job_id: enqueue(celery, job_id)
-        notify = lambda job_id: celery.send_task(  # noqa: E731
-            "registrar.deliver_callback", kwargs={"job_id": job_id}, queue="registrar"
-        )
+        app.state.enqueue = partial(send_run, celery)
+        notify = partial(send_callback, celery)
         reaper = Reaper(app.state.sessionmaker, settings, app.state.enqueue, notify) if run_reaper else None
         if reaper:
             reaper.start()

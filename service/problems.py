@@ -60,7 +60,22 @@ def problem_response(status: int, body: dict[str, Any], request: Request | None 
     return JSONResponse(body, status_code=status, media_type=PROBLEM_MEDIA_TYPE, headers=headers)
 
 
+_PIPELINE_TAGS = frozenset({"pet-ct", "dsa-mra"})
 _HTTP_CODES = {404: "not-found", 405: "method-not-allowed", 401: "unauthorized", 413: "too-large", 415: "unsupported-media-type"}
+
+
+def _field(error: dict[str, Any]) -> str:
+    """The field a validation error names, as clients wrote it: ``params.method``, ``inputs.dsa[0]``, ``query.limit``.
+
+    The JSON body's ``body`` prefix and the discriminated union's tag (the ``pipeline`` value) are
+    dropped; a missing or unknown tag names ``pipeline`` itself.
+    """
+    if error.get("type") in ("union_tag_invalid", "union_tag_not_found"):
+        return "pipeline"
+    loc = [str(p) if not isinstance(p, int) else f"[{p}]" for p in error.get("loc", ())]
+    if loc and loc[0] == "body":
+        loc = loc[2:] if len(loc) > 1 and loc[1] in _PIPELINE_TAGS else loc[1:]
+    return ".".join(loc).replace(".[", "[") or "body"
 
 
 def install_handlers(app: FastAPI) -> None:
@@ -72,11 +87,10 @@ def install_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = [
-            {"field": ".".join(str(p) for p in err.get("loc", ())), "reason": err.get("msg", "")} for err in exc.errors()
-        ]
+        errors = [{"field": _field(err), "reason": err.get("msg", "")} for err in exc.errors()]
         detail = "; ".join(f"{e['field']}: {e['reason']}" for e in errors) or "invalid request"
-        return problem_response(422, problem(422, "invalid-request", detail, errors=errors), request)
+        code = "invalid-params" if errors and all(e["field"].startswith("params") for e in errors) else "invalid-request"
+        return problem_response(422, problem(422, code, detail, errors=errors), request)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from datetime import datetime, timezone
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_serializer
+
+from worker.pipelines.dsa_mra.params import DsaMraParams
+from worker.pipelines.pet_ct.params import PetCtParams
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
@@ -55,17 +58,55 @@ class ImagePublic(BaseModel):
         return rfc3339(value)
 
 
-class JobCreate(BaseModel):
+ImageId = Annotated[str, Field(min_length=1, max_length=64, description="an image id from POST /v1/images")]
+#: DSA views one job may register at once.
+MAX_VIEWS = 8
+#: Parameters given once per DSA view, in the order of ``inputs.dsa``.
+PER_VIEW_PARAMS = ("geometry", "initial_transform", "dsa_seed")
+
+
+class _JobCreateBase(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    pipeline: Literal["pet-ct", "dsa-mra"]
-    inputs: dict[str, str | list[str]] = Field(
-        description="pet-ct: {fixed: CT image id, moving: PET image id}; dsa-mra: {mra: id, dsa: [id, …]}"
-    )
-    params: dict[str, Any] = Field(default_factory=dict, description="pipeline parameters (see the contract)")
     callback_url: str | None = Field(
-        default=None, description="POSTed the job record, HMAC-signed, on each final status (host must be allowed)"
+        default=None,
+        max_length=2048,
+        description="POSTed the job record, HMAC-signed, on each final status (host must be allowed)",
     )
+
+
+class PetCtInputs(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    fixed: ImageId = Field(description="the CT volume")
+    moving: ImageId = Field(description="the PET volume")
+
+
+class DsaMraInputs(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    mra: ImageId = Field(description="the MR angiography volume")
+    dsa: list[ImageId] = Field(min_length=1, max_length=MAX_VIEWS, description="the DSA projections, one per view")
+
+
+class PetCtJobCreate(_JobCreateBase):
+    """A ``pet-ct`` job: register the PET (``moving``) onto the CT (``fixed``)."""
+
+    pipeline: Literal["pet-ct"]
+    inputs: PetCtInputs
+    params: PetCtParams = Field(default_factory=PetCtParams)
+
+
+class DsaMraJobCreate(_JobCreateBase):
+    """A ``dsa-mra`` job: register the MRA to each DSA view's C-arm frame."""
+
+    pipeline: Literal["dsa-mra"]
+    inputs: DsaMraInputs
+    params: DsaMraParams = Field(default_factory=DsaMraParams)
+
+
+#: ``POST /v1/jobs``: one model per pipeline, told apart by ``pipeline``; ``params`` fully typed.
+JobCreate = Annotated[PetCtJobCreate | DsaMraJobCreate, Field(discriminator="pipeline")]
 
 
 class JobProgress(BaseModel):

@@ -17,7 +17,7 @@ import httpx
 from service.schemas import job_public
 from service.store import jobs as job_rows
 from service.store.db import session_scope
-from service.store.models import Delivery, Job
+from service.store.models import Delivery
 from worker.context import WorkerContext
 
 
@@ -35,7 +35,7 @@ def _host_allowed(url: str, allowed: frozenset[str]) -> bool:
 def deliver(ctx: WorkerContext, job_id: str, *, attempt: int) -> str:
     """One delivery attempt: ``"done"``, ``"retry"`` (transient failure) or ``"skip"`` (nothing to send)."""
     with session_scope(ctx.sessionmaker) as session:
-        job = session.get(Job, job_id)
+        job = job_rows.by_id(session, job_id)
         if job is None or not job.callback_url or job.status not in job_rows.FINAL:
             return "skip"
         history = job_rows.deliveries(session, job_id)

@@ -1,36 +1,45 @@
-"""The Celery app, configured from the one ``Settings`` object (service.config)."""
+"""The worker process: the Celery app with the worker's tasks, and ``python -m worker`` (``registrar worker``)."""
 
 from __future__ import annotations
 
+import argparse
+import os
+import sys
+
 from celery import Celery
-from kombu import Queue
 
-from service.config import Settings
-
-
-def make_celery(settings: Settings) -> Celery:
-    """A Celery app for ``settings``: JSON, late acks, prefetch 1, hard time limit, recycled children.
-
-    The embedded broker is kombu's SQLAlchemy transport on SQLite; its poll interval is set on the
-    transport class (setting it through ``broker_transport_options`` crashes: HAZARDS.md).
-    """
-    if settings.embedded_broker:
-        import kombu.transport.sqlalchemy
-
-        kombu.transport.sqlalchemy.Transport.polling_interval = 0.1
-        settings.data_dir.mkdir(parents=True, exist_ok=True)
-    app = Celery("registrar", set_as_current=True)
-    app.conf.update(settings.celery_config())
-    app.conf.registrar_settings = settings
-    app.conf.imports = ("worker.tasks",)
-    return app
+from service.broker import QUEUE, make_celery
+from service.config import Settings, load_settings
+from service.logs import configure_logging
+from service.store.db import make_engine, wait_for_schema
 
 
-def declare_queue(app: Celery) -> None:
-    """Create the job queue (for the embedded transport: its tables) before anything publishes to it.
+def make_worker_celery(settings: Settings) -> Celery:
+    """The shared Celery app (``service.broker``) with ``worker.tasks`` registered on it."""
+    return make_celery(settings, task_modules=("worker.tasks",))
 
-    Two processes creating the SQLite transport's tables at the same moment can make the first
-    publish fail; declaring once at API start-up, before workers are let in, avoids that race.
-    """
-    with app.connection_for_write() as conn:
-        Queue(app.conf.task_default_queue, routing_key=app.conf.task_default_queue)(conn.default_channel).declare()
+
+def main(argv: list[str] | None = None) -> None:
+    """A Celery worker: ``--concurrency`` processes, each running one registration at a time."""
+    parser = argparse.ArgumentParser(prog="registrar worker", description=main.__doc__)
+    parser.add_argument("--concurrency", type=int)
+    parser.add_argument("--loglevel", default="INFO")
+    args = parser.parse_args(argv)
+    configure_logging()
+    settings = load_settings()
+    concurrency = args.concurrency or settings.worker_concurrency
+    # Thread count is sticky per process in elastix: set it once, for every pool child (docs/hazards.md).
+    # numba's parallel kernels (the pet-ct B-spline resampling) get the same share of the cores.
+    threads = str(max(1, (os.cpu_count() or 1) // concurrency))
+    os.environ.setdefault("ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS", threads)
+    os.environ.setdefault("NUMBA_NUM_THREADS", threads)
+    os.environ.setdefault("NUMBA_CACHE_DIR", str((settings.data_dir / "numba-cache").resolve()))
+    settings.ensure_dirs()
+    wait_for_schema(make_engine(settings.resolved_database_url))
+    app = make_worker_celery(settings)
+    app.worker_main(["worker", "--loglevel", args.loglevel, "-Q", QUEUE, "--concurrency", str(concurrency),
+                     "--without-gossip", "--without-mingle"])
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -12,18 +12,18 @@ import logging
 import os
 import shutil
 import threading
-
 import traceback
 from datetime import timedelta
 from typing import Any
 
 from celery import current_app, shared_task
+from service.broker import send_callback
 
 from service.problems import problem
 from service.schemas import RunJob
 from service.store import jobs as job_rows
 from service.store.db import session_scope
-from service.store.models import ArtifactRow, Image, JobInput, utcnow
+from service.store.models import utcnow
 from worker.context import WorkerContext, context
 
 log = logging.getLogger("registrar.worker")
@@ -63,16 +63,15 @@ def _load_inputs(ctx: WorkerContext, job_id: str, job_inputs: dict[str, Any]):
     from worker.pipelines.base import PipelineInput
 
     with session_scope(ctx.sessionmaker) as session:
-        links = {link.role: link.image_id for link in session.query(JobInput).filter(JobInput.job_id == job_id)}
-        metas = {row.id: row.meta for row in session.query(Image).filter(Image.id.in_(list(links.values())))}
+        links = job_rows.input_images(session, job_id)
 
     def one(role: str) -> PipelineInput:
-        image_id = links.get(role)
-        if image_id is None or image_id not in metas:
+        if role not in links:
             raise LookupError(role)
+        image_id, meta = links[role]
         return PipelineInput(
             image=load_canonical(ctx.store.image_path(image_id)),
-            meta=meta_from_json(metas[image_id]),
+            meta=meta_from_json(meta),
             dicom_files=ctx.store.image_dicom_files(image_id),
         )
 
@@ -86,7 +85,7 @@ def _finish(ctx: WorkerContext, job_id: str, **values: Any) -> bool:
     """Write the final state (if this worker still owns the job) and queue its callback."""
     with session_scope(ctx.sessionmaker) as session:
         owned = job_rows.finish(session, job_id, ctx.worker_id, **values)
-    deliver_callback.delay(job_id=job_id)
+    send_callback(current_app, job_id)
     return owned
 
 
@@ -128,11 +127,7 @@ def run_job(**payload: Any) -> None:
         progress("storing", 0.99)
         stored = ctx.store.put_job_artifacts(job_id, [(a.name, a.path, a.media_type) for a in outcome.artifacts])
         with session_scope(ctx.sessionmaker) as session:
-            session.query(ArtifactRow).filter(ArtifactRow.job_id == job_id).delete()
-            session.add_all(
-                ArtifactRow(job_id=job_id, name=f.name, media_type=f.media_type, size_bytes=f.size_bytes, sha256=f.sha256)
-                for f in stored
-            )
+            job_rows.replace_artifacts(session, job_id, stored)
         result = {**outcome.summary, "artifacts": [f.name for f in stored]}
         finished = _finish(ctx, job_id, status="succeeded", result=result, log=console.getvalue()[-200_000:],
                            stage_seconds=progress.stage_seconds)
@@ -164,13 +159,7 @@ def deliver_callback(self, *, job_id: str, attempt: int = 1) -> None:
     outcome = deliver(ctx, job_id, attempt=attempt)
     if outcome == "retry" and attempt < settings.callback_max_attempts:
         delay = settings.callback_backoff_s * 2 ** (attempt - 1)
-        deliver_callback.apply_async(kwargs={"job_id": job_id, "attempt": attempt + 1}, countdown=delay)
+        send_callback(current_app, job_id, attempt=attempt + 1, countdown=delay)
 
 
-def enqueue(app, job_id: str) -> None:
-    """Send the run message for ``job_id`` (used by the API and the reaper); the broker retries briefly."""
-    app.send_task("registrar.run_job", kwargs=RunJob(job_id=job_id).model_dump(), queue="registrar",
-                  retry=True, retry_policy={"max_retries": 3, "interval_start": 0.2, "interval_step": 0.5})
-
-
-__all__ = ["deliver_callback", "enqueue", "run_job"]
+__all__ = ["deliver_callback", "run_job"]

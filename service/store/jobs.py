@@ -13,10 +13,11 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy import and_, delete, func, or_, select, update
 from sqlalchemy.orm import Session
 
-from service.store.models import Delivery, Job, JobInput, StageTiming, utcnow
+from service.store.artifacts import StoredFile
+from service.store.models import ArtifactRow, Delivery, Image, Job, JobInput, StageTiming, utcnow
 
 FINAL = frozenset({"succeeded", "failed", "cancelled"})
 STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
@@ -69,6 +70,11 @@ def create(session: Session, job_id: str, new: NewJob) -> tuple[Job, bool]:
     session.add_all(JobInput(job_id=job_id, role=role, image_id=image_id) for role, image_id in new.input_images.items())
     session.flush()
     return job, True
+
+
+def by_id(session: Session, job_id: str) -> Job | None:
+    """Any tenant's job (for workers; the API always goes through :func:`get`)."""
+    return session.get(Job, job_id)
 
 
 def get(session: Session, tenant: str, job_id: str) -> Job | None:
@@ -278,3 +284,29 @@ def record_delivery(session: Session, delivery: Delivery) -> None:
 
 def deliveries(session: Session, job_id: str) -> list[Delivery]:
     return list(session.scalars(select(Delivery).where(Delivery.job_id == job_id).order_by(Delivery.id)))
+
+
+def input_images(session: Session, job_id: str) -> dict[str, tuple[str, dict[str, Any]]]:
+    """The job's inputs: role (``"fixed"``, ``"dsa[0]"``, …) -> (image id, the image's stored meta)."""
+    rows = session.execute(
+        select(JobInput.role, Image.id, Image.meta).join(Image, Image.id == JobInput.image_id).where(JobInput.job_id == job_id)
+    ).all()
+    return {role: (image_id, meta) for role, image_id, meta in rows}
+
+
+def replace_artifacts(session: Session, job_id: str, stored: list[StoredFile]) -> None:
+    """Record ``stored`` as the job's artifacts, dropping rows of an earlier attempt."""
+    session.execute(delete(ArtifactRow).where(ArtifactRow.job_id == job_id))
+    session.add_all(
+        ArtifactRow(job_id=job_id, name=f.name, media_type=f.media_type, size_bytes=f.size_bytes, sha256=f.sha256)
+        for f in stored
+    )
+
+
+def artifacts(session: Session, job_id: str) -> list[ArtifactRow]:
+    """The job's artifact rows, by name."""
+    return list(session.scalars(select(ArtifactRow).where(ArtifactRow.job_id == job_id).order_by(ArtifactRow.name)))
+
+
+def artifact(session: Session, job_id: str, name: str) -> ArtifactRow | None:
+    return session.get(ArtifactRow, (job_id, name))

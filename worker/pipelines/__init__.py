@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from worker.pipelines.base import Pipeline
 
 
 @dataclass(frozen=True)
@@ -30,7 +33,7 @@ class PipelineSpec:
     def load_params_model(self) -> Any:
         return _load(self.params_model)
 
-    def load_run(self) -> Any:
+    def load_run(self) -> Pipeline:
         return _load(self.run)
 
 

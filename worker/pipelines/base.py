@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import SimpleITK as sitk
 
@@ -72,3 +72,11 @@ class Progress:
             yield
         finally:
             self.stage_seconds[name] = self.stage_seconds.get(name, 0.0) + time.perf_counter() - start
+
+
+class Pipeline(Protocol):
+    """What every pipeline's ``run`` is: pure over its inputs, writing files only inside ``workdir``."""
+
+    def __call__(
+        self, inputs: dict[str, Any], params: Any, progress: Progress, workdir: Path
+    ) -> PipelineResult: ...

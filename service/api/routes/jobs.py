@@ -12,7 +12,6 @@ from urllib.parse import urlsplit
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
-from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
@@ -22,6 +21,8 @@ from service.schemas import (
     ArtifactPublic,
     ArtifactsPublic,
     CallbackSecretPublic,
+    PER_VIEW_PARAMS,
+    DsaMraJobCreate,
     JobCreate,
     JobPublic,
     JobsPublic,
@@ -31,13 +32,12 @@ from service.schemas import (
 )
 from service.store import images as image_rows
 from service.store import jobs as job_rows
-from service.store.models import ArtifactRow, Job
+from service.store.models import Job
 from worker.pipelines import PIPELINES
 
 router = APIRouter(prefix="/v1", tags=["jobs"])
 log = logging.getLogger("registrar.jobs")
 PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}} for code in (400, 401, 404, 409, 422)}
-PER_VIEW_PARAMS = ("geometry", "initial_transform", "dsa_seed")
 
 
 def _invalid(field: str, reason: str, code: str = "invalid-job") -> ProblemError:
@@ -54,21 +54,13 @@ def _check_callback(url: str, settings: Settings) -> None:
         raise _invalid("callback_url", f"host {host!r} is not in REGISTRAR_CALLBACK_ALLOWED_HOSTS", "callback-not-allowed")
 
 
-def _resolve_inputs(body: JobCreate, session, tenant: str) -> tuple[dict[str, Any], dict[str, str]]:
-    """Check roles, ownership and image kinds; returns (inputs as given, role -> image id)."""
+def _resolve_inputs(body: JobCreate, session, tenant: str) -> dict[str, str]:
+    """Check ownership and image kinds of every input; returns role (``"dsa[0]"`` for views) -> image id."""
     spec = PIPELINES[body.pipeline]
-    expected = {role.name for role in spec.roles}
-    for extra in sorted(set(body.inputs) - expected):
-        raise _invalid(f"inputs.{extra}", f"{body.pipeline} takes inputs {sorted(expected)}")
     links: dict[str, str] = {}
     for role in spec.roles:
-        value = body.inputs.get(role.name)
-        if value is None:
-            raise _invalid(f"inputs.{role.name}", "required")
-        ids = value if isinstance(value, list) else [value]
-        if role.many != isinstance(value, list) or not ids:
-            shape = "a non-empty list of image ids" if role.many else "one image id"
-            raise _invalid(f"inputs.{role.name}", f"must be {shape}")
+        value = getattr(body.inputs, role.name)
+        ids = value if role.many else [value]
         for index, image_id in enumerate(ids):
             field = f"inputs.{role.name}[{index}]" if role.many else f"inputs.{role.name}"
             row = image_rows.get(session, tenant, image_id)
@@ -77,42 +69,28 @@ def _resolve_inputs(body: JobCreate, session, tenant: str) -> tuple[dict[str, An
             if row.kind != role.kind:
                 raise _invalid(field, f"must be a {role.kind} image, got a {row.kind}", "wrong-image-kind")
             links[f"{role.name}[{index}]" if role.many else role.name] = image_id
-    return dict(body.inputs), links
+    return links
 
 
-def _check_view_geometry(body: JobCreate, session, tenant: str) -> None:
-    """Each DSA view needs its geometry from DICOM XA/XRF tags or from ``params.geometry``."""
-    if body.pipeline != "dsa-mra" or body.params.get("geometry"):
+def _check_views(body: DsaMraJobCreate, session, tenant: str) -> None:
+    """Per-view parameters have one entry per view, and each view has its geometry (DICOM tags or params)."""
+    views = len(body.inputs.dsa)
+    for name in PER_VIEW_PARAMS:
+        value = getattr(body.params, name)
+        if isinstance(value, list) and len(value) != views:
+            raise _invalid(f"params.{name}", f"needs one entry per DSA view ({views}), got {len(value)}")
+    markers = body.params.markers
+    if markers is not None and len(markers.dsa_px) != views:
+        raise _invalid("params.markers.dsa_px", f"needs one list per DSA view ({views}), got {len(markers.dsa_px)}")
+    if body.params.geometry:
         return
-    for index, image_id in enumerate(body.inputs.get("dsa") or []):
+    for index, image_id in enumerate(body.inputs.dsa):
         carm = (image_rows.get(session, tenant, image_id).meta or {}).get("carm") or {}
         missing = [tag for key, tag in (("source_detector_mm", "DistanceSourceToDetector (0018,1110)"),
                                         ("imager_pixel_spacing", "ImagerPixelSpacing (0018,1164)")) if carm.get(key) is None]
         if missing:
             reason = f"view {index} has no {' and no '.join(missing)}; give params.geometry (one entry per view)"
             raise ProblemError(422, "missing-geometry", reason, errors=[{"field": f"params.geometry[{index}]", "reason": reason}])
-
-
-def _validate_params(body: JobCreate) -> dict[str, Any]:
-    model = PIPELINES[body.pipeline].load_params_model()
-    try:
-        params = model.model_validate(body.params)
-    except ValidationError as exc:
-        errors = [
-            {"field": ".".join(["params", *(str(p) for p in err["loc"])]), "reason": err["msg"]} for err in exc.errors()
-        ]
-        raise ProblemError(422, "invalid-params", "; ".join(f"{e['field']}: {e['reason']}" for e in errors),
-                           errors=errors) from exc
-    views = body.inputs.get("dsa")
-    if isinstance(views, list):
-        for name in PER_VIEW_PARAMS:
-            value = body.params.get(name)
-            if isinstance(value, list) and len(value) != len(views):
-                raise _invalid(f"params.{name}", f"needs one entry per DSA view ({len(views)}), got {len(value)}")
-        markers_px = (body.params.get("markers") or {}).get("dsa_px")
-        if isinstance(markers_px, list) and len(markers_px) != len(views):
-            raise _invalid("params.markers.dsa_px", f"needs one list per DSA view ({len(views)}), got {len(markers_px)}")
-    return params.model_dump(mode="json", exclude_unset=True)
 
 
 @router.post("/jobs", status_code=202, response_model=JobPublic, responses=PROBLEMS, operation_id="create_job")
@@ -126,17 +104,17 @@ def create_job(
     idempotency_key: Annotated[str | None, Header(max_length=255)] = None,
 ) -> JobPublic:
     """Queue a registration job. The same ``Idempotency-Key`` with the same body returns the same job."""
-    inputs, links = _resolve_inputs(body, session, tenant)
-    params = _validate_params(body)
-    _check_view_geometry(body, session, tenant)
+    links = _resolve_inputs(body, session, tenant)
+    if isinstance(body, DsaMraJobCreate):
+        _check_views(body, session, tenant)
     if body.callback_url is not None:
         _check_callback(body.callback_url, settings)
-    canonical = json.dumps(body.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    canonical = json.dumps(body.model_dump(mode="json", exclude_unset=True), sort_keys=True, separators=(",", ":"))
     new = job_rows.NewJob(
         tenant=tenant,
         pipeline=body.pipeline,
-        inputs=inputs,
-        params=params,
+        inputs=body.inputs.model_dump(mode="json"),
+        params=body.params.model_dump(mode="json", exclude_unset=True),
         input_images=links,
         callback_url=body.callback_url,
         idempotency_key=idempotency_key,
@@ -244,7 +222,7 @@ async def job_events(job_id: str, request: Request, tenant: TenantDep, session: 
 @router.get("/jobs/{job_id}/artifacts", response_model=ArtifactsPublic, responses=PROBLEMS, operation_id="list_artifacts")
 def list_artifacts(job_id: str, tenant: TenantDep, session: SessionDep) -> ArtifactsPublic:
     _owned(session, tenant, job_id)
-    rows = session.query(ArtifactRow).filter(ArtifactRow.job_id == job_id).order_by(ArtifactRow.name).all()
+    rows = job_rows.artifacts(session, job_id)
     return ArtifactsPublic(
         data=[
             ArtifactPublic(name=r.name, media_type=r.media_type, size=r.size_bytes, sha256=r.sha256,
@@ -262,7 +240,7 @@ def list_artifacts(job_id: str, tenant: TenantDep, session: SessionDep) -> Artif
 )
 def get_artifact(job_id: str, name: str, tenant: TenantDep, session: SessionDep, store: StoreDep) -> FileResponse:
     _owned(session, tenant, job_id)
-    row = session.get(ArtifactRow, (job_id, name))
+    row = job_rows.artifact(session, job_id, name)
     path = store.artifact_path(job_id, name) if row is not None else None
     if path is None:
         raise ProblemError(404, "not-found", f"job {job_id} has no artifact {name!r}")

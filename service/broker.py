@@ -1,0 +1,58 @@
+"""The broker side both processes share: a Celery app built from ``Settings`` and the task names.
+
+The API sends tasks **by name** through a Celery client of its own and never imports the worker's
+task modules; the worker builds the same app and registers its tasks (``worker.tasks``) on it.
+Messages carry only ``{"job_id": …}``: pixels never travel through the broker.
+"""
+
+from __future__ import annotations
+
+from celery import Celery
+from kombu import Queue
+
+from service.config import Settings
+from service.schemas import RunJob
+
+RUN_JOB = "registrar.run_job"
+DELIVER_CALLBACK = "registrar.deliver_callback"
+QUEUE = "registrar"
+
+
+def make_celery(settings: Settings, *, task_modules: tuple[str, ...] = ()) -> Celery:
+    """A Celery app for ``settings``: JSON, late acks, prefetch 1, hard time limit, recycled children.
+
+    ``task_modules`` are imported by the worker when it starts (``("worker.tasks",)``); the API
+    passes none. The embedded broker is kombu's SQLAlchemy transport on SQLite; its poll interval
+    is set on the transport class (setting it through ``broker_transport_options`` crashes kombu).
+    """
+    if settings.embedded_broker:
+        import kombu.transport.sqlalchemy  # noqa: PLC0415 - only the embedded transport needs it
+
+        kombu.transport.sqlalchemy.Transport.polling_interval = 0.1
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+    app = Celery("registrar", set_as_current=True)
+    app.conf.update(settings.celery_config())
+    app.conf.registrar_settings = settings
+    app.conf.imports = task_modules
+    return app
+
+
+def declare_queue(app: Celery) -> None:
+    """Create the job queue (for the embedded transport: its tables) before anything publishes to it.
+
+    Two processes creating the SQLite transport's tables at the same moment can make the first
+    publish fail; declaring once at API start-up, before workers are let in, avoids that race.
+    """
+    with app.connection_for_write() as conn:
+        Queue(app.conf.task_default_queue, routing_key=app.conf.task_default_queue)(conn.default_channel).declare()
+
+
+def send_run(app: Celery, job_id: str) -> None:
+    """Send the run message for ``job_id`` (API and reaper); the broker connection retries briefly."""
+    app.send_task(RUN_JOB, kwargs=RunJob(job_id=job_id).model_dump(), queue=QUEUE,
+                  retry=True, retry_policy={"max_retries": 3, "interval_start": 0.2, "interval_step": 0.5})
+
+
+def send_callback(app: Celery, job_id: str, *, attempt: int = 1, countdown: float | None = None) -> None:
+    """Queue the delivery of ``job_id``'s callback (attempt ``attempt``, after ``countdown`` seconds)."""
+    app.send_task(DELIVER_CALLBACK, kwargs={"job_id": job_id, "attempt": attempt}, queue=QUEUE, countdown=countdown)
