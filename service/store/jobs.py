@@ -146,6 +146,9 @@ def claim(session: Session, job_id: str, worker_id: str, *, stale_before: dateti
             progress_stage="starting",
             progress_fraction=0.0,
         )
+        # The database decides; objects already in this session are refreshed from it, not evaluated
+        # in Python (SQLite hands back naive datetimes, which cannot be compared with aware ones).
+        .execution_options(synchronize_session="fetch")
     )
     session.flush()
     if result.rowcount != 1:
