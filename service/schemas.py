@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_serializer
+from pydantic import BaseModel, ConfigDict, Field, field_serializer, model_validator
 
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.pet_ct.params import PetCtParams
@@ -115,6 +115,8 @@ class JobProgress(BaseModel):
 
 
 class DeliveryPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
     status: str
     attempt: int
     response_status: int | None
@@ -128,6 +130,13 @@ class DeliveryPublic(BaseModel):
 
 
 class JobPublic(BaseModel):
+    """The public job record, read straight from the job row (``JobPublic.model_validate(row, from_attributes=True)``).
+
+    ``result`` is shown only once the job succeeded and ``error`` only when it failed.
+    """
+
+    model_config = ConfigDict(from_attributes=True)
+
     id: str
     pipeline: str
     status: JobStatus
@@ -146,6 +155,14 @@ class JobPublic(BaseModel):
     @field_serializer("created_at", "started_at", "finished_at")
     def _ts(self, value: datetime | None) -> str | None:
         return rfc3339(value)
+
+    @model_validator(mode="after")
+    def _final_fields(self) -> JobPublic:
+        if self.status != "succeeded":
+            self.result = None
+        if self.status != "failed":
+            self.error = None
+        return self
 
 
 class JobsPublic(BaseModel):
@@ -177,27 +194,3 @@ class RunJob(BaseModel):
     """The only thing a task message carries: pixels never travel through the broker."""
 
     job_id: str
-
-
-def job_public(job: Any, deliveries: Any = ()) -> JobPublic:
-    """The public record of a job row (and its callback deliveries)."""
-    return JobPublic(
-        id=job.id,
-        pipeline=job.pipeline,
-        status=job.status,
-        progress=JobProgress(stage=job.progress_stage, fraction=job.progress_fraction),
-        inputs=job.inputs,
-        params=job.params,
-        attempts=job.attempts,
-        created_at=job.created_at,
-        started_at=job.started_at,
-        finished_at=job.finished_at,
-        result=job.result if job.status == "succeeded" else None,
-        error=job.error if job.status == "failed" else None,
-        callback_url=job.callback_url,
-        deliveries=[
-            DeliveryPublic(status=d.status, attempt=d.attempt, response_status=d.response_status, error=d.error,
-                           delivered=d.delivered, sent_at=d.sent_at)
-            for d in deliveries
-        ],
-    )

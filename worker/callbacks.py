@@ -14,7 +14,7 @@ from urllib.parse import urlsplit
 
 import httpx
 
-from service.schemas import job_public
+from service.schemas import JobPublic
 from service.store import jobs as job_rows
 from service.store.db import session_scope
 from service.store.models import Delivery
@@ -41,7 +41,7 @@ def deliver(ctx: WorkerContext, job_id: str, *, attempt: int) -> str:
         history = job_rows.deliveries(session, job_id)
         if any(d.delivered and d.status == job.status for d in history):
             return "skip"
-        body = job_public(job, history).model_dump_json().encode()
+        body = JobPublic.model_validate(job).model_dump_json().encode()
         url, status, tenant = job.callback_url, job.status, job.tenant
     record = Delivery(job_id=job_id, status=status, attempt=attempt)
     outcome = "retry"

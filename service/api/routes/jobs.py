@@ -28,7 +28,6 @@ from service.schemas import (
     JobsPublic,
     JobStatus,
     Problem,
-    job_public,
 )
 from service.store import images as image_rows
 from service.store import jobs as job_rows
@@ -132,7 +131,7 @@ def create_job(
         except Exception:  # noqa: BLE001 - the job stays queued; the reaper enqueues it again
             log.exception("could not enqueue job %s; the reaper will retry", job.id)
     response.headers["Location"] = f"/v1/jobs/{job.id}"
-    return job_public(job, job_rows.deliveries(session, job.id))
+    return JobPublic.model_validate(job)
 
 
 @router.get("/jobs", response_model=JobsPublic, responses=PROBLEMS, operation_id="list_jobs")
@@ -149,7 +148,7 @@ def list_jobs(
         rows, next_cursor = job_rows.list_page(session, tenant, status=status, pipeline=pipeline, cursor=cursor, limit=limit)
     except ValueError as exc:
         raise _invalid("cursor", str(exc)) from exc
-    return JobsPublic(data=[job_public(job) for job in rows], next_cursor=next_cursor)
+    return JobsPublic(data=[JobPublic.model_validate(job) for job in rows], next_cursor=next_cursor)
 
 
 def _owned(session, tenant: str, job_id: str) -> Job:
@@ -162,7 +161,7 @@ def _owned(session, tenant: str, job_id: str) -> Job:
 @router.get("/jobs/{job_id}", response_model=JobPublic, responses=PROBLEMS, operation_id="get_job")
 def get_job(job_id: str, tenant: TenantDep, session: SessionDep) -> JobPublic:
     job = _owned(session, tenant, job_id)
-    return job_public(job, job_rows.deliveries(session, job.id))
+    return JobPublic.model_validate(job)
 
 
 @router.delete("/jobs/{job_id}", status_code=202, response_model=JobPublic, responses=PROBLEMS, operation_id="cancel_job")
@@ -173,7 +172,7 @@ def cancel_job(job_id: str, tenant: TenantDep, session: SessionDep) -> JobPublic
         raise ProblemError(409, "job-finished", f"job {job_id} already {job.status}")
     job = job_rows.request_cancel(session, job)
     session.commit()
-    return job_public(job, job_rows.deliveries(session, job.id))
+    return JobPublic.model_validate(job)
 
 
 @router.get(
@@ -192,7 +191,7 @@ async def job_events(job_id: str, request: Request, tenant: TenantDep, session: 
     def snapshot() -> JobPublic | None:
         with factory() as s:
             job = job_rows.get(s, tenant, job_id)
-            return None if job is None else job_public(job, job_rows.deliveries(s, job_id))
+            return None if job is None else JobPublic.model_validate(job)
 
     async def stream():
         last = None
