@@ -2,23 +2,21 @@
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 
-
-def _digest(key: str) -> bytes:
-    return hashlib.sha256(key.encode()).digest()
+from service.config import key_digest
 
 
 class KeyRing:
     """Maps a presented bearer key to its tenant without keeping or comparing plaintext keys."""
 
-    def __init__(self, keys: dict[str, str]) -> None:
-        self._entries = [(_digest(key), tenant) for key, tenant in keys.items()]
+    def __init__(self, digests: dict[bytes, str]) -> None:
+        """``digests``: SHA-256 digest of each key -> its tenant (``Settings.key_digests``)."""
+        self._entries = list(digests.items())
 
     def tenant_for(self, presented: str) -> str | None:
         """The tenant owning ``presented``; every entry is compared so timing does not tell which matched."""
-        digest = _digest(presented)
+        digest = key_digest(presented)
         found = None
         for stored, tenant in self._entries:
             if hmac.compare_digest(stored, digest):

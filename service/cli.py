@@ -22,9 +22,10 @@ def serve(args: argparse.Namespace) -> None:
 
     settings = load_settings()
     host, port = args.host or settings.host, args.port or settings.port
-    if settings.dev and not settings.api_keys:
-        print(f"registrar: development mode; API key for tenant 'dev': {settings.dev_key}", flush=True)
-    os.environ["REGISTRAR_DEV_KEY"] = settings.dev_key  # the embedded worker signs callbacks with the same secret
+    if settings.dev:
+        if "dev" in settings.key_digests.values():
+            print(f"registrar: development mode; API key for tenant 'dev': {settings.dev_key}", flush=True)
+        os.environ["REGISTRAR_DEV_KEY"] = settings.dev_key  # the embedded worker signs callbacks with the same secret
     worker = None
     if settings.embedded_broker and not args.no_worker:
         worker = subprocess.Popen([sys.executable, "-m", "worker"], env=os.environ.copy())

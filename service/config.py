@@ -6,14 +6,44 @@ import hashlib
 import hmac
 import secrets
 import sys
-from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, PrivateAttr, SecretStr, ValidationError, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 EMBEDDED_BROKER = "embedded"
+
+
+#: Shortest API key accepted: 32 characters (e.g. ``secrets.token_urlsafe(32)`` gives 43).
+MIN_KEY_LENGTH = 32
+
+
+def key_digest(key: str) -> bytes:
+    """The SHA-256 digest an API key is kept as."""
+    return hashlib.sha256(key.encode()).digest()
+
+
+def _key_digests(api_keys: str) -> dict[bytes, str]:
+    """``tenant:key,tenant:key`` -> {digest: tenant}; short keys and a key given to two tenants are refused.
+
+    Messages name the tenant, never the key.
+    """
+    digests: dict[bytes, str] = {}
+    for item in filter(None, (part.strip() for part in api_keys.split(","))):
+        tenant, sep, key = item.partition(":")
+        if not sep or not tenant or not key:
+            msg = f"REGISTRAR_API_KEYS entries must be tenant:key, got an entry for {tenant or '?'!r} without one"
+            raise ValueError(msg)
+        if len(key) < MIN_KEY_LENGTH:
+            msg = f"the API key of tenant {tenant!r} has {len(key)} characters; at least {MIN_KEY_LENGTH} are required"
+            raise ValueError(msg)
+        digest = key_digest(key)
+        if digests.get(digest, tenant) != tenant:
+            msg = f"one API key is configured for two tenants ({digests[digest]!r} and {tenant!r})"
+            raise ValueError(msg)
+        digests[digest] = tenant
+    return digests
 
 
 class Settings(BaseSettings):
@@ -29,9 +59,14 @@ class Settings(BaseSettings):
     data_dir: Path = Path("data")
     database_url: str | None = None  # default: SQLite (WAL) in data_dir
     broker_url: str = EMBEDDED_BROKER  # "embedded" = kombu SQLAlchemy transport on SQLite in data_dir
-    api_keys: str = ""
+    # Read once, turned into digests by the validator and then cleared: no plaintext key stays here.
+    api_keys: SecretStr = SecretStr("")
     dev: bool = False
-    secret_key: str | None = None  # signs callbacks (per-tenant secrets are derived from it)
+    secret_key: SecretStr | None = None  # signs callbacks (per-tenant secrets are derived from it)
+    metrics_token: SecretStr | None = None  # when set, /metrics wants Authorization: Bearer <token>
+    max_json_bytes: int = 1024 * 1024  # request bodies of the JSON routes
+    max_active_jobs_per_tenant: int = 100  # queued + running; more is a 429 with Retry-After
+    retention_days: float | None = None  # images and finished jobs older than this are purged, files too
 
     api_threads: int = 32  # threads serving sync routes; the DB pool holds as many connections
     max_upload_bytes: int = 2 * 1024**3
@@ -53,14 +88,20 @@ class Settings(BaseSettings):
     callback_backoff_s: float = 2.0
     callback_timeout_s: float = 10.0
 
-    dev_key: str = Field(default_factory=lambda: secrets.token_urlsafe(24), exclude=True)
+    dev_key: str = Field(default_factory=lambda: secrets.token_urlsafe(32), exclude=True)
+    _key_digests: dict[bytes, str] = PrivateAttr(default_factory=dict)
 
     @model_validator(mode="after")
     def _check(self) -> Settings:
-        if not self.dev and not self.tenant_keys:
+        if self.api_keys.get_secret_value():
+            self._key_digests = _key_digests(self.api_keys.get_secret_value())
+            self.api_keys = SecretStr("")
+        elif self.dev and not self._key_digests:
+            self._key_digests = {key_digest(self.dev_key): "dev"}
+        if not self.dev and not self.key_digests:
             msg = "no API keys configured (REGISTRAR_API_KEYS=tenant:key,…); set REGISTRAR_DEV=1 for development mode"
             raise ValueError(msg)
-        if not self.dev and not self.secret_key:
+        if not self.dev and (self.secret_key is None or not self.secret_key.get_secret_value()):
             msg = "REGISTRAR_SECRET_KEY must be set outside development mode (it signs job callbacks)"
             raise ValueError(msg)
         if self.job_max_attempts < 1:
@@ -68,19 +109,10 @@ class Settings(BaseSettings):
             raise ValueError(msg)
         return self
 
-    @cached_property
-    def tenant_keys(self) -> dict[str, str]:
-        """``{key: tenant}`` as configured (the dev key added in development mode with no keys)."""
-        pairs: dict[str, str] = {}
-        for item in filter(None, (part.strip() for part in self.api_keys.split(","))):
-            tenant, sep, key = item.partition(":")
-            if not sep or not tenant or not key:
-                msg = f"REGISTRAR_API_KEYS entries must be tenant:key, got {item.split(':')[0]!r}:…"
-                raise ValueError(msg)
-            pairs[key] = tenant
-        if not pairs and self.dev:
-            pairs[self.dev_key] = "dev"
-        return pairs
+    @property
+    def key_digests(self) -> dict[bytes, str]:
+        """SHA-256 digest of each API key -> its tenant (with no keys in development mode: the dev key)."""
+        return self._key_digests
 
     @property
     def resolved_database_url(self) -> str:
@@ -102,7 +134,7 @@ class Settings(BaseSettings):
 
     def callback_secret(self, tenant: str) -> str:
         """The tenant's callback signing secret: HMAC-SHA256(secret_key, tenant), hex."""
-        key = (self.secret_key or self.dev_key).encode()
+        key = (self.secret_key.get_secret_value() if self.secret_key else self.dev_key).encode()
         return hmac.new(key, tenant.encode(), hashlib.sha256).hexdigest()
 
     def celery_config(self) -> dict[str, Any]:

@@ -9,6 +9,7 @@ from functools import partial
 import anyio.to_thread
 from fastapi import FastAPI
 
+from service.api.middleware import BodyLimit, SecurityHeaders
 from service.api.routes import health, images, jobs
 from service.auth import KeyRing
 from service.broker import declare_queue, make_celery, send_callback, send_run
@@ -44,7 +45,7 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
         app.state.celery = celery
         app.state.enqueue = partial(send_run, celery)
         notify = partial(send_callback, celery)
-        reaper = Reaper(app.state.sessionmaker, settings, app.state.enqueue, notify) if run_reaper else None
+        reaper = Reaper(app.state.sessionmaker, settings, app.state.enqueue, notify, app.state.store) if run_reaper else None
         if reaper:
             reaper.start()
         try:
@@ -54,10 +55,14 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
                 reaper.stopped.set()
             engine.dispose()
 
-    app = FastAPI(title="Registrar", version="1.0.0", description=DESCRIPTION, lifespan=lifespan)
+    # Swagger UI and ReDoc load their scripts from a CDN: offered in development mode only.
+    docs = {} if settings.dev else {"docs_url": None, "redoc_url": None}
+    app = FastAPI(title="Registrar", version="1.0.0", description=DESCRIPTION, lifespan=lifespan, **docs)
     app.state.settings = settings
-    app.state.keyring = KeyRing(settings.tenant_keys)
+    app.state.keyring = KeyRing(settings.key_digests)
     install_handlers(app)
+    app.add_middleware(BodyLimit, max_bytes=settings.max_json_bytes)
+    app.add_middleware(SecurityHeaders)
     app.include_router(images.router)
     app.include_router(jobs.router)
     app.include_router(health.router)

@@ -1,17 +1,22 @@
-"""The reaper: re-queues jobs whose worker died or whose message was lost, and fails them past their cap."""
+"""The reaper: re-queues jobs whose worker died or whose message was lost, fails them past their cap, and
+purges what outlived ``REGISTRAR_RETENTION_DAYS``."""
 
 from __future__ import annotations
 
 import logging
 import threading
+from datetime import timedelta
 from collections.abc import Callable
 
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.config import Settings
 from service.problems import problem
+from service.store import images as image_rows
 from service.store import jobs as job_rows
+from service.store.artifacts import ArtifactStore
 from service.store.db import session_scope
+from service.store.models import utcnow
 
 log = logging.getLogger("registrar.reaper")
 
@@ -38,12 +43,37 @@ def reap_once(factory: sessionmaker[Session], settings: Settings, enqueue: Calla
     return plan
 
 
+def purge_expired(factory: sessionmaker[Session], store: ArtifactStore, settings: Settings) -> int:
+    """Delete finished jobs and unused images older than ``retention_days``, rows and files; returns how many."""
+    if settings.retention_days is None:
+        return 0
+    cutoff = utcnow() - timedelta(days=settings.retention_days)
+    with session_scope(factory) as session:
+        job_ids = job_rows.finished_before(session, cutoff)
+        for job_id in job_ids:
+            job = job_rows.by_id(session, job_id)
+            if job is not None:
+                job_rows.delete(session, job)
+        images = image_rows.created_before(session, cutoff)
+        image_ids = [image.id for image in images]
+        for image in images:
+            image_rows.delete(session, image)
+    for job_id in job_ids:  # files go once the rows are gone: a reader never finds a row without its files
+        store.delete_job(job_id)
+    for image_id in image_ids:
+        store.delete_image(image_id)
+    if job_ids or image_ids:
+        log.info("retention: purged %d jobs and %d images", len(job_ids), len(image_ids))
+    return len(job_ids) + len(image_ids)
+
+
 class Reaper(threading.Thread):
     """Runs :func:`reap_once` every ``reaper_interval_s`` in the API process (safe with many replicas)."""
 
-    def __init__(self, factory, settings: Settings, enqueue, notify) -> None:
+    def __init__(self, factory, settings: Settings, enqueue, notify, store: ArtifactStore) -> None:
         super().__init__(daemon=True, name="reaper")
         self.args = (factory, settings, enqueue, notify)
+        self.store = store
         self.interval = settings.reaper_interval_s
         self.stopped = threading.Event()
 
@@ -51,5 +81,6 @@ class Reaper(threading.Thread):
         while not self.stopped.wait(self.interval):
             try:
                 reap_once(*self.args)
+                purge_expired(self.args[0], self.store, self.args[1])
             except Exception:  # noqa: BLE001 - the next pass tries again
                 log.exception("reaper pass failed")

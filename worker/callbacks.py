@@ -10,9 +10,10 @@ from __future__ import annotations
 import hashlib
 import hmac
 import time
-from urllib.parse import urlsplit
 
 import httpx
+
+from service import callback_urls
 
 from service.schemas import JobPublic
 from service.store import jobs as job_rows
@@ -24,12 +25,6 @@ from worker.context import WorkerContext
 def sign(secret: str, timestamp: int, body: bytes) -> str:
     mac = hmac.new(secret.encode(), f"{timestamp}.".encode() + body, hashlib.sha256)
     return f"sha256={mac.hexdigest()}"
-
-
-def _host_allowed(url: str, allowed: frozenset[str]) -> bool:
-    parts = urlsplit(url)
-    host = (parts.hostname or "").lower()
-    return parts.scheme in ("http", "https") and (host in allowed or f"{host}:{parts.port}" in allowed)
 
 
 def deliver(ctx: WorkerContext, job_id: str, *, attempt: int) -> str:
@@ -46,8 +41,9 @@ def deliver(ctx: WorkerContext, job_id: str, *, attempt: int) -> str:
     record = Delivery(job_id=job_id, status=status, attempt=attempt)
     outcome = "retry"
     start = time.perf_counter()
-    if not _host_allowed(url, ctx.settings.allowed_callback_hosts):
-        record.error = "callback host is no longer allowed"
+    refused = callback_urls.refusal(url, ctx.settings.allowed_callback_hosts)
+    if refused is not None:
+        record.error = f"not sent: {refused}"
         outcome = "skip"
     else:
         timestamp = int(time.time())
@@ -69,6 +65,9 @@ def deliver(ctx: WorkerContext, job_id: str, *, attempt: int) -> str:
                 record.error = f"HTTP {response.status_code}"
         except httpx.HTTPError as exc:
             record.error = f"{type(exc).__name__}: {exc}"[:500]
+        except Exception as exc:  # noqa: BLE001 - whatever happens, the attempt is recorded and not retried
+            record.error = f"{type(exc).__name__}: {exc}"[:500]
+            outcome = "skip"
     record.seconds = time.perf_counter() - start
     with session_scope(ctx.sessionmaker) as session:
         job_rows.record_delivery(session, record)

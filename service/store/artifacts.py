@@ -84,6 +84,11 @@ class ArtifactStore:
     def job_dir(self, job_id: str) -> Path:
         return self.root / "artifacts" / job_id
 
+    def delete_job(self, job_id: str) -> None:
+        """Remove a job's artifacts and any scratch left by its attempts."""
+        shutil.rmtree(self.job_dir(job_id), ignore_errors=True)
+        shutil.rmtree(self.root / "work" / job_id, ignore_errors=True)
+
     def work_dir(self, job_id: str, attempt: int) -> Path:
         path = self.root / "work" / job_id / f"attempt-{attempt}"
         shutil.rmtree(path, ignore_errors=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from datetime import datetime
+
 from sqlalchemy import delete as sql_delete
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -28,3 +30,9 @@ def delete(session: Session, image: Image) -> None:
     """Remove the row; finished jobs keep their inputs' ids in ``jobs.inputs`` but lose the link."""
     session.execute(sql_delete(JobInput).where(JobInput.image_id == image.id))
     session.execute(sql_delete(Image).where(Image.id == image.id))
+
+
+def created_before(session: Session, cutoff: datetime) -> list[Image]:
+    """Images older than ``cutoff`` that no queued or running job needs (retention)."""
+    rows = session.scalars(select(Image).where(Image.created_at < cutoff)).all()
+    return [row for row in rows if not in_use(session, row.id)]

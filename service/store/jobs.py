@@ -13,7 +13,8 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, delete, func, or_, select, update
+from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy import delete as sa_delete
 from sqlalchemy.orm import Session, selectinload
 
 from service.store.artifacts import StoredFile
@@ -43,9 +44,7 @@ class NewJob:
 def create(session: Session, job_id: str, new: NewJob) -> tuple[Job, bool]:
     """Insert a queued job; returns ``(job, created)``. A repeated key with the same body returns the first job."""
     if new.idempotency_key is not None:
-        existing = session.scalar(
-            select(Job).where(Job.tenant == new.tenant, Job.idempotency_key == new.idempotency_key)
-        )
+        existing = by_idempotency_key(session, new.tenant, new.idempotency_key)
         if existing is not None:
             if existing.request_hash != new.request_hash:
                 raise IdempotencyConflict
@@ -70,6 +69,28 @@ def create(session: Session, job_id: str, new: NewJob) -> tuple[Job, bool]:
     session.add_all(JobInput(job_id=job_id, role=role, image_id=image_id) for role, image_id in new.input_images.items())
     session.flush()
     return job, True
+
+
+def by_idempotency_key(session: Session, tenant: str, key: str) -> Job | None:
+    return session.scalar(select(Job).where(Job.tenant == tenant, Job.idempotency_key == key))
+
+
+def count_active(session: Session, tenant: str) -> int:
+    """The tenant's queued and running jobs."""
+    return session.scalar(select(func.count()).select_from(Job).where(
+        Job.tenant == tenant, Job.status.in_(("queued", "running")))) or 0
+
+
+def delete(session: Session, job: Job) -> None:
+    """Delete a finished job's row and everything hanging off it (inputs, artifacts, timings, deliveries)."""
+    for table in (JobInput, ArtifactRow, StageTiming, Delivery):
+        session.execute(sa_delete(table).where(table.job_id == job.id))
+    session.delete(job)
+
+
+def finished_before(session: Session, cutoff: datetime) -> list[str]:
+    """Ids of final jobs that finished before ``cutoff`` (retention)."""
+    return list(session.scalars(select(Job.id).where(Job.status.in_(FINAL), Job.finished_at < cutoff)))
 
 
 def by_id(session: Session, job_id: str) -> Job | None:
@@ -300,7 +321,7 @@ def input_images(session: Session, job_id: str) -> dict[str, tuple[str, dict[str
 
 def replace_artifacts(session: Session, job_id: str, stored: list[StoredFile]) -> None:
     """Record ``stored`` as the job's artifacts, dropping rows of an earlier attempt."""
-    session.execute(delete(ArtifactRow).where(ArtifactRow.job_id == job_id))
+    session.execute(sa_delete(ArtifactRow).where(ArtifactRow.job_id == job_id))
     session.add_all(
         ArtifactRow(job_id=job_id, name=f.name, media_type=f.media_type, size_bytes=f.size_bytes, sha256=f.sha256)
         for f in stored

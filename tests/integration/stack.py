@@ -14,7 +14,7 @@ from pathlib import Path
 
 import httpx
 
-KEYS = {"alpha": "key-alpha-0123456789", "beta": "key-beta-9876543210"}
+KEYS = {"alpha": "key-alpha-0123456789abcdefghijklmnopqrs", "beta": "key-beta-9876543210abcdefghijklmnopqrs"}
 
 
 def free_port() -> int:

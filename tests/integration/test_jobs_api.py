@@ -136,6 +136,10 @@ def test_delete_image_after_its_job_finished(embedded_stack, images, tmp_path):
     assert_problem(client.get(f"/v1/images/{ct}"), 404, "not-found")
     assert not (embedded_stack.data_dir / "images" / ct).exists()
     assert client.get(f"/v1/jobs/{job['id']}").json()["status"] == "succeeded"
+    assert (embedded_stack.data_dir / "artifacts" / job["id"]).is_dir()
+    assert client.delete(f"/v1/jobs/{job['id']}").status_code == 204  # retention: result and artifacts go
+    assert_problem(client.get(f"/v1/jobs/{job['id']}/artifacts"), 404, "not-found")
+    assert not (embedded_stack.data_dir / "artifacts" / job["id"]).exists()
 
 
 def test_cancel_queued_job(tmp_path):
@@ -150,11 +154,12 @@ def test_cancel_queued_job(tmp_path):
         assert_problem(client.delete(f"/v1/images/{ids['ct']}"), 409, "image-in-use")
         cancelled = client.delete(f"/v1/jobs/{job['id']}")
         assert cancelled.status_code == 202 and cancelled.json()["status"] == "cancelled"
-        assert_problem(client.delete(f"/v1/jobs/{job['id']}"), 409, "job-finished")
         stack.start_worker()
         time.sleep(3)
         assert client.get(f"/v1/jobs/{job['id']}").json()["status"] == "cancelled"
         assert client.get(f"/v1/jobs/{job['id']}").json()["attempts"] == 0
+        assert client.delete(f"/v1/jobs/{job['id']}").status_code == 204  # a finished job is deleted
+        assert_problem(client.get(f"/v1/jobs/{job['id']}"), 404, "not-found")
     finally:
         stack.stop()
 

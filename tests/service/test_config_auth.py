@@ -22,20 +22,41 @@ def test_no_keys_outside_dev_refuses(monkeypatch):
         Settings(dev=False, api_keys="", secret_key="s")
 
 
+K1, K2 = "k1-" + "a" * 40, "k2-" + "b" * 40
+
+
 def test_missing_secret_outside_dev_refuses():
     with pytest.raises(ValidationError, match="SECRET_KEY"):
-        Settings(dev=False, api_keys="a:k", secret_key=None)
+        Settings(dev=False, api_keys=f"a:{K1}", secret_key=None)
 
 
 def test_dev_mode_generates_a_key():
     settings = Settings(dev=True, api_keys="")
-    assert list(settings.tenant_keys.values()) == ["dev"]
-    assert len(next(iter(settings.tenant_keys))) >= 24
+    assert list(settings.key_digests.values()) == ["dev"] and len(settings.dev_key) >= 32
+    assert KeyRing(settings.key_digests).tenant_for(settings.dev_key) == "dev"
 
 
 def test_bad_key_entry_refused():
     with pytest.raises(ValueError, match="tenant:key"):
-        _ = Settings(dev=True, api_keys="justakey").tenant_keys
+        Settings(dev=True, api_keys="justakey")
+
+
+def test_short_key_refused_naming_the_tenant_not_the_key():
+    with pytest.raises(ValidationError, match="tenant 'alpha' has 9 characters") as info:
+        Settings(dev=True, api_keys="alpha:short-key")
+    assert all("short-key" not in error["msg"] for error in info.value.errors())  # what start-up prints
+
+
+def test_one_key_for_two_tenants_refused():
+    with pytest.raises(ValidationError, match="two tenants"):
+        Settings(dev=True, api_keys=f"alpha:{K1},beta:{K1}")
+
+
+def test_no_plaintext_key_is_kept():
+    settings = Settings(dev=False, api_keys=f"alpha:{K1}", secret_key="server-secret")
+    assert K1 not in repr(settings) and K1 not in settings.model_dump_json() and K1 not in str(settings.__dict__)
+    assert "server-secret" not in repr(settings)
+    assert KeyRing(settings.key_digests).tenant_for(K1) == "alpha"
 
 
 def test_serve_refuses_to_start_without_keys(tmp_path):
@@ -47,12 +68,12 @@ def test_serve_refuses_to_start_without_keys(tmp_path):
 
 
 def test_keyring_matches_and_rejects():
-    ring = KeyRing({"k1": "alpha", "k2": "beta"})
-    assert ring.tenant_for("k1") == "alpha"
-    assert ring.tenant_for("k2") == "beta"
-    assert ring.tenant_for("k3") is None
+    ring = KeyRing(Settings(dev=True, api_keys=f"alpha:{K1},beta:{K2}").key_digests)
+    assert ring.tenant_for(K1) == "alpha"
+    assert ring.tenant_for(K2) == "beta"
+    assert ring.tenant_for(K1 + "x") is None
     assert ring.tenant_for("") is None
-    assert all("k1" not in repr(entry) for entry in ring._entries)
+    assert all(K1 not in repr(entry) for entry in ring._entries)
 
 
 def test_celery_config_from_settings():
@@ -64,9 +85,9 @@ def test_celery_config_from_settings():
 
 
 def test_callback_secret_is_per_tenant():
-    settings = Settings(dev=False, api_keys="a:k1,b:k2", secret_key="server-secret")
+    settings = Settings(dev=False, api_keys=f"a:{K1},b:{K2}", secret_key="server-secret")
     assert settings.callback_secret("a") != settings.callback_secret("b")
-    assert settings.callback_secret("a") == Settings(dev=False, api_keys="a:k1", secret_key="server-secret").callback_secret("a")
+    assert settings.callback_secret("a") == Settings(dev=False, api_keys=f"a:{K1}", secret_key="server-secret").callback_secret("a")
 
 
 def test_signature_is_hmac_over_timestamp_and_body():

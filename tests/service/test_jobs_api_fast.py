@@ -112,7 +112,66 @@ def test_other_tenants_get_404_and_no_key_gets_401(app_client):
     assert _problem(response, 401, "unauthorized") and response.headers["www-authenticate"] == "Bearer"
 
 
-def test_cancel_a_queued_job_then_again_is_409(app_client):
+def test_delete_cancels_a_queued_job_then_deletes_the_finished_one(app_client):
     job_id = app_client.post("/v1/jobs", json=_pet_ct(app_client)).json()["id"]
-    assert app_client.delete(f"/v1/jobs/{job_id}").json()["status"] == "cancelled"
-    _problem(app_client.delete(f"/v1/jobs/{job_id}"), 409, "job-finished")
+    cancelled = app_client.delete(f"/v1/jobs/{job_id}")
+    assert cancelled.status_code == 202 and cancelled.json()["status"] == "cancelled"
+    assert app_client.delete(f"/v1/jobs/{job_id}").status_code == 204
+    _problem(app_client.get(f"/v1/jobs/{job_id}"), 404, "not-found")
+    assert app_client.get("/v1/jobs").json()["data"] == []
+
+
+def test_active_jobs_per_tenant_are_capped_with_retry_after(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from service.main import create_app
+    from tests.service.conftest import make_settings
+
+    app = create_app(make_settings(tmp_path / "data", max_active_jobs_per_tenant=2), run_reaper=False)
+    with TestClient(app, headers={"Authorization": f"Bearer {KEYS['alpha']}"}) as client:
+        app.state.enqueue = lambda job_id: None
+        bodies = [_pet_ct(client) for _ in range(3)]
+        assert [client.post("/v1/jobs", json=b).status_code for b in bodies[:2]] == [202, 202]
+        response = client.post("/v1/jobs", json=bodies[2])
+        assert _problem(response, 429, "too-many-jobs") and response.headers["retry-after"] == "30"
+        beta = {"Authorization": f"Bearer {KEYS['beta']}"}
+        other = {"pipeline": "pet-ct", "inputs": {"fixed": add_image(client, tenant="beta"),
+                                                  "moving": add_image(client, tenant="beta")}}
+        assert client.post("/v1/jobs", json=other, headers=beta).status_code == 202  # per tenant
+
+
+def test_json_bodies_are_size_limited(app_client):
+    big = {"pipeline": "pet-ct", "inputs": {"fixed": "a", "moving": "b"}, "params": {"pad": "x" * (2 * 1024 * 1024)}}
+    _problem(app_client.post("/v1/jobs", json=big), 413, "too-large")
+
+
+def test_api_answers_carry_security_headers(app_client):
+    response = app_client.get("/v1/jobs")
+    assert response.headers["x-content-type-options"] == "nosniff"
+    assert response.headers["cache-control"] == "no-store"
+    assert "default-src 'none'" in response.headers["content-security-policy"]
+    assert app_client.get("/docs").status_code == 404  # its scripts come from a CDN: development only
+
+
+@pytest.mark.parametrize(("url", "reason"), [
+    ("http://x:99999/", "not a valid URL"),
+    ("http://[::1", "not a valid URL"),
+    ("ftp://127.0.0.1/", "http(s)"),
+    ("http://127.0.0.1:6379/", "not in REGISTRAR_CALLBACK_ALLOWED_HOSTS"),
+    ("http://user:pw@127.0.0.1/", "credentials"),
+])
+def test_bad_callback_urls_are_422(app_client, url, reason):
+    body = _problem(app_client.post("/v1/jobs", json={**_pet_ct(app_client), "callback_url": url}), 422)
+    assert body["errors"][0]["field"] == "callback_url" and reason in body["detail"]
+
+
+def test_concurrent_posts_with_one_idempotency_key_make_one_job(app_client):
+    from concurrent.futures import ThreadPoolExecutor
+
+    body = _pet_ct(app_client)
+    with ThreadPoolExecutor(8) as pool:
+        responses = list(pool.map(
+            lambda _: app_client.post("/v1/jobs", json=body, headers={"Idempotency-Key": "race"}), range(16)))
+    assert {r.status_code for r in responses} == {202}, [r.text for r in responses if r.status_code != 202]
+    assert len({r.json()["id"] for r in responses}) == 1
+    assert len(app_client.sent) == 1

@@ -8,12 +8,13 @@ import json
 import logging
 import uuid
 from typing import Annotated, Any
-from urllib.parse import urlsplit
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
+from sqlalchemy.exc import IntegrityError
 from starlette.concurrency import run_in_threadpool
 
+from service import callback_urls
 from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
 from service.config import Settings
 from service.problems import ProblemError
@@ -36,21 +37,34 @@ from worker.pipelines import PIPELINES
 
 router = APIRouter(prefix="/v1", tags=["jobs"])
 log = logging.getLogger("registrar.jobs")
-PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}} for code in (400, 401, 404, 409, 422)}
+PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}}
+            for code in (400, 401, 404, 409, 413, 422, 429)}
+#: Seconds a client told ``429 too-many-jobs`` waits before trying again.
+RETRY_AFTER_S = 30
 
 
 def _invalid(field: str, reason: str, code: str = "invalid-job") -> ProblemError:
     return ProblemError(422, code, f"{field}: {reason}", errors=[{"field": field, "reason": reason}])
 
 
+def _idempotency_conflict() -> ProblemError:
+    return ProblemError(409, "idempotency-conflict", "this Idempotency-Key was used with a different request")
+
+
 def _check_callback(url: str, settings: Settings) -> None:
-    parts = urlsplit(url)
-    if parts.scheme not in ("http", "https") or not parts.hostname:
-        raise _invalid("callback_url", "must be an absolute http(s) URL")
-    host = parts.hostname.lower()
-    allowed = settings.allowed_callback_hosts
-    if host not in allowed and f"{host}:{parts.port}" not in allowed:
-        raise _invalid("callback_url", f"host {host!r} is not in REGISTRAR_CALLBACK_ALLOWED_HOSTS", "callback-not-allowed")
+    reason = callback_urls.refusal(url, settings.allowed_callback_hosts)
+    if reason is not None:
+        code = "callback-not-allowed" if "REGISTRAR_CALLBACK" in reason or "internal" in reason else "invalid-job"
+        raise _invalid("callback_url", reason, code)
+
+
+def _check_active_jobs(session, tenant: str, settings: Settings) -> None:
+    """At most ``max_active_jobs_per_tenant`` queued + running jobs per tenant: more waits (429)."""
+    active = job_rows.count_active(session, tenant)
+    if active >= settings.max_active_jobs_per_tenant:
+        raise ProblemError(429, "too-many-jobs",
+                           f"{active} jobs are queued or running (the limit is {settings.max_active_jobs_per_tenant}); "
+                           "retry when some have finished", headers={"Retry-After": str(RETRY_AFTER_S)})
 
 
 def _resolve_inputs(body: JobCreate, session, tenant: str) -> dict[str, str]:
@@ -108,6 +122,8 @@ def create_job(
         _check_views(body, session, tenant)
     if body.callback_url is not None:
         _check_callback(body.callback_url, settings)
+    if idempotency_key is None or job_rows.by_idempotency_key(session, tenant, idempotency_key) is None:
+        _check_active_jobs(session, tenant, settings)
     canonical = json.dumps(body.model_dump(mode="json", exclude_unset=True), sort_keys=True, separators=(",", ":"))
     new = job_rows.NewJob(
         tenant=tenant,
@@ -123,8 +139,18 @@ def create_job(
     try:
         job, created = job_rows.create(session, str(uuid.uuid4()), new)
         session.commit()
+    except IntegrityError:
+        # A concurrent request with the same Idempotency-Key inserted first: replay its job (or 409).
+        session.rollback()
+        if idempotency_key is None:
+            raise
+        job, created = job_rows.by_idempotency_key(session, tenant, idempotency_key), False
+        if job is None:
+            raise
+        if job.request_hash != new.request_hash:
+            raise _idempotency_conflict() from None
     except job_rows.IdempotencyConflict as exc:
-        raise ProblemError(409, "idempotency-conflict", "this Idempotency-Key was used with a different request") from exc
+        raise _idempotency_conflict() from exc
     if created:
         try:
             request.app.state.enqueue(job.id)
@@ -164,12 +190,16 @@ def get_job(job_id: str, tenant: TenantDep, session: SessionDep) -> JobPublic:
     return JobPublic.model_validate(job)
 
 
-@router.delete("/jobs/{job_id}", status_code=202, response_model=JobPublic, responses=PROBLEMS, operation_id="cancel_job")
-def cancel_job(job_id: str, tenant: TenantDep, session: SessionDep) -> JobPublic:
-    """Cancel a queued job now, or a running one at its next stage boundary."""
+@router.delete("/jobs/{job_id}", status_code=202, response_model=JobPublic, operation_id="cancel_job",
+               responses={**PROBLEMS, 204: {"description": "a finished job: deleted with its result and artifacts"}})
+def cancel_job(job_id: str, tenant: TenantDep, session: SessionDep, store: StoreDep) -> JobPublic | Response:
+    """Cancel a queued job now or a running one at its next stage boundary (``202``); delete a finished one (``204``)."""
     job = _owned(session, tenant, job_id)
     if job.status in job_rows.FINAL:
-        raise ProblemError(409, "job-finished", f"job {job_id} already {job.status}")
+        job_rows.delete(session, job)
+        session.commit()
+        store.delete_job(job_id)
+        return Response(status_code=204)
     job = job_rows.request_cancel(session, job)
     session.commit()
     return JobPublic.model_validate(job)

@@ -1,0 +1,67 @@
+"""Which callback URLs the service may POST to: the allow-list, default ports, and no private targets.
+
+An allow-list entry (``REGISTRAR_CALLBACK_ALLOWED_HOSTS``) is ``host`` — that host on its scheme's
+default port only (80 for http, 443 for https) — or ``host:port``. A host that resolves to a loopback,
+private, link-local, multicast or reserved address is refused unless that very address is on the
+allow-list (so ``127.0.0.1:9000`` may be listed for a receiver on the same machine, but an
+allow-listed name cannot be pointed at the database or the metadata service by DNS).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import socket
+from urllib.parse import urlsplit
+
+DEFAULT_PORTS = {"http": 80, "https": 443}
+
+
+def target(url: str) -> tuple[str, str, int]:
+    """``(scheme, host, port)`` of ``url``; ``ValueError`` with a reason when it is not a usable http(s) URL."""
+    if len(url) > 2048:
+        msg = "must be at most 2048 characters"
+        raise ValueError(msg)
+    try:
+        parts = urlsplit(url)
+        port = parts.port
+    except ValueError as exc:
+        msg = "is not a valid URL (bad host or port)"
+        raise ValueError(msg) from exc
+    if parts.scheme not in DEFAULT_PORTS or not parts.hostname:
+        msg = "must be an absolute http(s) URL"
+        raise ValueError(msg)
+    if parts.username is not None or parts.password is not None:
+        msg = "must not carry credentials"
+        raise ValueError(msg)
+    return parts.scheme, parts.hostname.lower(), port if port is not None else DEFAULT_PORTS[parts.scheme]
+
+
+def _listed(host: str, port: int, scheme: str, allowed: frozenset[str]) -> bool:
+    bracketed = f"[{host}]" if ":" in host else host
+    return f"{bracketed}:{port}" in allowed or (port == DEFAULT_PORTS[scheme] and (host in allowed or bracketed in allowed))
+
+
+def refusal(url: str, allowed: frozenset[str], *, resolve: bool = True) -> str | None:
+    """Why the service must not POST to ``url`` (a reason to show the client), or None when it may.
+
+    With ``resolve`` the host's addresses are looked up and each private one must be allow-listed itself.
+    """
+    try:
+        scheme, host, port = target(url)
+    except ValueError as exc:
+        return str(exc)
+    if not _listed(host, port, scheme, allowed):
+        return f"{host}:{port} is not in REGISTRAR_CALLBACK_ALLOWED_HOSTS"
+    if not resolve:
+        return None
+    try:
+        addresses = {info[4][0] for info in socket.getaddrinfo(host, port, proto=socket.IPPROTO_TCP)}
+    except (OSError, UnicodeError):
+        return f"{host} does not resolve"
+    for address in addresses:
+        ip = ipaddress.ip_address(address.split("%", 1)[0])
+        internal = ip.is_loopback or ip.is_private or ip.is_link_local or ip.is_multicast or ip.is_reserved \
+            or ip.is_unspecified
+        if internal and not _listed(str(ip), port, scheme, allowed):
+            return f"{host} resolves to the internal address {ip}, which is not itself allow-listed"
+    return None
