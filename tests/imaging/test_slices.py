@@ -38,7 +38,9 @@ def test_axial_slice_rows_run_anterior_to_posterior_and_columns_right_to_left():
     ramp = _ramp() / 4  # 0 … 115.5 inside the (0, 255) window
     volumes = _pair(_volume(ramp))
     for k in range(5):
-        assert np.array_equal(render_slice(volumes, plane="axial", index=k, layer="fixed"), np.rint(ramp[k]).astype(np.uint8))
+        assert np.array_equal(
+            render_slice(volumes, plane="axial", index=k, layer="fixed"), np.rint(ramp[k]).astype(np.uint8)
+        )
     picture = render_slice(volumes, plane="axial", index=1, layer="fixed")
     assert picture[0, 0] == 25 and picture[0, 6] == 26 and picture[5, 0] == 38  # x along columns, y down the rows
 
@@ -69,7 +71,11 @@ def test_anisotropic_slices_get_square_pixels():
     volumes = _pair(_volume(_ramp((4, 6, 8)) / 4, spacing=(0.5, 0.5, 1.5)))
     assert render_slice(volumes, plane="axial", index=0, layer="fixed").shape == (6, 8)
     assert render_slice(volumes, plane="coronal", index=0, layer="fixed").shape == (12, 8)  # 4 × 1.5 / 0.5 rows
-    assert volumes.slice_count("axial") == 4 and volumes.slice_count("coronal") == 6 and volumes.slice_count("sagittal") == 8
+    assert (
+        volumes.slice_count("axial") == 4
+        and volumes.slice_count("coronal") == 6
+        and volumes.slice_count("sagittal") == 8
+    )
 
 
 def test_layers_and_the_opacity_override():
@@ -88,8 +94,15 @@ def test_layers_and_the_opacity_override():
 
 @pytest.mark.parametrize(
     ("plane", "index", "layer"),
-    [("axial", 5, "fused"), ("axial", -1, "fused"), ("coronal", 6, "fixed"), ("oblique", 0, "fused"), ("axial", 0, "x"),
-     ("axial", 1.0, "fused"), ("axial", True, "fused")],
+    [
+        ("axial", 5, "fused"),
+        ("axial", -1, "fused"),
+        ("coronal", 6, "fixed"),
+        ("oblique", 0, "fused"),
+        ("axial", 0, "x"),
+        ("axial", 1.0, "fused"),
+        ("axial", True, "fused"),
+    ],
 )
 def test_bad_requests_raise(plane, index, layer):
     with pytest.raises(ValueError, match=r"index|plane|layer"):

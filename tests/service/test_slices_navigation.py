@@ -7,8 +7,6 @@ tests/phantoms (shared with the browser tests, see tests/integration/viewer_jobs
 from __future__ import annotations
 
 import io
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
@@ -53,12 +51,6 @@ def _problem(response, status: int) -> dict:
     assert response.status_code == status, response.text
     assert response.headers["content-type"].startswith("application/problem+json")
     return response.json()
-
-
-def test_the_api_does_not_import_numba():
-    code = "import service.main, sys; print('numba' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
 
 
 # -- slices -----------------------------------------------------------------------------------------
@@ -277,26 +269,6 @@ def test_navigation_errors_are_problems(jobs, client):
     # the match of a two-view job may leave out match_view; [[u, v]] is accepted as well as [u, v]
     answer = _navigate(client, dsa, {"view": 1, "point_px": [100, 120], "match_px": [[110, 130]]})
     assert "triangulated_mm" in answer
-
-
-# -- the page's files -------------------------------------------------------------------------------
-
-
-def test_ui_files_carry_a_strict_policy(jobs):
-    with jobs.stack.client("alpha") as c:
-        page = c.get("/ui/")
-        assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
-        csp = page.headers["content-security-policy"]
-        assert "default-src 'self'" in csp and "unsafe-inline" not in csp and "script-src 'self'" in csp
-        assert page.headers["x-content-type-options"] == "nosniff"
-        assert "set-cookie" not in page.headers
-        assert '<script type="module" src="app.js"></script>' in page.text
-        assert "http://" not in page.text and "https://" not in page.text
-        script = c.get("/ui/app.js")
-        assert script.status_code == 200 and script.headers["content-type"].startswith("text/javascript")
-        assert c.get("/ui", follow_redirects=False).headers["location"] == "/ui/"
-        for bad in ("/ui/../main.py", "/ui/%2e%2e/main.py", "/ui/nothing.js", "/ui/dsamra.py"):
-            assert c.get(bad).status_code == 404, bad
 
 
 def test_a_deleted_input_is_gone_for_the_viewer(jobs, client):

@@ -46,12 +46,17 @@ def test_cache_is_safe_under_threads():
 
 
 def test_ray_geometry_gives_the_pixel_rays_of_the_true_geometry():
-    geometry = make_geometry(source_detector_mm=1100.0, pixel_spacing_mm=(0.3, 0.35), shape=(480, 512),
-                             principal_point_px=(250.0, 245.5))
-    transform = pose_from_positioner(primary_deg=30.0, secondary_deg=-10.0, source_patient_mm=750.0,
-                                     isocenter_lps=np.array([5.0, -10.0, 20.0]))
-    recovered = ray_geometry(projection=projection_matrix(geometry=geometry, transform=transform), transform=transform,
-                             shape=geometry.shape)
+    geometry = make_geometry(
+        source_detector_mm=1100.0, pixel_spacing_mm=(0.3, 0.35), shape=(480, 512), principal_point_px=(250.0, 245.5)
+    )
+    transform = pose_from_positioner(
+        primary_deg=30.0, secondary_deg=-10.0, source_patient_mm=750.0, isocenter_lps=np.array([5.0, -10.0, 20.0])
+    )
+    recovered = ray_geometry(
+        projection=projection_matrix(geometry=geometry, transform=transform), transform=transform, shape=geometry.shape
+    )
     pixels = np.array([[0.0, 0.0], [511.0, 479.0], [250.0, 245.5], [17.3, 400.2]])
-    assert np.allclose(pixel_rays(pixels=pixels, geometry=recovered), pixel_rays(pixels=pixels, geometry=geometry), atol=1e-12)
+    assert np.allclose(
+        pixel_rays(pixels=pixels, geometry=recovered), pixel_rays(pixels=pixels, geometry=geometry), atol=1e-12
+    )
     assert recovered.shape == geometry.shape

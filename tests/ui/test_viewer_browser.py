@@ -20,6 +20,7 @@ import pytest
 from PIL import Image
 from playwright.sync_api import sync_playwright
 
+from tests.integration.stack import KEYS
 from tests.integration.viewer_jobs import stop_shared, viewer_jobs
 
 pytestmark = pytest.mark.integration
@@ -28,7 +29,7 @@ CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 SCREENSHOTS = Path(
     os.environ.get("REGISTRAR_SCREENSHOTS", Path(__file__).resolve().parents[2] / "docs" / "screenshots")
 )
-KEY = "key-alpha-0123456789"  # tests.integration.stack.KEYS["alpha"]
+KEY = KEYS["alpha"]
 
 
 @pytest.fixture(scope="session")

@@ -96,4 +96,4 @@ def get_slice(
         reason = f"must be in 0…{count - 1} for the {plane} plane, got {index}"
         raise ProblemError(422, "slice-out-of-range", f"index: {reason}", errors=[{"field": "index", "reason": reason}])
     png = fusion.encode_png(render_slice(volumes, plane=plane, index=index, layer=layer, alpha_pet=alpha_pet))
-    return Response(png, media_type="image/png", headers={"Cache-Control": "private, max-age=3600"})
+    return Response(png, media_type="image/png")
