@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import logging
 import threading
-from datetime import timedelta
 from collections.abc import Callable
+from datetime import timedelta
 
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -82,5 +82,5 @@ class Reaper(threading.Thread):
             try:
                 reap_once(*self.args)
                 purge_expired(self.args[0], self.store, self.args[1])
-            except Exception:  # noqa: BLE001 - the next pass tries again
+            except Exception:
                 log.exception("reaper pass failed")

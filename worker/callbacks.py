@@ -14,7 +14,6 @@ import time
 import httpx
 
 from service import callback_urls
-
 from service.schemas import JobPublic
 from service.store import jobs as job_rows
 from service.store.db import session_scope

@@ -7,7 +7,7 @@ import hashlib
 import json
 import logging
 import uuid
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
@@ -19,10 +19,10 @@ from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
 from service.config import Settings
 from service.problems import ProblemError
 from service.schemas import (
+    PER_VIEW_PARAMS,
     ArtifactPublic,
     ArtifactsPublic,
     CallbackSecretPublic,
-    PER_VIEW_PARAMS,
     DsaMraJobCreate,
     JobCreate,
     JobPublic,
@@ -154,7 +154,7 @@ def create_job(
     if created:
         try:
             request.app.state.enqueue(job.id)
-        except Exception:  # noqa: BLE001 - the job stays queued; the reaper enqueues it again
+        except Exception:
             log.exception("could not enqueue job %s; the reaper will retry", job.id)
     response.headers["Location"] = f"/v1/jobs/{job.id}"
     return JobPublic.model_validate(job)
