@@ -15,6 +15,7 @@ from service.schemas import RunJob
 
 RUN_JOB = "registrar.run_job"
 DELIVER_CALLBACK = "registrar.deliver_callback"
+EXPORT_RESULTS = "registrar.export_results"
 QUEUE = "registrar"
 
 
@@ -56,3 +57,8 @@ def send_run(app: Celery, job_id: str) -> None:
 def send_callback(app: Celery, job_id: str, *, attempt: int = 1, countdown: float | None = None) -> None:
     """Queue the delivery of ``job_id``'s callback (attempt ``attempt``, after ``countdown`` seconds)."""
     app.send_task(DELIVER_CALLBACK, kwargs={"job_id": job_id, "attempt": attempt}, queue=QUEUE, countdown=countdown)
+
+
+def send_export(app: Celery, job_id: str, nodes: list[str] | None) -> None:
+    """Queue sending ``job_id``'s DICOM outputs to the PACS ``nodes`` (None: every node the job names)."""
+    app.send_task(EXPORT_RESULTS, kwargs={"job_id": job_id, "nodes": nodes}, queue=QUEUE)

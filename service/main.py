@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from contextlib import asynccontextmanager
 from functools import partial
@@ -11,10 +12,12 @@ from fastapi import FastAPI
 
 from service.api.job_results import VolumeCache
 from service.api.middleware import BodyLimit, SecurityHeaders
-from service.api.routes import health, images, jobs, navigation, slices, ui
+from service.api.routes import dicomweb, health, images, jobs, navigation, pacs, slices, ui
 from service.auth import KeyRing
 from service.broker import declare_queue, make_celery, send_callback, send_run
 from service.config import Settings
+from service.dicom.routing import route_received
+from service.dicom.scp import StorageSCP
 from service.problems import install_handlers
 from service.reaper import Reaper
 from service.store.artifacts import ArtifactStore
@@ -49,9 +52,17 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
         reaper = Reaper(app.state.sessionmaker, settings, app.state.enqueue, notify, app.state.store) if run_reaper else None
         if reaper:
             reaper.start()
+        scp = None
+        if settings.dicom_port is not None:
+            scp = StorageSCP(settings, app.state.sessionmaker, app.state.store, asyncio.get_running_loop(),
+                             on_study_stable=lambda tenant, study, ae: route_received(app.state, tenant, study, ae))
+            scp.start()
+        app.state.dicom_scp = scp
         try:
             yield
         finally:
+            if scp:
+                scp.stop()
             if reaper:
                 reaper.stopped.set()
             engine.dispose()
@@ -67,6 +78,8 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
     app.add_middleware(SecurityHeaders)
     app.include_router(images.router)
     app.include_router(jobs.router)
+    app.include_router(dicomweb.router)
+    app.include_router(pacs.router)
     app.include_router(health.router)
     app.include_router(slices.router)
     app.include_router(navigation.router)

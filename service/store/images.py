@@ -3,16 +3,72 @@
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Any
 
 from sqlalchemy import delete as sql_delete
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from service.store.artifacts import ArtifactStore
+from service.store.jobs import keyset_page
 from service.store.models import Image, Job, JobInput
 
 
 def get(session: Session, tenant: str, image_id: str) -> Image | None:
     return session.scalar(select(Image).where(Image.id == image_id, Image.tenant == tenant))
+
+
+def new(
+    *, image_id: str, tenant: str, meta: Any, meta_json: dict[str, Any], sha256: str, size_bytes: int, n_files: int
+) -> Image:
+    """The row of a validated image; ``meta`` is its ImageMeta (kind, modality, series and study UIDs)."""
+    return Image(
+        id=image_id,
+        tenant=tenant,
+        kind=meta.kind,
+        modality=meta.modality,
+        meta=meta_json,
+        sha256=sha256,
+        size_bytes=size_bytes,
+        n_files=n_files,
+        series_instance_uid=meta.series_instance_uid,
+        study_instance_uid=meta.study_instance_uid,
+    )
+
+
+def commit_new(session: Session, row: Image, store: ArtifactStore) -> None:
+    """Insert and commit ``row``; on failure roll back and delete its stored image folder (nothing half-written)."""
+    try:
+        session.add(row)
+        session.commit()
+    except BaseException:
+        session.rollback()
+        store.delete_image(row.id)
+        raise
+
+
+def list_page(
+    session: Session,
+    tenant: str,
+    *,
+    study_instance_uid: str | None = None,
+    series_instance_uid: str | None = None,
+    modality: str | None = None,
+    cursor: str | None = None,
+    limit: int = 20,
+) -> tuple[list[Image], str | None]:
+    """The tenant's images newest first, keyset-paginated on (created_at, id) like jobs.
+
+    Raises ``ValueError`` on a cursor this service did not issue.
+    """
+    query = select(Image).where(Image.tenant == tenant)
+    if study_instance_uid:
+        query = query.where(Image.study_instance_uid == study_instance_uid)
+    if series_instance_uid:
+        query = query.where(Image.series_instance_uid == series_instance_uid)
+    if modality:
+        query = query.where(Image.modality == modality)
+    return keyset_page(session, query, Image, cursor=cursor, limit=limit)
 
 
 def in_use(session: Session, image_id: str) -> bool:
