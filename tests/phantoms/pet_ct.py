@@ -75,7 +75,7 @@ class PetCtCase:
     centre_mm: np.ndarray
 
 
-def _euler_zyx(angles_deg: np.ndarray) -> np.ndarray:
+def euler_zyx(angles_deg: np.ndarray) -> np.ndarray:
     """Rotation R = Rz · Ry · Rx for angles (about x, y, z) in degrees, as ITK's Euler3D does."""
     ax, ay, az = np.deg2rad(angles_deg)
     rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
@@ -89,7 +89,7 @@ def _d_shape(x: np.ndarray, y: np.ndarray, inset: float) -> np.ndarray:
     return (x * x + y * y <= (BODY_RADIUS_MM - inset) ** 2) & (x <= BODY_FLAT_X_MM - inset)
 
 
-def _labels(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> dict[str, np.ndarray]:
+def labels(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> dict[str, np.ndarray]:
     """Boolean material maps at phantom-frame points (broadcastable arrays, mm)."""
     in_body = _d_shape(x, y, 0.0) & (np.abs(z) <= BODY_HALF_HEIGHT_MM)
     in_c2 = _d_shape(x, y, WALL_MM) & (np.abs(z) <= BODY_HALF_HEIGHT_MM - WALL_MM)
@@ -106,6 +106,46 @@ def _labels(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> dict[str, np.ndarray
     return out
 
 
+def hu_values(lab: dict[str, np.ndarray]) -> np.ndarray:
+    """CT numbers (HU, float32) of the materials in ``lab`` (:func:`labels`): air, PE walls, water."""
+    hu = np.full(np.shape(lab["body"]), HU_AIR, dtype=np.float32)
+    hu[lab["body"]] = HU_PE
+    hu[lab["C2"]] = HU_WATER
+    for name in ("A2", "B2"):
+        hu[lab[name + "_shell"]] = HU_PE
+        hu[lab[name]] = HU_WATER
+    return hu
+
+
+def activity_values(lab: dict[str, np.ndarray], activity: dict[str, float]) -> np.ndarray:
+    """Activity concentration at the points of ``lab``: ``activity`` per chamber (C2, A2, B2), 0 in walls and air."""
+    act = np.where(lab["C2"], activity["C2"], 0.0)
+    for name in ("A2", "B2"):
+        act = np.where(lab[name + "_shell"], 0.0, act)
+        act = np.where(lab[name], activity[name], act)
+    return act
+
+
+def misalignment_matrix(centre: np.ndarray, rotation_deg: np.ndarray, translation_mm: np.ndarray,
+                        offset_mm: np.ndarray) -> np.ndarray:
+    """4×4 fixed (CT LPS mm) → moving (PET LPS mm): p ↦ R (p − centre) + centre + t + offset."""
+    r = euler_zyx(np.asarray(rotation_deg, dtype=float))
+    m = np.eye(4)
+    m[:3, :3] = r
+    m[:3, 3] = centre + np.asarray(translation_mm) + np.asarray(offset_mm) - r @ centre
+    return m
+
+
+def chamber_points(centre: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` uniform points (n, 3; LPS mm) inside chamber C2 of a phantom centred at ``centre``, away from the walls."""
+    pts = []
+    while len(pts) < n:
+        p = rng.uniform([-10.0, -10.0, -11.0], [8.0, 10.0, 11.0])
+        if p[0] ** 2 + p[1] ** 2 <= 10.0**2:
+            pts.append(p + centre)
+    return np.asarray(pts)
+
+
 def _ct_array(size: tuple[int, int, int], spacing: tuple[float, float, float], origin: np.ndarray,
               centre: np.ndarray, noise_hu: float, rng: np.random.Generator) -> np.ndarray:
     """CT in HU as a (z, y, x) int16 array; slice-wise assembly keeps the full size fast."""
@@ -115,13 +155,7 @@ def _ct_array(size: tuple[int, int, int], spacing: tuple[float, float, float], o
     top_z = BODY_HALF_HEIGHT_MM + PORT_HEIGHT_MM
     band = np.flatnonzero(np.abs(z) <= top_z)
     for k in band:  # one 2D evaluation per slice: cheap and vectorised in-plane
-        lab = _labels(x, y, np.float64(z[k]))
-        sl = vol[k]
-        sl[lab["body"]] = HU_PE
-        sl[lab["C2"]] = HU_WATER
-        for name in ("A2", "B2"):
-            sl[lab[name + "_shell"]] = HU_PE
-            sl[lab[name]] = HU_WATER
+        vol[k] = hu_values(labels(x, y, np.float64(z[k])))
     vol += rng.standard_normal(vol.shape, dtype=np.float32) * np.float32(noise_hu)
     np.maximum(vol, np.float32(HU_AIR), out=vol)  # scanners store air clipped at their lower limit
     return np.round(vol).astype(np.int16)
@@ -143,12 +177,7 @@ def _pet_array(size: tuple[int, int, int], spacing: tuple[float, float, float], 
             for oz in offsets[2]:
                 q = np.stack([qx + ox, qy + oy, qz + oz], axis=-1)
                 p = q @ to_ct[:3, :3].T + to_ct[:3, 3] - centre
-                lab = _labels(p[..., 0], p[..., 1], p[..., 2])
-                act = np.where(lab["C2"], ACTIVITY["C2"], 0.0)
-                for name in ("A2", "B2"):
-                    act = np.where(lab[name + "_shell"], 0.0, act)
-                    act = np.where(lab[name], ACTIVITY[name], act)
-                acc += act.astype(np.float32)
+                acc += activity_values(labels(p[..., 0], p[..., 1], p[..., 2]), ACTIVITY).astype(np.float32)
     acc /= np.prod(sub)
     sigma_vox = [fwhm_mm[i] / 2.3548 / spacing[i] for i in (2, 1, 0)]
     acc = gaussian_filter(acc, sigma=sigma_vox, mode="constant")
@@ -193,10 +222,7 @@ def thesis_phantom(
     dz = float(z_offset_mm if z_offset_mm is not None
                else rng.uniform(-max_z_offset_mm, max_z_offset_mm))
     offset = np.array([0.0, 0.0, dz])
-    r = _euler_zyx(rot)
-    m_true = np.eye(4)
-    m_true[:3, :3] = r
-    m_true[:3, 3] = centre + trans + offset - r @ centre
+    m_true = misalignment_matrix(centre, rot, trans, offset)
 
     pet_spacing_a = np.asarray(pet_spacing, dtype=float)
     pet_centre = centre + offset
@@ -225,12 +251,7 @@ def thesis_phantom(
         to_header[:3, 3] = pet_centre - pet_centre / scale_a
         matrix = to_header @ m_true
 
-    pts = []
-    while len(pts) < n_points:  # uniform points inside chamber C2, away from the walls
-        p = rng.uniform([-10.0, -10.0, -11.0], [8.0, 10.0, 11.0])
-        if p[0] ** 2 + p[1] ** 2 <= 10.0**2:
-            pts.append(p + centre)
-    pf = np.asarray(pts)
+    pf = chamber_points(centre, n_points, rng)
     pm = pf @ matrix[:3, :3].T + matrix[:3, 3]
     return PetCtCase(ct=ct, pet=pet, matrix_true=matrix, points_fixed_mm=pf, points_moving_mm=pm,
                      fov_offset_mm=(0.0, 0.0, dz), scale=scale, centre_mm=centre)
@@ -242,7 +263,7 @@ def phantom_volumes_ml() -> dict[str, float]:
     ax = np.arange(-13.0, 13.0, h) + h / 2
     vols = {"C2": 0.0, "A2": 0.0, "B2": 0.0}
     for z in np.arange(-13.0, 16.0 + h, h) + h / 2:
-        lab = _labels(ax[None, :], ax[:, None], np.float64(z))
+        lab = labels(ax[None, :], ax[:, None], np.float64(z))
         c2 = lab["C2"] & ~lab["A2_shell"] & ~lab["B2_shell"]
         vols["C2"] += c2.sum()
         vols["A2"] += lab["A2"].sum()
