@@ -1,80 +1,60 @@
-"""Benchmark of the pet-ct MI methods on phantom 2: accuracy vs truth and time beside elastix's default.
+"""Benchmark of the pet-ct MI methods on both phantom sets, each case beside elastix's default rigid map.
 
-Usage: ``python benchmarks/pet_ct.py [--cases 20] [--size half full] [--seed 1000] [--thresholds fixed|auto]``
+Usage: ``python benchmarks/pet_ct.py [--set clean|realistic|both] [--cases 20] [--size half]
+[--seed 1000] [--thresholds fixed|auto] [--jobs 3] [--no-anatomy] [--json out.json]``
 
-For each random case (rotation ≤ 5° per axis, translation ≤ 4 mm per axis, FOV z offset ≤ 10 mm
-given as ``fov_offset_mm``; 8 validation points inside chamber C2):
+- baseline, on every case, in this process: ``sitk.GetDefaultParameterMap("rigid")`` on the RAW
+  intensities (CT vs PET at their native grids), started from the case's ``fov_offset_mm`` (the
+  PET origin shifted by −offset), result-image interpolator nearest neighbour (the result image
+  is discarded, as ours is); its TRE and elastix wall time;
+- clean set (``tests.phantoms.pet_ct``, the thesis phantom, 3 % Gaussian PET noise): ``mi-3d``
+  masks only and with ``refine: "intensity"`` (``mutual_information.register``), ``mi-slice``,
+  and the whole job (``pipeline.run`` on DICOM series read back as an upload is) on the first
+  ``--jobs`` cases;
+- realistic set (``tests.phantoms.pet_ct_realistic``: Poisson PET, partial-volume CT with a
+  table, bed offset 60–160 mm, stored orientations drawn per case): the job's default
+  (``pipeline.register`` with only ``fov_offset_mm`` set — the call a job makes; time = that
+  call, the registration stage) and ``mi-slice``; the summary marks the issue's targets met or
+  missed and names the cases where ours loses to the baseline; plus the real-anatomy pair
+  (``tests.phantoms.pet_ct_anatomy``, needs the ``bench`` extra) as an extra row.
 
-- ``mi-3d`` (the thesis method: masks only) and ``mi-3d`` with ``refine: "intensity"``: TRE
-  mean/max (3D, mm, CT frame, via ``metrics.point_errors``) and the registration-stage time
-  (``mutual_information.register``: pre-alignment to registration, artifacts included);
-- baseline: ``sitk.GetDefaultParameterMap("rigid")`` on the RAW intensities (CT vs PET at their
-  native grids), in the same process and on the same case, started from the same FOV offset (the
-  PET origin is shifted by −offset) — its TRE and time. Its result-image interpolator is set to
-  nearest neighbour, as ours is, because elastix resamples a result image we discard;
-- ``mi-slice``: in-plane error (mean √(dx²+dy²)) on points of the central CT slice and the mean |dz|
-  it cannot correct (the case's residual z misalignment);
-- the whole job (``pipeline.run``: register, resample, fuse, dicom, report) on the first ``--jobs``
-  cases, its inputs the case written as CT and PT DICOM series and read back as an upload is
-  (``worker.imaging.io.ingest``), with its per-stage seconds.
-
-Prints one row per case, then a summary per size with the ratios ours / baseline. Settings used
-are printed first (``MiSettings`` defaults of ``worker.pipelines.pet_ct.mutual_information``).
-
-Recorded run (``--cases 20``, quiet machine, thresholds 18/20, default ``MiSettings``: working
-grid 0.5 mm; linear ``mi-3d`` passes on the box of both objects plus 5 mm; first a mask pre-pass
-over the whole box, shrink (2,) × 100 iterations × 2000 samples (300 iterations on the slice for
-mi-slice); then masks only: pyramid shrink (2, 1), 150 + 150 iterations, 5000 random coordinates
-within the 1.5 mm band — or the refine: 100 iterations × 2000 samples within 1.5 mm of the CT
-object; 32 bins, B-spline order 1, 10 000-sample exact gradient):
-
-==========================  =====================  =========================  ==================
-size, seeds / method        TRE mean of means (mm) worst case mean / max      time mean (s)
-==========================  =====================  =========================  ==================
-half 1000–  mi-3d (masks)   0.120                  0.198 / 0.312 (20/20 ok)   1.4 (0.47× base)
-half 1000–  mi-3d + refine  0.036                  0.080 / 0.099 (20/20 ok)   0.7 (0.222× base)
-half 1000–  elastix default 0.043                  0.065 / 0.091              3.1
-half 2000–  mi-3d (masks)   0.131                  0.346 / 0.520 (19/20 ok)   1.5 (0.47× base)
-half 2000–  mi-3d + refine  0.039                  0.084 / 0.101 (20/20 ok)   0.7 (0.213× base)
-half 2000–  elastix default 0.048                  0.098 / 0.116              3.2
-full 1000–  mi-3d (masks)   0.127                  0.244 / 0.355 (20/20 ok)   1.5 (0.080× base)
-full 1000–  mi-3d + refine  0.039                  0.083 / 0.088 (20/20 ok)   0.7 (0.038× base)
-full 1000–  elastix default 0.052                  0.103 / 0.120              18.7
-==========================  =====================  =========================  ==================
-
-The half-size ratio of the same code was 0.208× in an earlier run (before the whole-box
-pre-pass, which did not change the default's time in a same-process comparison). mi-slice:
-in-plane error on the central slice 0.219 mm (half, max 0.315) / 0.224 mm (full, max 0.404); the
-z error it leaves is the case's own residual z shift (mean 2.0 mm, max 3.9 mm). Whole job (default
-params, DICOM inputs): half 1.7 s (max 1.9, 2 cases), full 5.2 s (max 5.9, 3 cases) — at full size
-register 0.6–0.7 s, resample 2.0–2.5 s (the numba B-spline kernel onto 108 M voxels and
-``pet_on_ct.nii``), fuse 0.8–0.9 s, dicom 1.1–1.7 s, report < 0.1 s.
+TRE: 3D distance at the case's object points (``metrics.point_errors``, CT frame, mm); mi-slice:
+mean in-plane error on the points moved to the central CT slice, and the |dz| it cannot correct.
+Recorded figures: benchmarks/README.md.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
 import tempfile
 import time
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import SimpleITK as sitk
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pydicom.uid import generate_uid  # noqa: E402
+from pydicom.uid import generate_uid
 
-from tests.phantoms.pet_ct import SIZES, as_input, thesis_phantom, write_dicom_series  # noqa: E402
-from worker.imaging.elastix import run_elastix, transform_map_to_matrix  # noqa: E402
-from worker.imaging.io import ingest  # noqa: E402
-from worker.pipelines.base import PipelineInput, Progress  # noqa: E402
-from worker.pipelines.pet_ct.mutual_information import MiSettings, register  # noqa: E402
-from worker.pipelines.pet_ct.metrics import point_errors  # noqa: E402
-from worker.pipelines.pet_ct.params import PetCtParams  # noqa: E402
-from worker.pipelines.pet_ct.pipeline import run  # noqa: E402
+from tests.phantoms.pet_ct import SIZES, as_input, thesis_phantom, write_dicom_series
+from tests.phantoms.pet_ct_realistic import REALISTIC_SIZES, realistic_phantom
+from worker.imaging.elastix import run_elastix, transform_map_to_matrix
+from worker.imaging.io import ingest
+from worker.pipelines.base import PipelineInput, Progress
+from worker.pipelines.pet_ct import pipeline
+from worker.pipelines.pet_ct.metrics import point_errors
+from worker.pipelines.pet_ct.mutual_information import MiSettings, register
+from worker.pipelines.pet_ct.params import PetCtParams
+
+#: The issue's targets on the realistic set (mm; time as a ratio to the baseline's).
+TARGETS = {"per_case_margin_mm": 0.01, "mean_mm": 0.25, "worst_point_mm": 0.5, "time_ratio": 0.25,
+           "slice_in_plane_mm": 0.3}
 
 
 def _baseline(case, workdir: Path) -> tuple[np.ndarray, float]:
@@ -116,70 +96,217 @@ def _dicom_inputs(case, directory: Path) -> dict[str, PipelineInput]:
     return inputs
 
 
-def _register(case, inputs, params, workdir: Path) -> tuple[dict, float, object]:
+def _errors(case, matrix: np.ndarray) -> dict[str, float]:
+    e = point_errors(fixed_mm=case.points_fixed_mm, moving_mm=case.points_moving_mm, matrix=matrix)
+    return {"mean_mm": e["mean_3d_mm"], "max_mm": e["max_3d_mm"]}
+
+
+def _timed(call, **kwargs) -> tuple[Any, float]:
     start = time.perf_counter()
-    reg = register(fixed=inputs["fixed"], moving=inputs["moving"], params=params,
-                   progress=lambda stage, fraction: None, workdir=workdir)
-    seconds = time.perf_counter() - start
-    errors = point_errors(fixed_mm=case.points_fixed_mm, moving_mm=case.points_moving_mm, matrix=reg.matrix)
-    return errors, seconds, reg
+    out = call(**kwargs)
+    return out, time.perf_counter() - start
+
+
+def _inputs(case) -> dict[str, PipelineInput]:
+    return {"fixed": as_input(case.ct, modality="CT"), "moving": as_input(case.pet, modality="PT")}
+
+
+def _compare(case, tmp: Path) -> dict[str, Any]:
+    """One case of the realistic protocol: the job's default mi-3d, mi-slice and the baseline."""
+    inputs, params = _inputs(case), PetCtParams(fov_offset_mm=case.fov_offset_mm)
+    ours, ours_s = _timed(pipeline.register, **inputs, params=params, progress=Progress(), workdir=tmp / "mi3d")
+    sl, _ = _timed(pipeline.register, **inputs, params=params.model_copy(update={"method": "mi-slice"}),
+                   progress=Progress(), workdir=tmp / "slice")
+    xy, dz = _slice_errors(case, sl.matrix)
+    bm, base_s = _baseline(case, tmp)
+    return {"ours": {**_errors(case, ours.matrix), "seconds": ours_s},
+            "baseline": {**_errors(case, bm), "seconds": base_s},
+            "slice": {"in_plane_mm": xy, "abs_dz_mm": dz}, "time_ratio": ours_s / base_s}
+
+
+def _row_text(label: str, r: dict[str, Any]) -> str:
+    o, b = r["ours"], r["baseline"]
+    lose = " LOSES" if o["mean_mm"] > b["mean_mm"] + TARGETS["per_case_margin_mm"] else ""
+    return (f"{label:>10} | {o['mean_mm']:9.3f} {o['max_mm']:6.3f} {o['seconds']:5.1f} | {b['mean_mm']:9.3f} "
+            f"{b['max_mm']:6.3f} {b['seconds']:5.1f} | {r['time_ratio']:5.2f} {o['mean_mm'] - b['mean_mm']:+7.3f}{lose:6} | "
+            f"{r['slice']['in_plane_mm']:8.3f} {r['slice']['abs_dz_mm']:6.2f}")
+
+
+def realistic_set(size: str, cases: int, seed: int) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Rows and the target summary of ``cases`` realistic cases (seeds ``seed``, ``seed + 1``, …)."""
+    g = REALISTIC_SIZES[size]
+    print(f"\n== realistic set, size {size}: CT {g['ct_size']} @ {g['ct_spacing']} mm, "
+          f"PET {g['pet_size']} @ {g['pet_spacing']} mm")
+    print(f"{'case':>10} | {'ours mean':>9} {'max':>6} {'s':>5} | {'base mean':>9} {'max':>6} {'s':>5} | "
+          f"{'t/base':>5} {'Δmean':>7}{'':6} | {'slice xy':>8} {'|dz|':>6} | orientation CT/PET", flush=True)
+    rows = []
+    for i in range(cases):
+        case = realistic_phantom(**g, rng=np.random.default_rng(seed + i))
+        with tempfile.TemporaryDirectory(prefix="bench-petct-") as tmp:
+            r = _compare(case, Path(tmp))
+        d = case.drawn
+        r.update(seed=seed + i, drawn=d)
+        rows.append(r)
+        flips = "/".join("RAS" if d[k] else "LPS" for k in ("ct_flipped", "pet_flipped"))
+        print(f"{_row_text(str(seed + i), r)} | {flips} bg {d['background_counts']:.0f} counts, hot "
+              f"{d['activity']['A2']:.1f}/{d['activity']['B2']:.1f}x, CT noise {d['ct_noise_hu']:.0f} HU", flush=True)
+    return rows, summarise(rows)
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The issue's targets over the realistic rows, each with its value and whether it is met."""
+    ours = np.array([r["ours"]["mean_mm"] for r in rows])
+    base = np.array([r["baseline"]["mean_mm"] for r in rows])
+    losing = [r["seed"] for r in rows if r["ours"]["mean_mm"] > r["baseline"]["mean_mm"] + TARGETS["per_case_margin_mm"]]
+    worst = max(r["ours"]["max_mm"] for r in rows)
+    ratio = sum(r["ours"]["seconds"] for r in rows) / sum(r["baseline"]["seconds"] for r in rows)
+    in_plane = float(np.mean([r["slice"]["in_plane_mm"] for r in rows]))
+    return {
+        "cases": len(rows),
+        "per_case": {"value": f"{len(rows) - len(losing)}/{len(rows)}", "losing_seeds": losing, "met": not losing},
+        "mean_mm": {"value": float(ours.mean()), "baseline": float(base.mean()), "met": bool(ours.mean() <= TARGETS["mean_mm"])},
+        "worst_point_mm": {"value": worst, "baseline": max(r["baseline"]["max_mm"] for r in rows),
+                           "met": bool(worst <= TARGETS["worst_point_mm"])},
+        "time_ratio": {"value": ratio, "ours_mean_s": float(np.mean([r["ours"]["seconds"] for r in rows])),
+                       "baseline_mean_s": float(np.mean([r["baseline"]["seconds"] for r in rows])),
+                       "met": bool(ratio <= TARGETS["time_ratio"])},
+        "slice_in_plane_mm": {"value": in_plane, "max": max(r["slice"]["in_plane_mm"] for r in rows),
+                              "met": bool(in_plane <= TARGETS["slice_in_plane_mm"])},
+    }
+
+
+def print_summary(size: str, s: dict[str, Any]) -> None:
+    mark = {True: "met", False: "MISSED"}
+    print(f"-- realistic {size}, {s['cases']} cases; targets:")
+    p = s["per_case"]
+    print(f"   per case ours <= baseline + {TARGETS['per_case_margin_mm']} mm: {p['value']} [{mark[p['met']]}]"
+          + (f"; loses on seeds {p['losing_seeds']}" if p["losing_seeds"] else ""))
+    m, w, t, sl = s["mean_mm"], s["worst_point_mm"], s["time_ratio"], s["slice_in_plane_mm"]
+    print(f"   mean TRE over cases {m['value']:.3f} mm (baseline {m['baseline']:.3f}) <= {TARGETS['mean_mm']}: "
+          f"[{mark[m['met']]}]")
+    print(f"   worst point {w['value']:.3f} mm (baseline {w['baseline']:.3f}) <= {TARGETS['worst_point_mm']}: "
+          f"[{mark[w['met']]}]")
+    print(f"   registration time {t['ours_mean_s']:.2f} s vs baseline {t['baseline_mean_s']:.2f} s, ratio "
+          f"{t['value']:.3f} <= {TARGETS['time_ratio']}: [{mark[t['met']]}]")
+    print(f"   mi-slice in-plane {sl['value']:.3f} mm (max {sl['max']:.3f}) <= {TARGETS['slice_in_plane_mm']}: "
+          f"[{mark[sl['met']]}]", flush=True)
+
+
+def anatomy_row() -> dict[str, Any] | None:
+    """The real-anatomy pair's row, or None (with a note) when its template is not installed."""
+    try:
+        from tests.phantoms.pet_ct_anatomy import anatomy_case
+    except ImportError as error:
+        print(f"-- real-anatomy pair skipped: {error}")
+        return None
+    case = anatomy_case(rng=np.random.default_rng(0))
+    with tempfile.TemporaryDirectory(prefix="bench-petct-") as tmp:
+        r = _compare(case, Path(tmp))
+    r.update(seed=0, drawn=case.drawn)
+    print(f"\n== real-anatomy pair: CT {case.ct.GetSize()} @ {np.round(case.ct.GetSpacing(), 3)} mm, "
+          f"PET {case.pet.GetSize()} @ {np.round(case.pet.GetSpacing(), 3)} mm ({case.drawn['source']})")
+    print(_row_text("anatomy", r), flush=True)
+    return r
+
+
+def clean_set(size: str, args: argparse.Namespace, thresholds: Any) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The clean protocol on ``args.cases`` thesis phantoms: masks only, + refine, mi-slice, baseline, whole job."""
+    print(f"\n== clean set, size {size}: CT {SIZES[size]['ct_size']} @ {SIZES[size]['ct_spacing']} mm, "
+          f"PET {SIZES[size]['pet_size']} @ {SIZES[size]['pet_spacing']} mm")
+    print(f"{'case':>4} | {'mi-3d mean':>10} {'max':>6} {'s':>5} | {'+refine mean':>12} {'max':>6} {'s':>5} | "
+          f"{'base mean':>9} {'max':>6} {'s':>5} | {'slice xy':>8} {'|dz|':>6} | job s", flush=True)
+    rows = []
+    for i in range(args.cases):
+        case = thesis_phantom(**SIZES[size], rng=np.random.default_rng(args.seed + i))
+        params = PetCtParams(fov_offset_mm=case.fov_offset_mm, thresholds=thresholds, refine="none")
+        inputs, silent = _inputs(case), (lambda stage, fraction: None)
+        with tempfile.TemporaryDirectory(prefix="bench-petct-") as tmp:
+            tmp = Path(tmp)
+            row: dict[str, Any] = {"seed": args.seed + i}
+            matrices = {}
+            for name, update in (("masks", {}), ("refine", {"refine": "intensity"}), ("slice", {"method": "mi-slice"})):
+                reg, seconds = _timed(register, **inputs, params=params.model_copy(update=update), progress=silent,
+                                      workdir=tmp / name)
+                row[name] = {**_errors(case, reg.matrix), "seconds": seconds}
+                matrices[name] = reg.matrix
+            xy, dz = _slice_errors(case, matrices["slice"])
+            row["slice"].update(in_plane_mm=xy, abs_dz_mm=dz)
+            bm, base_s = _baseline(case, tmp)
+            row["baseline"] = {**_errors(case, bm), "seconds": base_s}
+            job = ""
+            if i < args.jobs:
+                progress = Progress()
+                _, job_s = _timed(pipeline.run, inputs=_dicom_inputs(case, tmp / "dicom"),
+                                  params=params.model_copy(update={"refine": "intensity"}), progress=progress,
+                                  workdir=tmp / "job")
+                row["job"] = {"seconds": job_s, "stages": dict(progress.stage_seconds)}
+                job = f"{job_s:.1f} " + str({k: round(v, 1) for k, v in progress.stage_seconds.items()})
+        rows.append(row)
+        cols = " | ".join(f"{row[k]['mean_mm']:{w}.3f} {row[k]['max_mm']:6.3f} {row[k]['seconds']:5.1f}"
+                          for k, w in (("masks", 10), ("refine", 12), ("baseline", 9)))
+        print(f"{i:>4} | {cols} | {xy:8.3f} {dz:6.3f} | {job}", flush=True)
+    summary: dict[str, Any] = {}
+    base_s = np.mean([r["baseline"]["seconds"] for r in rows])
+    base_mean = np.mean([r["baseline"]["mean_mm"] for r in rows])
+    for key, name in (("masks", "mi-3d (thesis, masks only)"), ("refine", "mi-3d + refine: intensity"),
+                      ("baseline", "baseline")):
+        means = np.array([r[key]["mean_mm"] for r in rows])
+        maxes = np.array([r[key]["max_mm"] for r in rows])
+        secs = np.array([r[key]["seconds"] for r in rows])
+        ok = int(np.sum((means <= 0.25) & (maxes <= 0.5)))
+        summary[key] = {"mean_mm": float(means.mean()), "worst_case_mean_mm": float(means.max()),
+                        "worst_point_mm": float(maxes.max()), "cases_ok": ok, "seconds": float(secs.mean()),
+                        "time_ratio": float(secs.mean() / base_s), "tre_ratio": float(means.mean() / base_mean)}
+        print(f"-- clean {size} {name}: TRE mean of means {means.mean():.3f} mm, worst case mean {means.max():.3f}, "
+              f"worst max {maxes.max():.3f}; cases meeting mean<=0.25 & max<=0.5: {ok}/{len(rows)}; time mean "
+              f"{secs.mean():.1f} s (max {secs.max():.1f}); ratio to baseline: time {secs.mean() / base_s:.3f}, "
+              f"TRE {means.mean() / base_mean:.3f}")
+    xy = np.array([r["slice"]["in_plane_mm"] for r in rows])
+    dz = np.array([r["slice"]["abs_dz_mm"] for r in rows])
+    summary["slice"] = {"in_plane_mm": float(xy.mean()), "in_plane_max_mm": float(xy.max()), "abs_dz_mm": float(dz.mean())}
+    print(f"-- clean {size} mi-slice: in-plane error on the central slice {xy.mean():.3f} mm (max {xy.max():.3f}), "
+          f"uncorrected |dz| {dz.mean():.3f} mm (max {dz.max():.3f})")
+    jobs = [r["job"]["seconds"] for r in rows if "job" in r]
+    if jobs:
+        summary["job_seconds"] = {"mean": float(np.mean(jobs)), "max": float(max(jobs)), "cases": len(jobs)}
+        print(f"-- clean {size} whole job (default params, {len(jobs)} cases): mean {np.mean(jobs):.1f} s, "
+              f"max {max(jobs):.1f} s", flush=True)
+    return rows, summary
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--set", choices=["clean", "realistic", "both"], default="both")
     ap.add_argument("--cases", type=int, default=20)
-    ap.add_argument("--size", nargs="+", default=["half", "full"], choices=sorted(SIZES))
+    ap.add_argument("--size", nargs="+", default=["half"], choices=sorted(SIZES))
     ap.add_argument("--seed", type=int, default=1000)
-    ap.add_argument("--thresholds", choices=["fixed", "auto"], default="fixed")
-    ap.add_argument("--jobs", type=int, default=3, help="run the whole job (pipeline.run) on the first N cases")
+    ap.add_argument("--thresholds", choices=["fixed", "auto"], default="fixed", help="clean set's mask thresholds")
+    ap.add_argument("--jobs", type=int, default=3, help="clean set: run the whole job (pipeline.run) on the first N cases")
+    ap.add_argument("--no-anatomy", action="store_true", help="skip the real-anatomy pair")
+    ap.add_argument("--json", type=Path, default=None, help="write per-case rows and summaries here")
     args = ap.parse_args()
     thresholds = "auto" if args.thresholds == "auto" else {"ct": 18, "pet": 20}
-    print("settings:", asdict(MiSettings()), "thresholds:", thresholds, flush=True)
+    out: dict[str, Any] = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+                           "settings": asdict(MiSettings()), "targets": TARGETS, "load_average_start": os.getloadavg(),
+                           "clean": {}, "realistic": {}}
+    print("settings:", asdict(MiSettings()), "clean-set thresholds:", thresholds, "load average:", os.getloadavg(),
+          flush=True)
     for size in args.size:
-        rows, jobs = [], []
-        print(f"\n== size {size}: CT {SIZES[size]['ct_size']} @ {SIZES[size]['ct_spacing']} mm, "
-              f"PET {SIZES[size]['pet_size']} @ {SIZES[size]['pet_spacing']} mm")
-        print(f"{'case':>4} | {'mi-3d mean':>10} {'max':>6} {'s':>5} | {'+refine mean':>12} {'max':>6} {'s':>5} | "
-              f"{'base mean':>9} {'max':>6} {'s':>5} | {'slice xy':>8} {'|dz|':>6} | job s", flush=True)
-        for i in range(args.cases):
-            case = thesis_phantom(**SIZES[size], rng=np.random.default_rng(args.seed + i))
-            params = PetCtParams(fov_offset_mm=case.fov_offset_mm, thresholds=thresholds, refine="none")
-            inputs = {"fixed": as_input(case.ct, modality="CT"), "moving": as_input(case.pet, modality="PT")}
-            with tempfile.TemporaryDirectory(prefix="bench-petct-") as tmp:
-                tmp = Path(tmp)
-                ours, ours_s, _ = _register(case, inputs, params, tmp / "mi3d")
-                refined, refined_s, _ = _register(case, inputs, params.model_copy(update={"refine": "intensity"}),
-                                                  tmp / "refine")
-                _, _, sl = _register(case, inputs, params.model_copy(update={"method": "mi-slice"}), tmp / "slice")
-                xy, dz = _slice_errors(case, sl.matrix)
-                bm, base_s = _baseline(case, tmp)
-                base = point_errors(fixed_mm=case.points_fixed_mm, moving_mm=case.points_moving_mm, matrix=bm)
-                job = ""
-                if i < args.jobs:
-                    dicom_inputs = _dicom_inputs(case, tmp / "dicom")
-                    progress = Progress()
-                    start = time.perf_counter()
-                    run(dicom_inputs, params.model_copy(update={"refine": "intensity"}), progress, tmp / "job")
-                    jobs.append((time.perf_counter() - start, dict(progress.stage_seconds)))
-                    job = f"{jobs[-1][0]:.1f} " + str({k: round(v, 1) for k, v in jobs[-1][1].items()})
-            rows.append((ours["mean_3d_mm"], ours["max_3d_mm"], ours_s, refined["mean_3d_mm"], refined["max_3d_mm"],
-                         refined_s, base["mean_3d_mm"], base["max_3d_mm"], base_s, xy, dz))
-            print(f"{i:>4} | {ours['mean_3d_mm']:10.3f} {ours['max_3d_mm']:6.3f} {ours_s:5.1f} | "
-                  f"{refined['mean_3d_mm']:12.3f} {refined['max_3d_mm']:6.3f} {refined_s:5.1f} | "
-                  f"{base['mean_3d_mm']:9.3f} {base['max_3d_mm']:6.3f} {base_s:5.1f} | {xy:8.3f} {dz:6.3f} | {job}",
-                  flush=True)
-        a = np.array(rows)
-        for name, col in (("mi-3d (thesis, masks only)", 0), ("mi-3d + refine: intensity", 3), ("baseline", 6)):
-            ok = int(np.sum((a[:, col] <= 0.25) & (a[:, col + 1] <= 0.5)))
-            print(f"-- {size} {name}: TRE mean of means {a[:, col].mean():.3f} mm, worst case mean "
-                  f"{a[:, col].max():.3f}, worst max {a[:, col + 1].max():.3f}; cases meeting mean<=0.25 & "
-                  f"max<=0.5: {ok}/{len(a)}; time mean {a[:, col + 2].mean():.1f} s (max {a[:, col + 2].max():.1f}); "
-                  f"ratio to baseline: time {a[:, col + 2].mean() / a[:, 8].mean():.3f}, TRE {a[:, col].mean() / a[:, 6].mean():.3f}")
-        print(f"-- {size} mi-slice: in-plane error on the central slice {a[:, 9].mean():.3f} mm (max {a[:, 9].max():.3f}), "
-              f"uncorrected |dz| {a[:, 10].mean():.3f} mm (max {a[:, 10].max():.3f})")
-        if jobs:
-            print(f"-- {size} whole job (default params, {len(jobs)} cases): mean {np.mean([j[0] for j in jobs]):.1f} s, "
-                  f"max {max(j[0] for j in jobs):.1f} s", flush=True)
+        if args.set in ("clean", "both"):
+            rows, summary = clean_set(size, args, thresholds)
+            out["clean"][size] = {"rows": rows, "summary": summary}
+        if args.set in ("realistic", "both"):
+            rows, summary = realistic_set(size, args.cases, args.seed)
+            out["realistic"][size] = {"rows": rows, "summary": summary}
+    if args.set in ("realistic", "both") and not args.no_anatomy:
+        out["anatomy"] = anatomy_row()
+    for size in out["realistic"]:  # the target summaries last, after every table
+        print_summary(size, out["realistic"][size]["summary"])
+    out["load_average_end"] = os.getloadavg()
+    print("load average at the end:", out["load_average_end"])
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1, default=float))
+        print(f"wrote {args.json}")
 
 
 if __name__ == "__main__":
