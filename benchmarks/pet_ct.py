@@ -47,6 +47,7 @@ from tests.phantoms.pet_ct_realistic import REALISTIC_SIZES, realistic_phantom
 from worker.imaging.elastix import run_elastix, transform_map_to_matrix
 from worker.imaging.io import ingest
 from worker.pipelines.base import PipelineInput, Progress
+from worker.pipelines.errors import PipelineError
 from worker.pipelines.pet_ct import pipeline
 from worker.pipelines.pet_ct.metrics import point_errors
 from worker.pipelines.pet_ct.mutual_information import MiSettings, register
@@ -111,25 +112,46 @@ def _inputs(case) -> dict[str, PipelineInput]:
     return {"fixed": as_input(case.ct, modality="CT"), "moving": as_input(case.pet, modality="PT")}
 
 
+def _job_register(case, inputs, params: PetCtParams, workdir: Path) -> tuple[np.ndarray | None, float, str | None]:
+    """``pipeline.register`` as a job calls it: (matrix or None, seconds, the PipelineError's detail or None)."""
+    start = time.perf_counter()
+    try:
+        reg = pipeline.register(**inputs, params=params, progress=Progress(), workdir=workdir)
+    except PipelineError as error:
+        return None, time.perf_counter() - start, f"{error.code}: {error.detail}"[:300]
+    return reg.matrix, time.perf_counter() - start, None
+
+
 def _compare(case, tmp: Path) -> dict[str, Any]:
-    """One case of the realistic protocol: the job's default mi-3d, mi-slice and the baseline."""
+    """One case of the realistic protocol: the job's default mi-3d, mi-slice and the baseline.
+
+    A registration that fails (PipelineError) has ``error`` and no TRE; it counts as a loss.
+    """
     inputs, params = _inputs(case), PetCtParams(fov_offset_mm=case.fov_offset_mm)
-    ours, ours_s = _timed(pipeline.register, **inputs, params=params, progress=Progress(), workdir=tmp / "mi3d")
-    sl, _ = _timed(pipeline.register, **inputs, params=params.model_copy(update={"method": "mi-slice"}),
-                   progress=Progress(), workdir=tmp / "slice")
-    xy, dz = _slice_errors(case, sl.matrix)
+    matrix, ours_s, error = _job_register(case, inputs, params, tmp / "mi3d")
+    ours = {**(_errors(case, matrix) if error is None else {"error": error}), "seconds": ours_s}
+    matrix, _, error = _job_register(case, inputs, params.model_copy(update={"method": "mi-slice"}), tmp / "slice")
+    if error is None:
+        xy, dz = _slice_errors(case, matrix)
+        sl = {"in_plane_mm": xy, "abs_dz_mm": dz}
+    else:
+        sl = {"error": error}
     bm, base_s = _baseline(case, tmp)
-    return {"ours": {**_errors(case, ours.matrix), "seconds": ours_s},
-            "baseline": {**_errors(case, bm), "seconds": base_s},
-            "slice": {"in_plane_mm": xy, "abs_dz_mm": dz}, "time_ratio": ours_s / base_s}
+    return {"ours": ours, "baseline": {**_errors(case, bm), "seconds": base_s}, "slice": sl,
+            "time_ratio": ours_s / base_s}
+
+
+def _lost(r: dict[str, Any]) -> bool:
+    return "error" in r["ours"] or r["ours"]["mean_mm"] > r["baseline"]["mean_mm"] + TARGETS["per_case_margin_mm"]
 
 
 def _row_text(label: str, r: dict[str, Any]) -> str:
-    o, b = r["ours"], r["baseline"]
-    lose = " LOSES" if o["mean_mm"] > b["mean_mm"] + TARGETS["per_case_margin_mm"] else ""
-    return (f"{label:>10} | {o['mean_mm']:9.3f} {o['max_mm']:6.3f} {o['seconds']:5.1f} | {b['mean_mm']:9.3f} "
-            f"{b['max_mm']:6.3f} {b['seconds']:5.1f} | {r['time_ratio']:5.2f} {o['mean_mm'] - b['mean_mm']:+7.3f}{lose:6} | "
-            f"{r['slice']['in_plane_mm']:8.3f} {r['slice']['abs_dz_mm']:6.2f}")
+    o, b, sl = r["ours"], r["baseline"], r["slice"]
+    ours = (f"{o['mean_mm']:9.3f} {o['max_mm']:6.3f}" if "error" not in o else f"{'FAILED':>16}") + f" {o['seconds']:5.1f}"
+    delta = f"{o['mean_mm'] - b['mean_mm']:+7.3f}" if "error" not in o else f"{'':7}"
+    slice_ = f"{sl['in_plane_mm']:8.3f} {sl['abs_dz_mm']:6.2f}" if "error" not in sl else f"{'FAILED':>15}"
+    return (f"{label:>10} | {ours} | {b['mean_mm']:9.3f} {b['max_mm']:6.3f} {b['seconds']:5.1f} | "
+            f"{r['time_ratio']:5.2f} {delta}{' LOSES' if _lost(r) else '':6} | {slice_}")
 
 
 def realistic_set(size: str, cases: int, seed: int) -> tuple[list[dict[str, Any]], dict[str, Any]]:
@@ -150,34 +172,39 @@ def realistic_set(size: str, cases: int, seed: int) -> tuple[list[dict[str, Any]
         flips = "/".join("RAS" if d[k] else "LPS" for k in ("ct_flipped", "pet_flipped"))
         print(f"{_row_text(str(seed + i), r)} | {flips} bg {d['background_counts']:.0f} counts, hot "
               f"{d['activity']['A2']:.1f}/{d['activity']['B2']:.1f}x, CT noise {d['ct_noise_hu']:.0f} HU", flush=True)
-    return rows, summarise(rows)
+    return rows, summarise(rows) if rows else {}
 
 
 def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """The issue's targets over the realistic rows, each with its value and whether it is met."""
-    ours = np.array([r["ours"]["mean_mm"] for r in rows])
+    """The issue's targets over the realistic rows, each with its value and whether it is met (a failure misses)."""
+    nan = float("nan")
+    failed = [r["seed"] for r in rows if "error" in r["ours"]]
+    ours = np.array([r["ours"].get("mean_mm", nan) for r in rows])
     base = np.array([r["baseline"]["mean_mm"] for r in rows])
-    losing = [r["seed"] for r in rows if r["ours"]["mean_mm"] > r["baseline"]["mean_mm"] + TARGETS["per_case_margin_mm"]]
-    worst = max(r["ours"]["max_mm"] for r in rows)
+    losing = [r["seed"] for r in rows if _lost(r)]
+    worst = max(r["ours"].get("max_mm", nan) for r in rows) if not failed else nan
     ratio = sum(r["ours"]["seconds"] for r in rows) / sum(r["baseline"]["seconds"] for r in rows)
-    in_plane = float(np.mean([r["slice"]["in_plane_mm"] for r in rows]))
+    in_plane = np.array([r["slice"].get("in_plane_mm", nan) for r in rows])
     return {
         "cases": len(rows),
+        "failed_seeds": failed,
         "per_case": {"value": f"{len(rows) - len(losing)}/{len(rows)}", "losing_seeds": losing, "met": not losing},
-        "mean_mm": {"value": float(ours.mean()), "baseline": float(base.mean()), "met": bool(ours.mean() <= TARGETS["mean_mm"])},
+        "mean_mm": {"value": float(ours.mean()), "baseline": float(base.mean()),
+                    "met": bool(ours.mean() <= TARGETS["mean_mm"])},
         "worst_point_mm": {"value": worst, "baseline": max(r["baseline"]["max_mm"] for r in rows),
                            "met": bool(worst <= TARGETS["worst_point_mm"])},
         "time_ratio": {"value": ratio, "ours_mean_s": float(np.mean([r["ours"]["seconds"] for r in rows])),
                        "baseline_mean_s": float(np.mean([r["baseline"]["seconds"] for r in rows])),
                        "met": bool(ratio <= TARGETS["time_ratio"])},
-        "slice_in_plane_mm": {"value": in_plane, "max": max(r["slice"]["in_plane_mm"] for r in rows),
-                              "met": bool(in_plane <= TARGETS["slice_in_plane_mm"])},
+        "slice_in_plane_mm": {"value": float(in_plane.mean()), "max": float(in_plane.max()),
+                              "met": bool(in_plane.mean() <= TARGETS["slice_in_plane_mm"])},
     }
 
 
 def print_summary(size: str, s: dict[str, Any]) -> None:
     mark = {True: "met", False: "MISSED"}
-    print(f"-- realistic {size}, {s['cases']} cases; targets:")
+    print(f"-- realistic {size}, {s['cases']} cases; targets:"
+          + (f" (ours FAILED on seeds {s['failed_seeds']})" if s["failed_seeds"] else ""))
     p = s["per_case"]
     print(f"   per case ours <= baseline + {TARGETS['per_case_margin_mm']} mm: {p['value']} [{mark[p['met']]}]"
           + (f"; loses on seeds {p['losing_seeds']}" if p["losing_seeds"] else ""))
@@ -301,7 +328,8 @@ def main() -> None:
     if args.set in ("realistic", "both") and not args.no_anatomy:
         out["anatomy"] = anatomy_row()
     for size in out["realistic"]:  # the target summaries last, after every table
-        print_summary(size, out["realistic"][size]["summary"])
+        if out["realistic"][size]["rows"]:
+            print_summary(size, out["realistic"][size]["summary"])
     out["load_average_end"] = os.getloadavg()
     print("load average at the end:", out["load_average_end"])
     if args.json:

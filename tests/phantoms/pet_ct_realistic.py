@@ -189,28 +189,61 @@ def render_activity(
     inverse of the true matrix, PET LPS → CT LPS mm), blurred by the isotropic Gaussian PSF and
     averaged over each PET voxel.
     """
-    sub = [max(1, int(np.ceil(spacing[i] / fine_mm - 1e-9))) for i in range(3)]
-    fine = np.asarray(spacing) / np.asarray(sub)
-    fine_ax = [
-        (origin[i] + spacing[i] * np.arange(size[i]))[:, None]
-        + (((np.arange(sub[i]) + 0.5) / sub[i] - 0.5) * spacing[i])[None, :]
-        for i in range(3)
-    ]
-    fx, fy, fz = (a.ravel() for a in fine_ax)
+    sub = sub_voxels(spacing, fine_mm)
+    fx, fy, fz = fine_axes(size=size, spacing=spacing, origin=origin, sub=sub)
     a, b = to_ct[:3, :3], to_ct[:3, 3] - centre
     act = np.zeros((fz.size, fy.size, fx.size), dtype=np.float32)
     for k, z in enumerate(fz):
         p = [a[i, 0] * fx[None, :] + a[i, 1] * fy[:, None] + (a[i, 2] * z + b[i]) for i in range(3)]
         act[k] = activity_values(labels(*p), activity)
-    sigma = psf_fwhm_mm / FWHM_PER_SIGMA / fine
-    act = gaussian_filter(act, sigma=tuple(sigma[::-1]), mode="constant")
-    return act.reshape(size[2], sub[2], size[1], sub[1], size[0], sub[0]).mean(axis=(1, 3, 5))
+    return psf_and_voxel_box(act, spacing=spacing, sub=sub, psf_fwhm_mm=psf_fwhm_mm)
+
+
+def sub_voxels(spacing: np.ndarray, fine_mm: float) -> list[int]:
+    """Sub-voxels per PET voxel along x, y, z so that each is at most ``fine_mm`` wide."""
+    return [max(1, int(np.ceil(spacing[i] / fine_mm - 1e-9))) for i in range(3)]
+
+
+def fine_axes(
+    *, size: tuple[int, int, int], spacing: np.ndarray, origin: np.ndarray, sub: list[int]
+) -> list[np.ndarray]:
+    """LPS mm coordinates (x, y, z) of the sub-voxel centres of an LPS-identity grid, ``sub`` per voxel and axis."""
+    return [
+        (
+            (origin[i] + spacing[i] * np.arange(size[i]))[:, None]
+            + (((np.arange(sub[i]) + 0.5) / sub[i] - 0.5) * spacing[i])[None, :]
+        ).ravel()
+        for i in range(3)
+    ]
+
+
+def psf_and_voxel_box(fine: np.ndarray, *, spacing: np.ndarray, sub: list[int], psf_fwhm_mm: float) -> np.ndarray:
+    """A (z, y, x) sub-voxel activity array blurred by the isotropic Gaussian PSF, then averaged per PET voxel."""
+    sigma = psf_fwhm_mm / FWHM_PER_SIGMA / (np.asarray(spacing) / np.asarray(sub))
+    blurred = gaussian_filter(fine, sigma=tuple(sigma[::-1]), mode="constant")
+    nz, ny, nx = (n // k for n, k in zip(fine.shape, sub[::-1], strict=True))
+    return blurred.reshape(nz, sub[2], ny, sub[1], nx, sub[0]).mean(axis=(1, 3, 5))
 
 
 def reconstruct(counts: np.ndarray, *, spacing: np.ndarray, recon_fwhm_mm: float) -> np.ndarray:
     """The reconstruction-like in-plane Gaussian (FWHM ``recon_fwhm_mm``) over a (z, y, x) count array."""
     sigma = recon_fwhm_mm / FWHM_PER_SIGMA / np.asarray(spacing, dtype=float)
     return gaussian_filter(counts, sigma=(0.0, sigma[1], sigma[0]), mode="nearest")
+
+
+def scanner_pet(
+    activity: np.ndarray, *, drawn: dict[str, Any], spacing: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """PET in kBq/ml (z, y, x float32) from the mean activity per voxel (background compartment = 1).
+
+    Expected counts with the randoms floor, Poisson counts, the in-plane reconstruction filter, and the
+    calibration; ``drawn`` gives ``background_counts``, ``randoms_fraction``, ``recon_fwhm_mm`` and
+    ``background_kbq_ml``.
+    """
+    d = drawn
+    lam = expected_counts(activity, background_counts=d["background_counts"], randoms_fraction=d["randoms_fraction"])
+    counts = reconstruct(poisson_counts(lam, rng), spacing=spacing, recon_fwhm_mm=d["recon_fwhm_mm"])
+    return (counts * np.float32(d["background_kbq_ml"] / d["background_counts"])).astype(np.float32)
 
 
 def draw_parameters(rng: np.random.Generator) -> dict[str, Any]:
@@ -299,9 +332,7 @@ def realistic_phantom(
         psf_fwhm_mm=d["psf_fwhm_mm"],
         fine_mm=fine_mm,
     )
-    lam = expected_counts(act, background_counts=d["background_counts"], randoms_fraction=d["randoms_fraction"])
-    counts = reconstruct(poisson_counts(lam, rng), spacing=pet_spacing_a, recon_fwhm_mm=d["recon_fwhm_mm"])
-    pet_arr = (counts * np.float32(d["background_kbq_ml"] / d["background_counts"])).astype(np.float32)
+    pet_arr = scanner_pet(act, drawn=d, spacing=pet_spacing_a, rng=rng)
 
     ct = store(ct_arr, spacing=ct_spacing_a, origin=ct_origin, flipped=d["ct_flipped"])
     pet = store(pet_arr, spacing=pet_spacing_a, origin=pet_origin, flipped=d["pet_flipped"])

@@ -142,3 +142,28 @@ def test_pet_background_holds_the_requested_expected_counts() -> None:
     assert outside * d["background_counts"] / d["background_kbq_ml"] == pytest.approx(
         d["background_counts"] * d["randoms_fraction"], rel=0.5
     )
+
+
+def test_real_anatomy_pair_puts_the_pet_activity_where_the_true_map_sends_the_ct_anatomy() -> None:
+    pytest.importorskip("nilearn", reason="the real-anatomy pair needs the bench extra (nilearn's MNI152 template)")
+    from tests.phantoms.pet_ct_anatomy import PAD_MM, _tissues, anatomy_case
+
+    case = anatomy_case(rng=np.random.default_rng(0))
+    d = case.drawn
+    assert case.ct.GetDirection() == FLIPPED_DIRECTION  # as the template is stored
+    assert 60.0 <= case.fov_offset_mm[2] <= 160.0
+    ct = sitk.GetArrayViewFromImage(case.ct)
+    assert ct.min() == -1024 and ct.max() > 600  # air clipped as stored, the synthetic skull
+    # the activity centroid survives PSF, voxel box, Poisson noise and the filter: in PET space (the floor
+    # removed) it is the true map of the activity map's centroid on the CT grid
+    grid, f = _tissues(PAD_MM)
+    activity = sum(d["activity"][k] * f[k] for k in ("gm", "wm", "csf", "bone", "scalp"))
+    act = sitk.GetImageFromArray(activity.astype(np.float32))
+    act.CopyInformation(grid)
+    stats = sitk.LabelIntensityStatisticsImageFilter()
+    stats.Execute(act > -1.0, act)
+    ct_centroid = np.asarray(stats.GetCenterOfGravity(1))
+    pet = case.pet - d["randoms_fraction"] * d["background_kbq_ml"]
+    stats.Execute(pet > -1e9, pet)
+    mapped = case.matrix_true @ np.r_[ct_centroid, 1.0]
+    np.testing.assert_allclose(np.asarray(stats.GetCenterOfGravity(1)), mapped[:3], atol=0.25)
