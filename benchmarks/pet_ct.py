@@ -150,8 +150,10 @@ def _row_text(label: str, r: dict[str, Any]) -> str:
     ours = (f"{o['mean_mm']:9.3f} {o['max_mm']:6.3f}" if "error" not in o else f"{'FAILED':>16}") + f" {o['seconds']:5.1f}"
     delta = f"{o['mean_mm'] - b['mean_mm']:+7.3f}" if "error" not in o else f"{'':7}"
     slice_ = f"{sl['in_plane_mm']:8.3f} {sl['abs_dz_mm']:6.2f}" if "error" not in sl else f"{'FAILED':>15}"
+    failures = "".join(f"\n{'':>10}   {name} failed: {part['error']}" for name, part in (("mi-3d", o), ("mi-slice", sl))
+                       if "error" in part)
     return (f"{label:>10} | {ours} | {b['mean_mm']:9.3f} {b['max_mm']:6.3f} {b['seconds']:5.1f} | "
-            f"{r['time_ratio']:5.2f} {delta}{' LOSES' if _lost(r) else '':6} | {slice_}")
+            f"{r['time_ratio']:5.2f} {delta}{' LOSES' if _lost(r) else '':6} | {slice_}{failures}")
 
 
 def realistic_set(size: str, cases: int, seed: int) -> tuple[list[dict[str, Any]], dict[str, Any]]:

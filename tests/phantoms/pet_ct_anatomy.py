@@ -145,16 +145,5 @@ def anatomy_case(*, rng: np.random.Generator | None = None, n_points: int = 8) -
     pet = store(scanner_pet(act, drawn=d, spacing=spacing, rng=rng), spacing=spacing, origin=pet_origin, flipped=False)
 
     pf = brain_pts[rng.choice(len(brain_pts), n_points, replace=False)] + rng.uniform(-0.5, 0.5, (n_points, 3))
-    pm = pf @ m_true[:3, :3].T + m_true[:3, 3]
     d["ct_flipped"], d["pet_flipped"] = True, False
-    return RealisticCase(
-        ct=ct,
-        pet=pet,
-        matrix_true=m_true,
-        points_fixed_mm=pf,
-        points_moving_mm=pm,
-        fov_offset_mm=(0.0, 0.0, d["bed_offset_mm"]),
-        scale=None,
-        centre_mm=centre,
-        drawn=d,
-    )
+    return RealisticCase.from_truth(ct=ct, pet=pet, matrix_true=m_true, points_fixed_mm=pf, centre_mm=centre, drawn=d)

@@ -88,6 +88,30 @@ class RealisticCase(PetCtCase):
 
     drawn: dict[str, Any] = field(default_factory=dict)
 
+    @classmethod
+    def from_truth(
+        cls,
+        *,
+        ct: sitk.Image,
+        pet: sitk.Image,
+        matrix_true: np.ndarray,
+        points_fixed_mm: np.ndarray,
+        centre_mm: np.ndarray,
+        drawn: dict[str, Any],
+    ) -> RealisticCase:
+        """The case of these images and truth: the PET points by ``matrix_true``, the offset ``drawn["bed_offset_mm"]``."""
+        return cls(
+            ct=ct,
+            pet=pet,
+            matrix_true=matrix_true,
+            points_fixed_mm=points_fixed_mm,
+            points_moving_mm=points_fixed_mm @ matrix_true[:3, :3].T + matrix_true[:3, 3],
+            fov_offset_mm=(0.0, 0.0, float(drawn["bed_offset_mm"])),
+            scale=None,
+            centre_mm=centre_mm,
+            drawn=drawn,
+        )
+
 
 def poisson_counts(expected: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Poisson-distributed counts (float32) with per-voxel means ``expected`` (≥ 0)."""
@@ -336,16 +360,11 @@ def realistic_phantom(
 
     ct = store(ct_arr, spacing=ct_spacing_a, origin=ct_origin, flipped=d["ct_flipped"])
     pet = store(pet_arr, spacing=pet_spacing_a, origin=pet_origin, flipped=d["pet_flipped"])
-    pf = chamber_points(centre, n_points, rng)
-    pm = pf @ m_true[:3, :3].T + m_true[:3, 3]
-    return RealisticCase(
+    return RealisticCase.from_truth(
         ct=ct,
         pet=pet,
         matrix_true=m_true,
-        points_fixed_mm=pf,
-        points_moving_mm=pm,
-        fov_offset_mm=(0.0, 0.0, float(d["bed_offset_mm"])),
-        scale=None,
+        points_fixed_mm=chamber_points(centre, n_points, rng),
         centre_mm=centre,
         drawn=d,
     )
