@@ -68,15 +68,35 @@ def _tissues(pad_mm: int) -> tuple[sitk.Image, dict[str, np.ndarray]]:
     brain = sitk.BinaryFillhole(images["t1"] > 5.0)
     outside = sitk.SignedMaurerDistanceMap(brain, insideIsPositive=False, squaredDistance=False, useImageSpacing=True)
     d = sitk.GetArrayFromImage(outside)
-    gm = sitk.GetArrayFromImage(images["gm"]) / 255.0
-    wm = sitk.GetArrayFromImage(images["wm"]) / 255.0
+    gm = sitk.GetArrayFromImage(images["gm"]) / np.float32(255.0)
+    wm = sitk.GetArrayFromImage(images["wm"]) / np.float32(255.0)
     inside = sitk.GetArrayFromImage(brain) > 0
     gm, wm = np.where(inside, gm, 0.0), np.where(inside, wm, 0.0)
     f = {"gm": gm, "wm": wm, "csf": np.where(inside, np.clip(1.0 - gm - wm, 0.0, 1.0), 0.0)}
     f["csf"] = f["csf"] + ((d > 0) & (d <= LAYERS_MM["csf"]))
-    f["bone"] = ((d > LAYERS_MM["csf"]) & (d <= LAYERS_MM["bone"])).astype(np.float64)
-    f["scalp"] = ((d > LAYERS_MM["bone"]) & (d <= LAYERS_MM["scalp"])).astype(np.float64)
+    f["bone"] = ((d > LAYERS_MM["csf"]) & (d <= LAYERS_MM["bone"])).astype(np.float32)
+    f["scalp"] = ((d > LAYERS_MM["bone"]) & (d <= LAYERS_MM["scalp"])).astype(np.float32)
     return images["t1"], f
+
+
+def weighted_moments(image: sitk.Image) -> tuple[np.ndarray, np.ndarray]:
+    """Intensity-weighted centroid (LPS mm) and covariance (mm², 3×3) of a 3D image's voxel centres.
+
+    From the index moments (one 2D marginal per pair of axes, so no per-voxel coordinate array),
+    mapped through the image's direction and spacing.
+    """
+    a = sitk.GetArrayViewFromImage(image).astype(np.float64)  # (z, y, x)
+    total = a.sum()
+    idx = [np.arange(n, dtype=np.float64) for n in image.GetSize()]  # x, y, z
+    marg = {(0, 1): a.sum(axis=0).T, (0, 2): a.sum(axis=1).T, (1, 2): a.sum(axis=2).T}  # [i_first, i_second]
+    single = [marg[(0, 1)].sum(axis=1), marg[(0, 1)].sum(axis=0), marg[(0, 2)].sum(axis=0)]
+    mean = np.array([single[i] @ idx[i] for i in range(3)]) / total
+    second = np.diag([single[i] @ idx[i] ** 2 for i in range(3)]) / total
+    for (i, j), m in marg.items():
+        second[i, j] = second[j, i] = idx[i] @ m @ idx[j] / total
+    ds = np.asarray(image.GetDirection()).reshape(3, 3) * np.asarray(image.GetSpacing())
+    cov = ds @ (second - np.outer(mean, mean)) @ ds.T
+    return ds @ mean + np.asarray(image.GetOrigin()), cov
 
 
 def anatomy_case(*, rng: np.random.Generator | None = None, n_points: int = 8) -> RealisticCase:
@@ -126,6 +146,8 @@ def anatomy_case(*, rng: np.random.Generator | None = None, n_points: int = 8) -
     activity = sum(d["activity"][k] * f[k] for k in ("gm", "wm", "csf", "bone", "scalp"))
     act_img = sitk.GetImageFromArray(activity.astype(np.float32))
     act_img.CopyInformation(grid)
+    centroid, covariance = weighted_moments(act_img)  # CT LPS mm, for the tests
+    d["activity_centroid_mm"], d["activity_covariance_mm2"] = centroid.tolist(), covariance.tolist()
     to_ct = sitk.AffineTransform(3)
     inv = np.linalg.inv(m_true)
     to_ct.SetMatrix(tuple(inv[:3, :3].ravel()))

@@ -146,7 +146,7 @@ def test_pet_background_holds_the_requested_expected_counts() -> None:
 
 def test_real_anatomy_pair_puts_the_pet_activity_where_the_true_map_sends_the_ct_anatomy() -> None:
     pytest.importorskip("nilearn", reason="the real-anatomy pair needs the bench extra (nilearn's MNI152 template)")
-    from tests.phantoms.pet_ct_anatomy import PAD_MM, _tissues, anatomy_case
+    from tests.phantoms.pet_ct_anatomy import anatomy_case, weighted_moments
 
     case = anatomy_case(rng=np.random.default_rng(0))
     d = case.drawn
@@ -154,16 +154,19 @@ def test_real_anatomy_pair_puts_the_pet_activity_where_the_true_map_sends_the_ct
     assert 60.0 <= case.fov_offset_mm[2] <= 160.0
     ct = sitk.GetArrayViewFromImage(case.ct)
     assert ct.min() == -1024 and ct.max() > 600  # air clipped as stored, the synthetic skull
-    # the activity centroid survives PSF, voxel box, Poisson noise and the filter: in PET space (the floor
-    # removed) it is the true map of the activity map's centroid on the CT grid
-    grid, f = _tissues(PAD_MM)
-    activity = sum(d["activity"][k] * f[k] for k in ("gm", "wm", "csf", "bone", "scalp"))
-    act = sitk.GetImageFromArray(activity.astype(np.float32))
-    act.CopyInformation(grid)
-    stats = sitk.LabelIntensityStatisticsImageFilter()
-    stats.Execute(act > -1.0, act)
-    ct_centroid = np.asarray(stats.GetCenterOfGravity(1))
+    # the activity's centroid and covariance survive PSF, voxel box, Poisson noise and the filter: in PET
+    # space (the floor removed) the centroid is the true map of the CT-grid activity's, and the covariance
+    # R Σ Rᵀ plus the blur kernels' (diagonal, a few mm²) — off-diagonal it tells the rotation apart
     pet = case.pet - d["randoms_fraction"] * d["background_kbq_ml"]
+    centroid, covariance = weighted_moments(pet)
+    stats = sitk.LabelIntensityStatisticsImageFilter()
     stats.Execute(pet > -1e9, pet)
-    mapped = case.matrix_true @ np.r_[ct_centroid, 1.0]
-    np.testing.assert_allclose(np.asarray(stats.GetCenterOfGravity(1)), mapped[:3], atol=0.25)
+    np.testing.assert_allclose(centroid, stats.GetCenterOfGravity(1), atol=1e-6)  # the helper agrees with ITK
+    mapped = case.matrix_true @ np.r_[np.asarray(d["activity_centroid_mm"]), 1.0]
+    np.testing.assert_allclose(centroid, mapped[:3], atol=0.25)  # measured 0.02 mm
+    r, sigma_ct = case.matrix_true[:3, :3], np.asarray(d["activity_covariance_mm2"])
+    excess = covariance - r @ sigma_ct @ r.T
+    off = ~np.eye(3, dtype=bool)
+    assert np.abs(excess[off]).max() <= 2.0  # measured 0.6 mm²
+    assert np.all((np.diag(excess) >= 0.0) & (np.diag(excess) <= 10.0))  # PSF, filter, box: 3–6 mm²
+    assert np.abs((covariance - sigma_ct)[off]).max() > 10.0  # without the rotation it would not match
