@@ -1,7 +1,8 @@
 """Benchmark of the pet-ct MI methods on both phantom sets, each case beside elastix's default rigid map.
 
 Usage: ``python benchmarks/pet_ct.py [--set clean|realistic|both] [--cases 20] [--size half]
-[--seed 1000] [--thresholds fixed|auto] [--jobs 3] [--no-anatomy] [--json out.json]``
+[--seed 1000] [--thresholds fixed|auto] [--jobs 3] [--no-anatomy] [--json out.json]``;
+``--report a.json b.json`` merges saved runs (e.g. two seed ranges) into the realistic target summary.
 
 - baseline, on every case, in this process: ``sitk.GetDefaultParameterMap("rigid")`` on the RAW
   intensities (CT vs PET at their native grids), started from the case's ``fov_offset_mm`` (the
@@ -313,7 +314,17 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=3, help="clean set: run the whole job (pipeline.run) on the first N cases")
     ap.add_argument("--no-anatomy", action="store_true", help="skip the real-anatomy pair")
     ap.add_argument("--json", type=Path, default=None, help="write per-case rows and summaries here")
+    ap.add_argument("--report", type=Path, nargs="+", default=None,
+                    help="only merge saved --json files (e.g. two seed ranges) and print the realistic summaries")
     args = ap.parse_args()
+    if args.report:
+        merged: dict[str, list[dict[str, Any]]] = {}
+        for path in args.report:
+            for size, part in json.loads(path.read_text())["realistic"].items():
+                merged.setdefault(size, []).extend(part["rows"])
+        for size, rows in merged.items():
+            print_summary(size, summarise(sorted(rows, key=lambda r: r["seed"])))
+        return
     thresholds = "auto" if args.thresholds == "auto" else {"ct": 18, "pet": 20}
     out: dict[str, Any] = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
                            "settings": asdict(MiSettings()), "targets": TARGETS, "load_average_start": os.getloadavg(),
