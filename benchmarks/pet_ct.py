@@ -46,7 +46,7 @@ from pydicom.uid import generate_uid
 from tests.phantoms.pet_ct import SIZES, as_input, thesis_phantom, write_dicom_series
 from tests.phantoms.pet_ct_realistic import REALISTIC_SIZES, realistic_phantom
 from worker.imaging.elastix import run_elastix, transform_map_to_matrix
-from worker.imaging.io import ingest
+from worker.imaging.ingest import ingest
 from worker.pipelines.base import PipelineInput, Progress
 from worker.pipelines.errors import PipelineError
 from worker.pipelines.pet_ct import pipeline

@@ -14,9 +14,11 @@ from datetime import datetime, timedelta
 from typing import Any
 
 from sqlalchemy import and_, func, or_, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy import delete as sa_delete
+from sqlalchemy.orm import Session, selectinload
 
-from service.store.models import Delivery, Job, JobInput, StageTiming, utcnow
+from service.store.artifacts import StoredFile
+from service.store.models import ArtifactRow, Delivery, Image, Job, JobInput, StageTiming, utcnow
 
 FINAL = frozenset({"succeeded", "failed", "cancelled"})
 STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
@@ -42,9 +44,7 @@ class NewJob:
 def create(session: Session, job_id: str, new: NewJob) -> tuple[Job, bool]:
     """Insert a queued job; returns ``(job, created)``. A repeated key with the same body returns the first job."""
     if new.idempotency_key is not None:
-        existing = session.scalar(
-            select(Job).where(Job.tenant == new.tenant, Job.idempotency_key == new.idempotency_key)
-        )
+        existing = by_idempotency_key(session, new.tenant, new.idempotency_key)
         if existing is not None:
             if existing.request_hash != new.request_hash:
                 raise IdempotencyConflict
@@ -69,6 +69,33 @@ def create(session: Session, job_id: str, new: NewJob) -> tuple[Job, bool]:
     session.add_all(JobInput(job_id=job_id, role=role, image_id=image_id) for role, image_id in new.input_images.items())
     session.flush()
     return job, True
+
+
+def by_idempotency_key(session: Session, tenant: str, key: str) -> Job | None:
+    return session.scalar(select(Job).where(Job.tenant == tenant, Job.idempotency_key == key))
+
+
+def count_active(session: Session, tenant: str) -> int:
+    """The tenant's queued and running jobs."""
+    return session.scalar(select(func.count()).select_from(Job).where(
+        Job.tenant == tenant, Job.status.in_(("queued", "running")))) or 0
+
+
+def delete(session: Session, job: Job) -> None:
+    """Delete a finished job's row and everything hanging off it (inputs, artifacts, timings, deliveries)."""
+    for table in (JobInput, ArtifactRow, StageTiming, Delivery):
+        session.execute(sa_delete(table).where(table.job_id == job.id))
+    session.delete(job)
+
+
+def finished_before(session: Session, cutoff: datetime) -> list[str]:
+    """Ids of final jobs that finished before ``cutoff`` (retention)."""
+    return list(session.scalars(select(Job.id).where(Job.status.in_(FINAL), Job.finished_at < cutoff)))
+
+
+def by_id(session: Session, job_id: str) -> Job | None:
+    """Any tenant's job (for workers; the API always goes through :func:`get`)."""
+    return session.get(Job, job_id)
 
 
 def get(session: Session, tenant: str, job_id: str) -> Job | None:
@@ -102,7 +129,8 @@ def list_page(
     if cursor:
         created, job_id = decode_cursor(cursor)
         query = query.where(or_(Job.created_at < created, and_(Job.created_at == created, Job.id < job_id)))
-    rows = list(session.scalars(query.order_by(Job.created_at.desc(), Job.id.desc()).limit(limit + 1)))
+    query = query.options(selectinload(Job.deliveries)).order_by(Job.created_at.desc(), Job.id.desc()).limit(limit + 1)
+    rows = list(session.scalars(query))
     next_cursor = encode_cursor(rows[limit - 1]) if len(rows) > limit else None
     return rows[:limit], next_cursor
 
@@ -140,6 +168,9 @@ def claim(session: Session, job_id: str, worker_id: str, *, stale_before: dateti
             progress_stage="starting",
             progress_fraction=0.0,
         )
+        # The database decides; objects already in this session are refreshed from it, not evaluated
+        # in Python (SQLite hands back naive datetimes, which cannot be compared with aware ones).
+        .execution_options(synchronize_session="fetch")
     )
     session.flush()
     if result.rowcount != 1:
@@ -278,3 +309,29 @@ def record_delivery(session: Session, delivery: Delivery) -> None:
 
 def deliveries(session: Session, job_id: str) -> list[Delivery]:
     return list(session.scalars(select(Delivery).where(Delivery.job_id == job_id).order_by(Delivery.id)))
+
+
+def input_images(session: Session, job_id: str) -> dict[str, tuple[str, dict[str, Any]]]:
+    """The job's inputs: role (``"fixed"``, ``"dsa[0]"``, …) -> (image id, the image's stored meta)."""
+    rows = session.execute(
+        select(JobInput.role, Image.id, Image.meta).join(Image, Image.id == JobInput.image_id).where(JobInput.job_id == job_id)
+    ).all()
+    return {role: (image_id, meta) for role, image_id, meta in rows}
+
+
+def replace_artifacts(session: Session, job_id: str, stored: list[StoredFile]) -> None:
+    """Record ``stored`` as the job's artifacts, dropping rows of an earlier attempt."""
+    session.execute(sa_delete(ArtifactRow).where(ArtifactRow.job_id == job_id))
+    session.add_all(
+        ArtifactRow(job_id=job_id, name=f.name, media_type=f.media_type, size_bytes=f.size_bytes, sha256=f.sha256)
+        for f in stored
+    )
+
+
+def artifacts(session: Session, job_id: str) -> list[ArtifactRow]:
+    """The job's artifact rows, by name."""
+    return list(session.scalars(select(ArtifactRow).where(ArtifactRow.job_id == job_id).order_by(ArtifactRow.name)))
+
+
+def artifact(session: Session, job_id: str, name: str) -> ArtifactRow | None:
+    return session.get(ArtifactRow, (job_id, name))

@@ -144,6 +144,7 @@ def test_pet_background_holds_the_requested_expected_counts() -> None:
     )
 
 
+@pytest.mark.slow  # about a minute: the 1 mm head and a 12 M-voxel activity grid
 def test_real_anatomy_pair_puts_the_pet_activity_where_the_true_map_sends_the_ct_anatomy() -> None:
     pytest.importorskip("nilearn", reason="the real-anatomy pair needs the bench extra (nilearn's MNI152 template)")
     from tests.phantoms.pet_ct_anatomy import anatomy_case, weighted_moments
