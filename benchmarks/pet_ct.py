@@ -113,7 +113,7 @@ def _inputs(case) -> dict[str, PipelineInput]:
     return {"fixed": as_input(case.ct, modality="CT"), "moving": as_input(case.pet, modality="PT")}
 
 
-def _job_register(case, inputs, params: PetCtParams, workdir: Path) -> tuple[np.ndarray | None, float, str | None]:
+def _job_register(inputs, params: PetCtParams, workdir: Path) -> tuple[np.ndarray | None, float, str | None]:
     """``pipeline.register`` as a job calls it: (matrix or None, seconds, the PipelineError's detail or None)."""
     start = time.perf_counter()
     try:
@@ -129,9 +129,9 @@ def _compare(case, tmp: Path) -> dict[str, Any]:
     A registration that fails (PipelineError) has ``error`` and no TRE; it counts as a loss.
     """
     inputs, params = _inputs(case), PetCtParams(fov_offset_mm=case.fov_offset_mm)
-    matrix, ours_s, error = _job_register(case, inputs, params, tmp / "mi3d")
+    matrix, ours_s, error = _job_register(inputs, params, tmp / "mi3d")
     ours = {**(_errors(case, matrix) if error is None else {"error": error}), "seconds": ours_s}
-    matrix, _, error = _job_register(case, inputs, params.model_copy(update={"method": "mi-slice"}), tmp / "slice")
+    matrix, _, error = _job_register(inputs, params.model_copy(update={"method": "mi-slice"}), tmp / "slice")
     if error is None:
         xy, dz = _slice_errors(case, matrix)
         sl = {"in_plane_mm": xy, "abs_dz_mm": dz}
