@@ -16,8 +16,9 @@ from pydicom.data import get_testdata_file
 from pydicom.uid import JPEG2000Lossless, JPEGLSLossless, RLELossless, generate_uid
 
 from tests.imaging.support import OBLIQUE, edit, refused
-from tests.phantoms.dicom import write_dicom_series, write_enhanced_volume, write_xa
+from tests.phantoms.dicom import write_dicom_series, write_encapsulated, write_enhanced_volume, write_xa
 from worker.imaging.canonical import select_frame
+from worker.imaging.errors import UploadLimits
 from worker.imaging.ingest import ingest
 from worker.imaging.meta import CArmTags, meta_to_json
 
@@ -314,8 +315,6 @@ def test_two_projection_files_refused(tmp_path):
     refused([first, second], tmp_path, code="multiple-projections")
 
 
-
-
 def test_value_swallowing_the_patient_name_never_reaches_meta(tmp_path, series):
     """A damaged length makes Modality swallow the PatientName element that follows it."""
     data = series[0].read_bytes()
@@ -328,3 +327,45 @@ def test_value_swallowing_the_patient_name_never_reaches_meta(tmp_path, series):
     meta = ingest([series[0]], workdir=tmp_path).meta
     assert meta.modality == "OT"
     assert "PHANTOM" not in json.dumps(meta_to_json(meta))
+
+
+# ------------------------------------------------------------ hostile pixel data (issue 12)
+
+
+def test_compressed_pixel_data_bounded_by_the_ratio_before_decoding(tmp_path):
+    """A few KB that Rows x Columns say decode to 128 MiB: refused without calling a decoder."""
+    junk = b"\xff\x4f\xff\x51" + bytes(range(256)) * 4  # would make GDCM abort if it were decoded
+    for syntax in (JPEG2000Lossless, JPEGLSLossless, RLELossless):
+        path = write_encapsulated(
+            tmp_path / "bomb.dcm", fragments=[junk], transfer_syntax=syntax, rows=8192, columns=8192
+        )
+        error = refused([path], tmp_path, code="decompression-bomb")
+        assert "134217728 bytes" in error.detail
+
+
+def test_ratio_exemption_admits_small_well_compressed_images(tmp_path):
+    """A uniform slice compresses more than 10:1 as RLE: under the exempt size no ratio applies."""
+    path = write_dicom_series(np.full((1, 64, 64), 7, np.uint16), directory=tmp_path, transfer_syntax=RLELossless)[0]
+    assert 64 * 64 * 2 / len(pydicom.dcmread(path).PixelData) > 10
+    assert ingest([path], workdir=tmp_path, limits=UploadLimits(max_zip_ratio=2)).meta.size == (64, 64, 1)
+    refused([path], tmp_path, code="decompression-bomb", limits=UploadLimits(max_zip_ratio=2, ratio_exempt_bytes=0))
+
+
+def test_native_pixel_data_checked_against_the_header_before_decoding(tmp_path, series):
+    edit(series[0], Rows=30000, Columns=30000)
+    error = refused([series[0]], tmp_path, code="truncated-dicom")
+    assert "1800000000" in error.detail  # the bytes the header needs
+    edit(series[1], BitsAllocated=12)
+    refused([series[1]], tmp_path, code="bad-geometry")
+
+
+def test_monochrome1_inversion_in_place_is_exact_over_the_full_int16_range(tmp_path):
+    image = np.array([[-32768, -1, 0], [1, 1000, 32767]], np.int16)
+    path = tmp_path / "m1.dcm"
+    ds = pydicom.dcmread(write_xa(image.view(np.uint16), path=path))
+    ds.PixelRepresentation = 1
+    ds.PhotometricInterpretation = "MONOCHROME1"
+    ds.save_as(path)
+    result = ingest([path], workdir=tmp_path)
+    expected = (-32768 + 32767 - image.astype(np.int64)).astype(np.int16)
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(result.image), expected)

@@ -56,8 +56,6 @@ def test_zip_with_non_dicom_member_refused_and_cleaned(tmp_path, series):
     assert list(workdir.iterdir()) == []
 
 
-
-
 @pytest.mark.filterwarnings("ignore::UserWarning")  # pydicom warns about malformed input
 def test_damaged_files_only_ever_raise_validation_errors(tmp_path, series, volume):
     """Random byte damage to DICOM (plain, RLE, multi-frame), NIfTI and zip uploads never escapes

@@ -111,3 +111,103 @@ def test_nifti_over_limits_refused(tmp_path):
     assert path.stat().st_size < 4000  # zeros compress well: only the decompressed count catches it
     refused([path], tmp_path, code="too-large", limits=UploadLimits(max_total_bytes=10_000))
     refused([path], tmp_path, code="too-large", limits=UploadLimits(max_voxels=1000))
+
+
+# ------------------------------------------------------------------- hostile headers (issue 12)
+
+
+def _header_patched(path: Path, **fields) -> Path:
+    """Overwrite NIfTI-1 header fields of the file at ``path`` in place."""
+    layout = {
+        "dim": ("<8h", 40),
+        "datatype": ("<h", 70),
+        "bitpix": ("<h", 72),
+        "qform_code": ("<h", 252),
+        "sform_code": ("<h", 254),
+        "quatern": ("<3f", 256),
+        "qoffset": ("<3f", 268),
+        "srow_z": ("<4f", 312),
+    }
+    data = bytearray(path.read_bytes())
+    for name, value in fields.items():
+        fmt, offset = layout[name]
+        struct.pack_into(fmt, data, offset, *(value if isinstance(value, tuple) else (value,)))
+    path.write_bytes(bytes(data))
+    return path
+
+
+def _small(tmp_path: Path, name: str = "v.nii") -> Path:
+    return write_nifti(np.ones((4, 8, 8), np.float32), path=tmp_path / name, spacing=(1, 1, 1), origin=(0, 0, 0))
+
+
+def test_bitpix_must_match_the_datatype(tmp_path):
+    """The 357-byte file of issue 12: datatype float32 with bitpix 8 made np.frombuffer raise (a 500)."""
+    path = tmp_path / "v.nii"
+    path.write_bytes(_small(tmp_path, "base.nii").read_bytes()[:352] + bytes(5))
+    _header_patched(path, dim=(3, 5, 1, 1, 1, 1, 1, 1), bitpix=8)
+    assert path.stat().st_size == 357
+    error = refused([path], tmp_path, code="not-an-image")
+    assert "bitpix 8" in error.detail and "datatype 16" in error.detail
+
+
+def test_huge_declared_dimensions_refused_from_the_header_alone(tmp_path):
+    """1024³ float64 in a ~1 MB .nii.gz: refused before decompressing or allocating anything."""
+    raw = _header_patched(_small(tmp_path, "base.nii"), dim=(3, 1024, 1024, 1024, 1, 1, 1, 1), datatype=64, bitpix=64)
+    path = tmp_path / "huge.nii.gz"
+    path.write_bytes(gzip.compress(raw.read_bytes()[:352] + bytes(1 << 20)))
+    work = tmp_path / "work"
+    error = refused([path], work, code="too-large", limits=UploadLimits(max_total_bytes=64 << 20))
+    assert str(8 * 1024**3 + 352) in error.detail
+    assert not work.exists() or list(work.iterdir()) == []
+
+
+def test_declared_voxels_bounded_by_the_bytes_present(tmp_path):
+    raw = _header_patched(_small(tmp_path, "base.nii"), dim=(3, 100, 100, 10, 1, 1, 1, 1))
+    for name, data in (("short.nii", raw.read_bytes()), ("short.nii.gz", gzip.compress(raw.read_bytes()))):
+        (tmp_path / name).write_bytes(data)
+        error = refused([tmp_path / name], tmp_path / "work", code="not-an-image")
+        assert "truncated" in error.detail
+
+
+def test_gzip_ratio_bomb_refused_while_streaming(tmp_path):
+    """Zeros compress about 1000:1; past the exempt size the ratio limit stops the stream."""
+    raw = _header_patched(_small(tmp_path, "base.nii"), dim=(3, 256, 256, 64, 1, 1, 1, 1))
+    path = tmp_path / "bomb.nii.gz"
+    path.write_bytes(gzip.compress(raw.read_bytes()[:352] + bytes(256 * 256 * 64 * 4)))
+    limits = UploadLimits(ratio_exempt_bytes=1 << 20)
+    refused([path], tmp_path / "work", code="decompression-bomb", limits=limits)
+    assert list((tmp_path / "work").iterdir()) == []  # the partial decompressed copy is gone
+    assert ingest([path], workdir=tmp_path / "work2").meta.size == (256, 256, 64)  # default: exempt (64 MiB)
+    assert list((tmp_path / "work2").iterdir()) == []  # the decompressed copy is removed after reading
+
+
+@pytest.mark.parametrize(
+    ("fields", "says"),
+    [
+        ({"qform_code": 1, "sform_code": 0, "quatern": (float("nan"), 0.0, 0.0)}, "non-finite qform"),
+        ({"qform_code": 1, "sform_code": 0, "qoffset": (0.0, float("inf"), 0.0)}, "non-finite qform"),
+        ({"qform_code": 1, "sform_code": 0, "quatern": (0.9, 0.9, 0.9)}, "degenerate qform"),
+        ({"sform_code": 1, "srow_z": (float("nan"), 0.0, 1.0, 0.0)}, "non-finite sform"),
+        ({"sform_code": 1, "srow_z": (0.0, 0.0, 0.0, 3.0)}, "degenerate (singular) sform"),
+    ],
+)
+def test_non_finite_or_degenerate_orientation_refused_saying_which(tmp_path, fields, says):
+    """ITK substitutes a default orientation for these silently: the image would land elsewhere."""
+    error = refused([_header_patched(_small(tmp_path), **fields)], tmp_path, code="bad-geometry")
+    assert says in error.detail
+
+
+def test_nan_in_an_unused_form_is_harmless(tmp_path):
+    """A form whose code is 0 is not read by anyone: its values do not matter."""
+    path = _header_patched(_small(tmp_path), qform_code=0, sform_code=1, quatern=(float("nan"),) * 3)
+    assert ingest([path], workdir=tmp_path).meta.size == (8, 8, 4)
+
+
+def test_nifti2_refused_before_itk(tmp_path):
+    """ITK's reader here is NIfTI-1 only and would read a NIfTI-2 file's fields at NIfTI-1 offsets."""
+    header = bytearray(544)
+    struct.pack_into("<i8s2h", header, 0, 540, b"n+2\0\r\n\x1a\n", 4, 16)
+    struct.pack_into("<8q", header, 16, 3, 5, 4, 3, 1, 1, 1, 1)
+    (tmp_path / "two.nii").write_bytes(bytes(header) + bytes(120))
+    error = refused([tmp_path / "two.nii"], tmp_path, code="not-an-image")
+    assert "NIfTI-2" in error.detail

@@ -85,7 +85,8 @@ def _cases(dicom_parts):
     }
 
 
-def _state(stack) -> tuple[int, list[str], list[str]]:
+def upload_state(stack) -> tuple[int, list[str], list[str]]:
+    """(image rows, staging folder entries, image folders) of an embedded-broker stack."""
     with sqlite3.connect(stack.data_dir / "registrar.db") as db:
         rows = db.execute("SELECT COUNT(*) FROM images").fetchone()[0]
     staging = sorted(p.name for p in (stack.data_dir / "staging").iterdir())
@@ -102,7 +103,7 @@ CASE_NAMES = ["truncated-dicom", "header-only-dicom", "not-dicom", "mixed-series
 def test_bad_upload_refused_cleanly(embedded_stack, dicom_parts, case):
     files, status, code = _cases(dicom_parts)[case]
     client = embedded_stack.client()
-    before = _state(embedded_stack)
+    before = upload_state(embedded_stack)
     response = client.post("/v1/images", files=[("files", f) for f in files])
     assert response.status_code == status, response.text
     assert response.headers["content-type"] == "application/problem+json"
@@ -111,7 +112,7 @@ def test_bad_upload_refused_cleanly(embedded_stack, dicom_parts, case):
     assert body["type"].startswith("urn:registrar:problem:")
     if code:
         assert body["type"] == f"urn:registrar:problem:{code}", body
-    assert _state(embedded_stack) == before
+    assert upload_state(embedded_stack) == before
     assert before[1] == []
 
 
@@ -125,11 +126,11 @@ def test_unexpected_field_is_422(embedded_stack):
     response = embedded_stack.client().post("/v1/images", files=[("image", ("a.nii", b"x" * 400, "application/octet-stream"))])
     assert response.status_code == 422
     assert response.json()["type"] == "urn:registrar:problem:unexpected-field"
-    assert _state(embedded_stack)[1] == []
+    assert upload_state(embedded_stack)[1] == []
 
 
 def test_oversized_upload_is_413_and_leaves_nothing(embedded_stack):
-    before = _state(embedded_stack)
+    before = upload_state(embedded_stack)
     limit = 64 * 1024 * 1024
 
     def body():
@@ -148,7 +149,7 @@ def test_oversized_upload_is_413_and_leaves_nothing(embedded_stack):
         assert response.json()["type"] == "urn:registrar:problem:too-large"
     except httpx.HTTPError:
         pass  # the server may close the connection once it has answered 413
-    assert _state(embedded_stack) == before
+    assert upload_state(embedded_stack) == before
 
 
 def test_missing_or_wrong_key_is_401(embedded_stack):

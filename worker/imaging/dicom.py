@@ -62,7 +62,6 @@ class _Plane:
     intercept: float
 
 
-
 def _frame_item(ds: Dataset, frame: int, sequence: str) -> Dataset | None:
     """First item of functional group ``sequence`` for ``frame``: per-frame first, then shared.
 
@@ -87,7 +86,6 @@ def _slice_step(ds: Dataset | None, *, label: str) -> float | None:
         if value is not None and value[0] > 0:
             return value[0]
     return None
-
 
 
 def _planes_of(ds: Dataset, *, file: int, label: str, frames: int) -> list[_Plane] | None:
@@ -163,7 +161,6 @@ def _plane(
     )
 
 
-
 def read_dicom_series(files: list[tuple[Path, str]], *, limits: UploadLimits) -> Ingested:
     """Read the DICOM files of one series: a tomographic volume or one projection file.
 
@@ -198,9 +195,7 @@ def read_dicom_series(files: list[tuple[Path, str]], *, limits: UploadLimits) ->
         )
     voxels = sum(math.prod(shape) for shape in shapes)
     if voxels > limits.max_voxels:
-        raise ImageValidationError(
-            "too-large", f"the series holds {voxels} voxels, more than {limits.max_voxels}"
-        )
+        raise ImageValidationError("too-large", f"the series holds {voxels} voxels, more than {limits.max_voxels}")
     planes = [
         _planes_of(ds, file=i, label=label, frames=shape[0])
         for i, (ds, label, shape) in enumerate(zip(datasets, labels, shapes, strict=True))
@@ -318,11 +313,7 @@ def _check_planes(planes: list[_Plane]) -> tuple[np.ndarray, np.ndarray, tuple[f
                 errors=[{"file": p.label, "image_orientation_patient": list(p.orientation)} for p in (first, plane)],
             )
     row, column = reference[:3], reference[3:]
-    if (
-        abs(np.linalg.norm(row) - 1) > 1e-3
-        or abs(np.linalg.norm(column) - 1) > 1e-3
-        or abs(float(row @ column)) > 1e-3
-    ):
+    if abs(np.linalg.norm(row) - 1) > 1e-3 or abs(np.linalg.norm(column) - 1) > 1e-3 or abs(float(row @ column)) > 1e-3:
         raise ImageValidationError(
             "inconsistent-orientation",
             f"{first.label}: ImageOrientationPatient {list(first.orientation)} is not two orthogonal unit vectors",
@@ -451,4 +442,3 @@ def _volume(
     )
     sorted_files = tuple(dict.fromkeys(files[plane.file][0] for plane in ordered))
     return Ingested(image=image, meta=meta, dicom_files=sorted_files)
-

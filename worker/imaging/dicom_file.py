@@ -28,6 +28,7 @@ _UID_TEXT = re.compile(r"[0-9]+(\.[0-9]+)*")  # at most 64 characters
 _CODE_TEXT = re.compile(r"[A-Z0-9_ ]{1,16}")  # a DICOM code string (CS)
 PIXEL_KEYWORDS = ("PixelData", "FloatPixelData", "DoubleFloatPixelData")
 
+
 def read_dataset(path: Path, *, label: str) -> Dataset:
     """Parse one file with pydicom (``force=False``); refuse non-DICOM and cut-short files.
 
@@ -130,12 +131,13 @@ def check_pixel_module(ds: Dataset, *, label: str) -> None:
         )
 
 
-
 def rescale_of(ds: Dataset | None, *, label: str) -> tuple[float, float]:
     """(slope, intercept) of the modality rescale; RT Dose keeps its slope in DoseGridScaling (Gy)."""
     if ds is None:
         return 1.0, 0.0
-    slope = numbers_of(ds, "RescaleSlope", label=label, count=1) or numbers_of(ds, "DoseGridScaling", label=label, count=1)
+    slope = numbers_of(ds, "RescaleSlope", label=label, count=1) or numbers_of(
+        ds, "DoseGridScaling", label=label, count=1
+    )
     intercept = numbers_of(ds, "RescaleIntercept", label=label, count=1)
     return (slope[0] if slope else 1.0), (intercept[0] if intercept else 0.0)
 
@@ -167,9 +169,7 @@ def _check_encoded_size(ds: Dataset, *, syntax: UID, label: str, pixels: int, li
         )
 
 
-def decode_frames(
-    ds: Dataset, *, label: str, frames: int, rows: int, columns: int, limits: UploadLimits
-) -> np.ndarray:
+def decode_frames(ds: Dataset, *, label: str, frames: int, rows: int, columns: int, limits: UploadLimits) -> np.ndarray:
     """Decode the pixel data to a (frames, rows, columns) array, detecting cut-short data.
 
     Encapsulated (compressed) syntaxes are decoded by the installed pydicom plugins (pylibjpeg,
@@ -209,7 +209,8 @@ def decode_frames(
         ) from error
     if array.size != frames * rows * columns:
         raise ImageValidationError(
-            "truncated-dicom", f"{label}: decoded {array.size} pixels, the header says {frames * rows * columns}",
+            "truncated-dicom",
+            f"{label}: decoded {array.size} pixels, the header says {frames * rows * columns}",
         )
     # native byte order (SimpleITK refuses big-endian arrays), and writable for in-place rescaling
     array = array.reshape(frames, rows, columns).astype(array.dtype.newbyteorder("="), copy=False)
@@ -269,4 +270,3 @@ def uid_of(ds: Dataset, keyword: str) -> str | None:
 
 def code_of(ds: Dataset, keyword: str) -> str | None:
     return _text(ds, keyword, _CODE_TEXT, 16)
-

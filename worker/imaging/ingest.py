@@ -50,7 +50,9 @@ def ingest(paths: Sequence[Path], *, workdir: Path, limits: UploadLimits = Uploa
     if not paths:
         raise ImageValidationError("empty-upload", "the upload holds no files")
     if len(paths) > limits.max_files:
-        raise ImageValidationError("too-many-files", f"the upload holds {len(paths)} files, more than {limits.max_files}")
+        raise ImageValidationError(
+            "too-many-files", f"the upload holds {len(paths)} files, more than {limits.max_files}"
+        )
     total = sum(path.stat().st_size for path in paths)
     if total > limits.max_total_bytes:
         raise ImageValidationError("too-large", f"the upload holds {total} bytes, more than {limits.max_total_bytes}")
@@ -83,9 +85,7 @@ def _ingest_zip(zip_path: Path, *, workdir: Path, limits: UploadLimits) -> Inges
         raise
 
 
-def ingest_to(
-    paths: Sequence[Path], *, dest: Path, workdir: Path, limits: UploadLimits = UploadLimits()
-) -> ImageMeta:
+def ingest_to(paths: Sequence[Path], *, dest: Path, workdir: Path, limits: UploadLimits = UploadLimits()) -> ImageMeta:
     """:func:`ingest` the upload, then write the canonical copy and the DICOM originals into ``dest``.
 
     ``dest`` must not exist; it is created holding ``image.mha`` and, for DICOM, ``dicom/NNNNN.dcm``

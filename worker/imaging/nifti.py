@@ -1,4 +1,4 @@
-"""NIfTI-1/NIfTI-2 (``.nii``, ``.nii.gz``) to an ITK/LPS image, refusing what ITK would read wrong.
+"""NIfTI-1 (``.nii``, ``.nii.gz``) to an ITK/LPS image, refusing what ITK would read wrong.
 
 NIfTI stores geometry in RAS; ITK's NIfTI reader converts it to LPS. That reader, in
 :func:`read_nifti`, is the one place in Registrar where a coordinate convention is converted.
@@ -54,7 +54,7 @@ _QUATERNION_TOLERANCE = 1e-2  # b² + c² + d² may exceed 1 by this much (round
 
 @dataclass(frozen=True)
 class _NiftiHeader:
-    """The fields of a NIfTI-1/-2 header that decide how many bytes follow and where they lie.
+    """The fields of a NIfTI-1 header that decide how many bytes follow and where they lie.
 
     ``quatern``/``qoffset`` are the qform's (b, c, d) and offset (RAS mm), ``srow`` the sform's
     three rows (RAS mm); each form is used by a reader only when its code is positive.
@@ -86,7 +86,7 @@ class _NiftiHeader:
 
 
 def _parse_nifti_header(raw: bytes, *, label: str) -> _NiftiHeader:
-    """Decode the NIfTI-1 or NIfTI-2 header at the start of ``raw`` (either byte order)."""
+    """Decode the NIfTI-1 header at the start of ``raw`` (either byte order); refuse NIfTI-2."""
     not_nifti = ImageValidationError("not-an-image", f"{label} is not a NIfTI file")
     if len(raw) < 348:
         raise not_nifti
@@ -107,15 +107,10 @@ def _parse_nifti_header(raw: bytes, *, label: str) -> _NiftiHeader:
             quatern_offset = struct.unpack_from(endian + "6f", raw, 256)
             srow = struct.unpack_from(endian + "12f", raw, 280)
             break
-        if sizeof_hdr == 540 and len(raw) >= 540 and raw[4:12] == _NIFTI2_MAGIC:
-            datatype, bitpix = struct.unpack_from(endian + "2h", raw, 12)
-            ndim = struct.unpack_from(endian + "8q", raw, 16)
-            pixdim = struct.unpack_from(endian + "8d", raw, 104)
-            vox_offset = struct.unpack_from(endian + "q", raw, 168)[0]
-            qform_code, sform_code = struct.unpack_from(endian + "2i", raw, 344)
-            quatern_offset = struct.unpack_from(endian + "6d", raw, 352)
-            srow = struct.unpack_from(endian + "12d", raw, 400)
-            break
+        if sizeof_hdr == 540 and raw[4:12] == _NIFTI2_MAGIC:
+            # ITK's reader here is NIfTI-1 only: it would read a NIfTI-2 file's fields at NIfTI-1
+            # offsets, past every check made on the NIfTI-2 header.
+            raise ImageValidationError("not-an-image", f"{label} is a NIfTI-2 file; save it as NIfTI-1")
     else:
         raise not_nifti
     rank = ndim[0]
@@ -170,8 +165,9 @@ def _check_finite_voxels(path: Path, header: _NiftiHeader, *, label: str) -> Non
     code = _FLOAT_TYPES.get(header.datatype)
     if code is None:
         return
-    voxels = np.memmap(path, dtype=np.dtype(header.endian + code), mode="r", offset=header.vox_offset,
-                       shape=(header.voxels,))
+    voxels = np.memmap(
+        path, dtype=np.dtype(header.endian + code), mode="r", offset=header.vox_offset, shape=(header.voxels,)
+    )
     step = _CHUNK // voxels.itemsize
     for start in range(0, header.voxels, step):
         if not np.isfinite(voxels[start : start + step]).all():
@@ -183,7 +179,7 @@ def _gzip_error(label: str, error: BaseException) -> ImageValidationError:
 
 
 def _head(path: Path, *, label: str) -> bytes:
-    """The first 540 bytes of the (decompressed) file: room for a NIfTI-1 or NIfTI-2 header."""
+    """The first 540 bytes of the (decompressed) file: room for a NIfTI-1 header, or a NIfTI-2 one to refuse."""
     try:
         with gzip.open(path, "rb") if _is_gzip(path) else path.open("rb") as stream:
             return stream.read(540)
@@ -196,27 +192,33 @@ def _is_gzip(path: Path) -> bool:
 
 
 def _decompress(path: Path, *, needed: int, workdir: Path, label: str, limits: UploadLimits) -> Path:
-    """Decompress the first ``needed`` bytes of a ``.nii.gz`` once, into ``workdir``; return the plain file.
+    """Decompress a ``.nii.gz`` once, in one pass, keeping its first ``needed`` bytes in ``workdir``.
 
-    The header has already bounded ``needed`` (``max_voxels``, ``max_total_bytes``). Expanding
-    more than ``max_zip_ratio`` times the compressed size beyond ``ratio_exempt_bytes`` is
-    ``decompression-bomb``; an empty, truncated or corrupt stream ends short (the caller's size
-    check) or is ``not-an-image``.
+    The header has already bounded ``needed`` (``max_voxels``, ``max_total_bytes``). The rest of
+    the stream is read and dropped, so a truncated or corrupt stream (bad CRC) is still refused
+    (``not-an-image``). Expanding more than ``max_zip_ratio`` times the compressed size beyond
+    ``ratio_exempt_bytes`` is ``decompression-bomb``, more than ``max_total_bytes`` ``too-large``:
+    both stop the stream the moment it crosses them.
     """
     ratio_limit = max(limits.max_zip_ratio * path.stat().st_size, limits.ratio_exempt_bytes)
-    if needed > ratio_limit:
-        raise ImageValidationError(
-            "decompression-bomb",
-            f"{label} declares {needed} bytes, more than {limits.max_zip_ratio:g} times its compressed size",
-        )
     workdir.mkdir(parents=True, exist_ok=True)
     target = workdir / "decompressed.nii"
+    size = 0
     try:
         with gzip.open(path, "rb") as stream, target.open("xb") as sink:
-            remaining = needed
-            while remaining and (chunk := stream.read(min(_CHUNK, remaining))):
-                sink.write(chunk)
-                remaining -= len(chunk)
+            while chunk := stream.read(_CHUNK):
+                if size < needed:
+                    sink.write(chunk[: needed - size])
+                size += len(chunk)
+                if size > limits.max_total_bytes:
+                    raise ImageValidationError(
+                        "too-large", f"{label} decompresses to more than {limits.max_total_bytes} bytes"
+                    )
+                if size > ratio_limit:
+                    raise ImageValidationError(
+                        "decompression-bomb",
+                        f"{label} expands more than {limits.max_zip_ratio:g} times its compressed size",
+                    )
     except (EOFError, OSError, zlib.error) as error:
         target.unlink(missing_ok=True)
         raise _gzip_error(label, error) from error
@@ -335,4 +337,3 @@ def _check_geometry(image: sitk.Image, *, label: str) -> None:
         raise ImageValidationError("bad-spacing", f"{label} has voxel spacing {spacing}; it must be positive")
     if not all(math.isfinite(v) for v in (*origin, *direction)):
         raise ImageValidationError("bad-spacing", f"{label} has a non-finite origin or direction")
-
