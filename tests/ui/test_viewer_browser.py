@@ -115,9 +115,8 @@ def test_job_list_shows_the_jobs_newest_first_and_filters(tab, jobs):
         "() => { const rows = [...document.querySelectorAll('#job-rows tr[data-job]')];"
         " return rows.length > 0 && rows.every(r => r.innerText.includes('pet-ct')); }"
     )
-    assert page.eval_on_selector_all("#job-rows tr[data-job]", "rows => rows.map(r => r.dataset.job)") == [
-        jobs.pet_job["id"]
-    ]
+    shown = page.eval_on_selector_all("#job-rows tr[data-job]", "rows => rows.map(r => r.dataset.job)")
+    assert jobs.pet_job["id"] in shown and jobs.dsa_job["id"] not in shown  # other tests may add pet-ct jobs
     page.select_option("#filter-status", "failed")
     page.wait_for_selector("#job-rows td[colspan]")  # no failed pet-ct job
     tab.check_clean()
