@@ -28,7 +28,9 @@ from service.store.models import Image, Job, JobInput
 CACHE_BYTES = 1 << 30
 T = TypeVar("T")
 #: OpenAPI answers of the viewer endpoints besides 200.
-PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}} for code in (401, 404, 409, 410, 422)}
+PROBLEMS: dict[int | str, dict[str, Any]] = {
+    code: {"model": Problem, "content": {"application/problem+json": {}}} for code in (401, 404, 409, 410, 422)
+}
 
 
 def succeeded_job(session: Session, tenant: str, job_id: str, pipeline: str) -> Job:
@@ -54,10 +56,9 @@ def input_image(session: Session, store: ArtifactStore, job: Job, role: str) -> 
     """
     image_id = session.scalar(select(JobInput.image_id).where(JobInput.job_id == job.id, JobInput.role == role))
     row = None if image_id is None else image_rows.get(session, job.tenant, image_id)
-    path = None if row is None else store.image_path(row.id)
-    if row is None or not path.is_file():
+    if row is None or not store.image_path(row.id).is_file():
         raise ProblemError(410, "input-deleted", f"the {role} input image of job {job.id} has been deleted")
-    return row, path
+    return row, store.image_path(row.id)
 
 
 def artifact_file(store: ArtifactStore, job: Job, name: str) -> Path:

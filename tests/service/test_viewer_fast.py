@@ -5,6 +5,8 @@ from __future__ import annotations
 import pytest
 
 from service.api.routes.ui import UI_DIR
+from worker.imaging.fusion import PLANES
+from worker.imaging.slices import LAYERS
 
 
 def test_the_page_carries_a_strict_policy_and_no_cookie(app_client):
@@ -55,3 +57,9 @@ def test_viewer_endpoints_answer_problems_for_unknown_jobs(app_client):
         headers={"Content-Type": "application/json"},
     )
     assert bad.status_code == 422 and bad.json()["errors"][0]["field"].startswith("point_px")
+
+
+def test_the_slice_parameters_offer_exactly_the_planes_and_layers_rendered(app_client):
+    parameters = app_client.get("/openapi.json").json()["paths"]["/v1/jobs/{job_id}/slices/{plane}/{index}"]["get"]
+    enums = {p["name"]: p["schema"].get("enum") for p in parameters["parameters"]}
+    assert enums["plane"] == list(PLANES) and enums["layer"] == list(LAYERS)

@@ -17,6 +17,8 @@ Pixels are ``[u, v]`` (column, row), 0-based, centres at integers (the contract'
 
 from __future__ import annotations
 
+from typing import Any, cast
+
 import numpy as np
 import SimpleITK as sitk
 from fastapi import APIRouter, Request
@@ -139,7 +141,8 @@ def navigate(
 ) -> NavigatePublic:
     """Epipolar lines of a DSA pixel in the other views, the MRA point along its ray, the triangulated match."""
     job = succeeded_job(session, tenant, job_id, "dsa-mra")
-    views = job.result["views"]
+    result: dict[str, Any] = job.result or {}
+    views = result["views"]
     n_views = len(views)
     if body.view >= n_views:
         raise _invalid("view", f"the job has {n_views} view(s): 0…{n_views - 1}, got {body.view}")
@@ -149,7 +152,9 @@ def navigate(
         ("dsa-mra", job.id), lambda: _load_scene(session, store, job, n_views, mra_path), JobScene.nbytes
     )
     pixel = _check_pixel("point_px", body.point_px, scene.shapes[body.view])
-    match = None if match_view is None else _check_pixel("match_px", body.match_px, scene.shapes[match_view])
+    match = None
+    if match_view is not None and body.match_px is not None:
+        match = (match_view, _check_pixel("match_px", cast(list[float], body.match_px), scene.shapes[match_view]))
     projections = [np.asarray(v["projection_matrix"], dtype=np.float64) for v in views]
 
     lines = []
@@ -159,7 +164,7 @@ def navigate(
             a, b, c = epipolar_line(fundamental=fundamental, pixel=pixel)
             lines.append(EpipolarLine(view=other, a=a, b=b, c=c))
     answer = NavigatePublic(epipolar_lines=lines)
-    mip_axis = (job.result.get("report", {}).get("parameters") or {}).get("mip_axis")
+    mip_axis = (result.get("report", {}).get("parameters") or {}).get("mip_axis")
     _mra_point(
         answer,
         scene=scene,
@@ -170,13 +175,13 @@ def navigate(
         mip_axis=mip_axis,
     )
     if match is not None:
-        pair = [projections[body.view], projections[match_view]]
+        pair, pixels = [projections[body.view], projections[match[0]]], np.array([pixel, match[1]])
         try:
-            point = triangulate(projections=pair, pixels=np.array([pixel, match]))
+            point = triangulate(projections=pair, pixels=pixels)
         except ValueError as error:
             raise _invalid("match_px", str(error)) from error
         answer.triangulated_mm = point.tolist()
         answer.residual_px = [
-            float(np.linalg.norm(_project(p, point) - px)) for p, px in zip(pair, (pixel, match), strict=True)
+            float(np.linalg.norm(_project(p, point) - px)) for p, px in zip(pair, pixels, strict=True)
         ]
     return answer

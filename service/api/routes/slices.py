@@ -21,8 +21,8 @@ from worker.imaging import fusion
 from worker.imaging.slices import LAYERS, FusionVolumes, render_slice
 
 router = APIRouter(prefix="/v1", tags=["viewer"])
-Plane = Literal[tuple(fusion.PLANES)]
-Layer = Literal[LAYERS]
+Plane = Literal["axial", "coronal", "sagittal"]  # fusion.PLANES
+Layer = Literal["fused", "fixed", "moving", "checkerboard"]  # slices.LAYERS
 
 
 def _volumes(request: Request, session, store, tenant: str, job_id: str) -> tuple[dict, FusionVolumes]:
