@@ -49,16 +49,22 @@ def succeeded_job(session: Session, tenant: str, job_id: str, pipeline: str) -> 
     return job
 
 
-def input_image(session: Session, store: ArtifactStore, job: Job, role: str) -> tuple[Image, Path]:
-    """The image row and stored file of the job's input ``role`` (``"fixed"``, ``"mra"``, ``"dsa[1]"``, …).
-
-    ``410`` when the image has been deleted since the job ran.
-    """
+def input_row(session: Session, job: Job, role: str) -> Image:
+    """The image row of the job's input ``role`` (``"fixed"``, ``"mra"``, ``"dsa[1]"``, …); ``410`` once deleted."""
     image_id = session.scalar(select(JobInput.image_id).where(JobInput.job_id == job.id, JobInput.role == role))
     row = None if image_id is None else image_rows.get(session, job.tenant, image_id)
-    if row is None or not store.image_path(row.id).is_file():
+    if row is None:
         raise ProblemError(410, "input-deleted", f"the {role} input image of job {job.id} has been deleted")
-    return row, store.image_path(row.id)
+    return row
+
+
+def input_image(session: Session, store: ArtifactStore, job: Job, role: str) -> tuple[Image, Path]:
+    """:func:`input_row` and the image's stored file (``410`` when either is gone)."""
+    row = input_row(session, job, role)
+    path = store.image_path(row.id)
+    if not path.is_file():
+        raise ProblemError(410, "input-deleted", f"the {role} input image of job {job.id} has been deleted")
+    return row, path
 
 
 def artifact_file(store: ArtifactStore, job: Job, name: str) -> Path:

@@ -24,7 +24,7 @@ import SimpleITK as sitk
 from fastapi import APIRouter, Request
 
 from service.api.deps import SessionDep, StoreDep, TenantDep
-from service.api.job_results import PROBLEMS, input_image, succeeded_job
+from service.api.job_results import PROBLEMS, input_image, input_row, succeeded_job
 from service.problems import ProblemError
 from service.schemas import EpipolarLine, NavigateCreate, NavigatePublic, ViewPixel
 from worker.imaging.carm import CArmGeometry
@@ -46,10 +46,10 @@ class JobScene:
         return int(self.volume.nbytes)
 
 
-def _load_scene(session, store, job, n_views: int, mra_path) -> JobScene:
+def _load_scene(session, job, n_views: int, mra_path) -> JobScene:
     shapes = []
     for index in range(n_views):
-        row, _ = input_image(session, store, job, f"dsa[{index}]")
+        row = input_row(session, job, f"dsa[{index}]")
         width, height = row.meta["size"][:2]
         shapes.append((int(height), int(width)))
     return JobScene(sitk.ReadImage(str(mra_path)), shapes)
@@ -149,7 +149,7 @@ def navigate(
     match_view = _match_view(body, n_views)
     _, mra_path = input_image(session, store, job, "mra")  # every time: a deleted MRA is not answered from the cache
     scene = request.app.state.volumes.get(
-        ("dsa-mra", job.id), lambda: _load_scene(session, store, job, n_views, mra_path), JobScene.nbytes
+        ("dsa-mra", job.id), lambda: _load_scene(session, job, n_views, mra_path), JobScene.nbytes
     )
     pixel = _check_pixel("point_px", body.point_px, scene.shapes[body.view])
     match = None
