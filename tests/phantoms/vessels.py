@@ -292,7 +292,8 @@ def true_vessel_model(case: VesselCase) -> VesselModel:
     """The phantom's true vessel voxels as a :class:`VesselModel` (membership 1), for tests and benchmarks."""
     array = sitk.GetArrayViewFromImage(case.vessel_mask_true)
     index = np.argwhere(array > 0)[:, ::-1].astype(np.float64)  # (x, y, z)
-    points = np.array(case.mra.GetOrigin()) + index * np.array(case.mra.GetSpacing())
+    direction = np.array(case.mra.GetDirection()).reshape(3, 3)
+    points = np.array(case.mra.GetOrigin()) + (index * np.array(case.mra.GetSpacing())) @ direction.T
     return VesselModel(
         points_mm=points, voxel_size_mm=np.array(case.mra.GetSpacing()), membership=np.ones(len(points), np.float32)
     )
