@@ -54,7 +54,8 @@ class PhantomView:
 
 @dataclass(frozen=True)
 class VesselCase:
-    """A full phantom case. ``vessel_mask_true`` is a uint8 image on the MRA grid (1 inside a tube)."""
+    """A full phantom case. ``vessel_mask_true`` is a uint8 image on the MRA grid (1 inside a tube);
+    ``polarity`` says how vessels look in the DSA ("dark": darker than the background)."""
 
     mra: sitk.Image
     tree: list[Branch]
@@ -63,6 +64,7 @@ class VesselCase:
     markers_mm: np.ndarray
     mra_seed_mm: np.ndarray
     dsa_seed_px: list[np.ndarray]
+    polarity: str = "dark"
 
     @property
     def volume_centre_mm(self) -> np.ndarray:

@@ -71,14 +71,13 @@ class RealisticView(PhantomView):
 class RealisticCase(VesselCase):
     """A :class:`VesselCase` with the drawn acquisition parameters: Rician ``noise_sigma``,
     ``storage`` ("LPS" or "RAS") and ``tilt_deg`` of the stored direction, the blob centres (LPS
-    mm), the patient rotation on the table (θ, φ, ψ deg about LPS x, y, z) and the DSA polarity."""
+    mm) and the patient rotation on the table (θ, φ, ψ deg about LPS x, y, z)."""
 
     noise_sigma: float
     storage: str
     tilt_deg: float
     blobs_mm: np.ndarray
     patient_rotation_deg: np.ndarray
-    polarity: str
 
 
 def _rotation_about(axis: np.ndarray, angle_deg: float) -> np.ndarray:
