@@ -1,48 +1,37 @@
-"""Benchmark of the dsa-mra registration (Table 1 protocol) beside an intensity-based DRR baseline.
+"""Benchmark of the dsa-mra registration on two phantom sets, beside an intensity-based DRR baseline.
 
-Usage: ``python benchmarks/dsa_mra.py [--trees 10] [--starts 20] [--baseline-starts 2]
-[--levels 1 2 3 4] [--seed 100] [--segmentation pipeline|true] [--service-jobs 4] [--json out.json]
-[--plot fig5.png]``; runs over different seed ranges (e.g. two processes, ``--seed 100 --trees 5`` and ``--seed 105 --trees 5``) are merged
-with ``--report a.json b.json``.
+Usage: ``python benchmarks/dsa_mra.py [--set clean|realistic|both] [--trees 10] [--starts 20]
+[--baseline-starts 2] [--levels 1 2 3 4] [--seed 100] [--segmentation pipeline|true]
+[--two-view-cases 8] [--service-jobs 3] [--no-numba] [--json out.json] [--plot fig5.png]``; ``--report a.json
+b.json`` merges and prints saved runs (e.g. two processes over different ``--seed`` ranges).
 
-For each random vessel-tree phantom (``tests.phantoms.vessels.vessel_case``: 128×128×96 MRA at
-0.8 mm, one 512×512 DSA at 0.3 mm, SID 1000 mm, source–isocentre 750 mm, 8 markers):
+Sets: ``clean`` is ``tests.phantoms.vessels.vessel_case`` (axis-aligned 0.8 mm MRA, fixed
+geometry, exact markers); ``realistic`` is ``tests.phantoms.vessels_realistic.realistic_case``
+(oblique anisotropic TOF-like MRA, 12-bit log-subtracted DSA, drawn C-arm geometry, patient
+rotation, markers with 0.3 px error). Per set:
 
-- segmentation (``--segmentation pipeline``, the default): the job's own chain once per tree
-  (``pipeline.segment``: MIP, region growing on the MIP from the phantom's MRA seed and on the DSA
-  from its DSA seed, 3D extraction, fuzzy reconstruction; the MIP axis and the pixel size at the
-  object taken from the true pose), timed; ``--segmentation true`` uses
-  the phantom's TRUE vessel voxels and TRUE DSA shadow instead (registration alone);
-- ours: what a job does after segmentation, ``pipeline.register_selections`` (coarse-to-fine HSA
-  on the soft-binary eq. (1) energy, BFGS polish, then the selection refinement pass; with true
-  segmentation ``registration.register`` alone) from ``--starts`` Table 1 starts per level (δZ,
-  δθ, δφ, δψ uniform in ± the level's range, about the MRA volume centre, no in-plane
-  translation); success = RMS marker re-projection distance < 4 mm; time = its wall time;
-- whole job: ``pipeline.run`` (segmentation, registration, rendering of every artifact and the
-  report; markers given) once per tree from the tree's first level-2 start, in this process; and
-  ``--service-jobs`` jobs through the real service (``tests.integration.stack.Stack``: API and one
-  Celery worker, embedded broker, SQLite) on tree 0 — NIfTI uploads, ``POST /v1/jobs``, the
-  job's ``created_at`` → ``finished_at`` (queueing, loading inputs, the pipeline, storing every
-  artifact); the first job meets a fresh worker child (numba kernels loaded from the cache);
-- baseline (intensity-based, same process, the first ``--baseline-starts`` of the same starts):
-  a conic ray-cast MIP DRR of the whole MRA (numba kernel ``raycast``; rays through every
-  second detector pixel, i.e. 256×256, sampled every 0.8 mm = the voxel size), negative NCC
-  against the DSA (vessels dark, so NCC with −DSA, DSA 2×2 block-averaged), minimised by
-  ``scipy.optimize.minimize(method="Powell")`` over the same six parameters (scaled units:
-  1 mm, 1 mm, 10 mm, 1°, 1°, 1°; xtol 0.01, ftol 1e-4);
-- numba: the cold compile time of every kernel a job uses (a small job in a fresh process with an
-  empty cache) and their load time from the cache (a second fresh process) are measured apart.
+- Table 1, one 512² view: segmentation once per tree (``pipeline.segment`` from the true pose,
+  or ``--segmentation true``: the phantom's true vessel voxels and DSA shadow), then
+  ``pipeline.register_selections`` from ``--starts`` Table 1 starts per level (δZ, δθ, δφ, δψ
+  uniform in ± the level's range about the MRA volume centre). Success: marker RMS re-projection
+  distance (the given, noisy, marker pixels) < 4 mm. Baseline, same process, the first
+  ``--baseline-starts`` starts: Powell on −NCC between a conic ray-cast MIP DRR of the MRA (every
+  second pixel, 0.8 mm steps) and the polarity-corrected DSA (2×2 blocks).
+- Whole jobs (``pipeline.run``), one view, a level-1 and a level-2 start per tree: time, RMS and,
+  when the report has a ``depth_uncertainty_mm`` number, its coverage of the true depth error
+  (C-arm z of view 0 of the registered minus the true position of the markers' centroid).
+- Two views (``pipeline.run``, ``--two-view-cases`` cases): started at the true poses, with each
+  view's start off by its own level-1 perturbation and (realistic set) from the positioner
+  readouts alone. Per job: RPD RMS (both views), the 3D
+  marker error (mean distance of the markers triangulated from the given pixels with the
+  registered projection matrices to their true MRA positions), and the pose error (mean distance
+  of the true markers mapped by the registered and by the true transforms, over both views).
+- Service: jobs through the real service (``tests.integration.stack.Stack``, API + one Celery
+  worker, embedded broker), ``created_at`` → ``finished_at``: the first job on an empty data
+  folder (so an empty numba cache), warm one- and two-view jobs, the first job after a worker
+  restart.
 
-Prints per level: success %, mean RMS of successes, mean wall and CPU time per registration,
-for both methods, and the time ratios baseline / ours (the machine may be shared: CPU time is
-the steadier figure; ours runs its energy kernels on all of numba's threads, the baseline on one).
-
-Recorded run (2026-12-13, commit 612ed86, ``--trees 10 --starts 20 --baseline-starts 1``, quiet
-2-core machine, load average below 1.9): success 100 / 100 / 100 / 99.5 %, mean RMS of successes
-0.400 / 0.398 / 0.414 / 0.401 mm, 0.66–0.70 s wall (1.31–1.38 s CPU) per registration; baseline
-60 / 50 / 20 / 0 %, 24.2–26.7 s; ratio 35.1–38.4× wall (17.8–19.5× CPU). Whole job in process
-mean 1.37 s (max 1.77 s); through the service 1.65, 1.14, 1.55 s after a first job of 23.5 s that
-compiled the kernels into an empty cache; numba 16.2 s cold, 0.63 s from the cache.
+Times are wall seconds (CPU seconds in brackets); on a shared machine read the ratios.
 """
 
 from __future__ import annotations
@@ -64,21 +53,26 @@ from scipy import optimize
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.integration.stack import Stack, wait_final  # noqa: E402
-from tests.integration.data import write_nifti  # noqa: E402
-from tests.phantoms.pet_ct import as_input  # noqa: E402
-from tests.phantoms.vessels import true_vessel_model, vessel_case  # noqa: E402
-from worker.imaging.carm import rigid_matrix  # noqa: E402
-from worker.pipelines.base import Progress  # noqa: E402
-from worker.pipelines.dsa_mra.annealing import AnnealingSettings  # noqa: E402
-from worker.pipelines.dsa_mra.energy import block_mean  # noqa: E402
-from worker.pipelines.dsa_mra.evaluation import TABLE1_LEVELS, evaluation_plot, perturbation, perturbed_start  # noqa: E402
-from worker.pipelines.dsa_mra.metrics import SUCCESS_RMS_MM, marker_report  # noqa: E402
-from worker.pipelines.dsa_mra.params import DsaMraParams  # noqa: E402
-from worker.pipelines.dsa_mra.pipeline import register_selections, run, segment  # noqa: E402
-from worker.pipelines.dsa_mra.projection import ray_cast  # noqa: E402
-from worker.pipelines.dsa_mra.registration import View, register  # noqa: E402
+from tests.integration.data import write_nifti
+from tests.integration.stack import Stack, wait_final
+from tests.phantoms.pet_ct import as_input
+from tests.phantoms.vessels import true_vessel_model, vessel_case
+from tests.phantoms.vessels_realistic import realistic_case
+from worker.imaging.carm import projection_matrix, rigid_matrix
+from worker.pipelines.base import Progress
+from worker.pipelines.dsa_mra.annealing import AnnealingSettings
+from worker.pipelines.dsa_mra.energy import block_mean
+from worker.pipelines.dsa_mra.evaluation import TABLE1_LEVELS, evaluation_plot, perturbation, perturbed_start
+from worker.pipelines.dsa_mra.metrics import SUCCESS_RMS_MM, marker_report
+from worker.pipelines.dsa_mra.navigation import triangulate
+from worker.pipelines.dsa_mra.params import DsaMraParams
+from worker.pipelines.dsa_mra.pipeline import register_selections, run, segment
+from worker.pipelines.dsa_mra.projection import ray_cast
+from worker.pipelines.dsa_mra.registration import View, register
+from worker.pipelines.errors import PipelineError
 
+SETS = ("clean", "realistic")
+TWO_VIEW_SEED_OFFSET = 1000  # two-view cases use seeds seed + 1000 + i, apart from the Table 1 trees
 BASELINE_STRIDE = 2
 BASELINE_STEP_MM = 0.8
 BASELINE_SCALES = np.array([1.0, 1.0, 10.0, 1.0, 1.0, 1.0])
@@ -92,7 +86,7 @@ from benchmarks.dsa_mra import job_inputs
 from worker.pipelines.base import Progress
 from worker.pipelines.dsa_mra.pipeline import run
 case = small_vessel_case(rng=np.random.default_rng(0))
-inputs, params = job_inputs(case, case.views[0].transform_true)
+inputs, params = job_inputs(case, [case.views[0].transform_true])
 seconds = []
 for _ in range(2):
     with tempfile.TemporaryDirectory() as workdir:
@@ -126,9 +120,10 @@ def _ncc(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def baseline_register(*, case, view, start: np.ndarray) -> tuple[np.ndarray, float, float, int]:
-    """Intensity baseline: Powell on −NCC(MIP DRR of the MRA, −DSA). Returns (transform, wall s, CPU s, DRRs)."""
+    """Intensity baseline: Powell on −NCC(MIP DRR of the MRA, vessel-positive DSA). Returns (transform, wall s, CPU s, DRRs)."""
     began, cpu = time.perf_counter(), time.process_time()
-    target = -block_mean(image=view.dsa, factor=BASELINE_STRIDE)
+    sign = -1.0 if case.polarity == "dark" else 1.0
+    target = sign * block_mean(image=view.dsa.astype(np.float64), factor=BASELINE_STRIDE)
     centre = (start @ np.r_[case.volume_centre_mm, 1.0])[:3]
     count = [0]
 
@@ -143,28 +138,54 @@ def baseline_register(*, case, view, start: np.ndarray) -> tuple[np.ndarray, flo
     return transform, time.perf_counter() - began, time.process_time() - cpu, count[0]
 
 
-def job_inputs(case, start: np.ndarray, markers: bool = False) -> tuple[dict, DsaMraParams]:
-    """Pipeline inputs (the phantom's MRA and view 0's DSA) and params (geometry, start, the phantom's seeds)."""
-    view = case.views[0]
-    dsa = sitk.GetImageFromArray(view.dsa.astype(np.float32))
-    inputs = {"mra": as_input(case.mra, modality="MR"), "dsa": [as_input(dsa, modality="XA", kind="projection")]}
+def make_case(kind: str, seed: int, n_views: int):
+    """(case, rng) of phantom set ``kind`` from ``seed``; the rng continues for the starts."""
+    rng = np.random.default_rng(seed)
+    case = vessel_case(rng=rng, n_views=n_views) if kind == "clean" else realistic_case(rng=rng, n_views=n_views)
+    return case, rng
+
+
+def level_start(case, view: int, level: int, rng: np.random.Generator) -> np.ndarray:
+    """A Table 1 start of ``view`` at ``level`` about the MRA volume centre."""
+    gold = case.views[view].transform_true
+    return perturbed_start(gold_transform=gold, center_mm=case.volume_centre_mm, params=perturbation(level=level, rng=rng))
+
+
+def job_params(case, starts: list[np.ndarray], markers: bool = False) -> DsaMraParams:
+    """Params of a job on the first ``len(starts)`` views: geometry, starts, the phantom's seeds and polarity."""
+    views = case.views[: len(starts)]
     given = {
-        "geometry": [{"source_detector_mm": view.geometry.source_detector_mm, "pixel_spacing_mm": list(view.geometry.pixel_spacing_mm)}],
-        "initial_transform": [np.asarray(start).tolist()],
+        "geometry": [
+            {"source_detector_mm": v.geometry.source_detector_mm, "pixel_spacing_mm": list(v.geometry.pixel_spacing_mm),
+             "principal_point_px": list(v.geometry.principal_point_px)}
+            for v in views
+        ],
+        "initial_transform": [np.asarray(s).tolist() for s in starts],
         "mra_seed": case.mra_seed_mm.tolist(),
-        "dsa_seed": [case.dsa_seed_px[0].tolist()],
+        "dsa_seed": [case.dsa_seed_px[k].tolist() for k in range(len(views))],
+        "dsa_polarity": case.polarity,
     }
     if markers:
-        given["markers"] = {"mra_mm": case.markers_mm.tolist(), "dsa_px": [view.markers_px.tolist()]}
-    return inputs, DsaMraParams.model_validate(given)
+        given["markers"] = {"mra_mm": case.markers_mm.tolist(), "dsa_px": [v.markers_px.tolist() for v in views]}
+    return DsaMraParams.model_validate(given)
+
+
+def dsa_image(view) -> sitk.Image:
+    return sitk.GetImageFromArray(view.dsa.astype(np.float32))
+
+
+def job_inputs(case, starts: list[np.ndarray], markers: bool = False) -> tuple[dict, DsaMraParams]:
+    """Pipeline inputs (the MRA and the first ``len(starts)`` DSA views) and :func:`job_params`."""
+    dsa = [as_input(dsa_image(v), modality="XA", kind="projection") for v in case.views[: len(starts)]]
+    return {"mra": as_input(case.mra, modality="MR"), "dsa": dsa}, job_params(case, starts, markers)
 
 
 class Segmented:
-    """Registration after the job's own segmentation: ``pipeline.segment`` once, then per start
-    ``pipeline.register_selections`` (both passes) as a job runs it."""
+    """Registration after the job's own segmentation: ``pipeline.segment`` once (view 0, from its
+    true pose), then per start ``pipeline.register_selections`` (both passes) as a job runs it."""
 
     def __init__(self, case) -> None:
-        inputs, self.params = job_inputs(case, case.views[0].transform_true)
+        inputs, self.params = job_inputs(case, [case.views[0].transform_true])
         begin = time.perf_counter()
         self.segmentation = segment(mra=inputs["mra"], dsa=inputs["dsa"], params=self.params, progress=Progress())
         self.seconds = time.perf_counter() - begin
@@ -196,76 +217,194 @@ class TrueSegmentation:
         return result.transform, result.seconds, result.n_evaluations
 
 
-def whole_job(case, start: np.ndarray) -> dict:
-    """``pipeline.run`` from ``start`` with markers: total wall seconds, per stage, and the RMS."""
-    inputs, params = job_inputs(case, start, markers=True)
+def rms_mm(case, transforms: list[np.ndarray]) -> float:
+    """RMS marker re-projection distance (mm) over the first ``len(transforms)`` views, given marker pixels."""
+    views = case.views[: len(transforms)]
+    return marker_report(
+        markers_mm=case.markers_mm, markers_px=[v.markers_px for v in views], geometries=[v.geometry for v in views],
+        transforms=transforms,
+    )["rms_mm"]
+
+
+def find_number(report, key: str) -> float | None:
+    """The first number stored under ``key`` anywhere in the nested ``report`` (None if absent)."""
+    if isinstance(report, dict):
+        if isinstance(report.get(key), (int, float)):
+            return float(report[key])
+        values = report.values()
+    elif isinstance(report, list):
+        values = report
+    else:
+        return None
+    for value in values:
+        found = find_number(value, key)
+        if found is not None:
+            return found
+    return None
+
+
+def whole_job(case, starts: list[np.ndarray]) -> dict:
+    """``pipeline.run`` on ``len(starts)`` views with markers: wall seconds, per stage, the registered
+    transforms, RMS, 3D marker and pose errors (two views), depth error and uncertainty (view 0)."""
+    inputs, params = job_inputs(case, starts, markers=True)
     with tempfile.TemporaryDirectory() as workdir:
         begin = time.perf_counter()
-        result = run(inputs, params, Progress(), Path(workdir))
+        try:
+            result = run(inputs, params, Progress(), Path(workdir))
+        except PipelineError as error:  # a job that stops with a problem is a failed registration here
+            return {"seconds": time.perf_counter() - begin, "error": f"{type(error).__name__}: {error}", "rms": float("inf")}
         seconds = time.perf_counter() - begin
     report = result.summary["report"]
-    return {"seconds": seconds, "stages": report["stage_seconds"], "rms": report["markers"]["rms_mm"]}
+    transforms = [np.asarray(v["transform"]) for v in result.summary["views"]]
+    views = case.views[: len(starts)]
+    centroid = np.r_[case.markers_mm.mean(axis=0), 1.0]
+    row = {
+        "seconds": seconds,
+        "stages": report["stage_seconds"],
+        "rms": rms_mm(case, transforms),
+        "initial_rms": rms_mm(case, starts),
+        "depth_error_mm": float((transforms[0] @ centroid)[2] - (views[0].transform_true @ centroid)[2]),
+        "depth_uncertainty_mm": find_number(report, "depth_uncertainty_mm"),
+        "pose_error_mm": float(np.mean([
+            np.linalg.norm((np.c_[case.markers_mm, np.ones(len(case.markers_mm))] @ (t - v.transform_true).T)[:, :3], axis=1).mean()
+            for t, v in zip(transforms, views, strict=True)
+        ])),
+    }
+    if len(views) >= 2:
+        projections = [projection_matrix(geometry=v.geometry, transform=t) for v, t in zip(views, transforms, strict=True)]
+        points = [triangulate(projections=projections, pixels=np.array([v.markers_px[i] for v in views])) for i in range(len(case.markers_mm))]
+        row["marker_3d_error_mm"] = float(np.mean(np.linalg.norm(np.array(points) - case.markers_mm, axis=1)))
+    return row
 
 
-def service_jobs(case, starts: list[np.ndarray]) -> list[float]:
-    """Seconds from ``created_at`` to ``finished_at`` of one dsa-mra job per start through the real
-    service (API + one worker, embedded broker), run one after the other."""
+def service_jobs(case, *, jobs: int, one_view_start: np.ndarray, two_view_starts: list[np.ndarray]) -> dict:
+    """Seconds from ``created_at`` to ``finished_at`` of dsa-mra jobs through the real service (API +
+    one worker, embedded broker), one after the other: the first one-view job on an empty data
+    folder and numba cache (a deployment keeps its numba cache in the data folder), ``jobs`` warm
+    one-view and ``jobs`` two-view jobs, and the first one-view job after a worker restart."""
+    plan = [("first_job_empty_data", [one_view_start])] + [("one_view", [one_view_start])] * jobs
+    plan += [("two_view", two_view_starts)] * jobs + [("restart", None), ("after_worker_restart", [one_view_start])]
+    times: dict[str, list[float]] = {label: [] for label, starts in plan if starts is not None}
     with tempfile.TemporaryDirectory() as root:
         root = Path(root)
         stack = Stack(data_dir=root / "data", broker_url="embedded")
         stack.start_api()
-        stack.start_worker()
+        worker = stack.start_worker()
         try:
             with stack.client() as client:
-                dsa = sitk.GetImageFromArray(case.views[0].dsa.astype(np.float32))
                 ids = []
-                for name, image in (("mra", case.mra), ("dsa", dsa)):
+                for name, image in [("mra", case.mra)] + [(f"dsa{k}", dsa_image(v)) for k, v in enumerate(case.views[:2])]:
                     path = write_nifti(image, root / f"{name}.nii.gz")
                     answer = client.post("/v1/images", files=[("files", (path.name, path.read_bytes(), "application/gzip"))])
                     answer.raise_for_status()
                     ids.append(answer.json()["id"])
-                seconds = []
-                for start in starts:
-                    params = job_inputs(case, start, markers=True)[1].model_dump(mode="json", exclude_none=True)
-                    created = client.post("/v1/jobs", json={"pipeline": "dsa-mra", "inputs": {"mra": ids[0], "dsa": [ids[1]]}, "params": params})
+                for label, starts in plan:
+                    if starts is None:
+                        stack.kill_worker(worker)
+                        worker = stack.start_worker()
+                        continue
+                    params = job_params(case, starts, markers=True).model_dump(mode="json", exclude_none=True)
+                    inputs = {"mra": ids[0], "dsa": ids[1 : 1 + len(starts)]}
+                    created = client.post("/v1/jobs", json={"pipeline": "dsa-mra", "inputs": inputs, "params": params})
                     created.raise_for_status()
-                    job = wait_final(client, created.json()["id"], timeout_s=600)
+                    job = wait_final(client, created.json()["id"], timeout_s=900)
                     if job["status"] != "succeeded":
                         msg = f"service job {job['id']} ended {job['status']}: {job.get('error')}"
                         raise RuntimeError(msg)
                     span = datetime.fromisoformat(job["finished_at"]) - datetime.fromisoformat(job["created_at"])
-                    seconds.append(span.total_seconds())
+                    times[label].append(span.total_seconds())
         finally:
             stack.stop()
-    return seconds
+    return times
 
 
 def summarise(rows: list[dict]) -> dict:
     """Success rate, mean RMS of successes, mean wall/CPU seconds and evaluations of result rows."""
     rms = np.array([r["rms"] for r in rows])
     ok = rms < SUCCESS_RMS_MM
+    mean = lambda key: float(np.mean([r[key] for r in rows])) if rows and key in rows[0] else float("nan")  # noqa: E731
     return {
         "n": len(rows),
         "success_rate": float(ok.mean()) if len(rows) else float("nan"),
         "mean_rms_success_mm": float(rms[ok].mean()) if ok.any() else None,
         "median_rms_mm": float(np.median(rms)) if len(rows) else None,
-        "mean_seconds": float(np.mean([r["seconds"] for r in rows])) if rows else float("nan"),
-        "mean_cpu_seconds": float(np.mean([r["cpu_seconds"] for r in rows])) if rows else float("nan"),
-        "mean_evaluations": float(np.mean([r["evaluations"] for r in rows])) if rows else float("nan"),
+        "mean_seconds": mean("seconds"),
+        "mean_cpu_seconds": mean("cpu_seconds"),
+        "mean_evaluations": mean("evaluations"),
     }
+
+
+def table1(kind: str, args) -> dict:
+    """Table 1 rows of ``args.trees`` one-view cases of set ``kind`` (ours and baseline) and two whole jobs per tree."""
+    ours = {level: [] for level in args.levels}
+    base = {level: [] for level in args.levels}
+    points, jobs, segmentation_seconds = [], [], []
+    for tree in range(args.trees):
+        case, rng = make_case(kind, args.seed + tree, 1)
+        method = Segmented(case) if args.segmentation == "pipeline" else TrueSegmentation(case)
+        points.append(method.points)
+        segmentation_seconds.append(method.seconds)
+        for level in args.levels:
+            for start_index in range(args.starts):
+                start = level_start(case, 0, level, rng)
+                if level in (1, 2) and start_index == 0:
+                    jobs.append({"tree": tree, "level": level, **whole_job(case, [start])})
+                cpu = time.process_time()
+                transform, seconds, evaluations = method(start)
+                ours[level].append(
+                    {"tree": tree, "rms": rms_mm(case, [transform]), "initial_rms": rms_mm(case, [start]), "seconds": seconds,
+                     "cpu_seconds": time.process_time() - cpu, "evaluations": evaluations}
+                )
+                if start_index < args.baseline_starts:
+                    transform, seconds, cpu, drrs = baseline_register(case=case, view=case.views[0], start=start)
+                    base[level].append(
+                        {"tree": tree, "rms": rms_mm(case, [transform]), "seconds": seconds, "cpu_seconds": cpu, "evaluations": drrs}
+                    )
+        done = {lv: summarise([r for r in ours[lv] if r["tree"] == tree]) for lv in args.levels}
+        print(
+            f"{kind} tree {tree}: {method.points} vessel voxels (segmentation {method.seconds:.2f} s), "
+            + ", ".join(f"L{lv} {100 * s['success_rate']:.0f}% {s['mean_seconds']:.2f}s" for lv, s in done.items()),
+            flush=True,
+        )
+    return {"ours": ours, "baseline": base, "points": points, "jobs": jobs, "segmentation_seconds": segmentation_seconds}
+
+
+def two_views(kind: str, args) -> list[dict]:
+    """Two-view whole jobs: per case from the true poses, from independent level-1 starts and (realistic
+    set) from the positioner readouts alone (isocentre at the MRA centre, patient rotation unknown)."""
+    rows = []
+    for index in range(args.two_view_cases):
+        case, rng = make_case(kind, args.seed + TWO_VIEW_SEED_OFFSET + index, 2)
+        plan = [("truth", [v.transform_true for v in case.views]), ("level1_each", [level_start(case, k, 1, rng) for k in range(2)])]
+        if kind == "realistic":
+            plan.append(("positioner", [v.start_transform for v in case.views]))
+        for label, chosen in plan:
+            rows.append({"case": index, "start": label, **whole_job(case, chosen)})
+            print(f"{kind} two-view case {index} from {label}: " + fmt_job(rows[-1]), flush=True)
+    return rows
+
+
+def fmt_job(row: dict) -> str:
+    if "error" in row:
+        return f"FAILED {row['error']}"
+    extra = f", 3D marker error {row['marker_3d_error_mm']:.2f} mm" if "marker_3d_error_mm" in row else ""
+    return f"RMS {row['initial_rms']:.2f} → {row['rms']:.3f} mm, pose error {row['pose_error_mm']:.2f} mm{extra}, {row['seconds']:.2f} s"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--set", choices=[*SETS, "both"], default="both")
     parser.add_argument("--trees", type=int, default=10)
     parser.add_argument("--starts", type=int, default=20, help="starts per level per tree (ours)")
     parser.add_argument("--baseline-starts", type=int, default=2, help="starts per level per tree (baseline, a prefix of ours)")
     parser.add_argument("--levels", type=int, nargs="+", default=[1, 2, 3, 4])
     parser.add_argument("--seed", type=int, default=100)
     parser.add_argument("--segmentation", choices=["pipeline", "true"], default="pipeline")
-    parser.add_argument("--service-jobs", type=int, default=4, help="jobs through the real service on tree 0 (0: none)")
+    parser.add_argument("--two-view-cases", type=int, default=8)
+    parser.add_argument("--service-jobs", type=int, default=3, help="warm jobs per kind through the real service (0: no service run)")
+    parser.add_argument("--numba", action=argparse.BooleanOptionalAction, default=True, help="time the numba kernels' compile")
     parser.add_argument("--json", type=Path, default=None)
-    parser.add_argument("--plot", type=Path, default=None)
+    parser.add_argument("--plot", type=Path, default=None, help="Fig. 5 plot of the last set's Table 1")
     parser.add_argument("--report", type=Path, nargs="+", default=None, help="only merge and report saved --json files")
     args = parser.parse_args()
     if args.report is not None:
@@ -276,98 +415,104 @@ def main() -> None:
     print("settings:", json.dumps(asdict(settings)))
     print("segmentation:", "the job's own (pipeline.segment)" if args.segmentation == "pipeline"
           else "phantom TRUE vessel voxels (3D) and TRUE DSA vessel shadow (2D)")
-    kernels = numba_times()
-    print(
-        "numba (a small job in a fresh process): first job with empty cache (compile) "
-        f"{kernels['first_call_cold_cache_s']:.2f} s, first job from cache {kernels['first_call_warm_cache_s']:.2f} s, "
-        f"second job {kernels['second_call_s']:.3f} s"
-    )
-    service = []
-    if args.service_jobs > 0:
-        rng = np.random.default_rng(args.seed)
-        case = vessel_case(rng=rng)
-        gold = case.views[0].transform_true
-        starts = [perturbed_start(gold_transform=gold, center_mm=case.volume_centre_mm, params=perturbation(level=2, rng=rng))
-                  for _ in range(args.service_jobs)]
-        service = service_jobs(case, starts)
-        print("service jobs (created → finished, s): " + ", ".join(f"{x:.2f}" for x in service), flush=True)
-    ours = {level: [] for level in args.levels}
-    base = {level: [] for level in args.levels}
-    points, jobs, segmentation_seconds = [], [], []
-    for tree in range(args.trees):
-        rng = np.random.default_rng(args.seed + tree)
-        case = vessel_case(rng=rng)
-        method = Segmented(case) if args.segmentation == "pipeline" else TrueSegmentation(case)
-        points.append(method.points)
-        segmentation_seconds.append(method.seconds)
-        view = case.views[0]
-        gold = view.transform_true
-
-        def rms(transform: np.ndarray, case=case, view=view) -> float:
-            return marker_report(
-                markers_mm=case.markers_mm, markers_px=[view.markers_px], geometries=[view.geometry], transforms=[transform]
-            )["rms_mm"]
-
-        for level in args.levels:
-            for start_index in range(args.starts):
-                start = perturbed_start(gold_transform=gold, center_mm=case.volume_centre_mm, params=perturbation(level=level, rng=rng))
-                if level == 2 and start_index == 0:
-                    jobs.append({"tree": tree, **whole_job(case, start)})
-                cpu = time.process_time()
-                transform, seconds, evaluations = method(start)
-                ours[level].append(
-                    {"tree": tree, "rms": rms(transform), "initial_rms": rms(start), "seconds": seconds,
-                     "cpu_seconds": time.process_time() - cpu, "evaluations": evaluations}
-                )
-                if start_index < args.baseline_starts:
-                    transform, seconds, cpu, drrs = baseline_register(case=case, view=view, start=start)
-                    base[level].append(
-                        {"tree": tree, "rms": rms(transform), "seconds": seconds, "cpu_seconds": cpu, "evaluations": drrs}
-                    )
-        done = {lv: summarise([r for r in ours[lv] if r["tree"] == tree]) for lv in args.levels}
+    kernels = numba_times() if args.numba else {}
+    if kernels:
         print(
-            f"tree {tree}: {method.points} vessel voxels (segmentation {method.seconds:.2f} s), "
-            + ", ".join(f"L{lv} {100 * s['success_rate']:.0f}% {s['mean_seconds']:.2f}s" for lv, s in done.items()),
-            flush=True,
+            "numba (a small job in a fresh process): first job with empty cache (compile) "
+            f"{kernels['first_call_cold_cache_s']:.2f} s, first job from cache {kernels['first_call_warm_cache_s']:.2f} s, "
+            f"second job {kernels['second_call_s']:.3f} s", flush=True,
         )
+    saved = {"settings": asdict(settings), "numba": kernels, "args": {k: str(v) for k, v in vars(args).items()}, "sets": {}}
+    kinds = SETS if args.set == "both" else (args.set,)
 
-        if args.json is not None:  # after every tree, so a long run can be stopped and still reported
-            args.json.write_text(json.dumps({"settings": asdict(settings), "numba": kernels, "points": points, "jobs": jobs, "service": service,
-                                             "segmentation_seconds": segmentation_seconds, "ours": ours, "baseline": base}, indent=1))
-    report(ours=ours, base=base, points=points, jobs=jobs, segmentation_seconds=segmentation_seconds, plot=args.plot)
+    def save() -> None:
+        if args.json is not None:  # after every stage, so a long run can be stopped and still reported
+            args.json.write_text(json.dumps(saved, indent=1))
+
+    for kind in kinds:
+        result = saved["sets"][kind] = {"service": {}}
+        if args.service_jobs > 0:
+            case, rng = make_case(kind, args.seed, 2)
+            result["service"] = service_jobs(
+                case, jobs=args.service_jobs, one_view_start=level_start(case, 0, 2, rng),
+                two_view_starts=[level_start(case, k, 1, rng) for k in range(2)],
+            )
+            print(f"{kind} service jobs (created → finished, s): {json.dumps(result['service'])}", flush=True)
+            save()
+        result.update(table1(kind, args))
+        save()
+        result["two_view"] = two_views(kind, args)
+        save()
+    for kind in kinds:
+        report(kind, saved["sets"][kind], plot=args.plot)
 
 
-def report(*, ours: dict, base: dict, points: list[int], jobs: list[dict], segmentation_seconds: list[float], plot: Path | None) -> None:
-    """Print the per-level table (and write the Fig. 5 plot) from result rows keyed by level."""
-    levels = sorted(ours)
-    trees = len({r["tree"] for rows in ours.values() for r in rows})
-    print(f"\n{trees} trees; registrations per level: ours {len(ours[levels[0]])}, baseline {len(base[levels[0]])}")
-    print("times: wall s (CPU s) per registration; the ratio is baseline / ours on wall time (CPU ratio in brackets)")
-    print("level  range        | ours: success  RMS(succ) mm  s/reg        | baseline: success  RMS(succ) mm  s/reg          | time ratio")
+def fmt_rate(rows: list[dict]) -> str:
+    s = summarise(rows)
+    mean = "   -  " if s["mean_rms_success_mm"] is None else f"{s['mean_rms_success_mm']:.3f}"
+    return f"{100 * s['success_rate']:6.1f}%   {mean:>8}    {s['mean_seconds']:6.2f} ({s['mean_cpu_seconds']:5.2f})"
+
+
+def report(kind: str, result: dict, plot: Path | None) -> None:
+    """Print one set's tables: Table 1 with the baseline, whole jobs and depth coverage, two views, service."""
+    print(f"\n=== {kind} set")
+    ours, base = ({int(k): v for k, v in result[key].items()} for key in ("ours", "baseline"))
+    levels = sorted(ours) if result["points"] else []
     summary = {}
-    for level in levels:
-        mine, theirs = summarise(ours[level]), summarise(base[level])
-        ratio = theirs["mean_seconds"] / mine["mean_seconds"] if base[level] else float("nan")
-        cpu_ratio = theirs["mean_cpu_seconds"] / mine["mean_cpu_seconds"] if base[level] else float("nan")
-        summary[level] = {"ours": mine, "baseline": theirs, "time_ratio": ratio, "cpu_time_ratio": cpu_ratio}
-        depth, angle = TABLE1_LEVELS[level]
-
-        def fmt(s: dict) -> str:
-            mean = "   -  " if s["mean_rms_success_mm"] is None else f"{s['mean_rms_success_mm']:.3f}"
-            return f"{100 * s['success_rate']:6.1f}%   {mean:>8}    {s['mean_seconds']:6.2f} ({s['mean_cpu_seconds']:5.2f})"
-
-        print(f"  {level}    ±{depth:3.0f}mm ±{angle:2.0f}° | {fmt(mine)}  | {fmt(theirs)}  | {ratio:6.1f}× ({cpu_ratio:.1f}×)")
-    every = [r for level in levels for r in ours[level]]
-    print(f"ours overall: {summarise(every)}; vessel voxels per tree: min {min(points)}, max {max(points)}")
-    print(f"ours worst RMS: {sorted(r['rms'] for r in every)[-5:]}")
-    print(f"segmentation (once per tree): mean {np.mean(segmentation_seconds):.2f} s, max {np.max(segmentation_seconds):.2f} s")
-    if jobs:
-        seconds = [j["seconds"] for j in jobs]
-        stages = {name: np.mean([j["stages"].get(name, 0.0) for j in jobs]) for name in jobs[0]["stages"]}
-        print(f"whole job (pipeline.run, one per tree): mean {np.mean(seconds):.2f} s, max {np.max(seconds):.2f} s, "
-              f"RMS {np.mean([j['rms'] for j in jobs]):.3f} mm; mean per stage: "
-              + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
-    if plot is not None:
+    if levels:
+        print(f"{len(result['points'])} trees, one view; registrations per level: ours {len(ours[levels[0]])}, baseline {len(base[levels[0]])}")
+        print("level  range        | ours: success  RMS(succ) mm  s/reg        | baseline: success  RMS(succ) mm  s/reg          | time ratio")
+        for level in levels:
+            mine, theirs = summarise(ours[level]), summarise(base[level])
+            ratio = theirs["mean_seconds"] / mine["mean_seconds"] if base[level] else float("nan")
+            cpu_ratio = theirs["mean_cpu_seconds"] / mine["mean_cpu_seconds"] if base[level] else float("nan")
+            summary[level] = {"ours": mine, "baseline": theirs}
+            depth, angle = TABLE1_LEVELS[level]
+            print(f"  {level}    ±{depth:3.0f}mm ±{angle:2.0f}° | {fmt_rate(ours[level])}  | {fmt_rate(base[level])}  | {ratio:6.1f}× ({cpu_ratio:.1f}×)")
+        every = [r for level in levels for r in ours[level]]
+        print(f"ours worst RMS (mm): {[round(x, 2) for x in sorted(r['rms'] for r in every)[-5:]]}; "
+              f"vessel voxels per tree {min(result['points'])}–{max(result['points'])}; "
+              f"segmentation mean {np.mean(result['segmentation_seconds']):.2f} s")
+    jobs = [j for j in result["jobs"] if "error" not in j]
+    if result["jobs"]:
+        print(f"whole job, one view (pipeline.run, level 1 and 2 starts): {len(jobs)}/{len(result['jobs'])} ran, "
+              f"mean {np.mean([j['seconds'] for j in jobs]):.2f} s, max {np.max([j['seconds'] for j in jobs]):.2f} s, "
+              f"success {np.mean([j['rms'] < SUCCESS_RMS_MM for j in result['jobs']]) * 100:.0f} %, "
+              f"mean RMS {np.mean([j['rms'] for j in jobs]):.3f} mm; per stage "
+              + ", ".join(f"{k} {np.mean([j['stages'].get(k, 0.0) for j in jobs]):.2f}" for k in jobs[0]["stages"]))
+        known = [j for j in jobs if j["depth_uncertainty_mm"] is not None]
+        if known:
+            covered = np.mean([abs(j["depth_error_mm"]) <= j["depth_uncertainty_mm"] for j in known])
+            print(f"depth uncertainty coverage (view 0 ray): {100 * covered:.0f} % of {len(known)} jobs; "
+                  f"|depth error| mean {np.mean([abs(j['depth_error_mm']) for j in known]):.2f} mm, "
+                  f"uncertainty mean {np.mean([j['depth_uncertainty_mm'] for j in known]):.2f} mm")
+        else:
+            print("depth uncertainty coverage: n/a (the report has no depth_uncertainty_mm); "
+                  f"|depth error| mean {np.mean([abs(j['depth_error_mm']) for j in jobs]):.2f} mm")
+    for label in ("truth", "level1_each", "positioner"):
+        rows = [r for r in result.get("two_view", []) if r["start"] == label]
+        if not rows:
+            continue
+        ran = [r for r in rows if "error" not in r]
+        ok = [r for r in rows if r["rms"] < SUCCESS_RMS_MM]
+        print(f"two views from {label}: success {len(ok)}/{len(rows)}, RPD RMS ≤ 0.5 mm {sum(r['rms'] <= 0.5 for r in rows)}/{len(rows)}"
+              + (f", RMS mean {np.mean([r['rms'] for r in ran]):.3f} max {np.max([r['rms'] for r in ran]):.3f} mm, "
+                 f"3D marker error mean {np.mean([r['marker_3d_error_mm'] for r in ran]):.2f} max "
+                 f"{np.max([r['marker_3d_error_mm'] for r in ran]):.2f} mm, pose error mean "
+                 f"{np.mean([r['pose_error_mm'] for r in ran]):.2f} mm, {np.mean([r['seconds'] for r in ran]):.2f} s/job" if ran else ""))
+        for r in rows:
+            if r["rms"] >= SUCCESS_RMS_MM or "error" in r:
+                print(f"   case {r['case']}: " + fmt_job(r))
+    service = result.get("service") or {}
+    if any(service.values()):
+        warm = service["one_view"]
+        print("service (created → finished, s): " + "; ".join(f"{k} {', '.join(f'{x:.2f}' for x in v)}" for k, v in service.items())
+              + (f"; cold / warm one-view median: {service['first_job_empty_data'][0] / np.median(warm):.1f}× (empty data folder), "
+                 f"{service['after_worker_restart'][0] / np.median(warm):.1f}× (worker restart)" if warm else ""))
+    if kind == "realistic":
+        for line in targets(result):
+            print(line)
+    if plot is not None and levels:
         evaluation_plot(
             {"levels": [{"level": lv, "success_rate": summary[lv]["ours"]["success_rate"],
                          "mean_rms_success_mm": summary[lv]["ours"]["mean_rms_success_mm"]} for lv in levels]},
@@ -375,18 +520,54 @@ def report(*, ours: dict, base: dict, points: list[int], jobs: list[dict], segme
         )
 
 
+def targets(result: dict) -> list[str]:
+    """The issue's targets on the realistic set, each ``met`` or ``MISSED`` with the measured value."""
+    checks = []
+    for level, rows in sorted((int(k), v) for k, v in result["ours"].items()):
+        s = summarise(rows)
+        mean = s["mean_rms_success_mm"]
+        checks.append((f"one view L{level}: success ≥ 98 %, mean RMS of successes ≤ 0.5 mm",
+                       f"{100 * s['success_rate']:.1f} %, {mean if mean is None else round(mean, 3)} mm",
+                       s["success_rate"] >= 0.98 and mean is not None and mean <= 0.5))
+    rows = [r for r in result.get("two_view", []) if r["start"] == "level1_each"]
+    if rows:
+        worst = max(r["rms"] for r in rows)
+        tre = [r.get("marker_3d_error_mm", float("inf")) for r in rows]
+        checks.append(("two views, level-1 starts per view: every RPD RMS ≤ 0.5 mm, mean 3D marker error ≤ 1.5 mm",
+                       f"worst RMS {worst:.3f} mm, mean 3D error {np.mean(tre):.2f} mm", worst <= 0.5 and np.mean(tre) <= 1.5))
+    known = [j for j in result["jobs"] if j.get("depth_uncertainty_mm") is not None]
+    covered = np.mean([abs(j["depth_error_mm"]) <= j["depth_uncertainty_mm"] for j in known]) if known else None
+    checks.append(("one view: depth uncertainty covers the depth error in ≥ 90 % of jobs",
+                   "n/a" if covered is None else f"{100 * covered:.0f} %", covered is not None and covered >= 0.9))
+    service = result.get("service") or {}
+    for label, limit in (("one_view", 3.0), ("two_view", 5.0)):
+        if service.get(label):
+            warm = float(np.median(service[label]))
+            checks.append((f"service warm {label.replace('_', '-')} job ≤ {limit:.0f} s", f"{warm:.2f} s", warm <= limit))
+    if service.get("one_view"):
+        cold = max(service[k][0] for k in ("first_job_empty_data", "after_worker_restart") if service.get(k))
+        warm = float(np.median(service["one_view"]))
+        checks.append(("service cold job ≤ 2× warm", f"{cold / warm:.1f}×", cold <= 2.0 * warm))
+    return [f"target {'met   ' if ok else 'MISSED'} {name}: {value}" for name, value, ok in checks]
+
+
 def report_saved(paths: list[Path], plot: Path | None) -> None:
-    """Merge the JSON files of several runs (different ``--seed`` ranges) and print their joint table."""
-    ours, base, points, jobs, segmentation_seconds = {}, {}, [], [], []
+    """Merge the JSON files of several runs (different ``--seed`` ranges) and print their joint tables."""
+    merged: dict[str, dict] = {}
     for offset, path in enumerate(paths):
-        saved = json.loads(path.read_text())
-        points += saved["points"]
-        jobs += saved["jobs"]
-        segmentation_seconds += saved["segmentation_seconds"]
-        for key, store in (("ours", ours), ("baseline", base)):
-            for level, rows in saved[key].items():
-                store.setdefault(int(level), []).extend({**r, "tree": (offset, r["tree"])} for r in rows)
-    report(ours=ours, base=base, points=points, jobs=jobs, segmentation_seconds=segmentation_seconds, plot=plot)
+        for kind, result in json.loads(path.read_text())["sets"].items():
+            into = merged.setdefault(kind, {"ours": {}, "baseline": {}, "points": [], "jobs": [], "segmentation_seconds": [],
+                                            "two_view": [], "service": {}})
+            for key in ("ours", "baseline"):
+                for level, rows in result.get(key, {}).items():
+                    into[key].setdefault(int(level), []).extend({**r, "tree": (offset, r["tree"])} for r in rows)
+            for key in ("points", "jobs", "segmentation_seconds"):
+                into[key] += result.get(key, [])
+            into["two_view"] += [{**r, "case": (offset, r["case"])} for r in result.get("two_view", [])]
+            for label, seconds in (result.get("service") or {}).items():
+                into["service"].setdefault(label, []).extend(seconds)
+    for kind, result in merged.items():
+        report(kind, result, plot)
 
 
 if __name__ == "__main__":
