@@ -349,21 +349,16 @@ def realistic_case(
             )
         )
         seeds_px.append(project_points(points_mm=seed_mm[None], geometry=geometry, transform=transform)[0])
-    return RealisticCase(
-        mra=mra,
-        tree=tree,
-        vessel_mask_true=mask,
-        views=views,
-        markers_mm=markers,
-        mra_seed_mm=seed_mm,
-        dsa_seed_px=seeds_px,
-        noise_sigma=sigma,
-        storage=storage,
-        tilt_deg=tilt,
-        blobs_mm=np.array([to_lps(c[None])[0] for c, _ in blobs]).reshape(-1, 3),
-        patient_rotation_deg=rotation_deg,
-        polarity=polarity,
-    )
+    truth = {"mra": mra, "tree": tree, "vessel_mask_true": mask, "views": views, "markers_mm": markers}
+    drawn = {
+        "noise_sigma": sigma,
+        "storage": storage,
+        "tilt_deg": tilt,
+        "patient_rotation_deg": rotation_deg,
+        "polarity": polarity,
+    }
+    blobs_mm = np.array([to_lps(c[None])[0] for c, _ in blobs]).reshape(-1, 3)
+    return RealisticCase(**truth, mra_seed_mm=seed_mm, dsa_seed_px=seeds_px, blobs_mm=blobs_mm, **drawn)
 
 
 def small_realistic_case(
