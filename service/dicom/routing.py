@@ -16,13 +16,14 @@ from collections.abc import Callable
 from typing import Any
 
 import pydicom
+from pydantic import ValidationError
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.api.routes.jobs import submit
 from service.config import RouteRule, Settings
 from service.problems import ProblemError
-from service.schemas import JobCreate
+from service.schemas import JOB_CREATE
 from service.store.artifacts import ArtifactStore
 from service.store.models import Image
 
@@ -116,13 +117,13 @@ def route_study(
         if not matches(rule, tenant=tenant, calling_ae=calling_ae, modalities=modalities, description=description):
             continue
         try:
-            body = JobCreate(
-                pipeline=rule.pipeline,
-                inputs=assign_roles(rule.pipeline, images),
-                params=rule.params,
-                callback_url=rule.callback_url,
-                export=rule.export,
-            )
+            body = JOB_CREATE.validate_python({
+                "pipeline": rule.pipeline,
+                "inputs": assign_roles(rule.pipeline, images),
+                "params": rule.params,
+                "callback_url": rule.callback_url,
+                "export": rule.export,
+            })
             job = submit(
                 body,
                 session=session,
@@ -133,6 +134,10 @@ def route_study(
                 route=rule.name,
                 study_instance_uid=study_instance_uid,
             )
+        except ValidationError as exc:
+            log.warning("route %s: study %s not routed: the rule makes an invalid job (%d errors)", rule.name,
+                        study_instance_uid, exc.error_count())
+            continue
         except AmbiguousStudy as exc:
             log.warning("route %s: study %s not routed: %s", rule.name, study_instance_uid, exc.detail)
             continue

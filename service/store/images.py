@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from datetime import datetime
 from typing import Any
 
 from sqlalchemy import delete as sql_delete
@@ -85,3 +86,9 @@ def delete(session: Session, image: Image) -> None:
     """Remove the row; finished jobs keep their inputs' ids in ``jobs.inputs`` but lose the link."""
     session.execute(sql_delete(JobInput).where(JobInput.image_id == image.id))
     session.execute(sql_delete(Image).where(Image.id == image.id))
+
+
+def created_before(session: Session, cutoff: datetime) -> list[Image]:
+    """Images older than ``cutoff`` that no queued or running job needs (retention)."""
+    rows = session.scalars(select(Image).where(Image.created_at < cutoff)).all()
+    return [row for row in rows if not in_use(session, row.id)]

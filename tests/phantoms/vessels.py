@@ -54,7 +54,8 @@ class PhantomView:
 
 @dataclass(frozen=True)
 class VesselCase:
-    """A full phantom case. ``vessel_mask_true`` is a uint8 image on the MRA grid (1 inside a tube)."""
+    """A full phantom case. ``vessel_mask_true`` is a uint8 image on the MRA grid (1 inside a tube);
+    ``polarity`` says how vessels look in the DSA ("dark": darker than the background)."""
 
     mra: sitk.Image
     tree: list[Branch]
@@ -63,6 +64,7 @@ class VesselCase:
     markers_mm: np.ndarray
     mra_seed_mm: np.ndarray
     dsa_seed_px: list[np.ndarray]
+    polarity: str = "dark"
 
     @property
     def volume_centre_mm(self) -> np.ndarray:
@@ -292,7 +294,8 @@ def true_vessel_model(case: VesselCase) -> VesselModel:
     """The phantom's true vessel voxels as a :class:`VesselModel` (membership 1), for tests and benchmarks."""
     array = sitk.GetArrayViewFromImage(case.vessel_mask_true)
     index = np.argwhere(array > 0)[:, ::-1].astype(np.float64)  # (x, y, z)
-    points = np.array(case.mra.GetOrigin()) + index * np.array(case.mra.GetSpacing())
+    direction = np.array(case.mra.GetDirection()).reshape(3, 3)
+    points = np.array(case.mra.GetOrigin()) + (index * np.array(case.mra.GetSpacing())) @ direction.T
     return VesselModel(
         points_mm=points, voxel_size_mm=np.array(case.mra.GetSpacing()), membership=np.ones(len(points), np.float32)
     )

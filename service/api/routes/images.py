@@ -13,6 +13,7 @@ from service.schemas import ImagePublic, ImagesPublic, Problem
 from service.store import images as image_rows
 from service.store.models import Image
 from service.uploads import ingest_upload, receive
+from worker.imaging.meta import meta_to_json
 
 router = APIRouter(prefix="/v1/images", tags=["images"])
 PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}} for code in (400, 401, 404, 409, 413, 415, 422)}
@@ -63,8 +64,6 @@ def to_public(row: Image) -> ImagePublic:
 async def upload_image(request: Request, tenant: TenantDep, session: SessionDep, settings: SettingsDep,
                        store: StoreDep) -> ImagePublic:
     """Upload one image: a NIfTI, the DICOM files of one series, or a zip of them (multipart field ``files``)."""
-    from worker.imaging.meta import meta_to_json
-
     staged = await receive(request, settings=settings, store=store)
     try:
         stored = await ingest_upload(staged, settings=settings, store=store)
