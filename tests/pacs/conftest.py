@@ -10,8 +10,7 @@ from fastapi.testclient import TestClient
 
 from service.config import Settings
 from service.main import create_app
-
-KEYS = {"alpha": "key-alpha-0123456789", "beta": "key-beta-9876543210"}
+from tests.integration.stack import KEYS
 
 
 def auth(tenant: str) -> dict[str, str]:
