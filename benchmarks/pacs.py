@@ -54,9 +54,10 @@ from pynetdicom import AE
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.integration.stack import Stack, free_port, wait_final
+from tests.integration.stack import free_port, wait_final
 from tests.pacs import stow
 from tests.pacs.fake_pacs import FakePacs
+from tests.pacs.orthanc import pacs_stack
 from tests.phantoms.dicom import write_dicom_series
 
 INNER = "REGISTRAR_BENCH_NETNS"
@@ -99,15 +100,8 @@ def receive_and_stow(slices: int, size: int) -> dict:
         mb = lambda files: sum(f.stat().st_size for f in files) / 1e6  # noqa: E731
         results: dict = {"slices": slices, "size": size, "load_start": _load()}
         port = free_port()
-        stack = Stack(
-            data_dir=root / "data",
-            broker_url="embedded",
-            extra_env={
-                "REGISTRAR_DICOM_PORT": str(port),
-                "REGISTRAR_DICOM_PEERS": "BENCH:alpha",
-                "REGISTRAR_DICOM_STABLE_S": "1",
-                "REGISTRAR_MAX_UPLOAD_BYTES": str(4 * 1024**3),
-            },
+        stack = pacs_stack(
+            root / "data", scp_port=port, peers="BENCH:alpha", REGISTRAR_MAX_UPLOAD_BYTES=str(4 * 1024**3)
         )
         stack.start_api()
         try:
@@ -193,17 +187,7 @@ def routed_to_orthanc() -> dict:
             }
         ]
         nodes = [{"name": "orthanc", "tenants": ["alpha"], "dicomweb_url": orthanc.dicomweb_url}]
-        stack = Stack(
-            data_dir=root / "data",
-            broker_url="embedded",
-            extra_env={
-                "REGISTRAR_DICOM_PORT": str(scp_port),
-                "REGISTRAR_DICOM_PEERS": "ORTHANC:alpha",
-                "REGISTRAR_DICOM_STABLE_S": "1",
-                "REGISTRAR_PACS_NODES": json.dumps(nodes),
-                "REGISTRAR_ROUTES": json.dumps(routes),
-            },
-        )
+        stack = pacs_stack(root / "data", scp_port=scp_port, peers="ORTHANC:alpha", nodes=nodes, routes=routes)
         try:
             stack.start_api()
             stack.start_worker()

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import httpx
 
+from tests.integration.stack import Stack
+
 BINARY = "/usr/sbin/Orthanc"
 DICOMWEB_PLUGIN = "/usr/share/orthanc/plugins/libOrthancDicomWeb.so"
 NAMESPACE_VARIABLE = "REGISTRAR_TEST_NETNS"
@@ -158,3 +160,19 @@ class Orthanc:
             self.process.kill()
         self.log.close()
         shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def pacs_stack(
+    data_dir: Path, *, scp_port: int, peers: str, nodes: list | None = None, routes: list | None = None, **env: str
+) -> Stack:
+    """The integration stack (not started) with its storage SCP on ``scp_port``, a 1 s stability wait, PACS nodes
+    and routing rules; ``env`` adds ``REGISTRAR_*`` settings."""
+    extra = {
+        "REGISTRAR_DICOM_PORT": str(scp_port),
+        "REGISTRAR_DICOM_PEERS": peers,
+        "REGISTRAR_DICOM_STABLE_S": "1",
+        "REGISTRAR_PACS_NODES": json.dumps(nodes or []),
+        "REGISTRAR_ROUTES": json.dumps(routes or []),
+        **env,
+    }
+    return Stack(data_dir=data_dir, broker_url="embedded", extra_env=extra)

@@ -10,7 +10,6 @@ cannot use the node. The outer test re-runs this module inside the namespace (``
 from __future__ import annotations
 
 import io
-import json
 import os
 import time
 from pathlib import Path
@@ -21,9 +20,9 @@ import pydicom
 import pytest
 from pydicom.uid import generate_uid
 
-from tests.integration.stack import Stack, free_port, wait_final
+from tests.integration.stack import free_port, wait_final
 from tests.pacs import dimse, stow
-from tests.pacs.orthanc import NAMESPACE_VARIABLE, Orthanc, available, in_private_network
+from tests.pacs.orthanc import NAMESPACE_VARIABLE, Orthanc, available, in_private_network, pacs_stack
 from tests.phantoms.pet_ct import SIZES, thesis_phantom, write_dicom_series
 from worker.imaging.dicom_out import registration_matrix
 
@@ -87,16 +86,12 @@ def world(tmp_path_factory, cases):
             "params": cases["routed"]["params"],
         }
     ]
-    stack = Stack(
-        data_dir=tmp_path_factory.mktemp("registrar") / "data",
-        broker_url="embedded",
-        extra_env={
-            "REGISTRAR_DICOM_PORT": str(scp_port),
-            "REGISTRAR_DICOM_PEERS": f"{orthanc.ae_title}:alpha",
-            "REGISTRAR_DICOM_STABLE_S": "1",
-            "REGISTRAR_PACS_NODES": json.dumps(nodes),
-            "REGISTRAR_ROUTES": json.dumps(routes),
-        },
+    stack = pacs_stack(
+        tmp_path_factory.mktemp("registrar") / "data",
+        scp_port=scp_port,
+        peers=f"{orthanc.ae_title}:alpha",
+        nodes=nodes,
+        routes=routes,
     )
     try:
         stack.start_api()
