@@ -61,8 +61,8 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
         try:
             yield
         finally:
-            if scp:
-                scp.stop()
+            if scp:  # off the event loop: a series being stored at this moment needs the loop to finish
+                await anyio.to_thread.run_sync(scp.stop)
             if reaper:
                 reaper.stopped.set()
             engine.dispose()
