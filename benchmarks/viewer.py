@@ -18,10 +18,14 @@ phantom (CT 96×96×64) and a two-view dsa-mra job on the small vessel phantom (
 Latency is send → body read (ms), percentiles by numpy's linear interpolation. The load average at
 start and end is printed: on a shared machine compare the endpoints with the baseline, not across runs.
 
-Recorded run (2 cores shared with other developers' jobs, load average 12.8 → 18.0; 300 requests,
-20 warm-up): cold navigate 79 ms, cold slice 83 ms; navigate p50 8.0 / p95 19.9 ms, slice p50 8.0 /
-p95 15.4 ms, baseline GET job p50 6.3 / p95 15.2 ms (navigate ×1.27 / ×1.31 the baseline, slice
-×1.26 / ×1.01).
+Recorded runs on 2 cores shared with other developers' jobs, 300 requests after 20 warm-up ones:
+
+- load average 12.8 → 18.0: cold navigate 79 ms, cold slice 83 ms; navigate p50 8.0 / p95 19.9 ms,
+  slice p50 8.0 / p95 15.4 ms, baseline GET job p50 6.3 / p95 15.2 ms (navigate ×1.27 / ×1.31 the
+  baseline, slice ×1.26 / ×1.01);
+- load average 20.2 → 16.1 (after merging main's middleware): cold navigate 15 ms, cold slice 45 ms;
+  navigate p50 4.6 / p95 38.0 ms, slice p50 7.6 / p95 31.7 ms, baseline p50 7.9 / p95 27.9 ms
+  (navigate ×0.57 / ×1.36, slice ×0.96 / ×1.14).
 """
 
 from __future__ import annotations

@@ -101,7 +101,7 @@ export async function showPetCt(main, job, kit, signal) {
     el("div", { class: "grid", id: "fused-images" },
       ["axial", "coronal", "sagittal"].map((p) => kit.figure(`fusion_${p}.png`, `fusion, ${p}`)),
       kit.figure("checkerboard_axial.png", "checkerboard CT / PET, axial")),
-    kit.figure("fusion_montage.png", "axial montage") || "");
+    kit.figure("fusion_montage.png", "axial montage", "montage") || "");
   const info = await getJson(`/v1/jobs/${encodeURIComponent(job.id)}/slices`);
   main.append(el("h2", {}, "Slice browser"), sliceBrowser(job, info, signal));
   main.append(
