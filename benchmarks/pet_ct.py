@@ -318,12 +318,21 @@ def main() -> None:
                     help="only merge saved --json files (e.g. two seed ranges) and print the realistic summaries")
     args = ap.parse_args()
     if args.report:
+        runs = [json.loads(path.read_text()) for path in args.report]
         merged: dict[str, list[dict[str, Any]]] = {}
-        for path in args.report:
-            for size, part in json.loads(path.read_text())["realistic"].items():
+        for run in runs:
+            for size, part in run["realistic"].items():
                 merged.setdefault(size, []).extend(part["rows"])
+        report = {**runs[0], "realistic": {}, "merged_from": [str(path) for path in args.report]}
+        for run in runs[1:]:  # the clean set and the anatomy pair: from the first run that has them
+            report["clean"] = report.get("clean") or run.get("clean", {})
+            report["anatomy"] = report.get("anatomy") or run.get("anatomy")
         for size, rows in merged.items():
-            print_summary(size, summarise(sorted(rows, key=lambda r: r["seed"])))
+            rows = sorted(rows, key=lambda r: r["seed"])
+            report["realistic"][size] = {"rows": rows, "summary": summarise(rows)}
+            print_summary(size, report["realistic"][size]["summary"])
+        if args.json:
+            args.json.write_text(json.dumps(report, indent=1, default=float))
         return
     thresholds = "auto" if args.thresholds == "auto" else {"ct": 18, "pet": 20}
     out: dict[str, Any] = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},

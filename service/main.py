@@ -68,8 +68,8 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
             engine.dispose()
 
     # Swagger UI and ReDoc load their scripts from a CDN: offered in development mode only.
-    docs = {} if settings.dev else {"docs_url": None, "redoc_url": None}
-    app = FastAPI(title="Registrar", version="1.0.0", description=DESCRIPTION, lifespan=lifespan, **docs)
+    app = FastAPI(title="Registrar", version="1.0.0", description=DESCRIPTION, lifespan=lifespan,
+                  docs_url="/docs" if settings.dev else None, redoc_url="/redoc" if settings.dev else None)
     app.state.settings = settings
     app.state.keyring = KeyRing(settings.key_digests)
     app.state.volumes = VolumeCache()  # loaded volumes of the viewer endpoints, per job

@@ -20,18 +20,28 @@ def test_simpleitk_has_elastix():
     assert hasattr(SimpleITK, "TransformixImageFilter")
 
 
-def test_constraints_pin_every_dependency_and_keep_plain_simpleitk_out():
-    constraints = {}
-    for line in (ROOT / "constraints.txt").read_text().splitlines():
-        spec = line.split("#")[0].strip()
-        if spec:
-            name, _, version = spec.partition("==")
-            constraints[name.lower().replace("_", "-")] = version
-    assert constraints.get("simpleitk<0") == "" or "simpleitk<0" in constraints
+def _lock() -> dict[str, str]:
+    """``{name: version}`` of every pin in requirements.lock."""
+    pins: dict[str, str] = {}
+    for raw in (ROOT / "requirements.lock").read_text().splitlines():
+        line = raw.strip()
+        if "==" in line and not line.startswith(("#", "--")):
+            name, _, rest = line.partition("==")
+            pins[name.strip().lower().replace("_", "-")] = rest.split()[0].rstrip("\\").strip()
+    return pins
+
+
+def test_the_lock_pins_every_dependency_with_hashes_and_keeps_plain_simpleitk_out():
+    text = (ROOT / "requirements.lock").read_text()
+    pins = _lock()
+    assert "simpleitk" not in pins and "simpleitk-simpleelastix" in pins
+    assert text.count("==") <= text.count("--hash=sha256:"), "every pin carries its hashes"
+    assert "SimpleITK<0" in (ROOT / "constraints.txt").read_text()  # what keeps plain SimpleITK out of the lock
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    for dep in project["dependencies"] + project["optional-dependencies"]["test"]:
+    extras = project["optional-dependencies"]
+    for dep in project["dependencies"] + extras["test"] + extras["dev"]:
         name = dep.split("[")[0].split(">")[0].split("=")[0].split("<")[0].strip().lower().replace("_", "-")
-        assert constraints.get(name), f"{name} is not pinned in constraints.txt"
+        assert pins.get(name), f"{name} is not pinned in requirements.lock (run make lock)"
 
 
 def test_committed_openapi_matches_the_app():

@@ -10,8 +10,8 @@ from fastapi.testclient import TestClient
 
 from service.config import Settings
 from service.main import create_app
+from tests.integration.stack import KEYS
 
-KEYS = {"alpha": "key-alpha-0123456789", "beta": "key-beta-9876543210"}
 
 
 def auth(tenant: str) -> dict[str, str]:
