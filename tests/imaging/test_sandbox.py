@@ -70,3 +70,12 @@ def test_an_overrun_is_killed_and_reported(tmp_path):
 def test_the_calling_process_never_loads_the_imaging_stack():
     code = "import sys, worker.imaging.sandbox; print(sorted({'SimpleITK', 'numpy', 'pydicom'} & set(sys.modules)))"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60).stdout == "[]\n"
+
+
+def test_a_jp2_box_pydicom_would_loop_on_is_refused(tmp_path):
+    """pydicom 3.0.2 walks JP2 boxes forever when one has length 0; run isolated so a regression fails, not hangs."""
+    box = b"\x00\x00\x00\x0cjP  \r\n\x87\n" + bytes(200)
+    path = write_encapsulated(tmp_path / "box.dcm", fragments=[box], transfer_syntax=JPEG2000Lossless)
+    with pytest.raises(ImageValidationError) as caught:
+        _isolated([path], tmp_path, timeout_s=60)
+    assert caught.value.code == "unsupported-transfer-syntax" and "JP2" in caught.value.detail

@@ -3,7 +3,7 @@
 Categories (issue 12): NIfTI header fuzz (bitpix/datatype mismatch, huge declared dimensions in a
 small .nii.gz, NaN or degenerate qform/sform, NIfTI-2 (refused: ITK here reads NIfTI-1 only)), DICOM truncations, absurd Rows/Columns/
 frames, bogus JPEG 2000 / JPEG-LS / RLE / JPEG fragments (one junk JPEG 2000 codestream makes
-GDCM abort its process, one makes a decoder spin until the ingest time limit), deep sequences,
+GDCM abort its process, one made pydicom 3.0.2 loop forever), deep sequences,
 huge private tags, degenerate orientation, NaN strings; zips with slips, links, 100 000 entries,
 nesting, encryption, ratio bombs, long and deep names, duplicates; and multipart misuse.
 
@@ -44,7 +44,7 @@ pytestmark = pytest.mark.integration
 NAME = "DOE^JOHN_19700101"  # what a client's file names look like: the patient's name and birth date
 GIB = 1024**3
 JUNK_J2K = b"\xff\x4f\xff\x51" + bytes(range(256)) * 4  # SOC + SIZ markers, then garbage: GDCM aborts
-JP2_BOX = b"\x00\x00\x00\x0cjP  \r\n\x87\n" + bytes(200)  # a JP2 signature box, then zeros: a decoder spins
+JP2_BOX = b"\x00\x00\x00\x0cjP  \r\n\x87\n" + bytes(200)  # a JP2 signature box, then a box of length 0
 
 
 # ----------------------------------------------------------------------------------- builders
@@ -384,8 +384,10 @@ def _dicom_cases() -> dict[str, Case]:
             "dicom-j2k-lossy-junk-codestream": Case(
                 lambda b: _dicom_parts(_encapsulated(b, [JUNK_J2K], uid.JPEG2000)), 422, "undecodable-pixel-data"
             ),
-            "dicom-j2k-box-spins-decoder": Case(
-                lambda b: _dicom_parts(_encapsulated(b, [JP2_BOX], uid.JPEG2000Lossless)), 422, "ingest-timeout"
+            "dicom-j2k-box-spins-pydicom": Case(  # pydicom 3.0.2 loops forever on it; refused before
+                lambda b: _dicom_parts(_encapsulated(b, [JP2_BOX], uid.JPEG2000Lossless)),
+                422,
+                "unsupported-transfer-syntax",
             ),
             "dicom-j2k-random-bytes": Case(
                 lambda b: _dicom_parts(

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pydicom
 from pydicom.dataset import Dataset
+from pydicom.encaps import generate_fragments
 from pydicom.errors import InvalidDicomError
 from pydicom.multival import MultiValue
 from pydicom.pixels import get_decoder
@@ -26,6 +27,7 @@ _RAW_DATASET_STARTS = (b"\x02\x00", b"\x08\x00", b"\x00\x02", b"\x00\x08")  # gr
 MEDIA_DIRECTORY = UID("1.2.840.10008.1.3.10")  # DICOMDIR: an index of a CD's files, no image
 _UID_TEXT = re.compile(r"[0-9]+(\.[0-9]+)*")  # at most 64 characters
 _CODE_TEXT = re.compile(r"[A-Z0-9_ ]{1,16}")  # a DICOM code string (CS)
+_JP2_SIGNATURE = b"\x00\x00\x00\x0cjP  "  # the start of the 12-byte signature box a JP2 file begins with
 PIXEL_KEYWORDS = ("PixelData", "FloatPixelData", "DoubleFloatPixelData")
 
 
@@ -169,6 +171,25 @@ def _check_encoded_size(ds: Dataset, *, syntax: UID, label: str, pixels: int, li
         )
 
 
+def _check_jp2_boxes(ds: Dataset, *, label: str) -> None:
+    """Refuse JPEG 2000 fragments in the JP2 file format whose boxes do not lead to the codestream.
+
+    pydicom 3.0.2 walks the boxes to find the codestream (``get_j2k_parameters``) and loops forever
+    on a box length below 8 (0, "to the end of the file", included): checked here the same way.
+    """
+    for fragment in generate_fragments(ds.PixelData):
+        if not fragment.startswith(_JP2_SIGNATURE):
+            continue
+        offset = 12  # past the signature box, as pydicom starts
+        while offset + 8 <= len(fragment) and fragment[offset + 4 : offset + 8] != b"jp2c":
+            length = int.from_bytes(fragment[offset : offset + 4], "big")
+            if length < 8:
+                raise ImageValidationError(
+                    "unsupported-transfer-syntax", f"{label}: its JPEG 2000 (JP2) pixel data has a damaged box"
+                )
+            offset += length
+
+
 def decode_frames(ds: Dataset, *, label: str, frames: int, rows: int, columns: int, limits: UploadLimits) -> np.ndarray:
     """Decode the pixel data to a (frames, rows, columns) array, detecting cut-short data.
 
@@ -194,6 +215,13 @@ def decode_frames(ds: Dataset, *, label: str, frames: int, rows: int, columns: i
             "unsupported-transfer-syntax", f"{label} uses {syntax.name}, which no installed decoder reads"
         )
     _check_encoded_size(ds, syntax=syntax, label=label, pixels=frames * rows * columns, limits=limits)
+    if syntax.is_encapsulated and "PixelData" in ds:
+        try:
+            _check_jp2_boxes(ds, label=label)
+        except (ValueError, KeyError) as error:  # the fragments themselves are damaged
+            raise ImageValidationError(
+                "unsupported-transfer-syntax", f"{label}: its encapsulated pixel data is damaged"
+            ) from error
     try:
         # the decoder, unlike Dataset.pixel_array, keeps no decoded copy inside the data set
         array, _ = decoder.as_array(ds)

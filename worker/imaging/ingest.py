@@ -5,7 +5,9 @@ files of one series, or one zip of those) into an ITK/LPS image and raises
 ``ImageValidationError`` on anything hostile or malformed. ``ingest_to(paths, *, dest, workdir,
 limits) -> ImageMeta`` also writes what the store keeps: ``dest/image.mha`` (the canonical copy)
 and, for DICOM, ``dest/dicom/00000.dcm``… (the originals in slice order). An HTTP upload, a
-STOW-RS request and a C-STORE association all call ``ingest_to``.
+STOW-RS request and a C-STORE association all call ``ingest_to`` — through
+:func:`worker.imaging.sandbox.ingest_isolated`, in a disposable child process, because a native
+decoder may crash its process on hostile pixel data.
 """
 
 from __future__ import annotations
