@@ -17,8 +17,8 @@ from datetime import timedelta
 from typing import Any
 
 from celery import current_app, shared_task
-from service.broker import send_callback
 
+from service.broker import send_callback, send_export
 from service.problems import problem
 from service.schemas import RunJob
 from service.store import jobs as job_rows
@@ -42,7 +42,7 @@ class _Heartbeat(threading.Thread):
             try:
                 with session_scope(self.ctx.sessionmaker) as session:
                     job_rows.heartbeat(session, self.job_id, self.ctx.worker_id)
-            except Exception:  # noqa: BLE001 - a missed beat is retried at the next interval
+            except Exception:
                 log.warning("heartbeat failed for job %s", self.job_id, exc_info=True)
 
 
@@ -107,6 +107,7 @@ def run_job(**payload: Any) -> None:
             log.info("job %s not claimable (taken, finished, cancelled or out of attempts); message dropped", job_id)
             return
         pipeline, inputs_json, params_json, attempt = job.pipeline, job.inputs, job.params, job.attempts
+        export = bool(job.export)
     log.info("job %s attempt %d: %s", job_id, attempt, pipeline)
     beat = _Heartbeat(ctx, job_id)
     beat.start()
@@ -132,13 +133,15 @@ def run_job(**payload: Any) -> None:
         result = {**outcome.summary, "artifacts": [f.name for f in stored]}
         finished = _finish(ctx, job_id, status="succeeded", result=result, log=console.getvalue()[-200_000:],
                            stage_seconds=progress.stage_seconds)
+        if finished and export:
+            send_export(current_app, job_id, None)
     except Cancelled:
         finished = _finish(ctx, job_id, status="cancelled", log=console.getvalue()[-200_000:])
     except PipelineError as exc:
         errors = [{"field": exc.field, "reason": exc.detail}] if exc.field else []
         finished = _finish(ctx, job_id, status="failed", log=console.getvalue()[-200_000:],
                            error=problem(422, exc.code, exc.detail, errors=errors + exc.errors))
-    except Exception:  # noqa: BLE001 - an unexpected failure is a bug: record it, do not retry
+    except Exception:
         log.exception("job %s failed unexpectedly", job_id)
         finished = _finish(ctx, job_id, status="failed",
                            error=problem(500, "internal-error", "the pipeline failed unexpectedly; see the job log"),

@@ -18,7 +18,7 @@ from sqlalchemy import delete as sa_delete
 from sqlalchemy.orm import Session, selectinload
 
 from service.store.artifacts import StoredFile
-from service.store.models import ArtifactRow, Delivery, Image, Job, JobInput, StageTiming, utcnow
+from service.store.models import ArtifactRow, Delivery, ExportRow, Image, Job, JobInput, StageTiming, utcnow
 
 FINAL = frozenset({"succeeded", "failed", "cancelled"})
 STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
@@ -39,6 +39,9 @@ class NewJob:
     idempotency_key: str | None
     request_hash: str
     max_attempts: int
+    export: list[str] | None = None
+    route: str | None = None
+    study_instance_uid: str | None = None
 
 
 def create(session: Session, job_id: str, new: NewJob) -> tuple[Job, bool]:
@@ -61,6 +64,9 @@ def create(session: Session, job_id: str, new: NewJob) -> tuple[Job, bool]:
         idempotency_key=new.idempotency_key,
         request_hash=new.request_hash,
         max_attempts=new.max_attempts,
+        export=new.export,
+        route=new.route,
+        study_instance_uid=new.study_instance_uid,
         created_at=now,
         enqueued_at=now,
         updated_at=now,
@@ -82,8 +88,8 @@ def count_active(session: Session, tenant: str) -> int:
 
 
 def delete(session: Session, job: Job) -> None:
-    """Delete a finished job's row and everything hanging off it (inputs, artifacts, timings, deliveries)."""
-    for table in (JobInput, ArtifactRow, StageTiming, Delivery):
+    """Delete a finished job's row and everything hanging off it (inputs, artifacts, timings, deliveries, exports)."""
+    for table in (JobInput, ArtifactRow, StageTiming, Delivery, ExportRow):
         session.execute(sa_delete(table).where(table.job_id == job.id))
     session.delete(job)
 
@@ -102,8 +108,9 @@ def get(session: Session, tenant: str, job_id: str) -> Job | None:
     return session.scalar(select(Job).where(Job.id == job_id, Job.tenant == tenant))
 
 
-def encode_cursor(job: Job) -> str:
-    raw = json.dumps([job.created_at.isoformat(), job.id]).encode()
+def encode_cursor(row: Any) -> str:
+    """An opaque cursor for a row with ``created_at`` and ``id`` (jobs, images)."""
+    raw = json.dumps([row.created_at.isoformat(), row.id]).encode()
     return base64.urlsafe_b64encode(raw).decode().rstrip("=")
 
 
@@ -126,11 +133,19 @@ def list_page(
         query = query.where(Job.status == status)
     if pipeline:
         query = query.where(Job.pipeline == pipeline)
+    query = query.options(selectinload(Job.deliveries))  # one query for every delivery on the page
+    return keyset_page(session, query, Job, cursor=cursor, limit=limit)
+
+
+def keyset_page(session: Session, query: Any, model: Any, *, cursor: str | None, limit: int) -> tuple[list[Any], str | None]:
+    """One page of ``query`` over ``model`` (a table with ``created_at`` and ``id``), newest first.
+
+    Raises ``ValueError`` on a cursor this service did not issue.
+    """
     if cursor:
-        created, job_id = decode_cursor(cursor)
-        query = query.where(or_(Job.created_at < created, and_(Job.created_at == created, Job.id < job_id)))
-    query = query.options(selectinload(Job.deliveries)).order_by(Job.created_at.desc(), Job.id.desc()).limit(limit + 1)
-    rows = list(session.scalars(query))
+        created, row_id = decode_cursor(cursor)
+        query = query.where(or_(model.created_at < created, and_(model.created_at == created, model.id < row_id)))
+    rows = list(session.scalars(query.order_by(model.created_at.desc(), model.id.desc()).limit(limit + 1)))
     next_cursor = encode_cursor(rows[limit - 1]) if len(rows) > limit else None
     return rows[:limit], next_cursor
 

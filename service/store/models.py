@@ -2,15 +2,27 @@
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import JSON, BigInteger, Boolean, DateTime, Float, ForeignKey, Index, Integer, String, Text, UniqueConstraint
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 
 def utcnow() -> datetime:
-    return datetime.now(timezone.utc)
+    return datetime.now(UTC)
 
 
 class Base(DeclarativeBase):
@@ -19,6 +31,7 @@ class Base(DeclarativeBase):
 
 class Image(Base):
     __tablename__ = "images"
+    __table_args__ = (Index("ix_images_tenant_created", "tenant", "created_at", "id"),)
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
     tenant: Mapped[str] = mapped_column(String(128), index=True)
@@ -29,6 +42,7 @@ class Image(Base):
     size_bytes: Mapped[int] = mapped_column(BigInteger)
     n_files: Mapped[int] = mapped_column(Integer)
     series_instance_uid: Mapped[str | None] = mapped_column(String(64))
+    study_instance_uid: Mapped[str | None] = mapped_column(String(64), index=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
@@ -64,6 +78,11 @@ class Job(Base):
     heartbeat_at: Mapped[datetime | None]
     finished_at: Mapped[datetime | None]
     updated_at: Mapped[datetime] = mapped_column(default=utcnow)
+    # PACS: the nodes its DICOM outputs go to, the routing rule that made it and the study it ran on
+    export: Mapped[list[Any] | None] = mapped_column(JSON)
+    route: Mapped[str | None] = mapped_column(String(64))
+    study_instance_uid: Mapped[str | None] = mapped_column(String(64), index=True)
+    export_rows: Mapped[list[ExportRow]] = relationship(lazy="selectin", order_by="ExportRow.node", viewonly=True)
     deliveries: Mapped[list[Delivery]] = relationship(order_by="Delivery.id", viewonly=True)
 
     @property
@@ -111,3 +130,42 @@ class Delivery(Base):
     delivered: Mapped[bool] = mapped_column(Boolean, default=False)
     sent_at: Mapped[datetime] = mapped_column(default=utcnow)
     seconds: Mapped[float] = mapped_column(Float, default=0.0)
+
+
+class ReceivedSeries(Base):
+    """A series arriving over DIMSE C-STORE: instances gather in a staging folder until the series is stable.
+
+    ``status``: ``receiving`` (instances may still arrive), ``stored`` (it became ``image_id``) or ``failed``
+    (the series failed the upload validation; ``error`` says why and nothing was kept).
+    """
+
+    __tablename__ = "received_series"
+    __table_args__ = (Index("ix_received_series_status_last", "status", "last_received_at"),)
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    tenant: Mapped[str] = mapped_column(String(128))
+    calling_ae: Mapped[str] = mapped_column(String(16))
+    study_instance_uid: Mapped[str] = mapped_column(String(64), index=True)
+    series_instance_uid: Mapped[str] = mapped_column(String(64))
+    status: Mapped[str] = mapped_column(String(16), default="receiving")
+    instances: Mapped[int] = mapped_column(Integer, default=0)
+    size_bytes: Mapped[int] = mapped_column(BigInteger, default=0)
+    image_id: Mapped[str | None] = mapped_column(String(36))
+    error: Mapped[str | None] = mapped_column(Text)
+    first_received_at: Mapped[datetime] = mapped_column(default=utcnow)
+    last_received_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class ExportRow(Base):
+    """One job's DICOM outputs sent to one PACS node: ``status`` ``pending``, ``sending``, ``sent``, ``retrying``
+    (a later attempt is scheduled) or ``failed`` (attempts exhausted); ``sop_instance_uids`` the node stored."""
+
+    __tablename__ = "exports"
+
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
+    node: Mapped[str] = mapped_column(String(64), primary_key=True)
+    status: Mapped[str] = mapped_column(String(16), default="pending")
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    sop_instance_uids: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    error: Mapped[str | None] = mapped_column(Text)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow)

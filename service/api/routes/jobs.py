@@ -7,7 +7,7 @@ import hashlib
 import json
 import logging
 import uuid
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
@@ -16,20 +16,23 @@ from starlette.concurrency import run_in_threadpool
 
 from service import callback_urls
 from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
+from service.broker import send_export
 from service.config import Settings
 from service.problems import ProblemError
 from service.schemas import (
+    PER_VIEW_PARAMS,
     ArtifactPublic,
     ArtifactsPublic,
     CallbackSecretPublic,
-    PER_VIEW_PARAMS,
     DsaMraJobCreate,
+    ExportRequest,
     JobCreate,
     JobPublic,
     JobsPublic,
     JobStatus,
     Problem,
 )
+from service.store import exports as export_rows
 from service.store import images as image_rows
 from service.store import jobs as job_rows
 from service.store.models import Job
@@ -106,22 +109,34 @@ def _check_views(body: DsaMraJobCreate, session, tenant: str) -> None:
             raise ProblemError(422, "missing-geometry", reason, errors=[{"field": f"params.geometry[{index}]", "reason": reason}])
 
 
-@router.post("/jobs", status_code=202, response_model=JobPublic, responses=PROBLEMS, operation_id="create_job")
-def create_job(
+def _check_export(nodes: list[str] | None, settings: Settings, tenant: str) -> None:
+    """Every export node must be one the tenant may use (an unknown and a forbidden node answer alike)."""
+    for index, name in enumerate(nodes or []):
+        if settings.pacs_node(name, tenant) is None:
+            raise _invalid(f"export[{index}]", f"no PACS node {name!r} (see GET /v1/pacs)", "unknown-pacs-node")
+
+
+def submit(
     body: JobCreate,
-    request: Request,
-    response: Response,
-    tenant: TenantDep,
-    session: SessionDep,
-    settings: SettingsDep,
-    idempotency_key: Annotated[str | None, Header(max_length=255)] = None,
-) -> JobPublic:
-    """Queue a registration job. The same ``Idempotency-Key`` with the same body returns the same job."""
+    *,
+    session,
+    settings: Settings,
+    tenant: str,
+    enqueue,
+    idempotency_key: str | None = None,
+    route: str | None = None,
+    study_instance_uid: str | None = None,
+) -> Job:
+    """Check ``body`` against the store and queue the job (a ``POST /v1/jobs``, or a routing rule's job).
+
+    The same ``idempotency_key`` with the same body returns the first job; ``enqueue(job_id)`` sends it.
+    """
     links = _resolve_inputs(body, session, tenant)
     if isinstance(body, DsaMraJobCreate):
         _check_views(body, session, tenant)
     if body.callback_url is not None:
         _check_callback(body.callback_url, settings)
+    _check_export(body.export, settings, tenant)
     if idempotency_key is None or job_rows.by_idempotency_key(session, tenant, idempotency_key) is None:
         _check_active_jobs(session, tenant, settings)
     canonical = json.dumps(body.model_dump(mode="json", exclude_unset=True), sort_keys=True, separators=(",", ":"))
@@ -135,9 +150,14 @@ def create_job(
         idempotency_key=idempotency_key,
         request_hash=hashlib.sha256(canonical.encode()).hexdigest(),
         max_attempts=settings.job_max_attempts,
+        export=body.export,
+        route=route,
+        study_instance_uid=study_instance_uid,
     )
     try:
         job, created = job_rows.create(session, str(uuid.uuid4()), new)
+        if created and body.export:
+            export_rows.request(session, job.id, list(dict.fromkeys(body.export)))
         session.commit()
     except IntegrityError:
         # A concurrent request with the same Idempotency-Key inserted first: replay its job (or 409).
@@ -153,10 +173,48 @@ def create_job(
         raise _idempotency_conflict() from exc
     if created:
         try:
-            request.app.state.enqueue(job.id)
-        except Exception:  # noqa: BLE001 - the job stays queued; the reaper enqueues it again
+            enqueue(job.id)
+        except Exception:
             log.exception("could not enqueue job %s; the reaper will retry", job.id)
+    return job
+
+
+@router.post("/jobs", status_code=202, response_model=JobPublic, responses=PROBLEMS, operation_id="create_job")
+def create_job(
+    body: JobCreate,
+    request: Request,
+    response: Response,
+    tenant: TenantDep,
+    session: SessionDep,
+    settings: SettingsDep,
+    idempotency_key: Annotated[str | None, Header(max_length=255)] = None,
+) -> JobPublic:
+    """Queue a registration job. The same ``Idempotency-Key`` with the same body returns the same job."""
+    job = submit(body, session=session, settings=settings, tenant=tenant, enqueue=request.app.state.enqueue,
+                 idempotency_key=idempotency_key)
     response.headers["Location"] = f"/v1/jobs/{job.id}"
+    return JobPublic.model_validate(job)
+
+
+@router.post("/jobs/{job_id}/export", status_code=202, response_model=JobPublic, responses=PROBLEMS,
+             operation_id="export_job")
+def export_job(job_id: str, body: ExportRequest, request: Request, tenant: TenantDep, session: SessionDep,
+               settings: SettingsDep) -> JobPublic:
+    """Send a succeeded job's DICOM outputs again: to ``nodes``, or by default to its failed exports."""
+    job = _owned(session, tenant, job_id)
+    if job.status != "succeeded":
+        raise ProblemError(409, "job-not-succeeded", f"job {job_id} is {job.status}; only a succeeded job exports")
+    if body.nodes is None:
+        nodes = [row.node for row in job.export_rows if row.status == "failed"]
+    else:
+        _check_export(body.nodes, settings, tenant)
+        nodes = list(dict.fromkeys(body.nodes))
+    if not nodes:
+        raise ProblemError(409, "nothing-to-export", f"job {job_id} has no failed export; name nodes to send to")
+    export_rows.request(session, job.id, nodes)
+    session.commit()
+    send_export(request.app.state.celery, job.id, nodes)
+    session.refresh(job)
     return JobPublic.model_validate(job)
 
 
