@@ -161,17 +161,24 @@ def _check_orientation(header: _NiftiHeader, *, label: str) -> None:
 
 
 def _check_finite_voxels(path: Path, header: _NiftiHeader, *, label: str) -> None:
-    """Refuse NaN/Inf float voxels by scanning the file: ITK's reader silently turns NaN into 0."""
+    """Refuse NaN/Inf float voxels by scanning the file: ITK's reader silently turns NaN into 0.
+
+    Read 1 MiB at a time (a memory map would add the whole file to the process's resident set).
+    """
     code = _FLOAT_TYPES.get(header.datatype)
     if code is None:
         return
-    voxels = np.memmap(
-        path, dtype=np.dtype(header.endian + code), mode="r", offset=header.vox_offset, shape=(header.voxels,)
-    )
-    step = _CHUNK // voxels.itemsize
-    for start in range(0, header.voxels, step):
-        if not np.isfinite(voxels[start : start + step]).all():
-            raise ImageValidationError("non-finite-voxels", f"{label} holds NaN or infinite voxel values")
+    dtype = np.dtype(header.endian + code)
+    remaining = header.voxels * dtype.itemsize
+    with path.open("rb") as handle:
+        handle.seek(header.vox_offset)
+        while remaining > 0:
+            chunk = handle.read(min(remaining, _CHUNK))
+            if len(chunk) % dtype.itemsize or not chunk:  # the size was checked: only a file changed meanwhile
+                raise ImageValidationError("not-an-image", f"{label} is truncated")
+            if not np.isfinite(np.frombuffer(chunk, dtype=dtype)).all():
+                raise ImageValidationError("non-finite-voxels", f"{label} holds NaN or infinite voxel values")
+            remaining -= len(chunk)
 
 
 def _gzip_error(label: str, error: BaseException) -> ImageValidationError:
