@@ -49,6 +49,9 @@ def worker(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> None:
     """Run a pipeline locally on files (NIfTI, a DICOM file, folder of a series, or zip) with a progress bar."""
+    # Compiled numba kernels are cached per user, not in a data/ folder under whatever the current directory is.
+    cache_home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(cache_home / "registrar" / "numba"))
     from pydantic import ValidationError
     from tqdm import tqdm
 

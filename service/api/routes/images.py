@@ -6,6 +6,7 @@ import shutil
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, Response
+from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
 from service.problems import ProblemError
@@ -67,11 +68,11 @@ async def upload_image(request: Request, tenant: TenantDep, session: SessionDep,
     staged = await receive(request, settings=settings, store=store)
     try:
         stored = await ingest_upload(staged, settings=settings, store=store)
-    finally:
-        shutil.rmtree(staged.folder, ignore_errors=True)
+    finally:  # file work and the commit run off the event loop: other requests keep being served
+        await run_in_threadpool(shutil.rmtree, staged.folder, True)
     row = image_rows.new(image_id=stored.image_id, tenant=tenant, meta=stored.meta, meta_json=meta_to_json(stored.meta),
                          sha256=staged.sha256, size_bytes=staged.total_bytes, n_files=stored.n_files)
-    image_rows.commit_new(session, row, store)
+    await run_in_threadpool(image_rows.commit_new, session, row, store)
     return to_public(row)
 
 
