@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, field_serializer, field_validator, model_validator
 
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.pet_ct.params import PetCtParams
@@ -18,8 +18,8 @@ def rfc3339(value: datetime | None) -> str | None:
     if value is None:
         return None
     if value.tzinfo is None:
-        value = value.replace(tzinfo=timezone.utc)
-    return value.astimezone(timezone.utc).isoformat().replace("+00:00", "Z")
+        value = value.replace(tzinfo=UTC)
+    return value.astimezone(UTC).isoformat().replace("+00:00", "Z")
 
 
 class Problem(BaseModel):
@@ -45,6 +45,7 @@ class ImagePublic(BaseModel):
     direction: list[float]
     sha256: str
     series_instance_uid: str | None = None
+    study_instance_uid: str | None = None
     number_of_frames: int = 1
     carm: dict[str, Any] | None = Field(
         default=None,
@@ -56,6 +57,27 @@ class ImagePublic(BaseModel):
     @field_serializer("created_at")
     def _ts(self, value: datetime) -> str | None:
         return rfc3339(value)
+
+
+class ImagesPublic(BaseModel):
+    data: list[ImagePublic]
+    next_cursor: str | None = None
+
+
+class PacsNodePublic(BaseModel):
+    """A PACS node the caller may use; ``status`` ∈ online, degraded (some probes failed), offline."""
+
+    name: str
+    dicomweb_url: str | None = None
+    ae_title: str | None = None
+    host: str | None = None
+    port: int | None = None
+    status: Literal["online", "degraded", "offline"]
+    checks: list[str] = Field(default_factory=list, description="each probe's outcome (QIDO-RS, C-ECHO)")
+
+
+class PacsNodesPublic(BaseModel):
+    data: list[PacsNodePublic]
 
 
 ImageId = Annotated[str, Field(min_length=1, max_length=64, description="an image id from POST /v1/images")]
@@ -73,6 +95,29 @@ class _JobCreateBase(BaseModel):
         max_length=2048,
         description="POSTed the job record, HMAC-signed, on each final status (host must be allowed)",
     )
+    export: list[str] | None = Field(
+        default=None, description="PACS nodes (GET /v1/pacs) the job's DICOM outputs are sent to after success"
+    )
+
+
+class ExportRecord(BaseModel):
+    """The job's DICOM outputs sent to one PACS node (STOW-RS or C-STORE), retried with backoff."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    node: str
+    status: Literal["pending", "sending", "sent", "retrying", "failed"]
+    attempts: int
+    sop_instance_uids: list[str] = Field(default_factory=list, description="instances the node stored")
+    error: str | None = None
+
+
+class ExportRequest(BaseModel):
+    """``POST /v1/jobs/{id}/export``: send again to ``nodes`` (default: the job's failed exports)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    nodes: list[str] | None = None
 
 
 class PetCtInputs(BaseModel):
@@ -107,6 +152,8 @@ class DsaMraJobCreate(_JobCreateBase):
 
 #: ``POST /v1/jobs``: one model per pipeline, told apart by ``pipeline``; ``params`` fully typed.
 JobCreate = Annotated[PetCtJobCreate | DsaMraJobCreate, Field(discriminator="pipeline")]
+#: Validates a job body built in the service itself (a routing rule's job).
+JOB_CREATE: TypeAdapter[PetCtJobCreate | DsaMraJobCreate] = TypeAdapter(JobCreate)
 
 
 class JobProgress(BaseModel):
@@ -151,6 +198,10 @@ class JobPublic(BaseModel):
     error: Problem | None = None
     callback_url: str | None = None
     deliveries: list[DeliveryPublic] = Field(default_factory=list)
+    export: list[str] | None = None
+    exports: list[ExportRecord] = Field(default_factory=list, validation_alias="export_rows")
+    route: str | None = Field(default=None, description="the routing rule that created the job")
+    study_instance_uid: str | None = Field(default=None, description="the study a routed job ran on")
 
     @field_serializer("created_at", "started_at", "finished_at")
     def _ts(self, value: datetime | None) -> str | None:

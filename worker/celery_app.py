@@ -16,7 +16,7 @@ from service.store.db import make_engine, wait_for_schema
 
 def make_worker_celery(settings: Settings) -> Celery:
     """The shared Celery app (``service.broker``) with ``worker.tasks`` registered on it."""
-    return make_celery(settings, task_modules=("worker.tasks",))
+    return make_celery(settings, task_modules=("worker.tasks", "worker.pacs"))
 
 
 def main(argv: list[str] | None = None) -> None:

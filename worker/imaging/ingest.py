@@ -5,7 +5,9 @@ files of one series, or one zip of those) into an ITK/LPS image and raises
 ``ImageValidationError`` on anything hostile or malformed. ``ingest_to(paths, *, dest, workdir,
 limits) -> ImageMeta`` also writes what the store keeps: ``dest/image.mha`` (the canonical copy)
 and, for DICOM, ``dest/dicom/00000.dcm``… (the originals in slice order). An HTTP upload, a
-STOW-RS request and a C-STORE association all call ``ingest_to``.
+STOW-RS request and a C-STORE association all call ``ingest_to`` — through
+:func:`worker.imaging.sandbox.ingest_isolated`, in a disposable child process, because a native
+decoder may crash its process on hostile pixel data.
 """
 
 from __future__ import annotations
@@ -50,7 +52,9 @@ def ingest(paths: Sequence[Path], *, workdir: Path, limits: UploadLimits = Uploa
     if not paths:
         raise ImageValidationError("empty-upload", "the upload holds no files")
     if len(paths) > limits.max_files:
-        raise ImageValidationError("too-many-files", f"the upload holds {len(paths)} files, more than {limits.max_files}")
+        raise ImageValidationError(
+            "too-many-files", f"the upload holds {len(paths)} files, more than {limits.max_files}"
+        )
     total = sum(path.stat().st_size for path in paths)
     if total > limits.max_total_bytes:
         raise ImageValidationError("too-large", f"the upload holds {total} bytes, more than {limits.max_total_bytes}")
@@ -83,9 +87,7 @@ def _ingest_zip(zip_path: Path, *, workdir: Path, limits: UploadLimits) -> Inges
         raise
 
 
-def ingest_to(
-    paths: Sequence[Path], *, dest: Path, workdir: Path, limits: UploadLimits = UploadLimits()
-) -> ImageMeta:
+def ingest_to(paths: Sequence[Path], *, dest: Path, workdir: Path, limits: UploadLimits = UploadLimits()) -> ImageMeta:
     """:func:`ingest` the upload, then write the canonical copy and the DICOM originals into ``dest``.
 
     ``dest`` must not exist; it is created holding ``image.mha`` and, for DICOM, ``dicom/NNNNN.dcm``

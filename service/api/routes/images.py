@@ -1,17 +1,20 @@
-"""``/v1/images``: upload (streamed, validated), read and delete image records."""
+"""``/v1/images``: upload (streamed, validated), list, read and delete image records."""
 
 from __future__ import annotations
 
 import shutil
+from typing import Annotated
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Query, Request, Response
+from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
 from service.problems import ProblemError
-from service.schemas import ImagePublic, Problem
+from service.schemas import ImagePublic, ImagesPublic, Problem
 from service.store import images as image_rows
 from service.store.models import Image
 from service.uploads import ingest_upload, receive
+from worker.imaging.meta import meta_to_json
 
 router = APIRouter(prefix="/v1/images", tags=["images"])
 PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}} for code in (400, 401, 404, 409, 413, 415, 422)}
@@ -50,6 +53,7 @@ def to_public(row: Image) -> ImagePublic:
         direction=list(meta["direction"]),
         sha256=row.sha256,
         series_instance_uid=row.series_instance_uid,
+        study_instance_uid=row.study_instance_uid,
         number_of_frames=int(meta.get("number_of_frames", 1)),
         carm=meta.get("carm"),
         created_at=row.created_at,
@@ -61,33 +65,36 @@ def to_public(row: Image) -> ImagePublic:
 async def upload_image(request: Request, tenant: TenantDep, session: SessionDep, settings: SettingsDep,
                        store: StoreDep) -> ImagePublic:
     """Upload one image: a NIfTI, the DICOM files of one series, or a zip of them (multipart field ``files``)."""
-    from worker.imaging.meta import meta_to_json
-
     staged = await receive(request, settings=settings, store=store)
     try:
         stored = await ingest_upload(staged, settings=settings, store=store)
-    finally:
-        shutil.rmtree(staged.folder, ignore_errors=True)
-    meta = stored.meta
-    row = Image(
-        id=stored.image_id,
-        tenant=tenant,
-        kind=meta.kind,
-        modality=meta.modality,
-        meta=meta_to_json(meta),
-        sha256=staged.sha256,
-        size_bytes=staged.total_bytes,
-        n_files=stored.n_files,
-        series_instance_uid=meta.series_instance_uid,
-    )
-    try:
-        session.add(row)
-        session.commit()
-    except BaseException:
-        session.rollback()
-        store.delete_image(stored.image_id)
-        raise
+    finally:  # file work and the commit run off the event loop: other requests keep being served
+        await run_in_threadpool(shutil.rmtree, staged.folder, True)
+    row = image_rows.new(image_id=stored.image_id, tenant=tenant, meta=stored.meta, meta_json=meta_to_json(stored.meta),
+                         sha256=staged.sha256, size_bytes=staged.total_bytes, n_files=stored.n_files)
+    await run_in_threadpool(image_rows.commit_new, session, row, store)
     return to_public(row)
+
+
+@router.get("", response_model=ImagesPublic, responses=PROBLEMS, operation_id="list_images")
+def list_images(
+    tenant: TenantDep,
+    session: SessionDep,
+    study_instance_uid: Annotated[str | None, Query(max_length=64)] = None,
+    series_instance_uid: Annotated[str | None, Query(max_length=64)] = None,
+    modality: Annotated[str | None, Query(max_length=16)] = None,
+    cursor: str | None = None,
+    limit: Annotated[int, Query(ge=1, le=100)] = 20,
+) -> ImagesPublic:
+    """The caller's images, newest first; pass ``next_cursor`` back as ``cursor`` for the next page."""
+    try:
+        rows, next_cursor = image_rows.list_page(
+            session, tenant, study_instance_uid=study_instance_uid, series_instance_uid=series_instance_uid,
+            modality=modality, cursor=cursor, limit=limit,
+        )
+    except ValueError as exc:
+        raise ProblemError(422, "invalid-cursor", f"cursor: {exc}", errors=[{"field": "cursor", "reason": str(exc)}]) from exc
+    return ImagesPublic(data=[to_public(row) for row in rows], next_cursor=next_cursor)
 
 
 def _owned(session, tenant: str, image_id: str) -> Image:
