@@ -45,6 +45,7 @@ bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/uploads.py
 	$(VENV)/bin/python benchmarks/pet_ct.py
 	$(VENV)/bin/python benchmarks/dsa_mra.py
+	$(VENV)/bin/python benchmarks/viewer.py
 
 clean:
 	rm -rf $(VENV) data

@@ -4,7 +4,7 @@ Against the real stack with real jobs (tests/integration/viewer_jobs.py): the jo
 page (images load, the slice browser changes the slice by keyboard and wheel), a two-view dsa-mra
 page (a click draws the epipolar line in the other view and the MRA point on the MIP), a failed
 job's problem. Every test also checks that the page logged no console error and that no request
-left 127.0.0.1. Screenshots go to ``docs/screenshots`` (or ``$REGISTRAR_SCREENSHOTS``).
+left 127.0.0.1. Screenshots go to ``$REGISTRAR_SCREENSHOTS`` (``docs/screenshots`` refreshes the README's; default a temporary folder).
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ import io
 import json
 import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -26,9 +27,9 @@ from tests.integration.viewer_jobs import stop_shared, viewer_jobs
 pytestmark = pytest.mark.integration
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-SCREENSHOTS = Path(
-    os.environ.get("REGISTRAR_SCREENSHOTS", Path(__file__).resolve().parents[2] / "docs" / "screenshots")
-)
+# A test run leaves the tree clean: screenshots go to a temporary folder unless REGISTRAR_SCREENSHOTS names
+# one (`REGISTRAR_SCREENSHOTS=docs/screenshots` refreshes the README's).
+SCREENSHOTS = Path(os.environ.get("REGISTRAR_SCREENSHOTS") or Path(tempfile.gettempdir()) / "registrar-screenshots")
 KEY = KEYS["alpha"]
 
 
