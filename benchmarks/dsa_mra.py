@@ -19,7 +19,8 @@ rotation, markers with 0.3 px error). Per set:
   second pixel, 0.8 mm steps) and the polarity-corrected DSA (2×2 blocks).
 - Whole jobs (``pipeline.run``), one view, a level-1 and a level-2 start per tree: time, RMS and,
   when the report has a ``depth_uncertainty_mm`` number, its coverage of the true depth error
-  (C-arm z of view 0 of the registered minus the true position of the markers' centroid).
+  (the registered minus the true position of the MRA volume centre, along view 0's ray through
+  its registered position).
 - Two views (``pipeline.run``, ``--two-view-cases`` cases): started at the true poses, with each
   view's start off by its own level-1 perturbation and (realistic set) from the positioner
   readouts alone. Per job: RPD RMS (both views), the 3D
@@ -257,13 +258,14 @@ def whole_job(case, starts: list[np.ndarray]) -> dict:
     report = result.summary["report"]
     transforms = [np.asarray(v["transform"]) for v in result.summary["views"]]
     views = case.views[: len(starts)]
-    centroid = np.r_[case.markers_mm.mean(axis=0), 1.0]
+    centre = np.r_[case.volume_centre_mm, 1.0]
+    ray = (transforms[0] @ centre)[:3] / np.linalg.norm((transforms[0] @ centre)[:3])
     row = {
         "seconds": seconds,
         "stages": report["stage_seconds"],
         "rms": rms_mm(case, transforms),
         "initial_rms": rms_mm(case, starts),
-        "depth_error_mm": float((transforms[0] @ centroid)[2] - (views[0].transform_true @ centroid)[2]),
+        "depth_error_mm": float(ray @ ((transforms[0] - views[0].transform_true) @ centre)[:3]),
         "depth_uncertainty_mm": find_number(report, "depth_uncertainty_mm"),
         "pose_error_mm": float(np.mean([
             np.linalg.norm((np.c_[case.markers_mm, np.ones(len(case.markers_mm))] @ (t - v.transform_true).T)[:, :3], axis=1).mean()
