@@ -215,7 +215,7 @@ def _gather_point(points, weights, i, rot, drot, centre, trans, fu, fv, cu, cv, 
     grad[7] += e_hv * hv / half_y
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def raycast(volume, index_rot, index_trans, fu, fv, cu, cv, step, stride, out_sum, out_max):
     """Conic ray-cast of ``volume`` (nz, ny, nx) float32 through the detector pixels.
 
@@ -224,12 +224,13 @@ def raycast(volume, index_rot, index_trans, fu, fv, cu, cv, step, stride, out_su
     continuous voxel index (x, y, z) = ``index_rot·q + index_trans``. Each ray from the source is
     clipped to the volume's index box and sampled every ``step`` mm with trilinear interpolation;
     ``out_sum`` receives the line integral (value·mm), ``out_max`` the maximum (a conic MIP;
-    0 where the ray misses the volume).
+    0 where the ray misses the volume). Rows are shared over numba's threads (every pixel is
+    independent: the result does not depend on the thread count).
     """
     nz, ny, nx = volume.shape
     rows, cols = out_sum.shape
     upper = (nx - 1.0, ny - 1.0, nz - 1.0)
-    for r in range(rows):
+    for r in prange(rows):
         for c in range(cols):
             u = (c + 0.5) * stride - 0.5
             v = (r + 0.5) * stride - 0.5

@@ -7,7 +7,13 @@ from PIL import Image
 
 from worker.imaging.carm import make_geometry, pose_from_positioner, project_points
 from worker.pipelines.dsa_mra.mip import VoxelGrid, closest_axis, maximum_intensity_projection
-from worker.pipelines.dsa_mra.virtual_dsa import annealing_plot, contour_overlay, transparency_overlay, virtual_dsa
+from worker.pipelines.dsa_mra.virtual_dsa import (
+    VIRTUAL_STRIDE,
+    annealing_plot,
+    contour_overlay,
+    transparency_overlay,
+    virtual_dsa,
+)
 
 
 def _image(shape_zyx=(4, 5, 6), spacing=(0.5, 0.8, 1.2), origin=(10.0, -20.0, 30.0), direction=None):
@@ -73,7 +79,8 @@ def test_virtual_dsa_is_a_conic_mip_and_overlays_keep_the_dsa():
     cube_centre = grid.index_to_lps(np.array([[18.5, 9.5, 24.5]]))
     u, v = project_points(points_mm=cube_centre, geometry=geometry, transform=pose)[0]
     peak_v, peak_u = np.unravel_index(np.argmax(virtual), virtual.shape)
-    assert abs(peak_u - u) <= 2 and abs(peak_v - v) <= 2
+    tolerance = 2 + VIRTUAL_STRIDE / 2  # one ray per VIRTUAL_STRIDE² pixel block
+    assert abs(peak_u - u) <= tolerance and abs(peak_v - v) <= tolerance
     assert virtual.max() > 90.0 and virtual[0, 0] == 0.0
 
     dsa = np.ones((120, 140))

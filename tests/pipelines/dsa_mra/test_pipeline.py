@@ -13,10 +13,12 @@ from tests.phantoms.vessels import vessel_case
 from worker.imaging.carm import pose_from_positioner, project_points, projection_matrix, rigid_matrix
 from worker.imaging.io import CArmTags, ImageMeta, ingest
 from worker.pipelines.base import PipelineInput, Progress
-from worker.pipelines.errors import PipelineError
-from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.mip import VoxelGrid
-from worker.pipelines.dsa_mra.pipeline import _segment_dsa, opacified_frame, prepare_views, run
+from worker.pipelines.dsa_mra.params import DsaMraParams
+from worker.pipelines.dsa_mra.pipeline import run
+from worker.pipelines.dsa_mra.segmentation import segment_dsa
+from worker.pipelines.dsa_mra.views import opacified_frame, prepare_views
+from worker.pipelines.errors import PipelineError
 
 STAGES = ["geometry", "mip", "segment_mra", "segment_dsa", "extract", "fuzzy", "register", "evaluate", "render"]
 
@@ -215,8 +217,8 @@ def test_bright_polarity_selects_the_same_vessel_as_dark(small):
     bright = DsaMraParams.model_validate({**base, "dsa_polarity": "bright"})
     (view,) = prepare_views(dsa=_inputs(small)["dsa"], grid=grid, params=dark)
     inverted = dataclasses.replace(view, image=2.0 - view.image)
-    one = _segment_dsa(view=view, index=0, grid=grid, params=dark, growth=dark.segmentation.settings())
-    two = _segment_dsa(view=inverted, index=0, grid=grid, params=bright, growth=bright.segmentation.settings())
+    one = segment_dsa(view=view, index=0, grid=grid, params=dark, growth=dark.segmentation.settings())
+    two = segment_dsa(view=inverted, index=0, grid=grid, params=bright, growth=bright.segmentation.settings())
     assert one.region.mask.sum() > 20
     np.testing.assert_array_equal(one.region.mask, two.region.mask)
     assert one.region.mask[small.views[0].vessel_mask_true].mean() > 0.2

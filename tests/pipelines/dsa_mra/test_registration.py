@@ -6,11 +6,11 @@ import pytest
 from tests.phantoms.vessels import small_vessel_case, true_vessel_model
 from worker.imaging.carm import invert_rigid, rigid_matrix
 from worker.pipelines.dsa_mra.annealing import AnnealingSettings
+from worker.pipelines.dsa_mra.energy import SmoothEnergy, blurred_mask
 from worker.pipelines.dsa_mra.evaluation import evaluate, evaluation_plot, perturbation, perturbed_start
 from worker.pipelines.dsa_mra.metrics import marker_report
 from worker.pipelines.dsa_mra.multiview import relative_poses, view_separation_deg, view_transforms
-from worker.pipelines.dsa_mra.energy import SmoothEnergy, blurred_mask
-from worker.pipelines.dsa_mra.registration import View, depth_scan, register
+from worker.pipelines.dsa_mra.registration import View, depth_interval, depth_scan, register
 
 
 @pytest.fixture(scope="module")
@@ -61,10 +61,49 @@ def test_two_views_register_jointly_and_keep_their_mutual_geometry(case):
     views = _views(case, 2)
     result = register(
         vessel=true_vessel_model(case), views=views, initial_transform=_perturbed(case, [0, 0, 30, -6, 5, 6]),
-        settings=AnnealingSettings(), rng=np.random.default_rng(1),
+        settings=AnnealingSettings(view_sigmas_px=()), rng=np.random.default_rng(1),
     )
     assert _rms(case, result, 2) < 1.0
     np.testing.assert_allclose(result.view_transforms[1], views[1].relative_pose @ result.transform)
+    assert result.view_corrections == [] and result.inter_view == []
+
+
+def test_a_start_at_the_truth_stays_there_with_two_views():
+    """Regression: view 0 alone drifts tens of mm in depth on this phantom; without the depth scan
+    the joint stage used to start from that drift and end far away. The joint stage now starts
+    from the start when that has the lower joint energy, and no pose worse than the start is kept."""
+    case = small_vessel_case(rng=np.random.default_rng(41), n_views=2)
+    result = register(
+        vessel=true_vessel_model(case), views=_views(case, 2), initial_transform=case.views[0].transform_true,
+        settings=AnnealingSettings(depth_scan_mm=0.0), rng=np.random.default_rng(0),
+    )
+    assert _rms(case, result, 2) < 1.0
+
+
+def test_per_view_offsets_of_the_initial_transforms_are_recovered(case):
+    """Each view's start off by its own Table 1 level-1 amount: their mutual geometry is wrong, the
+    joint pose fits neither view; the per-view refinement fits each and reports the correction."""
+    offsets = [[0.0, 0.0, 18.0, 3.0, -2.5, 2.0], [0.0, 0.0, -15.0, -2.0, 3.5, -3.0]]
+    starts = [
+        perturbed_start(gold_transform=v.transform_true, center_mm=case.volume_centre_mm, params=np.asarray(o))
+        for v, o in zip(case.views, offsets, strict=True)
+    ]
+    views = [
+        View(mask=v.vessel_mask_true, geometry=v.geometry, relative_pose=r)
+        for v, r in zip(case.views, relative_poses(transforms=starts), strict=True)
+    ]
+    result = register(
+        vessel=true_vessel_model(case), views=views, initial_transform=starts[0], settings=AnnealingSettings(),
+        rng=np.random.default_rng(0),
+    )
+    for index in range(2):
+        rms = marker_report(
+            markers_mm=case.markers_mm, markers_px=[case.views[index].markers_px], geometries=[case.views[index].geometry],
+            transforms=[result.view_transforms[index]],
+        )["rms_mm"]
+        assert rms < 1.0
+    assert len(result.view_corrections) == 2 and len(result.inter_view) == 1
+    assert result.inter_view[0]["rotation_deg"] > 1.0
 
 
 def test_same_rng_same_result(case):
@@ -165,3 +204,22 @@ def test_depth_scan_slides_along_the_view_0_ray_to_the_lowest_energy(case):
     assert np.linalg.norm(found[:3]) < 1.0 and np.all(found[3:] == 0)
     same, _ = depth_scan(energy=energy, params=np.zeros(6), step_mm=1.0, range_mm=0.0, source_detector_mm=1000.0)
     np.testing.assert_array_equal(same, np.zeros(6))
+
+
+def test_depth_interval_covers_the_true_depth_and_narrows_with_a_second_view(case):
+    model = true_vessel_model(case)
+    gold = case.views[0].transform_true
+    centre = (gold @ np.r_[case.volume_centre_mm, 1.0])[:3]
+    ray = centre / np.linalg.norm(centre)
+    widths = []
+    for count in (1, 2):
+        views = _views(case, count)
+        energy = SmoothEnergy(points_mm=model.points_mm, weights=model.membership.astype(float), voxel_size_mm=model.voxel_size_mm,
+                              reference=gold, center=centre, relative_poses=[v.relative_pose for v in views],
+                              geometries=[v.geometry for v in views])
+        energy.set_level([blurred_mask(mask=v.mask, sigma_px=1.5) for v in views])
+        off = np.r_[3.0 * ray, 0, 0, 0]  # 3 mm too far from the source along view 0's ray
+        behind, ahead = depth_interval(energy=energy, params=off, step_mm=0.5, rise=0.25, max_steps=40)
+        assert behind <= -3.0 <= ahead  # the truth lies inside
+        widths.append(ahead - behind)
+    assert widths[1] < widths[0]

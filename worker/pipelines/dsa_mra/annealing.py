@@ -38,24 +38,20 @@ class AnnealingSettings:
     ``depth_scan_mm``: with several views, before the joint levels the pose slides along view 0's
     ray through the object by up to ± this distance (mm) and the lowest joint energy at the first
     joint blur is kept (``registration.depth_scan``); 0 turns it off. One view leaves depth nearly
-    free: on the two-view test phantoms (1.2 mm MRA, 0.6 mm pixels) the view-0 stage ended 47–52 mm
-    off in depth from a 10 mm start on 2 of 4 phantoms, and the joint levels alone then stayed 31–38 mm
-    off; 150 mm covers Table 1's ±100 mm level with that drift on top.
+    free, and 150 mm covers Table 1's ±100 mm level with the view-0 stage's drift on top.
     ``restart_energy``/``restarts``: when the final smooth energy exceeds ``restart_energy``, the
-    whole schedule is run again (continuing the rng), at most ``restarts`` times; the lowest
-    energy wins. Off by default: on the 10-tree benchmark (800 single-view registrations) two
-    restarts at 0.03 raised success from 99.5 % to 99.75 % but fired in 20–40 % of the runs
-    (successes above 0.03 too) and raised the mean CPU time from 0.65 s to 1.07 s.
-
-    Defaults, measured on the 512×512 vessel phantom (3 trees × 4 Table 1 starts per level, one
-    view, CPU seconds per registration on a shared 2-core machine): 20 trajectories and 30 BFGS
-    iterations: 100 % success, mean RMS 0.33–0.39 mm, 0.78 s; 12 trajectories and 60
-    iterations: 100 %, 0.24–0.31 mm, 0.73 s (chosen); 2000 instead of 3000 points with 20
-    iterations: 100 %, 0.41–0.77 mm, 0.64 s; with the chosen defaults on 2 other trees × 3 starts,
-    max_points 1500 / 3000 / all (3–6 thousand): 100 % each, mean RMS per level 0.26–0.46 /
-    0.29–0.41 / 0.35–0.37 mm, 0.56 / 0.67 / 0.78 s — subsampling to 3000 costs no accuracy. σ from 24 px (≈ 5 mm at the object) captured every
-    level-4 start tried; a fifth level at 1.5 px cost 0.3 s for no gain over the polish there.
-    The temperatures span the energy differences between nearby poses (~10⁻²…10⁻⁴).
+    whole schedule is run again (continuing the rng) from the best pose so far, kicked by up to a
+    Table 1 level-1 amount, at most ``restarts`` times; the lowest energy wins. The default
+    threshold sits above the energy of good fits on clean phantoms and among the energies of the
+    realistic phantom's near-misses (which sat several mm off in depth).
+    ``view_sigmas_px``: with several views, the HSA levels of the per-view refinement after the
+    joint stage (``view_refinement``; empty turns it off); ``view_prior``: the expected size of a
+    per-view correction (tx, ty, tz mm, θ, φ, ψ deg, view-k C-arm frame) its regulariser is
+    scaled by — tight in depth, which one view hardly sees.
+    ``depth_rise``: the relative rise of the final smooth energy that bounds the reported depth
+    uncertainty along view 0's ray (``registration.depth_interval``).
+    The temperatures span the energy differences between nearby poses (~10⁻²…10⁻⁴). How the
+    defaults were chosen: benchmarks/README.md, "dsa-mra method settings".
     """
 
     sigmas_px: tuple[float, ...] = (24.0, 12.0, 6.0, 3.0)
@@ -68,9 +64,12 @@ class AnnealingSettings:
     refine_sigma_px: float = 1.5
     refine_iterations: int = 60
     joint_sigmas_px: tuple[float, ...] = (12.0, 6.0, 3.0)
-    restart_energy: float = 0.03
-    restarts: int = 0
+    restart_energy: float = 0.02
+    restarts: int = 1
     depth_scan_mm: float = 150.0
+    view_sigmas_px: tuple[float, ...] = (6.0, 3.0)
+    view_prior: tuple[float, ...] = (5.0, 5.0, 2.0, 2.0, 2.0, 2.0)
+    depth_rise: float = 0.25
 
     def __post_init__(self) -> None:
         sigmas = tuple(float(s) for s in self.sigmas_px)
@@ -95,6 +94,19 @@ class AnnealingSettings:
             msg = f"joint_sigmas_px must be positive numbers, got {self.joint_sigmas_px}"
             raise ValueError(msg)
         object.__setattr__(self, "joint_sigmas_px", joint)
+        per_view = tuple(float(s) for s in self.view_sigmas_px)
+        if min(per_view, default=1.0) <= 0:
+            msg = f"view_sigmas_px must be positive numbers, got {self.view_sigmas_px}"
+            raise ValueError(msg)
+        object.__setattr__(self, "view_sigmas_px", per_view)
+        prior = tuple(float(s) for s in self.view_prior)
+        if len(prior) != 6 or min(prior) <= 0:
+            msg = f"view_prior must be 6 positive numbers (tx, ty, tz mm, θ, φ, ψ deg), got {self.view_prior}"
+            raise ValueError(msg)
+        object.__setattr__(self, "view_prior", prior)
+        if not self.depth_rise > 0:
+            msg = f"depth_rise must be positive, got {self.depth_rise}"
+            raise ValueError(msg)
         for name in ("trajectories_per_level", "leapfrog_steps", "max_points"):
             if int(getattr(self, name)) < 1:
                 msg = f"{name} must be a positive integer, got {getattr(self, name)}"
@@ -168,3 +180,20 @@ def hybrid_annealing(
         history.append((float(e), float(temperature)))
         temperature *= cooling
     return AnnealingResult(x=best_y * scales, energy=float(best_e), acceptance=accepted / n_trajectories, history=history)
+
+
+def anneal_level(
+    *, energy: EnergyFunction, x0: np.ndarray, scales: np.ndarray, settings: AnnealingSettings, rng: np.random.Generator
+) -> AnnealingResult:
+    """One coarse-to-fine level: :func:`hybrid_annealing` with the trajectory and cooling settings of ``settings``."""
+    return hybrid_annealing(
+        energy=energy,
+        x0=x0,
+        scales=scales,
+        n_trajectories=settings.trajectories_per_level,
+        leapfrog_steps=settings.leapfrog_steps,
+        step_size=settings.step_size,
+        temperature_start=settings.temperature_start,
+        temperature_end=settings.temperature_end,
+        rng=rng,
+    )

@@ -37,21 +37,7 @@ from worker.kernels import smoothing
 from worker.pipelines.dsa_mra.projection import footprint_half_extent, splat_into
 from worker.pipelines.dsa_mra.vessel_model import VesselModel
 
-# How the constants were chosen (measured on tests.phantoms.vessels cases, December 2026):
-# TRUNCATE: 3σ rather than scipy's 4σ cuts the blur time by about a quarter; the blur stays
-#   symmetric, so it is its own adjoint and the analytic gradient matched central differences
-#   to 4 significant digits.
-# SATURATION: with the one-sided point score first tried, moving the vessel away from the source
-#   was rewarded (a start at the true pose drifted 150 mm in depth); with the soft binary
-#   projection and κ = 1, 2, 3, 5, a polish started at the truth of 4 trees moved in depth by
-#   (−1.9, −3.7, −20.6, −0.6), (−0.6, 2.8, −9.6, −0.3), (0.1, 5.8, −8.6, −0.1),
-#   (0.8, 4.9, −3.7, −0.1) mm: κ = 3 keeps one voxel's footprint 95 % opaque, between those.
-# CROP_*: windowing the fine levels changed no result of a 16-run check (same RMS to 3 digits)
-#   and made a σ = 1.5 px evaluation several times cheaper. Margin: 48 px (≈ 11 mm at the object)
-#   and 24 px (≈ 5 mm, still several σ of the finest levels) gave 0.434 and 0.439 mm mean RMS after
-#   the job's own segmentation (5 trees × 6 Table 1 starts, all successes) at 0.62 and 0.51 s per
-#   registration: 24. LOST_WEIGHT: a projection entirely off the mask costs
-#   E ≈ 1 + Σ(G*P')²/Σ(G*P)² ≈ 2 when |P'| ≈ |P|, i.e. about 1 per unit of its share.
+# How the constants were chosen: benchmarks/README.md, "dsa-mra method settings".
 TRUNCATE = 3.0  # Gaussian support in σ
 SATURATION = 3.0  # κ of the soft projection 1 − exp(−κ·D)
 

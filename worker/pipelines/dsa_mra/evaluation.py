@@ -19,15 +19,15 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from worker.imaging.carm import rigid_matrix  # noqa: E402
-from worker.pipelines.dsa_mra.annealing import AnnealingSettings  # noqa: E402
-from worker.pipelines.dsa_mra.metrics import SUCCESS_RMS_MM, marker_report  # noqa: E402
-from worker.pipelines.dsa_mra.multiview import view_transforms  # noqa: E402
-from worker.pipelines.dsa_mra.registration import View, register  # noqa: E402
-from worker.pipelines.dsa_mra.vessel_model import VesselModel  # noqa: E402
+from worker.imaging.carm import rigid_matrix
+from worker.pipelines.dsa_mra.annealing import AnnealingSettings
+from worker.pipelines.dsa_mra.metrics import SUCCESS_RMS_MM, marker_report
+from worker.pipelines.dsa_mra.multiview import view_transforms
+from worker.pipelines.dsa_mra.registration import View, register
+from worker.pipelines.dsa_mra.vessel_model import VesselModel
 
 TABLE1_LEVELS: dict[int, tuple[float, float]] = {1: (25.0, 4.0), 2: (50.0, 8.0), 3: (75.0, 12.0), 4: (100.0, 16.0)}
 
@@ -79,11 +79,8 @@ def evaluate(
     relative = [view.relative_pose for view in views]
     geometries = [view.geometry for view in views]
 
-    def rms(transform: np.ndarray) -> float:
-        return marker_report(
-            markers_mm=markers_mm, markers_px=markers_px, geometries=geometries,
-            transforms=view_transforms(transform=transform, relative=relative),
-        )["rms_mm"]
+    def rms(transforms: list[np.ndarray]) -> float:
+        return marker_report(markers_mm=markers_mm, markers_px=markers_px, geometries=geometries, transforms=transforms)["rms_mm"]
 
     results = []
     total, done = len(levels) * int(starts), 0
@@ -95,7 +92,7 @@ def evaluate(
             began = time.perf_counter()
             registration = register(vessel=vessel, views=views, initial_transform=start, settings=settings, rng=rng)
             seconds.append(time.perf_counter() - began)
-            errors.append(rms(registration.transform))
+            errors.append(rms(registration.view_transforms))
             done += 1
             if progress is not None:
                 progress(done / total)
@@ -113,7 +110,7 @@ def evaluate(
                 "seconds": seconds,
             }
         )
-    return {"levels": results, "gold_rms_mm": rms(np.asarray(gold_transform)), "success_threshold_mm": SUCCESS_RMS_MM}
+    return {"levels": results, "gold_rms_mm": rms(view_transforms(transform=gold_transform, relative=relative)), "success_threshold_mm": SUCCESS_RMS_MM}
 
 
 def evaluation_plot(evaluation: dict, *, path: Path | None = None, label: str = "HSA") -> bytes:

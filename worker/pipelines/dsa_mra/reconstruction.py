@@ -7,17 +7,9 @@ by ``footprint_margin_px``) and within ``wall_voxels`` 6-connected steps of the 
 the reconstruction refines the selected vessel's wall instead of spreading into the rest of the
 tree or into bright tissue the vessel touches.
 
-Defaults measured on six phantom cases (``tests/phantoms/vessels.vessel_case``, rng seeds 0–5,
-default 128×128×96 at 0.8 mm, the phantom's MRA seed, default region growing): Dice against the
-true vessel voxels under the footprint 0.862–0.897 for the extraction alone and 0.863–0.897 for
-the plain affinity (scales 1, 1, threshold 0.5 — it adds almost nothing: the seed spread is only
-the vessel's bright core), 0.954–0.982 with ``feature_scale`` 3, ``homogeneity_scale`` 4,
-``threshold`` 0.3 (the wall's partial-volume voxels join). ``wall_voxels``: on 10 other trees
-(rng seeds 100–109, the dsa-mra benchmark's) a vessel running along the skin shell leaked into it
-without a limit (Dice 0.778 against the true voxels under the footprint, 2295 voxels farther than
-1.6 mm from any vessel; Table 1 success on that tree 0–10 %); with at most 1, 2, 3 steps from the
-core Dice was 0.933, 0.912, 0.897 there (160, 208, 355 such voxels), and on the nine other trees
-1 step gave Dice 0.953–0.976, never lower than without the limit. The report records the settings used.
+The defaults (``feature_scale`` 3, ``homogeneity_scale`` 4, ``threshold`` 0.3: the wall's
+partial-volume voxels join; ``wall_voxels`` 1: a vessel along the skin shell does not leak into it)
+were chosen on the phantoms (benchmarks/README.md, "dsa-mra method settings"). The report records the settings used.
 The model's points are the voxel centres in MRA LPS mm (``VoxelGrid.index_to_lps``, i.e. ITK's
 ``origin + direction @ (spacing * index)``).
 """

@@ -16,13 +16,8 @@ region growing (§2.3) without saying which criterion. Chosen here, with every n
    on the vessel edge still starts on its axis).
 3. *Criterion relative to the seed*: a pixel joins when its contrast is at least
    ``max(contrast_fraction · c_seed, noise_floor · sigma)`` and it is 8-connected to the seed.
-   The default 0.35 was measured on the phantom (rng seeds 0–5, one view, explicit seeds, start
-   perturbed by 20 mm / 3° per axis, the whole pipeline): marker RMS 0.41 / 3.68 / 0.65 / 0.09 /
-   1.38 / 0.14 mm at 0.5; 0.67 / 2.92 / 0.44 / 0.09 / 0.13 / 0.13 at 0.4; 0.55 / 2.73 / 0.29 /
-   0.13 / 0.13 / 0.13 at 0.35; 0.17 / 2.93 / 0.39 / 0.11 / 0.12 / 0.13 at 0.3; 0.24 / 2.93 / 9.91
-   / 0.09 / 0.14 / 0.13 at 0.25; four of six above 10 mm at 0.2 — a lower fraction takes in the
-   thinner branches that the DSA and the MIP both show, until the MIP selection reaches bright
-   non-vessel tissue; 0.35 keeps a margin from that cliff. With
+   A lower fraction takes in the thinner branches that the DSA and the MIP both show, until the
+   MIP selection reaches bright non-vessel tissue; the default 0.35 keeps a margin from that cliff. With
    this fixed per-seed threshold the grown region is exactly the 8-connected component of the
    thresholded contrast that holds the seed, so it does not depend on visiting order. A list of
    seeds (a vessel tree) grows each seed with its own threshold and unites the regions.
@@ -34,9 +29,7 @@ region growing (§2.3) without saying which criterion. Chosen here, with every n
    bias turns into a depth error of the pose). A MIP's vessel profile is flat-topped and its
    half-contrast cut already sits at the wall, so the MIP is grown without extension: extending it
    would put background columns under the selection and let bright tissue into the extraction.
-   Measured on the phantom DSA (rng seeds 0–2, view 0): 0 / 0.5 / 1.0 mm give 0.63–0.70 /
-   0.81–0.92 / 0.91–0.97 of the true vessel shadow near the selection at a precision of 1.0 /
-   0.99 / 0.96–0.97; 1.0 mm is the default.
+   The default is 1.0 mm.
 4. *Selection refinement* (:func:`refine_to_projection`, after a first registration): the MIP and
    the DSA show vessels with different contrast — a TOF MIP hardly depends on the vessel
    diameter, a DSA's line integral does — so the two half-contrast selections are not quite "the
@@ -44,16 +37,12 @@ region growing (§2.3) without saying which criterion. Chosen here, with every n
    has been registered, the DSA selection is re-grown with a low threshold (``refine_fraction`` of
    the seed contrast, at least the noise floor) inside ``refine_margin_mm`` of the projected
    vessel, keeping the components that touch the projection, and the pose is refined against it.
-   Measured on the phantom (rng seeds 0–5, start perturbed by 20 mm / 3° per axis, contrast
-   fraction 0.5): one view, marker RMS 0.63 / 3.85 / 1.13 / 0.28 / 10.5 / 0.30 mm after the first
-   registration and 0.38 / 4.00 / 0.82 / 0.10 / 9.21 / 0.15 mm after the refinement; three views,
-   whole pipeline, 0.77 / 1.38 / 0.12 / 0.15 / 0.26 / 0.16 mm without and 0.19 / 0.10 / 0.17 /
-   0.09 / 0.10 / 0.04 mm with it.
 5. *Stops*: a seed whose contrast is below ``seed_min_snr · sigma`` is not on a vessel, and a region
    covering more than ``max_fraction`` of the image has exploded into the background; both raise
    ``PipelineError("seed-outside-vessel")`` naming the seed and the parameter.
 
-Pixel coordinates here are ``(row, col)``; callers convert DSA ``[u, v]`` (u = column).
+How the defaults were chosen: benchmarks/README.md, "dsa-mra method settings". Pixel coordinates here
+are ``(row, col)``; callers convert DSA ``[u, v]`` (u = column).
 """
 
 from __future__ import annotations

@@ -8,14 +8,20 @@ object decouples rotation from translation). Coarse to fine over the blur σ of 
 Hybrid Simulated Annealing (``annealing.hybrid_annealing``) minimises the smooth energy
 ``energy.SmoothEnergy``; a BFGS polish follows at ``settings.refine_sigma_px``. With several
 views this runs twice: view 0 alone (levels ``sigmas_px``, polish), then all views together
-(levels ``joint_sigmas_px``, polish) — measured on the two-view phantom, starting jointly lost
-the large depth errors of Table 1 (in a lateral second view they are shifts beyond any blur's
-reach). Between the two, :func:`depth_scan` slides the pose along view 0's ray, where one view
-leaves it nearly free, to the lowest joint energy. When the final smooth energy stays above
-``settings.restart_energy`` (a local minimum: measured ≈ 0.06 at the failed Table 1 starts of the
-benchmark against 0.004–0.016 at successes), the whole schedule runs again, up to
-``settings.restarts`` times (default 0), and the lowest energy wins. The binary energy of eq. (1)
-is reported per view at the end.
+(levels ``joint_sigmas_px``, polish): starting jointly loses the large depth errors of Table 1
+(in a lateral second view they are shifts beyond any blur's reach). Between the two,
+:func:`depth_scan` slides the pose along view 0's ray, where one view leaves it nearly free, to
+the lowest joint energy; the joint stage starts from the initial pose instead when that has the
+lower joint energy. Then each view's pose is refined on its own selection, regularised towards
+the joint pose (:mod:`view_refinement`), because the views' mutual geometry taken from the
+initial transforms may be wrong. When the final smooth energy stays above
+``settings.restart_energy`` (a local minimum), the whole schedule runs again, up to
+``settings.restarts`` times, from the best pose so far kicked by up to ``RESTART_KICK``.
+*Guard*: every candidate — the initial pose and each
+attempt's result — is judged by the smooth energy of all views at the polish blur, and the
+lowest wins, so a registration started at the answer cannot leave it for a worse pose. The
+binary energy of eq. (1) is reported per view at the end, and the depth uncertainty along view
+0's ray (:func:`depth_interval`).
 
 Parameter scales: one HSA unit of a parameter moves the projected vessel by σ detector pixels
 (weighted RMS over the points) in the view where it moves most (:func:`pixel_sensitivity`). In
@@ -28,15 +34,20 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from scipy import optimize
 
 from worker.imaging.carm import CArmGeometry, rigid_matrix
-from worker.pipelines.dsa_mra.annealing import AnnealingSettings, hybrid_annealing
+from worker.pipelines.dsa_mra.annealing import AnnealingSettings, anneal_level
 from worker.pipelines.dsa_mra.energy import BlurredMask, SmoothEnergy, binary_energy, blurred_mask
 from worker.pipelines.dsa_mra.vessel_model import VesselModel
+from worker.pipelines.dsa_mra.view_refinement import inter_view_corrections, refine_view
+
+DEPTH_STEP = 0.5  # depth_interval's step: half the polish blur's σ in view-0 pixels of tz
+DEPTH_MAX_STEPS = 40
+RESTART_KICK = (25.0, 4.0)  # a restart's start: the best pose ± up to 25 mm along z and ± 4° per axis
 
 
 @dataclass(frozen=True)
@@ -58,6 +69,11 @@ class Registration:
     ``E_σ`` at the finest σ. ``params``: (tx, ty, tz mm, θ, φ, ψ deg) from the initial pose about
     ``center`` (view-0 C-arm mm). ``history``: (energy, temperature) per HSA trajectory, all levels
     and attempts. ``attempts``: 1 + the restarts made (see ``AnnealingSettings.restart_energy``).
+    ``depth_interval_mm``: (behind, ahead) mm along view 0's ray within which the final energy
+    rises by less than ``settings.depth_rise`` (:func:`depth_interval`): the depth uncertainty.
+    With several views, ``view_corrections`` (per view, :class:`view_refinement.ViewCorrection`)
+    and ``inter_view`` (per view k ≥ 1, :func:`view_refinement.inter_view_corrections`) say what
+    the per-view refinement changed; ``transform`` is then view 0's refined transform.
     """
 
     transform: np.ndarray
@@ -72,6 +88,9 @@ class Registration:
     settings: dict = field(default_factory=dict)
     n_points: int = 0
     attempts: int = 1
+    depth_interval_mm: tuple[float, float] = (0.0, 0.0)
+    view_corrections: list[dict] = field(default_factory=list)
+    inter_view: list[dict] = field(default_factory=list)
 
 
 def _validate(vessel: VesselModel, views: list[View], initial_transform: np.ndarray) -> np.ndarray:
@@ -121,8 +140,8 @@ def pixel_sensitivity(*, points_carm: np.ndarray, weights: np.ndarray, center: n
     return np.maximum(sensitivity, 1e-9)
 
 
-def _polish(energy: SmoothEnergy, params: np.ndarray, scales: np.ndarray, iterations: int) -> tuple[np.ndarray, float]:
-    """BFGS on ``energy`` from ``params`` in units ``scales``; keeps the start if BFGS ends higher."""
+def polish(energy: Callable[[np.ndarray], tuple[float, np.ndarray]], params: np.ndarray, scales: np.ndarray, iterations: int) -> tuple[np.ndarray, float]:
+    """BFGS on ``energy`` (``params -> (E, ∇E)``) from ``params`` in units ``scales``; keeps the start if BFGS ends higher."""
     start_value = energy(params)[0]
 
     def scaled(y: np.ndarray) -> tuple[float, np.ndarray]:
@@ -160,6 +179,32 @@ def depth_scan(
         if value < best_value:
             best, best_value = candidate, value
     return best, float(best_value)
+
+
+def depth_interval(*, energy: SmoothEnergy, params: np.ndarray, step_mm: float, rise: float, max_steps: int) -> tuple[float, float]:
+    """How far (mm) the pose may slide along view 0's ray through the moved rotation centre before
+    ``energy`` rises by the fraction ``rise`` of its value at ``params``: (behind ≤ 0, ahead ≥ 0).
+
+    One view sees depth only through the magnification of the projection, so its energy is flat
+    along the ray; the width of that flat valley is the depth uncertainty of the registered pose.
+    Each side walks outward at ``step_mm`` for at most ``max_steps`` steps; a side that never rises
+    enough ends at ``max_steps·step_mm``; a lower energy met on the way widens the threshold to
+    the new minimum's (the valley's floor is not at ``params``).
+    """
+    moved_centre = energy.center + params[:3]
+    direction = moved_centre / np.linalg.norm(moved_centre)
+    floor = energy(params)[0]
+    ends = []
+    for sign in (-1.0, 1.0):
+        reached = max_steps
+        for step in range(1, max_steps + 1):
+            value = energy(np.r_[params[:3] + sign * step * step_mm * direction, params[3:]])[0]
+            floor = min(floor, value)
+            if value > floor * (1.0 + rise):
+                reached = step
+                break
+        ends.append(sign * reached * step_mm)
+    return ends[0], ends[1]
 
 
 def register(
@@ -213,36 +258,31 @@ def register(
     history: list[tuple[float, float]] = []
     blurred: dict[tuple[int, float], BlurredMask] = {}  # (view index, σ px): each mask blurred once
 
-    def set_level(energy: SmoothEnergy, count: int, sigma: float) -> None:
-        for index in range(count):
-            if (index, sigma) not in blurred:
-                blurred[index, sigma] = blurred_mask(mask=views[index].mask, sigma_px=sigma)
-        energy.set_level([blurred[index, sigma] for index in range(count)])
+    def level_of(index: int, sigma: float) -> BlurredMask:
+        if (index, sigma) not in blurred:
+            blurred[index, sigma] = blurred_mask(mask=views[index].mask, sigma_px=sigma)
+        return blurred[index, sigma]
 
-    def attempt(report: Callable[[float], None] | None) -> tuple[np.ndarray, float]:
-        params, value, done = np.zeros(6), float("nan"), 0
+    def set_level(energy: SmoothEnergy, count: int, sigma: float) -> None:
+        energy.set_level([level_of(index, sigma) for index in range(count)])
+
+    def attempt(report: Callable[[float], None] | None, x0: np.ndarray) -> tuple[np.ndarray, float]:
+        params, value, done = x0, float("nan"), 0
         for number, (count, energy, sensitivity, levels) in enumerate(stages):
-            if number > 0 and settings.depth_scan_mm > 0:
-                # the depth left free by view 0: slide along its ray at the first joint blur
+            if number > 0:
                 sigma = levels[0] if levels else settings.refine_sigma_px
                 set_level(energy, count, sigma)
-                params, value = depth_scan(
-                    energy=energy, params=params, step_mm=0.5 * sigma / sensitivity[2],
-                    range_mm=settings.depth_scan_mm, source_detector_mm=views[0].geometry.source_detector_mm,
-                )
+                if energy(np.zeros(6))[0] < energy(params)[0]:
+                    params = np.zeros(6)  # the view-0 stage left the start for a worse joint pose
+                if settings.depth_scan_mm > 0:
+                    # the depth left free by view 0: slide along its ray at the first joint blur
+                    params, value = depth_scan(
+                        energy=energy, params=params, step_mm=0.5 * sigma / sensitivity[2],
+                        range_mm=settings.depth_scan_mm, source_detector_mm=views[0].geometry.source_detector_mm,
+                    )
             for sigma in levels:
                 set_level(energy, count, sigma)
-                result = hybrid_annealing(
-                    energy=energy,
-                    x0=params,
-                    scales=sigma / sensitivity,
-                    n_trajectories=settings.trajectories_per_level,
-                    leapfrog_steps=settings.leapfrog_steps,
-                    step_size=settings.step_size,
-                    temperature_start=settings.temperature_start,
-                    temperature_end=settings.temperature_end,
-                    rng=rng,
-                )
+                result = anneal_level(energy=energy, x0=params, scales=sigma / sensitivity, settings=settings, rng=rng)
                 params, value = result.x, result.energy
                 history.extend(result.history)
                 done += 1
@@ -250,20 +290,49 @@ def register(
                     report(done / (total + 1))
             if settings.refine_iterations > 0:
                 set_level(energy, count, settings.refine_sigma_px)
-                params, value = _polish(energy, params, settings.refine_sigma_px / sensitivity, settings.refine_iterations)
+                params, value = polish(energy, params, settings.refine_sigma_px / sensitivity, settings.refine_iterations)
             done += 1
         return params, value
 
-    # a final energy above restart_energy marks a local minimum: anneal again from the start
-    params, value = attempt(progress)
-    attempts = 1
-    while value > settings.restart_energy and attempts <= settings.restarts:
-        again, again_value = attempt(None)
+    # the judge of every candidate pose: all views at the polish blur
+    judge = energy_of(views)
+    set_level(judge, len(views), settings.refine_sigma_px)
+    params, value = np.zeros(6), judge(np.zeros(6))[0]
+    attempts = 0
+    # a final energy above restart_energy marks a local minimum: anneal again from the best pose so
+    # far, kicked by a Table 1 level-1 amount (a restart from the same start tends to fall into the
+    # same basin)
+    while attempts == 0 or (value > settings.restart_energy and attempts <= settings.restarts):
+        if attempts == 0:
+            again = attempt(progress, np.zeros(6))[0]
+        else:
+            kick = np.r_[0.0, 0.0, rng.uniform(-1.0, 1.0) * RESTART_KICK[0], rng.uniform(-1.0, 1.0, 3) * RESTART_KICK[1]]
+            again = attempt(None, params + kick)[0]
         attempts += 1
-        if again_value < value:
+        again_value = judge(again)[0]
+        if again_value < value:  # never a pose worse than the start or an earlier attempt
             params, value = again, again_value
+    depth = depth_interval(
+        energy=judge, params=params, step_mm=DEPTH_STEP * settings.refine_sigma_px / stages[-1][2][2],
+        rise=settings.depth_rise, max_steps=DEPTH_MAX_STEPS,
+    )
     transform = rigid_matrix(params=params, center=center) @ initial
-    view_transforms = [np.asarray(view.relative_pose, dtype=np.float64) @ transform for view in views]
+    joint_transforms = [np.asarray(view.relative_pose, dtype=np.float64) @ transform for view in views]
+    view_transforms, corrections = list(joint_transforms), []
+    if len(views) > 1 and settings.view_sigmas_px:
+        for index, view in enumerate(views):
+            refined, correction = refine_view(
+                points_mm=points, weights=weights, voxel_size_mm=vessel.voxel_size_mm, transform=joint_transforms[index],
+                geometry=view.geometry,
+                level=lambda sigma, index=index: level_of(index, sigma),
+                sensitivity=lambda carm_k, centre_k, view=view: pixel_sensitivity(
+                    points_carm=carm_k, weights=weights, center=centre_k, views=[replace(view, relative_pose=np.eye(4))]
+                ),
+                settings=settings, rng=rng, polish=polish,
+            )
+            view_transforms[index] = refined
+            corrections.append(correction.to_dict())
+        transform = view_transforms[0]
     energies = [
         binary_energy(vessel=vessel, mask=view.mask, geometry=view.geometry, transform=matrix)
         for view, matrix in zip(views, view_transforms, strict=True)
@@ -278,9 +347,12 @@ def register(
         params=params,
         center=center,
         history=history,
-        n_evaluations=sum(energy.n_evaluations for _, energy, _, _ in stages),
+        n_evaluations=sum(energy.n_evaluations for _, energy, _, _ in stages) + judge.n_evaluations,
         seconds=time.perf_counter() - start,
         settings=asdict(settings),
         n_points=len(points),
         attempts=attempts,
+        depth_interval_mm=depth,
+        view_corrections=corrections,
+        inter_view=inter_view_corrections(before=joint_transforms, after=view_transforms) if corrections else [],
     )

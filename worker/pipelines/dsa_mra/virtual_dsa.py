@@ -20,8 +20,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import matplotlib
+
+matplotlib.use("Agg")
 import numpy as np
 import SimpleITK as sitk
+from matplotlib import pyplot as plt
 from scipy import ndimage
 
 from worker.imaging.carm import CArmGeometry
@@ -29,12 +33,17 @@ from worker.imaging.fusion import percentile_window, to_uint8
 from worker.pipelines.dsa_mra.projection import ray_cast
 
 DISPLAY_PERCENTILES = (1.0, 99.5)
+VIRTUAL_STRIDE = 2  # detector pixels per virtual-DSA ray, per axis
 
 
 def virtual_dsa(*, mra: sitk.Image, geometry: CArmGeometry, transform: np.ndarray, step_mm: float) -> np.ndarray:
-    """(H, W) float conic MIP of ``mra`` through ``transform`` (MRA LPS → C-arm) onto the detector of ``geometry``."""
-    _, mip = ray_cast(volume=mra, geometry=geometry, transform=transform, step_mm=step_mm)
-    return mip
+    """(H, W) float conic MIP of ``mra`` through ``transform`` (MRA LPS → C-arm) onto the detector of ``geometry``.
+
+    Rays go through every ``VIRTUAL_STRIDE``-th detector pixel block (a picture for the eye: a
+    quarter of the rays) and each ray's value fills its block."""
+    _, mip = ray_cast(volume=mra, geometry=geometry, transform=transform, step_mm=step_mm, stride=VIRTUAL_STRIDE)
+    rows, cols = geometry.shape
+    return np.repeat(np.repeat(mip, VIRTUAL_STRIDE, axis=0), VIRTUAL_STRIDE, axis=1)[:rows, :cols]
 
 
 def grey(*, image: np.ndarray) -> np.ndarray:
@@ -80,11 +89,6 @@ def contour_overlay(
 
 def annealing_plot(*, histories: Sequence[Sequence[tuple[float, float]]], path: Path) -> Path:
     """PNG at ``path`` of (energy, temperature) per HSA trajectory, the passes' ``histories`` end to end."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
     steps = [np.asarray(h, dtype=np.float64).reshape(-1, 2) for h in histories]
     history = np.concatenate(steps)
     if len(history) == 0:
