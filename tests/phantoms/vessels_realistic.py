@@ -324,8 +324,9 @@ def realistic_case(
         return ok
 
     markers = _markers(rng, tree, n_markers, inside)
-    root = tree[0]
-    seed_mm = root.points_mm[min(len(root.points_mm) - 1, 20)]
+    root = tree[0].points_mm  # the seed: 10 mm into the root (as the clean set), or the first root point all views see
+    seen = np.flatnonzero(inside(root[20:]))
+    seed_mm = root[20 + seen[0]] if len(seen) else root[min(len(root) - 1, 20)]
     for readout, geometry, transform in zip(readouts, geometries, transforms, strict=True):
         path_mm, _ = ray_cast(volume=tube, geometry=geometry, transform=transform, step_mm=dsa_grid_mm / 2.0)
         exact = project_points(points_mm=markers, geometry=geometry, transform=transform)
