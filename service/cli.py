@@ -28,6 +28,7 @@ def serve(args: argparse.Namespace) -> None:
         os.environ["REGISTRAR_DEV_KEY"] = settings.dev_key  # the embedded worker signs callbacks with the same secret
     worker = None
     if settings.embedded_broker and not args.no_worker:
+        settings.ready_needs_worker = True  # /readyz waits for the worker's kernels (a cold first job otherwise)
         worker = subprocess.Popen([sys.executable, "-m", "worker"], env=os.environ.copy())
     try:
         uvicorn.run(create_app(settings), host=host, port=port, log_level="info", access_log=False)

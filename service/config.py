@@ -159,6 +159,8 @@ class Settings(BaseSettings):
     reaper_interval_s: float = 10.0
     worker_concurrency: int = 1
     worker_max_tasks_per_child: int = 20
+    # `registrar serve` with its embedded worker: /readyz waits until a worker process has warmed its kernels
+    ready_needs_worker: bool = Field(default=False, exclude=True)
 
     callback_allowed_hosts: str = ""  # comma-separated host or host:port; empty = callbacks refused
     callback_max_attempts: int = 5
@@ -274,13 +276,21 @@ class Settings(BaseSettings):
             "worker_prefetch_multiplier": 1,
             "task_time_limit": self.job_time_limit_s,
             "worker_max_tasks_per_child": self.worker_max_tasks_per_child,
+            # A pool child warms every numba kernel before it takes a job (seconds from the cache, up to a
+            # minute compiling into an empty one): Celery must not take that for a hung child.
+            "worker_proc_alive_timeout": 600,
             "worker_concurrency": self.worker_concurrency,
             "worker_hijack_root_logger": False,
             "task_default_queue": "registrar",
         }
 
+    @property
+    def workers_dir(self) -> Path:
+        """Where each worker process leaves ``<host>-<pid>.ready`` once its numba kernels are warm."""
+        return self.data_dir / "workers"
+
     def ensure_dirs(self) -> None:
-        for sub in ("images", "artifacts", "staging", "work"):
+        for sub in ("images", "artifacts", "staging", "work", "workers"):
             (self.data_dir / sub).mkdir(parents=True, exist_ok=True)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from contextlib import asynccontextmanager
 from functools import partial
 
@@ -71,6 +72,7 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
     app = FastAPI(title="Registrar", version="1.0.0", description=DESCRIPTION, lifespan=lifespan,
                   docs_url="/docs" if settings.dev else None, redoc_url="/redoc" if settings.dev else None)
     app.state.settings = settings
+    app.state.started_at = time.time()
     app.state.keyring = KeyRing(settings.key_digests)
     app.state.volumes = VolumeCache()  # loaded volumes of the viewer endpoints, per job
     install_handlers(app)

@@ -11,12 +11,14 @@ import io
 import logging
 import os
 import shutil
+import socket
 import threading
 import traceback
 from datetime import timedelta
 from typing import Any
 
 from celery import current_app, shared_task
+from celery.signals import worker_process_init
 
 from service.broker import send_callback, send_export
 from service.problems import problem
@@ -44,6 +46,25 @@ class _Heartbeat(threading.Thread):
                     job_rows.heartbeat(session, self.job_id, self.ctx.worker_id)
             except Exception:
                 log.warning("heartbeat failed for job %s", self.job_id, exc_info=True)
+
+
+@worker_process_init.connect
+def warm_up_kernels(**_: Any) -> None:
+    """Compile, or load from the cache, every numba kernel before this pool child takes its first job.
+
+    A first job would otherwise spend seconds (from the cache) to a minute (empty cache) compiling.
+    Runs after the fork, in the child that will run the jobs (numba's threads never start before a
+    fork). Then leaves ``<host>-<pid>.ready`` in the data folder's ``workers/``, which ``/readyz`` of
+    ``registrar serve`` waits for.
+    """
+    from worker.kernels.warmup import warm_up
+
+    seconds = warm_up()
+    log.info("numba kernels warm in %.1f s (%s)", seconds["total"],
+             ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items() if k != "total"))
+    folder = current_app.conf.registrar_settings.workers_dir
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"{socket.gethostname()}-{os.getpid()}.ready").write_text(f"{seconds['total']:.3f}\n")
 
 
 def _reporter(ctx: WorkerContext, job_id: str):

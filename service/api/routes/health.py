@@ -59,7 +59,17 @@ def _check(state) -> dict[str, str]:
     except Exception as exc:  # noqa: BLE001 - any failure means not ready
         out["broker"] = f"unreachable: {type(exc).__name__}"
     out["storage"] = "ok" if state.store.writable() else "not writable"
+    if state.settings.ready_needs_worker:
+        out["worker"] = "ok" if _worker_warm(state.settings.workers_dir, state.started_at) else "warming up"
     return out
+
+
+def _worker_warm(folder, since: float) -> bool:
+    """Whether a worker process marked itself warm (kernels compiled or loaded) after ``since`` (Unix s)."""
+    try:
+        return any(entry.stat().st_mtime >= since for entry in folder.glob("*.ready"))
+    except OSError:
+        return False
 
 
 @router.get("/metrics", operation_id="metrics", response_class=Response,
