@@ -1,4 +1,7 @@
-"""Suite-wide markers: every test under a folder that starts real processes is an ``integration`` test."""
+"""Suite-wide markers: tests that start real processes are ``integration``; whole registrations are ``slow``.
+
+``make test-fast`` leaves both out; ``make test`` runs everything.
+"""
 
 from __future__ import annotations
 
@@ -10,9 +13,24 @@ import pytest
 INTEGRATION_DIRS = ("integration", "pacs", "ui")
 
 
+#: Modules whose tests run whole registrations or compile kernels for seconds each (measured with
+#: ``pytest --durations``): below the integration stacks, but not fast.
+SLOW_MODULES = frozenset({
+    "test_cli.py",
+    "pipelines/dsa_mra/test_pipeline.py",
+    "pipelines/dsa_mra/test_registration.py",
+    "pipelines/dsa_mra/test_energy.py",
+    "pipelines/dsa_mra/test_extraction.py",
+    "pipelines/pet_ct/test_mutual_information.py",
+    "pipelines/pet_ct/test_pipeline_landmarks.py",
+})
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     root = Path(__file__).parent
     for item in items:
-        parts = Path(item.path).relative_to(root).parts
-        if parts and parts[0] in INTEGRATION_DIRS:
+        relative = Path(item.path).relative_to(root)
+        if relative.parts and relative.parts[0] in INTEGRATION_DIRS:
             item.add_marker(pytest.mark.integration)
+        elif relative.as_posix() in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)
