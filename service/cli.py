@@ -28,6 +28,7 @@ def serve(args: argparse.Namespace) -> None:
         os.environ["REGISTRAR_DEV_KEY"] = settings.dev_key  # the embedded worker signs callbacks with the same secret
     worker = None
     if settings.embedded_broker and not args.no_worker:
+        settings.ready_needs_worker = True  # /readyz waits for the worker's kernels (a cold first job otherwise)
         worker = subprocess.Popen([sys.executable, "-m", "worker"], env=os.environ.copy())
     try:
         uvicorn.run(create_app(settings), host=host, port=port, log_level="info", access_log=False)
@@ -49,6 +50,9 @@ def worker(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> None:
     """Run a pipeline locally on files (NIfTI, a DICOM file, folder of a series, or zip) with a progress bar."""
+    # Compiled numba kernels are cached per user, not in a data/ folder under whatever the current directory is.
+    cache_home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(cache_home / "registrar" / "numba"))
     from pydantic import ValidationError
     from tqdm import tqdm
 
