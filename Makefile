@@ -33,8 +33,10 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(VENV)/bin/mypy | $(VENV)/bin/mypy-baseline filter --allow-unsynced --hide-stats
 
-# Regenerate requirements.lock after changing dependencies in pyproject.toml.
+# Regenerate requirements.lock after changing dependencies in pyproject.toml. pip-tools itself stays out of
+# the lock (it needs a newer pip than a fresh venv has, which --require-hashes cannot upgrade).
 lock: $(STAMP)
+	$(VENV)/bin/pip install --quiet pip-tools
 	$(VENV)/bin/pip-compile --quiet --generate-hashes --pip-args "--pre" --extra test --extra dev \
 	    -c constraints.txt -o requirements.lock pyproject.toml
 

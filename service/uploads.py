@@ -149,6 +149,18 @@ class _Receiver:
             self._fh.close()
 
 
+async def feed_multipart(request: Request, parser: MultipartParser) -> None:
+    """Stream the request body through ``parser`` in ``_FEED_BYTES`` pieces, parsing off the event loop."""
+    pending = bytearray()
+    async for chunk in request.stream():
+        pending += chunk
+        if len(pending) >= _FEED_BYTES:
+            await run_in_threadpool(parser.write, bytes(pending))
+            pending.clear()
+    await run_in_threadpool(parser.write, bytes(pending))
+    parser.finalize()
+
+
 async def receive(request: Request, *, settings: Settings, store: ArtifactStore) -> StagedUpload:
     """Stream the request body into a new staging folder; the caller removes it when done."""
     content_type, options = parse_options_header(request.headers.get("content-type", ""))
@@ -160,15 +172,7 @@ async def receive(request: Request, *, settings: Settings, store: ArtifactStore)
     staged = StagedUpload(folder=await run_in_threadpool(store.new_staging_dir))
     receiver = _Receiver(staged, max_bytes=settings.max_upload_bytes, max_files=settings.max_upload_files)
     try:
-        parser = MultipartParser(options[b"boundary"], receiver.callbacks())
-        pending = bytearray()
-        async for chunk in request.stream():
-            pending += chunk
-            if len(pending) >= _FEED_BYTES:
-                await run_in_threadpool(parser.write, bytes(pending))
-                pending.clear()
-        await run_in_threadpool(parser.write, bytes(pending))
-        parser.finalize()
+        await feed_multipart(request, MultipartParser(options[b"boundary"], receiver.callbacks()))
     except ProblemError:
         receiver.close()
         await run_in_threadpool(shutil.rmtree, staged.folder, True)

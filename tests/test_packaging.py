@@ -27,7 +27,7 @@ def _lock() -> dict[str, str]:
         line = raw.strip()
         if "==" in line and not line.startswith(("#", "--")):
             name, _, rest = line.partition("==")
-            pins[name.strip().lower().replace("_", "-")] = rest.split()[0].rstrip("\\").strip()
+            pins[name.split("[")[0].strip().lower().replace("_", "-")] = rest.split()[0].rstrip("\\").strip()
     return pins
 
 

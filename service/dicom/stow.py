@@ -27,11 +27,11 @@ from service.config import Settings
 from service.dicom.series import InstanceRejected, check_instance, store_series
 from service.problems import ProblemError
 from service.store.artifacts import ArtifactStore
+from service.uploads import feed_multipart
 
 DICOM_JSON = "application/dicom+json"
 #: FailureReason values (PS3.4 / PS3.18): processing failure, cannot understand, SOP class/study mismatch.
 PROCESSING_FAILURE, CANNOT_UNDERSTAND, MISMATCH = 0x0110, 0xC000, 0xA900
-_FEED_BYTES = 1 << 20
 
 
 @dataclass
@@ -123,16 +123,8 @@ async def receive_instances(request: Request, *, settings: Settings, folder: Pat
             'send instances as multipart/related; type="application/dicom" with a boundary',
         )
     parts = _Parts(folder, max_bytes=settings.max_upload_bytes, max_files=settings.max_upload_files)
-    parser = MultipartParser(options[b"boundary"], parts.callbacks())
     try:
-        pending = bytearray()
-        async for chunk in request.stream():
-            pending += chunk
-            if len(pending) >= _FEED_BYTES:
-                await run_in_threadpool(parser.write, bytes(pending))
-                pending.clear()
-        await run_in_threadpool(parser.write, bytes(pending))
-        parser.finalize()
+        await feed_multipart(request, MultipartParser(options[b"boundary"], parts.callbacks()))
     except ProblemError:
         parts.close()
         raise
