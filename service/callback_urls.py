@@ -55,7 +55,7 @@ def refusal(url: str, allowed: frozenset[str], *, resolve: bool = True) -> str |
     if not resolve:
         return None
     try:
-        addresses = {info[4][0] for info in socket.getaddrinfo(host, port, proto=socket.IPPROTO_TCP)}
+        addresses = {str(info[4][0]) for info in socket.getaddrinfo(host, port, proto=socket.IPPROTO_TCP)}
     except (OSError, UnicodeError):
         return f"{host} does not resolve"
     for address in addresses:

@@ -40,8 +40,9 @@ from worker.pipelines import PIPELINES
 
 router = APIRouter(prefix="/v1", tags=["jobs"])
 log = logging.getLogger("registrar.jobs")
-PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}}
-            for code in (400, 401, 404, 409, 413, 422, 429)}
+PROBLEMS: dict[int | str, dict[str, Any]] = {
+    code: {"model": Problem, "content": {"application/problem+json": {}}} for code in (400, 401, 404, 409, 413, 422, 429)
+}
 #: Seconds a client told ``429 too-many-jobs`` waits before trying again.
 RETRY_AFTER_S = 30
 
@@ -164,11 +165,12 @@ def submit(
         session.rollback()
         if idempotency_key is None:
             raise
-        job, created = job_rows.by_idempotency_key(session, tenant, idempotency_key), False
-        if job is None:
+        first = job_rows.by_idempotency_key(session, tenant, idempotency_key)
+        if first is None:
             raise
-        if job.request_hash != new.request_hash:
+        if first.request_hash != new.request_hash:
             raise _idempotency_conflict() from None
+        job, created = first, False
     except job_rows.IdempotencyConflict as exc:
         raise _idempotency_conflict() from exc
     if created:
