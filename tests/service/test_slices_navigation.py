@@ -178,7 +178,9 @@ def test_epipolar_line_of_each_marker_passes_near_its_true_pixel(jobs, client):
 
 
 def test_triangulating_the_true_match_finds_the_marker(jobs, client):
-    """Within the registration's own error: the marker's re-projection distance (mm) plus 0.5 mm."""
+    """Within the registration's own error: each view's back-projected ray misses the marker by its
+    re-projection distance, so two rays crossing near a right angle meet within the sum of the two misses
+    of it (plus 0.5 mm for the marker pixels' rounding)."""
     job, case = jobs.dsa_job, jobs.dsa_case
     distances = np.array(job["result"]["report"]["markers"]["distances_mm"])  # (views, markers)
     for m, marker in enumerate(case.markers_mm):
@@ -193,7 +195,7 @@ def test_triangulating_the_true_match_finds_the_marker(jobs, client):
             },
         )
         error = np.linalg.norm(np.array(answer["triangulated_mm"]) - marker)
-        assert error < distances[:, m].max() + 0.5, (m, error, distances[:, m])
+        assert error < distances[:, m].sum() + 0.5, (m, error, distances[:, m])
         assert len(answer["residual_px"]) == 2 and max(answer["residual_px"]) < 3.0
 
 
