@@ -17,8 +17,10 @@ from worker.imaging.io import ImageMeta
 from worker.imaging.transforms import apply_matrix, sitk_to_matrix
 from worker.pipelines.base import Artifact, PipelineInput, Progress
 from worker.pipelines.errors import Cancelled, PipelineError
+from worker.pipelines.pet_ct import mutual_information
 from worker.pipelines.pet_ct.params import PetCtParams
-from worker.pipelines.pet_ct.pipeline import Registration, run
+from worker.pipelines.pet_ct.pipeline import run
+from worker.pipelines.pet_ct.registration import Registration
 
 #: Sphere centres in CT physical space, LPS mm: spread over z so they are not coplanar.
 SPHERES_MM = np.array([[-3.0, -5.5, -6.0], [8.0, -4.0, -2.0], [0.0, 6.0, 3.0], [6.0, 4.0, 7.0], [2.0, -1.5, 0.0]])
@@ -232,23 +234,13 @@ def test_a_method_only_supplies_a_registration(tmp_path, monkeypatch):
             artifacts=[Artifact("elastix.log", extra, "text/plain")],
         )
 
-    monkeypatch.setitem(
-        sys.modules, "worker.pipelines.pet_ct.mutual_information", types.SimpleNamespace(register=register)
-    )
+    monkeypatch.setattr(mutual_information, "register", register)
     inputs = _phantom(truth)
     result = run(inputs, PetCtParams(method="mi-3d"), Progress(), tmp_path)
     assert seen["fixed"] is inputs["fixed"] and seen["moving"] is inputs["moving"] and seen["workdir"] == tmp_path
     assert result.summary["transform"] == {"type": "rigid", "matrix": truth.tolist()}
     assert result.summary["report"]["registration"]["iterations"] == 3
     assert [artifact.name for artifact in result.artifacts] == [*ARTIFACTS, "elastix.log"]
-
-
-def test_a_missing_method_module_is_a_typed_error(tmp_path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "worker.pipelines.pet_ct.mutual_information", None)
-    with pytest.raises(PipelineError) as caught:
-        run(_phantom(_truth()), PetCtParams(method="mi-slice"), Progress(), tmp_path)
-    assert caught.value.code == "method-unavailable"
-    assert caught.value.field == "params.method"
 
 
 def test_cancellation_at_a_stage_boundary_stops_the_run(tmp_path):

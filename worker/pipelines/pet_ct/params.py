@@ -11,11 +11,19 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationInfo, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
-Point = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+#: Largest |coordinate| of a point or offset, mm: 10 m is beyond any scanner's field of view.
+MAX_COORDINATE_MM = 10_000.0
+#: Most point pairs a landmark or validation set may hold (the fit and report are O(n)).
+MAX_POINTS = 2000
+#: Range of a ``scale`` factor: a header spacing wrong by more than 20× is not a spacing error.
+MIN_SCALE, MAX_SCALE = 0.05, 20.0
+
+Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE_MM, le=MAX_COORDINATE_MM, allow_inf_nan=False)]
+Point = tuple[Coordinate, Coordinate, Coordinate]
 Intensity = float | Literal["auto"]
-Factor = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+Factor = Annotated[float, Field(ge=MIN_SCALE, le=MAX_SCALE, allow_inf_nan=False)]
 
 #: Point pairs a landmark registration needs at least (the contract asks for 4 whatever the model).
 MIN_LANDMARKS = 4
@@ -58,8 +66,12 @@ class _Frozen(BaseModel):
 class PointPairs(_Frozen):
     """Corresponding points: ``fixed_mm[i]`` (CT, LPS mm) corresponds to ``moving_mm[i]`` (PET, LPS mm)."""
 
-    fixed_mm: tuple[Point, ...] = Field(min_length=1)
-    moving_mm: tuple[Point, ...] = Field(min_length=1)
+    fixed_mm: tuple[Point, ...] = Field(
+        min_length=1, max_length=MAX_POINTS, description=f"CT points [x, y, z], LPS mm (1 to {MAX_POINTS})"
+    )
+    moving_mm: tuple[Point, ...] = Field(
+        min_length=1, max_length=MAX_POINTS, description="PET points [x, y, z], LPS mm, one per CT point"
+    )
 
     @model_validator(mode="after")
     def _equal_counts(self) -> PointPairs:
@@ -83,12 +95,14 @@ class Thresholds(_Frozen):
     they gave a lower registration error than Otsu (see :mod:`worker.pipelines.pet_ct.binarisation`).
     """
 
-    ct: Intensity = 18.0
-    pet: Intensity = 20.0
+    ct: Intensity = Field(default=18.0, description="CT threshold in [0, 255] on the rescaled range, or 'auto' (Otsu)")
+    pet: Intensity = Field(default=20.0, description="PET threshold in [0, 255] on the rescaled range, or 'auto' (Otsu)")
 
     @field_validator("ct", "pet")
     @classmethod
     def _on_byte_range(cls, value: Intensity) -> Intensity:
+        # a validator rather than Field(ge, le): a bound inside the union would put the union
+        # member's name into the error location
         if value != "auto" and not 0 <= value <= 255:
             msg = f"threshold must be 'auto' or a number in [0, 255], got {value}"
             raise ValueError(msg)
@@ -98,50 +112,66 @@ class Thresholds(_Frozen):
 class FusionParams(_Frozen):
     """Alpha-blending weights of the fusion images (thesis eq. 2.3; defaults 0.4 CT, 0.6 PET)."""
 
-    alpha_ct: float = Field(default=0.4, ge=0.0, le=1.0)
-    alpha_pet: float = Field(default=0.6, ge=0.0, le=1.0)
+    alpha_ct: float = Field(default=0.4, ge=0.0, le=1.0, description="weight of the CT in the blend")
+    alpha_pet: float = Field(default=0.6, ge=0.0, le=1.0, description="weight of the PET in the blend")
 
 
 class PetCtParams(_Frozen):
     """Everything a ``pet-ct`` job may set.
 
     - ``method``: ``"mi-3d"`` (default), ``"mi-slice"`` or ``"landmarks"`` (needs ``landmarks``).
-    - ``scale`` ``[sx, sy, sz]`` > 0 and ``fov_offset_mm`` ``[dx, dy, dz]``: geometry corrections used
+    - ``scale`` ``[sx, sy, sz]`` (each in [0.05, 20]) and ``fov_offset_mm`` ``[dx, dy, dz]`` (mm, each
+      within ±10 m, as every coordinate): geometry corrections used
       by the MI methods' pre-alignment. They are refused with ``method: "landmarks"``: landmark
       coordinates are read in the uploaded images' physical spaces, where an affine fit already
       absorbs a wrong PET spacing, so applying either would silently change what the points mean.
     - ``thresholds`` ``{ct, pet}`` (each on 0–255 or ``"auto"``; the whole field may also be
       ``"auto"``), ``fill_holes``: binarisation of the MI methods.
-    - ``landmarks``: at least 4 point pairs; for ``landmark_transform: "affine"`` (default) neither
+    - ``landmarks``: 4 to :data:`MAX_POINTS` point pairs; for ``landmark_transform: "affine"`` (default) neither
       set may be coplanar, for ``"rigid"`` neither may be collinear.
-    - ``validation_points``: at least 1 pair, for the error report (thesis eqs. 2.4–2.7).
+    - ``validation_points``: 1 to :data:`MAX_POINTS` pairs, for the error report (thesis eqs. 2.4–2.7).
     - ``fusion``: alpha-blending weights in [0, 1].
     """
 
-    method: Literal["mi-3d", "mi-slice", "landmarks"] = "mi-3d"
+    method: Literal["mi-3d", "mi-slice", "landmarks"] = Field(default="mi-3d", description="registration method")
     # --- landmark method (declared before the fields whose validators read it) ---
-    landmark_transform: Literal["affine", "rigid"] = "affine"
+    landmark_transform: Literal["affine", "rigid"] = Field(
+        default="affine", description="model fitted to the landmarks"
+    )
 
-    scale: tuple[Factor, Factor, Factor] | None = None
-    thresholds: Thresholds = Thresholds()
-    fill_holes: bool = True
-    fov_offset_mm: Point | None = None
-    landmarks: PointPairs | None = Field(default=None, validate_default=True)
-    validation_points: PointPairs | None = None
-    fusion: FusionParams = FusionParams()
+    scale: tuple[Factor, Factor, Factor] | None = Field(
+        default=None,
+        description=f"factors multiplying the PET header spacing to give the true one, each in [{MIN_SCALE}, {MAX_SCALE}]",
+    )
+    thresholds: Thresholds = Field(default=Thresholds(), description="binarisation thresholds of the MI methods")
+    fill_holes: bool = Field(default=True, description="fill the masks' holes (MI methods)")
+    fov_offset_mm: Point | None = Field(
+        default=None,
+        description=f"known bed/FOV offset [dx, dy, dz], mm: CT point p sits near PET point p + offset "
+        f"(|each| <= {MAX_COORDINATE_MM:g})",
+    )
+    landmarks: PointPairs | None = Field(
+        default=None, validate_default=True, description=f"point pairs of method 'landmarks' (4 to {MAX_POINTS})"
+    )
+    validation_points: PointPairs | None = Field(
+        default=None, description=f"point pairs for the error report (1 to {MAX_POINTS})"
+    )
+    fusion: FusionParams = Field(default=FusionParams(), description="alpha-blending weights of the fusion images")
 
     # --- mutual-information methods (mi-3d, mi-slice): their fields go here ---
     #: Linear model of the MI registration (``mi-slice`` is always 2D rigid).
-    transform: Literal["rigid", "similarity", "affine"] = "rigid"
+    transform: Literal["rigid", "similarity", "affine"] = Field(default="rigid", description="linear model (mi-3d)")
     #: Similarity metric on the binarised volumes: Mattes MI, normalised correlation, mean squares.
-    metric: Literal["mi", "ncc", "msd"] = "mi"
+    metric: Literal["mi", "ncc", "msd"] = Field(default="mi", description="similarity metric on the masks")
     #: ``"intensity"`` (default for ``mi-3d``): a last rigid MI pass on the working-grid original
     #: intensities, after the thesis' pass on the masks; ``"none"``: masks only, as in the thesis.
     #: Default on because it is what beats elastix's default rigid registration on accuracy
     #: (benchmarks/pet_ct.py: full size mean TRE 0.044 vs 0.124 mm masks-only, +0.7 s).
-    refine: Literal["intensity", "none"] = "intensity"
+    refine: Literal["intensity", "none"] = Field(
+        default="intensity", description="last rigid pass on the intensities (mi-3d), or masks only"
+    )
     #: A final B-spline step; the 4×4 is then the linear part and the field is an artifact.
-    nonrigid: bool = False
+    nonrigid: bool = Field(default=False, description="a final B-spline step (mi-3d)")
 
     @model_validator(mode="after")
     def _slice_is_rigid_2d(self) -> PetCtParams:

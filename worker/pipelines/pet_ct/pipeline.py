@@ -1,13 +1,12 @@
 """The ``pet-ct`` pipeline: register PET (moving) to CT (fixed), then resample, fuse and report.
 
 Stages, in order (``progress.stage``): ``register`` (method-specific), ``resample``, ``fuse``,
-``report``. A method only supplies a :class:`Registration` — the fixed→moving 4×4 matrix, its
+``report``. A method only supplies a :class:`~.registration.Registration` — the fixed→moving 4×4 matrix, its
 type, its own report and artifacts — and everything after it is shared:
 
 - ``"landmarks"``: the closed-form point-pair fit of :mod:`worker.pipelines.pet_ct.landmarks`;
-- ``"mi-3d"`` / ``"mi-slice"``: ``worker.pipelines.pet_ct.mutual_information.register(fixed=,
-  moving=, params=, progress=, workdir=)`` (``fixed``/``moving`` are the :class:`PipelineInput`
-  objects), imported only when asked for.
+- ``"mi-3d"`` / ``"mi-slice"``: :func:`worker.pipelines.pet_ct.mutual_information.register`
+  (mutual information on the binarised volumes, then on the intensities).
 
 Artifacts (names are part of the README): ``transform.json``, ``transform.tfm``,
 ``pet_on_ct.nii``, ``fusion_axial.png``, ``fusion_coronal.png``, ``fusion_sagittal.png``,
@@ -22,50 +21,35 @@ threshold); the montage shows :data:`MONTAGE_SLICES` axial slices spread over th
 
 from __future__ import annotations
 
-import importlib
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import SimpleITK as sitk
+from PIL import Image
 
-from worker.imaging import fusion
+from worker.imaging import dicom_out, fusion
 from worker.imaging.transforms import write_itk_transform
 from worker.pipelines.base import Artifact, PipelineInput, PipelineResult, Progress
 from worker.pipelines.errors import PipelineError
+from worker.pipelines.pet_ct import mutual_information
 from worker.pipelines.pet_ct.landmarks import fit_affine, fit_rigid, registration_errors
 from worker.pipelines.pet_ct.metrics import point_errors
 from worker.pipelines.pet_ct.params import FusionParams, PetCtParams
+from worker.pipelines.pet_ct.registration import Registration
 from worker.pipelines.pet_ct.resample import resample_onto
 
-_MUTUAL_INFORMATION = "worker.pipelines.pet_ct.mutual_information"
 #: Overall job fraction at the start of each stage.
 STAGES = {"register": 0.0, "resample": 0.7, "fuse": 0.8, "dicom": 0.9, "report": 0.95}
 MONTAGE_SLICES = 12
 MONTAGE_COLUMNS = 4
 CHECKERBOARD_TILES = 8
-#: Fraction of the CT foreground left out at each end of its extent (see ``_object_centre``).
 #: Voxels the foreground centre is estimated from at most (the CT is block-averaged beyond that).
 _CENTRE_VOXELS = 1 << 22
+#: Fraction of the CT foreground left out at each end of its extent (see ``_object_centre``).
 _EXTENT_TRIM = 0.005
-
-
-@dataclass(frozen=True)
-class Registration:
-    """What a registration method hands back.
-
-    ``matrix``: 4×4 mapping fixed (CT) LPS mm to moving (PET) LPS mm; ``transform_type``:
-    ``"rigid"``, ``"affine"``, …; ``report``: the method's JSON-serialisable report (it should
-    hold ``metric`` ``{name, value}`` and ``iterations``); ``artifacts``: files it wrote in ``workdir``.
-    """
-
-    matrix: np.ndarray
-    transform_type: str
-    report: dict[str, Any]
-    artifacts: list[Artifact] = field(default_factory=list)
 
 
 def run(inputs: dict[str, PipelineInput], params: PetCtParams, progress: Progress, workdir: Path) -> PipelineResult:
@@ -94,20 +78,10 @@ def register(
     progress: Progress,
     workdir: Path,
 ) -> Registration:
-    """Run the registration ``params.method`` names.
-
-    Raises ``PipelineError("method-unavailable", field="params.method")`` when its module is not installed.
-    """
+    """Run the registration ``params.method`` names: the landmark fit or the MI methods."""
     if params.method == "landmarks":
         return _register_landmarks(params)
-    try:
-        module = importlib.import_module(_MUTUAL_INFORMATION)
-    except ModuleNotFoundError as error:
-        if error.name != _MUTUAL_INFORMATION:
-            raise
-        detail = f"method {params.method!r} is not available in this build"
-        raise PipelineError("method-unavailable", detail, field="params.method") from None
-    return module.register(fixed=fixed, moving=moving, params=params, progress=progress, workdir=workdir)
+    return mutual_information.register(fixed=fixed, moving=moving, params=params, progress=progress, workdir=workdir)
 
 
 def write_outputs(
@@ -169,10 +143,6 @@ def _write_dicom(
     workdir: Path,
 ) -> list[Artifact]:
     """REG, PT series zip and montage Secondary Capture (the montage PNG is already in ``workdir``)."""
-    from PIL import Image
-
-    from worker.imaging import dicom_out
-
     reg = dicom_out.write_spatial_registration(
         fixed_files=fixed_files, moving_files=moving_files, matrix=np.asarray(registration.matrix, dtype=float),
         transform_type=registration.transform_type, path=workdir / "registration.dcm",
