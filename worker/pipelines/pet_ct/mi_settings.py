@@ -37,8 +37,10 @@ class MiSettings:
       image has gradient (``None``: everywhere in the box);
     - ``refine_*``: the rigid intensity pass of ``refine: "intensity"`` (one resolution), sampled
       in the CT object and up to ``refine_margin_mm`` outside it (``None``: the whole grid);
-    - ``crop_margin_mm``: the linear ``mi-3d`` passes see only the box holding both objects plus
-      this margin (mm) — the air around it holds no information;
+    - ``crop_margin_mm``: the linear ``mi-3d`` passes see only the box holding the PET object plus
+      this margin (mm); it must exceed the residual misalignment after the pre-alignment (4 mm and
+      5° per axis on a ~30 mm object is ≈ 6.6 mm), and the CT around it (air, the table) holds
+      nothing to match;
     - ``nonrigid_*``: the B-spline step — control-point spacing (mm), iterations per resolution
       (two) and the weight of the bending-energy penalty against the metric.
     """
@@ -59,7 +61,7 @@ class MiSettings:
     refine_iterations: int = 100
     refine_samples: int = 2000
     refine_margin_mm: float | None = 1.5
-    crop_margin_mm: float = 5.0
+    crop_margin_mm: float = 7.0
     nonrigid_grid_spacing_mm: float = 8.0
     nonrigid_iterations: int = 200
     nonrigid_bending_weight: float = 50.0

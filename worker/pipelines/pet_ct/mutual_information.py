@@ -8,13 +8,15 @@ Steps, each recorded in the report with its parameters and wall time:
    PET resampled onto it with a cubic B-spline through the initial translation (:mod:`.scaling`);
 3. ``binarisation`` — min–max rescale to 0–255 and thresholds (:mod:`.binarisation`);
 4. ``hole_filling`` — 3D plus slice-wise 2D fill (:mod:`.hole_filling`), when ``fill_holes``;
-5. ``registration`` — SimpleElastix on the two masks: ``mi-3d`` a 3D transform (its linear passes
-   see only the box holding both objects plus ``crop_margin_mm``), ``mi-slice`` a 2D rigid
-   transform on the central axial slice applied to every slice (it cannot correct z). A coarse
-   mask pre-pass over the whole box (or slice) first brings the surfaces together; then the mask
-   schedule sampled near the CT surface, or ``refine: "intensity"`` (a rigid pass on the
-   working-grid intensities); optional ``nonrigid`` (a B-spline step; the 4×4 is then the linear
-   part and the deformation field is an artifact).
+5. ``registration`` — SimpleElastix on the two objects' masks: the PET object is the PET mask's
+   largest component, the CT object the CT mask's component under it (not the scanner table,
+   which can be the larger one). ``mi-3d`` finds a 3D transform (its linear passes see only the
+   box holding the PET object plus ``crop_margin_mm``), ``mi-slice`` a 2D rigid transform on the
+   central axial slice applied to every slice (it cannot correct z). A coarse mask pre-pass over
+   the whole box (or slice) first brings the surfaces together; then the mask schedule sampled
+   near the CT surface, or ``refine: "intensity"`` (a rigid pass on the working-grid
+   intensities, sampled in and near the CT object); optional ``nonrigid`` (a B-spline step; the
+   4×4 is then the linear part and the deformation field is an artifact).
 
 The returned ``matrix`` maps fixed (CT) LPS mm to moving (PET) LPS mm in the UPLOADED PET's header
 space: ``header_from_true · T(t0) · M_elastix`` — so a ``scale`` other than 1 makes it affine.
@@ -54,6 +56,7 @@ from worker.pipelines.pet_ct.sampling import (
     central_slice,
     largest_component,
     object_box,
+    overlapping_component,
     region,
     surface_distance,
 )
@@ -191,23 +194,24 @@ def register(
         ct_mask, pet_mask = fill_holes(mask=ct_mask), fill_holes(mask=pet_mask)
     step("hole_filling", 4, t, enabled=bool(params.fill_holes), mode="3d+axial-2d")
 
-    # 5. registration
+    # 5. registration: the PET object, and the CT component under it (not the table)
     t = time.perf_counter()
-    fixed_reg = sitk.Cast(ct_mask, sitk.sitkFloat32)
-    moving_reg = sitk.Cast(pet_mask, sitk.sitkFloat32)
+    pet_object = largest_component(pet_mask)
     if method == "mi-slice":
         k = fixed_w.GetSize()[2] // 2
-        masks = (central_slice(fixed_reg, k), central_slice(moving_reg, k))
-        distance = surface_distance(largest_component(central_slice(ct_mask, k)))
+        ct_object = overlapping_component(central_slice(ct_mask, k), central_slice(pet_object, k))
+        masks = (sitk.Cast(ct_object, sitk.sitkFloat32), sitk.Cast(central_slice(pet_object, k), sitk.sitkFloat32))
+        distance = surface_distance(ct_object)
         intensities = None
         method_info: dict[str, Any] = {"central_slice_index": k,
                                       "central_slice_z_mm": round(fixed_w.TransformIndexToPhysicalPoint((0, 0, k))[2], 4)}
     else:
-        ct_object = largest_component(ct_mask)
-        index, size = object_box(ct_object, largest_component(pet_mask), margin_mm=settings.crop_margin_mm)
+        # the box is the PET object's plus the margin: the CT around it (the table) holds nothing to match
+        index, size = object_box(pet_object, margin_mm=settings.crop_margin_mm)
         crop = lambda image: sitk.RegionOfInterest(image, size, index)  # noqa: E731  (same LPS mm positions)
-        masks = (crop(fixed_reg), crop(moving_reg))
-        distance = surface_distance(crop(ct_object))
+        ct_object = overlapping_component(crop(ct_mask), crop(pet_object))
+        masks = (sitk.Cast(ct_object, sitk.sitkFloat32), sitk.Cast(crop(pet_object), sitk.sitkFloat32))
+        distance = surface_distance(ct_object)
         intensities = (crop(fixed_w), crop(moving_w)) if refine == "intensity" else None
         method_info = {"box_voxels": {"index": index, "size": size}}  # working-grid (x, y, z) voxels
     runs = _linear_passes(masks=masks, intensities=intensities, distance=distance,
@@ -221,7 +225,8 @@ def register(
     if nonrigid:  # mi-3d only (params refuse it with mi-slice)
         # on the images of the last linear pass, with a bending-energy penalty: binary masks say
         # nothing about the interior, and an unpenalised B-spline drifts there
-        images = (fixed_w, moving_w) if refine == "intensity" else (fixed_reg, moving_reg)
+        images = ((fixed_w, moving_w) if refine == "intensity"
+                  else (sitk.Cast(ct_mask, sitk.sitkFloat32), sitk.Cast(pet_mask, sitk.sitkFloat32)))
         bmap = parameter_map(dimension=3, transform="rigid", metric="mi" if refine == "intensity" else metric,
                              settings=settings, shrink=(2, 1), iterations=(settings.nonrigid_iterations,) * 2)
         bmap.update({"Registration": "MultiMetricMultiResolutionRegistration",
@@ -268,6 +273,7 @@ def register(
                    "final_value_per_pass": finals},
         "iterations": iterations,
         "registration_seconds": round(sum(r.seconds for _, r in runs), 4),
+        "pass_seconds": {name: round(r.seconds, 4) for name, r in runs},
         "transform_parameter_file": "TransformParameters.txt is result.matrix (the linear part with nonrigid) "
                                     "for transformix, on the uploaded CT's grid with a cubic B-spline: "
                                     "transformix -in <uploaded PET> -tp TransformParameters.txt resamples the "

@@ -15,18 +15,32 @@ def largest_component(mask: sitk.Image) -> sitk.Image:
     return sitk.RelabelComponent(sitk.ConnectedComponent(mask), sortByObjectSize=True) == 1
 
 
-def object_box(*objects: sitk.Image, margin_mm: float) -> tuple[list[int], list[int]]:
-    """(index, size) of the voxel box holding every ``objects`` mask plus ``margin_mm`` on each side.
+def overlapping_component(mask: sitk.Image, reference: sitk.Image) -> sitk.Image:
+    """The connected component of ``mask`` that overlaps ``reference`` most (0/1 uint8, same grid).
 
-    All masks share one grid; the box is clipped to it. An empty union gives the whole grid.
+    The CT object is the CT component under the PET activity: the largest CT component can be
+    something else — the scanner table spans the whole field of view and may outweigh a small
+    object. Without any overlap (a pre-alignment that missed) the largest component is returned.
     """
-    union = np.zeros(sitk.GetArrayViewFromImage(objects[0]).shape, dtype=bool)
-    for mask in objects:
-        union |= sitk.GetArrayViewFromImage(mask) > 0
-    grid = objects[0].GetSize()
+    labels = sitk.ConnectedComponent(mask)
+    label_array = sitk.GetArrayViewFromImage(labels)
+    votes = np.bincount(label_array[sitk.GetArrayViewFromImage(reference) > 0], minlength=2)
+    votes[0] = 0
+    if votes.max() == 0:
+        return largest_component(mask)
+    return labels == int(np.argmax(votes))
+
+
+def object_box(mask: sitk.Image, *, margin_mm: float) -> tuple[list[int], list[int]]:
+    """(index, size) of the voxel box (x, y, z) holding ``mask``'s foreground plus ``margin_mm`` on each side.
+
+    Clipped to the grid; an empty mask gives the whole grid.
+    """
+    occupied_any = sitk.GetArrayViewFromImage(mask) > 0
+    grid = mask.GetSize()
     index, size = [], []
-    for axis, (n, spacing) in enumerate(zip(grid, objects[0].GetSpacing(), strict=True)):  # x, y, z
-        occupied = np.flatnonzero(union.any(axis=tuple(a for a in range(3) if a != 2 - axis)))
+    for axis, (n, spacing) in enumerate(zip(grid, mask.GetSpacing(), strict=True)):  # x, y, z
+        occupied = np.flatnonzero(occupied_any.any(axis=tuple(a for a in range(3) if a != 2 - axis)))
         if occupied.size == 0:
             return [0, 0, 0], list(grid)
         pad = int(np.ceil(margin_mm / spacing))
@@ -37,7 +51,7 @@ def object_box(*objects: sitk.Image, margin_mm: float) -> tuple[list[int], list[
 
 
 def surface_distance(largest: sitk.Image) -> sitk.Image:
-    """Signed distance (mm, negative inside) to the surface of ``largest`` (:func:`largest_component`).
+    """Signed distance (mm, negative inside) to the surface of ``largest`` (one connected component).
 
     Without isolated noise voxels the band and region stay compact (elastix samples inside a mask's
     bounding box). One Maurer distance map gives both; it replaced a dilation and an erosion
