@@ -165,8 +165,8 @@ class PetCtParams(_Frozen):
     metric: Literal["mi", "ncc", "msd"] = Field(default="mi", description="similarity metric on the masks")
     #: ``"intensity"`` (default for ``mi-3d``): a last rigid MI pass on the working-grid original
     #: intensities, after the thesis' pass on the masks; ``"none"``: masks only, as in the thesis.
-    #: Default on because it is what beats elastix's default rigid registration on accuracy
-    #: (benchmarks/pet_ct.py: full size mean TRE 0.044 vs 0.124 mm masks-only, +0.7 s).
+    #: Default on: the masks alone cannot match elastix's default rigid registration on accuracy
+    #: (benchmarks/README.md, pet-ct method settings).
     refine: Literal["intensity", "none"] = Field(
         default="intensity", description="last rigid pass on the intensities (mi-3d), or masks only"
     )
