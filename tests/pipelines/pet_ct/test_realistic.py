@@ -15,7 +15,6 @@ from worker.pipelines.pet_ct.params import PetCtParams
 from worker.pipelines.pet_ct.sampling import object_box, overlapping_component
 
 SMALL = REALISTIC_SIZES["small"]
-CT_VOXEL = np.asarray(SMALL["ct_spacing"])
 
 
 def _register(case, tmp_path: Path, **params):
@@ -67,7 +66,7 @@ def test_mi_3d_with_a_table_larger_than_the_object(tmp_path: Path) -> None:
     # table, which used to become the "CT object" (box, sampling region and masks around it)
     case = realistic_phantom(**SMALL, rng=np.random.default_rng(11), table_thickness_mm=14.0, table_gap_mm=1.0)
     result = _register(case, tmp_path)
-    assert _errors(case, result.matrix).max() <= 2 * CT_VOXEL.min()
+    assert _errors(case, result.matrix).max() <= 0.3  # mm; measured 0.15 (CT voxel 0.52 mm)
     box = result.report["steps"][-1]["params"]["box_voxels"]
     assert box["size"][0] < case.ct.GetSize()[0]  # the table spans the field of view in x; the box does not
 
@@ -77,4 +76,4 @@ def test_mi_3d_on_a_count_limited_pet(tmp_path: Path, seed: int) -> None:
     # Poisson PET (15–40 counts), 1.35 mm slices, table, flipped storage and 60–160 mm bed offset drawn per seed
     case = realistic_phantom(**SMALL, rng=np.random.default_rng(seed))
     result = _register(case, tmp_path)
-    assert _errors(case, result.matrix).max() <= 2 * CT_VOXEL.min()
+    assert _errors(case, result.matrix).max() <= 0.25  # mm; measured 0.056 and 0.071 (CT voxel 0.52 mm)
