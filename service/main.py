@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import logging
 from contextlib import asynccontextmanager
+from functools import partial
 
 import anyio.to_thread
 from fastapi import FastAPI
 
-from service.api.routes import health, images, jobs
+from service.api.job_results import VolumeCache
+from service.api.middleware import BodyLimit, SecurityHeaders
+from service.api.routes import health, images, jobs, navigation, slices, ui
 from service.auth import KeyRing
+from service.broker import declare_queue, make_celery, send_callback, send_run
 from service.config import Settings
 from service.problems import install_handlers
 from service.reaper import Reaper
@@ -28,9 +32,6 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        from worker.celery_app import declare_queue, make_celery
-        from worker.tasks import enqueue
-
         settings.ensure_dirs()
         celery = make_celery(settings)
         declare_queue(celery)  # before migrating: workers start once the schema is there
@@ -43,11 +44,9 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
         app.state.sessionmaker = make_sessionmaker(engine)
         app.state.store = ArtifactStore(settings.data_dir)
         app.state.celery = celery
-        app.state.enqueue = lambda job_id: enqueue(celery, job_id)
-        notify = lambda job_id: celery.send_task(  # noqa: E731
-            "registrar.deliver_callback", kwargs={"job_id": job_id}, queue="registrar"
-        )
-        reaper = Reaper(app.state.sessionmaker, settings, app.state.enqueue, notify) if run_reaper else None
+        app.state.enqueue = partial(send_run, celery)
+        notify = partial(send_callback, celery)
+        reaper = Reaper(app.state.sessionmaker, settings, app.state.enqueue, notify, app.state.store) if run_reaper else None
         if reaper:
             reaper.start()
         try:
@@ -57,11 +56,19 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
                 reaper.stopped.set()
             engine.dispose()
 
-    app = FastAPI(title="Registrar", version="1.0.0", description=DESCRIPTION, lifespan=lifespan)
+    # Swagger UI and ReDoc load their scripts from a CDN: offered in development mode only.
+    docs = {} if settings.dev else {"docs_url": None, "redoc_url": None}
+    app = FastAPI(title="Registrar", version="1.0.0", description=DESCRIPTION, lifespan=lifespan, **docs)
     app.state.settings = settings
-    app.state.keyring = KeyRing(settings.tenant_keys)
+    app.state.keyring = KeyRing(settings.key_digests)
+    app.state.volumes = VolumeCache()  # loaded volumes of the viewer endpoints, per job
     install_handlers(app)
+    app.add_middleware(BodyLimit, max_bytes=settings.max_json_bytes)
+    app.add_middleware(SecurityHeaders)
     app.include_router(images.router)
     app.include_router(jobs.router)
     app.include_router(health.router)
+    app.include_router(slices.router)
+    app.include_router(navigation.router)
+    app.include_router(ui.router)
     return app

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from datetime import datetime, timezone
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_serializer
+from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator, model_validator
+
+from worker.pipelines.dsa_mra.params import DsaMraParams
+from worker.pipelines.pet_ct.params import PetCtParams
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
@@ -55,17 +58,55 @@ class ImagePublic(BaseModel):
         return rfc3339(value)
 
 
-class JobCreate(BaseModel):
+ImageId = Annotated[str, Field(min_length=1, max_length=64, description="an image id from POST /v1/images")]
+#: DSA views one job may register at once.
+MAX_VIEWS = 8
+#: Parameters given once per DSA view, in the order of ``inputs.dsa``.
+PER_VIEW_PARAMS = ("geometry", "initial_transform", "dsa_seed")
+
+
+class _JobCreateBase(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    pipeline: Literal["pet-ct", "dsa-mra"]
-    inputs: dict[str, str | list[str]] = Field(
-        description="pet-ct: {fixed: CT image id, moving: PET image id}; dsa-mra: {mra: id, dsa: [id, …]}"
-    )
-    params: dict[str, Any] = Field(default_factory=dict, description="pipeline parameters (see the contract)")
     callback_url: str | None = Field(
-        default=None, description="POSTed the job record, HMAC-signed, on each final status (host must be allowed)"
+        default=None,
+        max_length=2048,
+        description="POSTed the job record, HMAC-signed, on each final status (host must be allowed)",
     )
+
+
+class PetCtInputs(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    fixed: ImageId = Field(description="the CT volume")
+    moving: ImageId = Field(description="the PET volume")
+
+
+class DsaMraInputs(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    mra: ImageId = Field(description="the MR angiography volume")
+    dsa: list[ImageId] = Field(min_length=1, max_length=MAX_VIEWS, description="the DSA projections, one per view")
+
+
+class PetCtJobCreate(_JobCreateBase):
+    """A ``pet-ct`` job: register the PET (``moving``) onto the CT (``fixed``)."""
+
+    pipeline: Literal["pet-ct"]
+    inputs: PetCtInputs
+    params: PetCtParams = Field(default_factory=PetCtParams)
+
+
+class DsaMraJobCreate(_JobCreateBase):
+    """A ``dsa-mra`` job: register the MRA to each DSA view's C-arm frame."""
+
+    pipeline: Literal["dsa-mra"]
+    inputs: DsaMraInputs
+    params: DsaMraParams = Field(default_factory=DsaMraParams)
+
+
+#: ``POST /v1/jobs``: one model per pipeline, told apart by ``pipeline``; ``params`` fully typed.
+JobCreate = Annotated[PetCtJobCreate | DsaMraJobCreate, Field(discriminator="pipeline")]
 
 
 class JobProgress(BaseModel):
@@ -74,6 +115,8 @@ class JobProgress(BaseModel):
 
 
 class DeliveryPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
     status: str
     attempt: int
     response_status: int | None
@@ -87,6 +130,13 @@ class DeliveryPublic(BaseModel):
 
 
 class JobPublic(BaseModel):
+    """The public job record, read straight from the job row (``JobPublic.model_validate(row, from_attributes=True)``).
+
+    ``result`` is shown only once the job succeeded and ``error`` only when it failed.
+    """
+
+    model_config = ConfigDict(from_attributes=True)
+
     id: str
     pipeline: str
     status: JobStatus
@@ -105,6 +155,14 @@ class JobPublic(BaseModel):
     @field_serializer("created_at", "started_at", "finished_at")
     def _ts(self, value: datetime | None) -> str | None:
         return rfc3339(value)
+
+    @model_validator(mode="after")
+    def _final_fields(self) -> JobPublic:
+        if self.status != "succeeded":
+            self.result = None
+        if self.status != "failed":
+            self.error = None
+        return self
 
 
 class JobsPublic(BaseModel):
@@ -138,25 +196,77 @@ class RunJob(BaseModel):
     job_id: str
 
 
-def job_public(job: Any, deliveries: Any = ()) -> JobPublic:
-    """The public record of a job row (and its callback deliveries)."""
-    return JobPublic(
-        id=job.id,
-        pipeline=job.pipeline,
-        status=job.status,
-        progress=JobProgress(stage=job.progress_stage, fraction=job.progress_fraction),
-        inputs=job.inputs,
-        params=job.params,
-        attempts=job.attempts,
-        created_at=job.created_at,
-        started_at=job.started_at,
-        finished_at=job.finished_at,
-        result=job.result if job.status == "succeeded" else None,
-        error=job.error if job.status == "failed" else None,
-        callback_url=job.callback_url,
-        deliveries=[
-            DeliveryPublic(status=d.status, attempt=d.attempt, response_status=d.response_status, error=d.error,
-                           delivered=d.delivered, sent_at=d.sent_at)
-            for d in deliveries
-        ],
+# -- viewer: slices and navigation ----------------------------------------------------------------
+
+
+class SlicePlane(BaseModel):
+    count: int = Field(description="slices in this plane: the CT size along the plane's normal index axis")
+    centre: int = Field(description="slice index through the fusion centre (what fusion_<plane>.png shows)")
+    url: str = Field(description="URL template of one slice; replace {index}")
+
+
+class SlicesPublic(BaseModel):
+    """What ``/v1/jobs/{id}/slices/{plane}/{index}`` can show for this pet-ct job."""
+
+    planes: dict[str, SlicePlane]
+    layers: list[str]
+    alpha_ct: float
+    alpha_pet: float
+
+
+Pixel = Annotated[list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=2, max_length=2)]
+
+
+class NavigateCreate(BaseModel):
+    """A pixel ``[u, v]`` (column, row; 0-based, centres at integers) of DSA view ``view``, optionally its match in ``match_view``.
+
+    ``match_px`` is one pixel ``[u, v]`` (``[[u, v]]`` is accepted too); ``match_view`` may be left out
+    when the job has exactly two views.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    view: int = Field(ge=0)
+    point_px: Pixel
+    match_px: Pixel | Annotated[list[Pixel], Field(min_length=1, max_length=1)] | None = None
+    match_view: int | None = Field(default=None, ge=0)
+
+    @field_validator("match_px")
+    @classmethod
+    def _one_pixel(cls, value: list | None) -> list[float] | None:
+        return value[0] if value and isinstance(value[0], list) else value
+
+
+class EpipolarLine(BaseModel):
+    """Line ``a·u + b·v + c = 0`` in view ``view``'s pixels, ``a² + b² = 1`` (so ``|a·u + b·v + c|`` is a distance in pixels)."""
+
+    view: int
+    a: float
+    b: float
+    c: float
+
+
+class ViewPixel(BaseModel):
+    view: int
+    u: float
+    v: float
+
+
+class NavigatePublic(BaseModel):
+    """Where a DSA pixel leads: its epipolar line in every other view, the MRA point along its ray, the triangulated match."""
+
+    epipolar_lines: list[EpipolarLine]
+    mra_point_mm: list[float] | None = Field(
+        default=None, description="most intense MRA voxel along the pixel's ray (LPS mm); absent when the ray misses the MRA"
+    )
+    mra_point_index: list[float] | None = Field(default=None, description="that point as a continuous MRA voxel index (i, j, k)")
+    mra_point_px: list[ViewPixel] | None = Field(default=None, description="that point projected into every view")
+    mra_point_mip_px: list[float] | None = Field(
+        default=None, description="that point on the job's MIP (mip_selection.png), [u, v] pixels"
+    )
+    triangulated_mm: list[float] | None = Field(
+        default=None, description="DLT triangulation of point_px and match_px (LPS mm)"
+    )
+    residual_px: list[float] | None = Field(
+        default=None, description="re-projection error of triangulated_mm in view and match_view (pixels)"
     )

@@ -10,14 +10,14 @@ from __future__ import annotations
 import hashlib
 import hmac
 import time
-from urllib.parse import urlsplit
 
 import httpx
 
-from service.schemas import job_public
+from service import callback_urls
+from service.schemas import JobPublic
 from service.store import jobs as job_rows
 from service.store.db import session_scope
-from service.store.models import Delivery, Job
+from service.store.models import Delivery
 from worker.context import WorkerContext
 
 
@@ -26,28 +26,23 @@ def sign(secret: str, timestamp: int, body: bytes) -> str:
     return f"sha256={mac.hexdigest()}"
 
 
-def _host_allowed(url: str, allowed: frozenset[str]) -> bool:
-    parts = urlsplit(url)
-    host = (parts.hostname or "").lower()
-    return parts.scheme in ("http", "https") and (host in allowed or f"{host}:{parts.port}" in allowed)
-
-
 def deliver(ctx: WorkerContext, job_id: str, *, attempt: int) -> str:
     """One delivery attempt: ``"done"``, ``"retry"`` (transient failure) or ``"skip"`` (nothing to send)."""
     with session_scope(ctx.sessionmaker) as session:
-        job = session.get(Job, job_id)
+        job = job_rows.by_id(session, job_id)
         if job is None or not job.callback_url or job.status not in job_rows.FINAL:
             return "skip"
         history = job_rows.deliveries(session, job_id)
         if any(d.delivered and d.status == job.status for d in history):
             return "skip"
-        body = job_public(job, history).model_dump_json().encode()
+        body = JobPublic.model_validate(job).model_dump_json().encode()
         url, status, tenant = job.callback_url, job.status, job.tenant
     record = Delivery(job_id=job_id, status=status, attempt=attempt)
     outcome = "retry"
     start = time.perf_counter()
-    if not _host_allowed(url, ctx.settings.allowed_callback_hosts):
-        record.error = "callback host is no longer allowed"
+    refused = callback_urls.refusal(url, ctx.settings.allowed_callback_hosts)
+    if refused is not None:
+        record.error = f"not sent: {refused}"
         outcome = "skip"
     else:
         timestamp = int(time.time())
@@ -69,6 +64,9 @@ def deliver(ctx: WorkerContext, job_id: str, *, attempt: int) -> str:
                 record.error = f"HTTP {response.status_code}"
         except httpx.HTTPError as exc:
             record.error = f"{type(exc).__name__}: {exc}"[:500]
+        except Exception as exc:  # noqa: BLE001 - whatever happens, the attempt is recorded and not retried
+            record.error = f"{type(exc).__name__}: {exc}"[:500]
+            outcome = "skip"
     record.seconds = time.perf_counter() - start
     with session_scope(ctx.sessionmaker) as session:
         job_rows.record_delivery(session, record)

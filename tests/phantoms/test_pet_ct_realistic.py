@@ -142,3 +142,32 @@ def test_pet_background_holds_the_requested_expected_counts() -> None:
     assert outside * d["background_counts"] / d["background_kbq_ml"] == pytest.approx(
         d["background_counts"] * d["randoms_fraction"], rel=0.5
     )
+
+
+@pytest.mark.slow  # about a minute: the 1 mm head and a 12 M-voxel activity grid
+def test_real_anatomy_pair_puts_the_pet_activity_where_the_true_map_sends_the_ct_anatomy() -> None:
+    pytest.importorskip("nilearn", reason="the real-anatomy pair needs the bench extra (nilearn's MNI152 template)")
+    from tests.phantoms.pet_ct_anatomy import anatomy_case, weighted_moments
+
+    case = anatomy_case(rng=np.random.default_rng(0))
+    d = case.drawn
+    assert case.ct.GetDirection() == FLIPPED_DIRECTION  # as the template is stored
+    assert 60.0 <= case.fov_offset_mm[2] <= 160.0
+    ct = sitk.GetArrayViewFromImage(case.ct)
+    assert ct.min() == -1024 and ct.max() > 600  # air clipped as stored, the synthetic skull
+    # the activity's centroid and covariance survive PSF, voxel box, Poisson noise and the filter: in PET
+    # space (the floor removed) the centroid is the true map of the CT-grid activity's, and the covariance
+    # R Σ Rᵀ plus the blur kernels' (diagonal, a few mm²) — off-diagonal it tells the rotation apart
+    pet = case.pet - d["randoms_fraction"] * d["background_kbq_ml"]
+    centroid, covariance = weighted_moments(pet)
+    stats = sitk.LabelIntensityStatisticsImageFilter()
+    stats.Execute(pet > -1e9, pet)
+    np.testing.assert_allclose(centroid, stats.GetCenterOfGravity(1), atol=1e-6)  # the helper agrees with ITK
+    mapped = case.matrix_true @ np.r_[np.asarray(d["activity_centroid_mm"]), 1.0]
+    np.testing.assert_allclose(centroid, mapped[:3], atol=0.25)  # measured 0.02 mm
+    r, sigma_ct = case.matrix_true[:3, :3], np.asarray(d["activity_covariance_mm2"])
+    excess = covariance - r @ sigma_ct @ r.T
+    off = ~np.eye(3, dtype=bool)
+    assert np.abs(excess[off]).max() <= 2.0  # measured 0.6 mm²
+    assert np.all((np.diag(excess) >= 0.0) & (np.diag(excess) <= 10.0))  # PSF, filter, box: 3–6 mm²
+    assert np.abs((covariance - sigma_ct)[off]).max() > 10.0  # without the rotation it would not match
