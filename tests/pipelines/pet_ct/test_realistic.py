@@ -1,4 +1,4 @@
-"""mi-3d / mi-slice on count-limited realistic phantoms, and the failure modes found on them."""
+"""mi-3d on count-limited realistic phantoms, and the failure modes found on realistic data."""
 
 from __future__ import annotations
 
@@ -10,9 +10,12 @@ import SimpleITK as sitk
 
 from tests.phantoms.pet_ct import as_input
 from tests.phantoms.pet_ct_realistic import REALISTIC_SIZES, realistic_phantom
+from worker.imaging.elastix import run_elastix
+from worker.pipelines.errors import PipelineError
+from worker.pipelines.pet_ct.mi_settings import MiSettings, parameter_map
 from worker.pipelines.pet_ct.mutual_information import register
 from worker.pipelines.pet_ct.params import PetCtParams
-from worker.pipelines.pet_ct.sampling import object_box, overlapping_component
+from worker.pipelines.pet_ct.sampling import object_box, overlapping_component, sampler_for
 
 SMALL = REALISTIC_SIZES["small"]
 
@@ -77,3 +80,29 @@ def test_mi_3d_on_a_count_limited_pet(tmp_path: Path, seed: int) -> None:
     case = realistic_phantom(**SMALL, rng=np.random.default_rng(seed))
     result = _register(case, tmp_path)
     assert _errors(case, result.matrix).max() <= 0.25  # mm; measured 0.056 and 0.071 (CT voxel 0.52 mm)
+
+
+def _disc_band(radius_px: int, size_px: int) -> tuple[sitk.Image, sitk.Image]:
+    """A filled disc (float, 1 mm pixels) and the 1.5 mm band around its edge (0/1 uint8)."""
+    yy, xx = np.mgrid[:size_px, :size_px] - (size_px - 1) / 2
+    r = np.hypot(xx, yy)
+    disc = sitk.GetImageFromArray((r <= radius_px).astype(np.float32))
+    band = sitk.GetImageFromArray((np.abs(r - radius_px) <= 1.5).astype(np.uint8))
+    return disc, band
+
+
+def test_a_thin_band_around_a_large_object_samples_among_its_voxels(tmp_path: Path) -> None:
+    # the band around a head-sized surface fills ~2 % of its box: elastix's RandomCoordinate sampler
+    # stopped with "Could not find enough image samples" (mi-slice on the real-anatomy pair)
+    disc, thin = _disc_band(radius_px=180, size_px=400)
+    assert sampler_for(thin) == "RandomSparseMask"
+    assert sampler_for(_disc_band(radius_px=12, size_px=40)[1]) == "RandomCoordinate"
+    assert sampler_for(None) == "RandomCoordinate"
+    pmap = parameter_map(
+        dimension=2, transform="rigid", metric="mi", settings=MiSettings(), shrink=(1,), iterations=(5,), samples=5000
+    )
+    with pytest.raises(PipelineError, match="enough image samples"):
+        run_elastix(fixed=disc, moving=disc, parameter_maps=[pmap], output_dir=tmp_path / "coordinate", fixed_mask=thin)
+    pmap["ImageSampler"] = sampler_for(thin)
+    run = run_elastix(fixed=disc, moving=disc, parameter_maps=[pmap], output_dir=tmp_path / "sparse", fixed_mask=thin)
+    assert len(run.metric_values[0][0]) == 5

@@ -58,6 +58,7 @@ from worker.pipelines.pet_ct.sampling import (
     object_box,
     overlapping_component,
     region,
+    sampler_for,
     surface_distance,
 )
 from worker.pipelines.pet_ct.scaling import apply_scale, header_from_true, resample_into, working_grid
@@ -107,8 +108,10 @@ def _linear_passes(
     def mask_pass(name: str, band_mm: float | None, initial: Path | None, **schedule: Any) -> ElastixRun:
         pmap = parameter_map(dimension=dimension, transform=transform, metric=metric, settings=settings,
                              **schedule)
+        sampled = band(distance, band_mm)
+        pmap["ImageSampler"] = sampler_for(sampled)
         return run_elastix(fixed=masks[0], moving=masks[1], parameter_maps=[pmap], output_dir=output_dir / name,
-                           initial_transform=initial, fixed_mask=band(distance, band_mm))
+                           initial_transform=initial, fixed_mask=sampled)
 
     iterations = settings.prepass_iterations if dimension == 3 else settings.slice_prepass_iterations
     prepass = mask_pass("prepass", settings.prepass_band_mm, None, shrink=settings.prepass_shrink,
@@ -118,9 +121,10 @@ def _linear_passes(
         return [("prepass", prepass), ("masks", mask_pass("masks", settings.boundary_band_mm, start))]
     rmap = parameter_map(dimension=dimension, transform="rigid", metric="mi", settings=settings, shrink=(1,),
                          iterations=(settings.refine_iterations,), samples=settings.refine_samples)
+    sampled = region(distance, settings.refine_margin_mm)
+    rmap["ImageSampler"] = sampler_for(sampled)
     refine = run_elastix(fixed=intensities[0], moving=intensities[1], parameter_maps=[rmap],
-                         output_dir=output_dir / "refine", initial_transform=start,
-                         fixed_mask=region(distance, settings.refine_margin_mm))
+                         output_dir=output_dir / "refine", initial_transform=start, fixed_mask=sampled)
     return [("prepass", prepass), ("refine", refine)]
 
 

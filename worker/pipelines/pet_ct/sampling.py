@@ -31,6 +31,31 @@ def overlapping_component(mask: sitk.Image, reference: sitk.Image) -> sitk.Image
     return labels == int(np.argmax(votes))
 
 
+#: Least fraction of its bounding box a sampling mask must fill for elastix's RandomCoordinate
+#: sampler, which draws points in that box and gives up ("Could not find enough image samples")
+#: after about ten draws per sample; the band around a head-sized surface fills ~4 %.
+MIN_BOX_FILL = 0.2
+
+
+def sampler_for(mask: sitk.Image | None) -> str:
+    """elastix sampler for a pass sampled in ``mask`` (None: everywhere).
+
+    ``RandomCoordinate`` (off-grid points, no grid-alignment artifacts) unless the mask fills less
+    than :data:`MIN_BOX_FILL` of its bounding box; then ``RandomSparseMask`` (random mask voxels).
+    """
+    if mask is None:
+        return "RandomCoordinate"
+    inside = sitk.GetArrayViewFromImage(mask) > 0
+    if not inside.any():
+        return "RandomCoordinate"  # elastix reports the empty mask
+    extent = [
+        np.flatnonzero(inside.any(axis=tuple(a for a in range(inside.ndim) if a != axis)))
+        for axis in range(inside.ndim)
+    ]
+    box = np.prod([e[-1] - e[0] + 1 for e in extent], dtype=np.float64)
+    return "RandomCoordinate" if inside.sum() / box >= MIN_BOX_FILL else "RandomSparseMask"
+
+
 def object_box(mask: sitk.Image, *, margin_mm: float) -> tuple[list[int], list[int]]:
     """(index, size) of the voxel box (x, y, z) holding ``mask``'s foreground plus ``margin_mm`` on each side.
 
