@@ -58,7 +58,7 @@ class MiSettings:
     interpolation_order: int = 1
     boundary_band_mm: float | None = 1.5
     exact_gradient_samples: int = 10000
-    refine_iterations: int = 300
+    refine_iterations: int = 450
     refine_samples: int = 1000
     refine_margin_mm: float | None = 1.5
     crop_margin_mm: float = 7.0
