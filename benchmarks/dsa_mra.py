@@ -23,10 +23,10 @@ rotation, markers with 0.3 px error). Per set:
   its registered position).
 - Two views (``pipeline.run``, ``--two-view-cases`` cases): started at the true poses, with each
   view's start off by its own level-1 perturbation and (realistic set) from the positioner
-  readouts alone. Per job: RPD RMS (both views), the 3D
-  marker error (mean distance of the markers triangulated from the given pixels with the
-  registered projection matrices to their true MRA positions), and the pose error (mean distance
-  of the true markers mapped by the registered and by the true transforms, over both views).
+  readouts alone. Per job: RPD RMS (both views), the marker TRE (mean distance of the true
+  markers mapped by the registered and by the true transforms, over both views) and the
+  triangulation error (mean distance of the markers triangulated from the given pixels with the
+  registered projection matrices to their true MRA positions).
 - Service: jobs through the real service (``tests.integration.stack.Stack``, API + one Celery
   worker, embedded broker), ``created_at`` → ``finished_at``: the first job on an empty data
   folder (so an empty numba cache), warm one- and two-view jobs, the first job after a worker
@@ -246,7 +246,7 @@ def find_number(report, key: str) -> float | None:
 
 def whole_job(case, starts: list[np.ndarray]) -> dict:
     """``pipeline.run`` on ``len(starts)`` views with markers: wall seconds, per stage, the registered
-    transforms, RMS, 3D marker and pose errors (two views), depth error and uncertainty (view 0)."""
+    transforms, RMS, marker TRE, triangulation error (two views), depth error and uncertainty (view 0)."""
     inputs, params = job_inputs(case, starts, markers=True)
     with tempfile.TemporaryDirectory() as workdir:
         begin = time.perf_counter()
@@ -389,8 +389,8 @@ def two_views(kind: str, args) -> list[dict]:
 def fmt_job(row: dict) -> str:
     if "error" in row:
         return f"FAILED {row['error']}"
-    extra = f", 3D marker error {row['marker_3d_error_mm']:.2f} mm" if "marker_3d_error_mm" in row else ""
-    return f"RMS {row['initial_rms']:.2f} → {row['rms']:.3f} mm, pose error {row['pose_error_mm']:.2f} mm{extra}, {row['seconds']:.2f} s"
+    extra = f", triangulation error {row['marker_3d_error_mm']:.2f} mm" if "marker_3d_error_mm" in row else ""
+    return f"RMS {row['initial_rms']:.2f} → {row['rms']:.3f} mm, marker TRE {row['pose_error_mm']:.2f} mm{extra}, {row['seconds']:.2f} s"
 
 
 def main() -> None:
@@ -499,9 +499,9 @@ def report(kind: str, result: dict, plot: Path | None) -> None:
         ok = [r for r in rows if r["rms"] < SUCCESS_RMS_MM]
         print(f"two views from {label}: success {len(ok)}/{len(rows)}, RPD RMS ≤ 0.5 mm {sum(r['rms'] <= 0.5 for r in rows)}/{len(rows)}"
               + (f", RMS mean {np.mean([r['rms'] for r in ran]):.3f} max {np.max([r['rms'] for r in ran]):.3f} mm, "
-                 f"3D marker error mean {np.mean([r['marker_3d_error_mm'] for r in ran]):.2f} max "
-                 f"{np.max([r['marker_3d_error_mm'] for r in ran]):.2f} mm, pose error mean "
-                 f"{np.mean([r['pose_error_mm'] for r in ran]):.2f} mm, {np.mean([r['seconds'] for r in ran]):.2f} s/job" if ran else ""))
+                 f"marker TRE mean {np.mean([r['pose_error_mm'] for r in ran]):.2f} max "
+                 f"{np.max([r['pose_error_mm'] for r in ran]):.2f} mm, triangulation error mean "
+                 f"{np.mean([r['marker_3d_error_mm'] for r in ran]):.2f} mm, {np.mean([r['seconds'] for r in ran]):.2f} s/job" if ran else ""))
         for r in rows:
             if r["rms"] >= SUCCESS_RMS_MM or "error" in r:
                 print(f"   case {r['case']}: " + fmt_job(r))
@@ -525,7 +525,7 @@ def report(kind: str, result: dict, plot: Path | None) -> None:
 def targets(result: dict) -> list[str]:
     """The issue's targets on the realistic set, each ``met`` or ``MISSED`` with the measured value."""
     checks = []
-    for level, rows in sorted((int(k), v) for k, v in result["ours"].items()):
+    for level, rows in sorted((int(k), v) for k, v in result["ours"].items() if v):
         s = summarise(rows)
         mean = s["mean_rms_success_mm"]
         checks.append((f"one view L{level}: success ≥ 98 %, mean RMS of successes ≤ 0.5 mm",
@@ -534,13 +534,14 @@ def targets(result: dict) -> list[str]:
     rows = [r for r in result.get("two_view", []) if r["start"] == "level1_each"]
     if rows:
         worst = max(r["rms"] for r in rows)
-        tre = [r.get("marker_3d_error_mm", float("inf")) for r in rows]
-        checks.append(("two views, level-1 starts per view: every RPD RMS ≤ 0.5 mm, mean 3D marker error ≤ 1.5 mm",
-                       f"worst RMS {worst:.3f} mm, mean 3D error {np.mean(tre):.2f} mm", worst <= 0.5 and np.mean(tre) <= 1.5))
+        tre = [r.get("pose_error_mm", float("inf")) for r in rows]
+        checks.append(("two views, level-1 starts per view: every RPD RMS ≤ 0.5 mm, mean marker TRE ≤ 1.5 mm",
+                       f"worst RMS {worst:.3f} mm, mean marker TRE {np.mean(tre):.2f} mm", worst <= 0.5 and np.mean(tre) <= 1.5))
     known = [j for j in result["jobs"] if j.get("depth_uncertainty_mm") is not None]
     covered = np.mean([abs(j["depth_error_mm"]) <= j["depth_uncertainty_mm"] for j in known]) if known else None
-    checks.append(("one view: depth uncertainty covers the depth error in ≥ 90 % of jobs",
-                   "n/a" if covered is None else f"{100 * covered:.0f} %", covered is not None and covered >= 0.9))
+    if result["jobs"]:
+        checks.append(("one view: depth uncertainty covers the depth error in ≥ 90 % of jobs",
+                       "n/a" if covered is None else f"{100 * covered:.0f} %", covered is not None and covered >= 0.9))
     service = result.get("service") or {}
     for label, limit in (("one_view", 3.0), ("two_view", 5.0)):
         if service.get(label):
