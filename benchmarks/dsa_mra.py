@@ -336,11 +336,13 @@ def summarise(rows: list[dict]) -> dict:
     }
 
 
-def table1(kind: str, args) -> dict:
-    """Table 1 rows of ``args.trees`` one-view cases of set ``kind`` (ours and baseline) and two whole jobs per tree."""
+def table1(kind: str, args, result: dict, save) -> None:
+    """Table 1 rows of ``args.trees`` one-view cases of set ``kind`` (ours and baseline) and two whole
+    jobs per tree, into ``result``; ``save()`` after every tree."""
     ours = {level: [] for level in args.levels}
     base = {level: [] for level in args.levels}
     points, jobs, segmentation_seconds = [], [], []
+    result.update({"ours": ours, "baseline": base, "points": points, "jobs": jobs, "segmentation_seconds": segmentation_seconds})
     for tree in range(args.trees):
         case, rng = make_case(kind, args.seed + tree, 1)
         method = Segmented(case) if args.segmentation == "pipeline" else TrueSegmentation(case)
@@ -368,7 +370,7 @@ def table1(kind: str, args) -> dict:
             + ", ".join(f"L{lv} {100 * s['success_rate']:.0f}% {s['mean_seconds']:.2f}s" for lv, s in done.items()),
             flush=True,
         )
-    return {"ours": ours, "baseline": base, "points": points, "jobs": jobs, "segmentation_seconds": segmentation_seconds}
+        save()
 
 
 def two_views(kind: str, args) -> list[dict]:
@@ -441,8 +443,7 @@ def main() -> None:
             )
             print(f"{kind} service jobs (created → finished, s): {json.dumps(result['service'])}", flush=True)
             save()
-        result.update(table1(kind, args))
-        save()
+        table1(kind, args, result, save)
         result["two_view"] = two_views(kind, args)
         save()
     for kind in kinds:
