@@ -153,3 +153,13 @@ def test_mi_pipeline_on_dicom_inputs_writes_the_dicom_outputs(tmp_path: Path) ->
         first = pydicom.dcmread(zf.open(zf.namelist()[0]))
         assert len(zf.namelist()) == case.ct.GetSize()[2]
     assert first.FrameOfReferenceUID == ct_frame
+
+
+@pytest.mark.parametrize(("registration_type", "code"), [("image", "125024"), ("fiducials", "125022")])
+def test_registration_type_code_says_how_the_transform_was_found(series: dict, tmp_path: Path,
+                                                                 registration_type: str, code: str) -> None:
+    path = write_spatial_registration(fixed_files=series["ct_files"], moving_files=series["pet_files"], matrix=np.eye(4),
+                                      transform_type="rigid", path=tmp_path / "r.dcm",
+                                      registration_type=registration_type)
+    item = next(i for i in pydicom.dcmread(path).RegistrationSequence if i.FrameOfReferenceUID == series["pet_frame"])
+    assert item.MatrixRegistrationSequence[0].RegistrationTypeCodeSequence[0].CodeValue == code

@@ -110,6 +110,7 @@ def write_outputs(
             dicom_outputs = _write_dicom(
                 fixed_files=dicom_files[0], moving_files=dicom_files[1], pet_on_ct=pet_on_ct,
                 registration=registration, workdir=workdir,
+                registration_type="fiducials" if params.method == "landmarks" else "image",
             )
     with progress.stage("report", STAGES["report"]):
         transform = {"type": registration.transform_type, "matrix": matrix.tolist()}
@@ -141,11 +142,17 @@ def _write_dicom(
     pet_on_ct: sitk.Image,
     registration: Registration,
     workdir: Path,
+    registration_type: str,
 ) -> list[Artifact]:
-    """REG, PT series zip and montage Secondary Capture (the montage PNG is already in ``workdir``)."""
+    """REG, PT series zip and montage Secondary Capture (the montage PNG is already in ``workdir``).
+
+    ``registration_type``: how the transform was found, for the REG's RegistrationTypeCodeSequence —
+    ``"fiducials"`` for landmarks, ``"image"`` for mutual information.
+    """
     reg = dicom_out.write_spatial_registration(
         fixed_files=fixed_files, moving_files=moving_files, matrix=np.asarray(registration.matrix, dtype=float),
         transform_type=registration.transform_type, path=workdir / "registration.dcm",
+        registration_type=registration_type,
     )
     series = dicom_out.write_pet_series_zip(
         pet_on_ct=pet_on_ct, fixed_files=fixed_files, moving_files=moving_files, path=workdir / "pet_on_ct_dicom.zip",
