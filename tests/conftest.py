@@ -17,6 +17,7 @@ INTEGRATION_DIRS = ("integration", "pacs", "ui")
 #: ``pytest --durations``): below the integration stacks, but not fast.
 SLOW_MODULES = frozenset({
     "test_cli.py",
+    "kernels/test_warmup.py",
     "pipelines/dsa_mra/test_pipeline.py",
     "pipelines/dsa_mra/test_registration.py",
     "pipelines/dsa_mra/test_energy.py",
