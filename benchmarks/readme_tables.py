@@ -1,10 +1,10 @@
 """Write the README's benchmark tables from the benchmarks' ``--json`` output — the one way figures get there.
 
-``python benchmarks/readme_tables.py --pet-ct run.json [--dsa-mra run.json] [--readme README.md]``
+``python benchmarks/readme_tables.py --pet-ct benchmarks/results/pet_ct.json [--readme README.md]``
 replaces the text between ``<!-- bench:NAME -->`` and ``<!-- /bench:NAME -->`` in the README with tables
-rendered from that benchmark's JSON (``pet-ct``: ``benchmarks/pet_ct.py --json``, merged runs from its
-``--report`` included; ``dsa-mra``: ``benchmarks/dsa_mra.py --json``). Nothing is typed by hand: a rerun
-of a benchmark and of this script updates the README.
+rendered from that benchmark's JSON (``pet-ct``: ``benchmarks/pet_ct.py --json``, or several runs merged
+by its ``--report … --json``). Nothing is typed by hand: a rerun of the benchmark and of this script
+updates the README. (The dsa-mra benchmark's JSON has no renderer yet: its figures are quoted in prose.)
 """
 
 from __future__ import annotations
@@ -29,12 +29,23 @@ def _table(header: list[str], rows: list[list[Any]]) -> str:
     return "\n".join(lines)
 
 
+def _ranges(values: list[int]) -> str:
+    """``[1, 2, 3, 7]`` -> ``"1–3, 7"``."""
+    runs: list[list[int]] = []
+    for value in values:
+        if runs and value == runs[-1][-1] + 1:
+            runs[-1].append(value)
+        else:
+            runs.append([value])
+    return ", ".join(f"{r[0]}–{r[-1]}" if len(r) > 1 else str(r[0]) for r in runs)
+
+
 def pet_ct(run: dict[str, Any]) -> str:
     """Targets and per-case rows of the realistic set; the clean set's summary; the real-anatomy pair."""
     parts: list[str] = []
     for size, block in run.get("realistic", {}).items():
         s, rows = block["summary"], block["rows"]
-        seeds = f"{min(r['seed'] for r in rows)}–{max(r['seed'] for r in rows)}"
+        seeds = _ranges(sorted(r["seed"] for r in rows))
         t = s["time_ratio"]
         parts.append(f"Realistic set, {size} size, {s['cases']} cases (seeds {seeds}), targets:\n")
         parts.append(_table(["target", "ours", "elastix default", "verdict"], [
@@ -50,7 +61,7 @@ def pet_ct(run: dict[str, Any]) -> str:
             ["`mi-slice` in-plane ≤ 0.3 mm", f"{s['slice_in_plane_mm']['value']:.3f} mm "
              f"(max {s['slice_in_plane_mm']['max']:.3f})", "", _mark(s["slice_in_plane_mm"]["met"])],
         ]))
-        parts.append("\nPer case (mean / max TRE over the object points, mm; registration seconds):\n")
+        parts.append("\nPer case (mean / max TRE over the object points, mm; registration time over elastix's):\n")
         parts.append(_table(["seed", "ours mean", "ours max", "baseline mean", "baseline max", "ours − baseline",
                              "time ratio", "`mi-slice` in-plane"], [
             [r["seed"], f"{r['ours'].get('mean_mm', float('nan')):.3f}", f"{r['ours'].get('max_mm', float('nan')):.3f}",
@@ -84,21 +95,16 @@ def pet_ct(run: dict[str, Any]) -> str:
     return "\n".join(parts)
 
 
-def dsa_mra(run: dict[str, Any]) -> str:
-    """The benchmark's own summary tables (``readme`` in its JSON, rendered by ``benchmarks/dsa_mra.py``)."""
-    return "\n\n".join(run["readme"]) if isinstance(run.get("readme"), list) else str(run["readme"])
-
-
-RENDERERS: dict[str, Callable[[dict[str, Any]], str]] = {"pet-ct": pet_ct, "dsa-mra": dsa_mra}
+RENDERERS: dict[str, Callable[[dict[str, Any]], str]] = {"pet-ct": pet_ct}
 
 
 def splice(readme: str, name: str, body: str) -> str:
     """``readme`` with the block between the ``bench:name`` markers replaced by ``body``."""
-    pattern = re.compile(rf"(<!-- bench:{re.escape(name)} -->\n).*?(\n<!-- /bench:{re.escape(name)} -->)", re.S)
+    pattern = re.compile(rf"(<!-- bench:{re.escape(name)} -->\n)(?:.*?\n)?(<!-- /bench:{re.escape(name)} -->)", re.S)
     if not pattern.search(readme):
         msg = f"the README has no <!-- bench:{name} --> … <!-- /bench:{name} --> block"
         raise SystemExit(msg)
-    return pattern.sub(lambda m: m.group(1) + body + m.group(2), readme)
+    return pattern.sub(lambda m: m.group(1) + body.rstrip("\n") + "\n" + m.group(2), readme)
 
 
 def main() -> None:
