@@ -103,7 +103,7 @@ def test_per_view_offsets_of_the_initial_transforms_are_recovered(case):
         )["rms_mm"]
         assert rms < 1.0
     assert len(result.view_corrections) == 2 and len(result.inter_view) == 1
-    assert result.inter_view[0]["rotation_deg"] > 1.0
+    assert result.inter_view[0]["rotation_deg"] > 1.0 and result.inter_view[0]["translation_norm_mm"] > 5.0
 
 
 def test_same_rng_same_result(case):
@@ -177,11 +177,12 @@ def test_restarts_only_when_the_final_energy_is_high(case):
 
 
 def test_two_views_recover_the_depth_one_view_leaves_free():
-    """On this phantom view 0 alone drifts ~50 mm in depth from a 10 mm start; the joint stage finds it back."""
+    """On this phantom view 0 alone drifts ~50 mm in depth from a 10 mm start; the joint stage finds
+    it back (the per-view refinement, off here, may then trade some depth for each view's fit)."""
     case = small_vessel_case(rng=np.random.default_rng(41), n_views=2)
     result = register(
         vessel=true_vessel_model(case), views=_views(case, 2), initial_transform=_perturbed(case, [0, 0, 10, 3, -3, 3]),
-        settings=AnnealingSettings(), rng=np.random.default_rng(0),
+        settings=AnnealingSettings(view_sigmas_px=()), rng=np.random.default_rng(0),
     )
     assert _rms(case, result, 2) < 1.0
     centre = np.r_[case.volume_centre_mm, 1.0]

@@ -13,9 +13,11 @@ projection), so δ_k is regularised towards the joint pose: the energy is
 ``E_σ,k(δ_k) + PRIOR_WEIGHT · Σ_i (δ_k,i / prior_i)²``
 
 with ``prior`` (``AnnealingSettings.view_prior``) the expected size of a per-view correction per
-parameter. The depth prior (tz) is the tight one: the other views fix view k's depth in the joint
-stage and the refinement must not throw that away; in-plane shifts and rotations are seen by
-view k itself and their priors are loose. HSA over ``AnnealingSettings.view_sigmas_px`` and the
+parameter. In-plane shifts and rotations are seen by view k itself; its depth (tz) only through
+the magnification, so where view k's energy is flat in depth the prior holds the depth the other
+views gave it in the joint stage, while a clear magnification mismatch (a wrong depth in the
+initial transform of view k, which the joint stage inherits) still moves it. (How the
+default was chosen: benchmarks/README.md, "dsa-mra method settings".) HSA over ``AnnealingSettings.view_sigmas_px`` and the
 BFGS polish minimise it (the polish keeps its start when it cannot lower the energy, so a
 correction is never worse than none on the regularised energy). The change of the views' mutual
 geometry it implies is reported (:func:`inter_view_corrections`).
