@@ -538,6 +538,8 @@ def targets(result: dict) -> list[str]:
         tre = [r.get("pose_error_mm", float("inf")) for r in rows]
         checks.append(("two views, level-1 starts per view: every RPD RMS ≤ 0.5 mm, mean marker TRE ≤ 1.5 mm",
                        f"worst RMS {worst:.3f} mm, mean marker TRE {np.mean(tre):.2f} mm", worst <= 0.5 and np.mean(tre) <= 1.5))
+        error = np.mean([r.get("marker_3d_error_mm", float("inf")) for r in rows])
+        checks.append(("the same with the triangulation error for the TRE", f"{error:.2f} mm", worst <= 0.5 and error <= 1.5))
     known = [j for j in result["jobs"] if j.get("depth_uncertainty_mm") is not None]
     covered = np.mean([abs(j["depth_error_mm"]) <= j["depth_uncertainty_mm"] for j in known]) if known else None
     if result["jobs"]:
