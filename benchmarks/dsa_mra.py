@@ -105,7 +105,9 @@ def numba_times() -> dict:
         env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=str(root))
         runs = []
         for _ in range(2):
-            out = subprocess.run([sys.executable, "-c", _KERNEL_WARMUP], env=env, cwd=root, capture_output=True, text=True, check=True)
+            out = subprocess.run(
+                [sys.executable, "-c", _KERNEL_WARMUP], env=env, cwd=root, capture_output=True, text=True, check=True
+            )
             runs.append([float(x) for x in out.stdout.split()])
     return {
         "first_call_cold_cache_s": runs[0][0],
@@ -131,7 +133,13 @@ def baseline_register(*, case, view, start: np.ndarray) -> tuple[np.ndarray, flo
     def cost(y: np.ndarray) -> float:
         count[0] += 1
         transform = rigid_matrix(params=y * BASELINE_SCALES, center=centre) @ start
-        _, mip = ray_cast(volume=case.mra, geometry=view.geometry, transform=transform, step_mm=BASELINE_STEP_MM, stride=BASELINE_STRIDE)
+        _, mip = ray_cast(
+            volume=case.mra,
+            geometry=view.geometry,
+            transform=transform,
+            step_mm=BASELINE_STEP_MM,
+            stride=BASELINE_STRIDE,
+        )
         return -_ncc(mip[: target.shape[0], : target.shape[1]], target)
 
     result = optimize.minimize(cost, np.zeros(6), method="Powell", options={"xtol": 1e-2, "ftol": 1e-4})
@@ -149,7 +157,9 @@ def make_case(kind: str, seed: int, n_views: int):
 def level_start(case, view: int, level: int, rng: np.random.Generator) -> np.ndarray:
     """A Table 1 start of ``view`` at ``level`` about the MRA volume centre."""
     gold = case.views[view].transform_true
-    return perturbed_start(gold_transform=gold, center_mm=case.volume_centre_mm, params=perturbation(level=level, rng=rng))
+    return perturbed_start(
+        gold_transform=gold, center_mm=case.volume_centre_mm, params=perturbation(level=level, rng=rng)
+    )
 
 
 def job_params(case, starts: list[np.ndarray], markers: bool = False) -> DsaMraParams:
@@ -157,8 +167,11 @@ def job_params(case, starts: list[np.ndarray], markers: bool = False) -> DsaMraP
     views = case.views[: len(starts)]
     given = {
         "geometry": [
-            {"source_detector_mm": v.geometry.source_detector_mm, "pixel_spacing_mm": list(v.geometry.pixel_spacing_mm),
-             "principal_point_px": list(v.geometry.principal_point_px)}
+            {
+                "source_detector_mm": v.geometry.source_detector_mm,
+                "pixel_spacing_mm": list(v.geometry.pixel_spacing_mm),
+                "principal_point_px": list(v.geometry.principal_point_px),
+            }
             for v in views
         ],
         "initial_transform": [np.asarray(s).tolist() for s in starts],
@@ -197,7 +210,11 @@ class Segmented:
         begin = time.perf_counter()
         views = [replace(self.segmentation.views[0], initial_transform=start)]
         passes, _, _ = register_selections(
-            vessel=self.segmentation.vessel, views=views, segments=self.segmentation.segments, params=self.params, progress=Progress()
+            vessel=self.segmentation.vessel,
+            views=views,
+            segments=self.segmentation.segments,
+            params=self.params,
+            progress=Progress(),
         )
         return passes[-1].transform, time.perf_counter() - begin, sum(p.n_evaluations for p in passes)
 
@@ -210,11 +227,15 @@ class TrueSegmentation:
     def __init__(self, case) -> None:
         self.vessel = true_vessel_model(case)
         self.points = len(self.vessel.points_mm)
-        self.views = [View(mask=case.views[0].vessel_mask_true, geometry=case.views[0].geometry, relative_pose=np.eye(4))]
+        self.views = [
+            View(mask=case.views[0].vessel_mask_true, geometry=case.views[0].geometry, relative_pose=np.eye(4))
+        ]
         self.rng = np.random.default_rng(0)
 
     def __call__(self, start: np.ndarray) -> tuple[np.ndarray, float, int]:
-        result = register(vessel=self.vessel, views=self.views, initial_transform=start, settings=AnnealingSettings(), rng=self.rng)
+        result = register(
+            vessel=self.vessel, views=self.views, initial_transform=start, settings=AnnealingSettings(), rng=self.rng
+        )
         return result.transform, result.seconds, result.n_evaluations
 
 
@@ -222,7 +243,9 @@ def rms_mm(case, transforms: list[np.ndarray]) -> float:
     """RMS marker re-projection distance (mm) over the first ``len(transforms)`` views, given marker pixels."""
     views = case.views[: len(transforms)]
     return marker_report(
-        markers_mm=case.markers_mm, markers_px=[v.markers_px for v in views], geometries=[v.geometry for v in views],
+        markers_mm=case.markers_mm,
+        markers_px=[v.markers_px for v in views],
+        geometries=[v.geometry for v in views],
         transforms=transforms,
     )["rms_mm"]
 
@@ -253,7 +276,11 @@ def whole_job(case, starts: list[np.ndarray]) -> dict:
         try:
             result = run(inputs, params, Progress(), Path(workdir))
         except PipelineError as error:  # a job that stops with a problem is a failed registration here
-            return {"seconds": time.perf_counter() - begin, "error": f"{type(error).__name__}: {error}", "rms": float("inf")}
+            return {
+                "seconds": time.perf_counter() - begin,
+                "error": f"{type(error).__name__}: {error}",
+                "rms": float("inf"),
+            }
         seconds = time.perf_counter() - begin
     report = result.summary["report"]
     transforms = [np.asarray(v["transform"]) for v in result.summary["views"]]
@@ -267,14 +294,26 @@ def whole_job(case, starts: list[np.ndarray]) -> dict:
         "initial_rms": rms_mm(case, starts),
         "depth_error_mm": float(ray @ ((transforms[0] - views[0].transform_true) @ centre)[:3]),
         "depth_uncertainty_mm": find_number(report, "depth_uncertainty_mm"),
-        "pose_error_mm": float(np.mean([
-            np.linalg.norm((np.c_[case.markers_mm, np.ones(len(case.markers_mm))] @ (t - v.transform_true).T)[:, :3], axis=1).mean()
-            for t, v in zip(transforms, views, strict=True)
-        ])),
+        "pose_error_mm": float(
+            np.mean(
+                [
+                    np.linalg.norm(
+                        (np.c_[case.markers_mm, np.ones(len(case.markers_mm))] @ (t - v.transform_true).T)[:, :3],
+                        axis=1,
+                    ).mean()
+                    for t, v in zip(transforms, views, strict=True)
+                ]
+            )
+        ),
     }
     if len(views) >= 2:
-        projections = [projection_matrix(geometry=v.geometry, transform=t) for v, t in zip(views, transforms, strict=True)]
-        points = [triangulate(projections=projections, pixels=np.array([v.markers_px[i] for v in views])) for i in range(len(case.markers_mm))]
+        projections = [
+            projection_matrix(geometry=v.geometry, transform=t) for v, t in zip(views, transforms, strict=True)
+        ]
+        points = [
+            triangulate(projections=projections, pixels=np.array([v.markers_px[i] for v in views]))
+            for i in range(len(case.markers_mm))
+        ]
         row["marker_3d_error_mm"] = float(np.mean(np.linalg.norm(np.array(points) - case.markers_mm, axis=1)))
     return row
 
@@ -295,9 +334,13 @@ def service_jobs(case, *, jobs: int, one_view_start: np.ndarray, two_view_starts
         try:
             with stack.client() as client:
                 ids = []
-                for name, image in [("mra", case.mra)] + [(f"dsa{k}", dsa_image(v)) for k, v in enumerate(case.views[:2])]:
+                for name, image in [("mra", case.mra)] + [
+                    (f"dsa{k}", dsa_image(v)) for k, v in enumerate(case.views[:2])
+                ]:
                     path = write_nifti(image, root / f"{name}.nii.gz")
-                    answer = client.post("/v1/images", files=[("files", (path.name, path.read_bytes(), "application/gzip"))])
+                    answer = client.post(
+                        "/v1/images", files=[("files", (path.name, path.read_bytes(), "application/gzip"))]
+                    )
                     answer.raise_for_status()
                     ids.append(answer.json()["id"])
                 for label, starts in plan:
@@ -342,7 +385,9 @@ def table1(kind: str, args, result: dict, save) -> None:
     ours = {level: [] for level in args.levels}
     base = {level: [] for level in args.levels}
     points, jobs, segmentation_seconds = [], [], []
-    result.update({"ours": ours, "baseline": base, "points": points, "jobs": jobs, "segmentation_seconds": segmentation_seconds})
+    result.update(
+        {"ours": ours, "baseline": base, "points": points, "jobs": jobs, "segmentation_seconds": segmentation_seconds}
+    )
     for tree in range(args.trees):
         case, rng = make_case(kind, args.seed + tree, 1)
         method = Segmented(case) if args.segmentation == "pipeline" else TrueSegmentation(case)
@@ -356,13 +401,25 @@ def table1(kind: str, args, result: dict, save) -> None:
                 cpu = time.process_time()
                 transform, seconds, evaluations = method(start)
                 ours[level].append(
-                    {"tree": tree, "rms": rms_mm(case, [transform]), "initial_rms": rms_mm(case, [start]), "seconds": seconds,
-                     "cpu_seconds": time.process_time() - cpu, "evaluations": evaluations}
+                    {
+                        "tree": tree,
+                        "rms": rms_mm(case, [transform]),
+                        "initial_rms": rms_mm(case, [start]),
+                        "seconds": seconds,
+                        "cpu_seconds": time.process_time() - cpu,
+                        "evaluations": evaluations,
+                    }
                 )
                 if start_index < args.baseline_starts:
                     transform, seconds, cpu, drrs = baseline_register(case=case, view=case.views[0], start=start)
                     base[level].append(
-                        {"tree": tree, "rms": rms_mm(case, [transform]), "seconds": seconds, "cpu_seconds": cpu, "evaluations": drrs}
+                        {
+                            "tree": tree,
+                            "rms": rms_mm(case, [transform]),
+                            "seconds": seconds,
+                            "cpu_seconds": cpu,
+                            "evaluations": drrs,
+                        }
                     )
         done = {lv: summarise([r for r in ours[lv] if r["tree"] == tree]) for lv in args.levels}
         print(
@@ -379,7 +436,10 @@ def two_views(kind: str, args) -> list[dict]:
     rows = []
     for index in range(args.two_view_cases):
         case, rng = make_case(kind, args.seed + TWO_VIEW_SEED_OFFSET + index, 2)
-        plan = [("truth", [v.transform_true for v in case.views]), ("level1_each", [level_start(case, k, 1, rng) for k in range(2)])]
+        plan = [
+            ("truth", [v.transform_true for v in case.views]),
+            ("level1_each", [level_start(case, k, 1, rng) for k in range(2)]),
+        ]
         if kind == "realistic":
             plan.append(("positioner", [v.start_transform for v in case.views]))
         for label, chosen in plan:
@@ -400,13 +460,19 @@ def main() -> None:
     parser.add_argument("--set", choices=[*SETS, "both"], default="both")
     parser.add_argument("--trees", type=int, default=10)
     parser.add_argument("--starts", type=int, default=20, help="starts per level per tree (ours)")
-    parser.add_argument("--baseline-starts", type=int, default=2, help="starts per level per tree (baseline, a prefix of ours)")
+    parser.add_argument(
+        "--baseline-starts", type=int, default=2, help="starts per level per tree (baseline, a prefix of ours)"
+    )
     parser.add_argument("--levels", type=int, nargs="+", default=[1, 2, 3, 4])
     parser.add_argument("--seed", type=int, default=100)
     parser.add_argument("--segmentation", choices=["pipeline", "true"], default="pipeline")
     parser.add_argument("--two-view-cases", type=int, default=8)
-    parser.add_argument("--service-jobs", type=int, default=3, help="warm jobs per kind through the real service (0: no service run)")
-    parser.add_argument("--numba", action=argparse.BooleanOptionalAction, default=True, help="time the numba kernels' compile")
+    parser.add_argument(
+        "--service-jobs", type=int, default=3, help="warm jobs per kind through the real service (0: no service run)"
+    )
+    parser.add_argument(
+        "--numba", action=argparse.BooleanOptionalAction, default=True, help="time the numba kernels' compile"
+    )
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--plot", type=Path, default=None, help="Fig. 5 plot of the last set's Table 1")
     parser.add_argument("--report", type=Path, nargs="+", default=None, help="only merge and report saved --json files")
@@ -417,16 +483,26 @@ def main() -> None:
 
     settings = AnnealingSettings()
     print("settings:", json.dumps(asdict(settings)))
-    print("segmentation:", "the job's own (pipeline.segment)" if args.segmentation == "pipeline"
-          else "phantom TRUE vessel voxels (3D) and TRUE DSA vessel shadow (2D)")
+    print(
+        "segmentation:",
+        "the job's own (pipeline.segment)"
+        if args.segmentation == "pipeline"
+        else "phantom TRUE vessel voxels (3D) and TRUE DSA vessel shadow (2D)",
+    )
     kernels = numba_times() if args.numba else {}
     if kernels:
         print(
             "numba (a small job in a fresh process): first job with empty cache (compile) "
             f"{kernels['first_call_cold_cache_s']:.2f} s, first job from cache {kernels['first_call_warm_cache_s']:.2f} s, "
-            f"second job {kernels['second_call_s']:.3f} s", flush=True,
+            f"second job {kernels['second_call_s']:.3f} s",
+            flush=True,
         )
-    saved = {"settings": asdict(settings), "numba": kernels, "args": {k: str(v) for k, v in vars(args).items()}, "sets": {}}
+    saved = {
+        "settings": asdict(settings),
+        "numba": kernels,
+        "args": {k: str(v) for k, v in vars(args).items()},
+        "sets": {},
+    }
     kinds = SETS if args.set == "both" else (args.set,)
 
     def save() -> None:
@@ -438,7 +514,9 @@ def main() -> None:
         if args.service_jobs > 0:
             case, rng = make_case(kind, args.seed, 2)
             result["service"] = service_jobs(
-                case, jobs=args.service_jobs, one_view_start=level_start(case, 0, 2, rng),
+                case,
+                jobs=args.service_jobs,
+                one_view_start=level_start(case, 0, 2, rng),
                 two_view_starts=[level_start(case, k, 1, rng) for k in range(2)],
             )
             print(f"{kind} service jobs (created → finished, s): {json.dumps(result['service'])}", flush=True)
@@ -463,62 +541,97 @@ def report(kind: str, result: dict, plot: Path | None) -> None:
     levels = sorted(ours) if result["points"] else []
     summary = {}
     if levels:
-        print(f"{len(result['points'])} trees, one view; registrations per level: ours {len(ours[levels[0]])}, baseline {len(base[levels[0]])}")
-        print("level  range        | ours: success  RMS(succ) mm  s/reg        | baseline: success  RMS(succ) mm  s/reg          | time ratio")
+        print(
+            f"{len(result['points'])} trees, one view; registrations per level: ours {len(ours[levels[0]])}, baseline {len(base[levels[0]])}"
+        )
+        print(
+            "level  range        | ours: success  RMS(succ) mm  s/reg        | baseline: success  RMS(succ) mm  s/reg          | time ratio"
+        )
         for level in levels:
             mine, theirs = summarise(ours[level]), summarise(base[level])
             ratio = theirs["mean_seconds"] / mine["mean_seconds"] if base[level] else float("nan")
             cpu_ratio = theirs["mean_cpu_seconds"] / mine["mean_cpu_seconds"] if base[level] else float("nan")
             summary[level] = {"ours": mine, "baseline": theirs}
             depth, angle = TABLE1_LEVELS[level]
-            print(f"  {level}    ±{depth:3.0f}mm ±{angle:2.0f}° | {fmt_rate(ours[level])}  | {fmt_rate(base[level])}  | {ratio:6.1f}× ({cpu_ratio:.1f}×)")
+            print(
+                f"  {level}    ±{depth:3.0f}mm ±{angle:2.0f}° | {fmt_rate(ours[level])}  | {fmt_rate(base[level])}  | {ratio:6.1f}× ({cpu_ratio:.1f}×)"
+            )
         every = [r for level in levels for r in ours[level]]
-        print(f"ours worst RMS (mm): {[round(x, 2) for x in sorted(r['rms'] for r in every)[-5:]]}; "
-              f"vessel voxels per tree {min(result['points'])}–{max(result['points'])}; "
-              f"segmentation mean {np.mean(result['segmentation_seconds']):.2f} s")
+        print(
+            f"ours worst RMS (mm): {[round(x, 2) for x in sorted(r['rms'] for r in every)[-5:]]}; "
+            f"vessel voxels per tree {min(result['points'])}–{max(result['points'])}; "
+            f"segmentation mean {np.mean(result['segmentation_seconds']):.2f} s"
+        )
     jobs = [j for j in result["jobs"] if "error" not in j]
     if result["jobs"]:
-        print(f"whole job, one view (pipeline.run, level 1 and 2 starts): {len(jobs)}/{len(result['jobs'])} ran, "
-              f"mean {np.mean([j['seconds'] for j in jobs]):.2f} s, max {np.max([j['seconds'] for j in jobs]):.2f} s, "
-              f"success {np.mean([j['rms'] < SUCCESS_RMS_MM for j in result['jobs']]) * 100:.0f} %, "
-              f"mean RMS {np.mean([j['rms'] for j in jobs]):.3f} mm; per stage "
-              + ", ".join(f"{k} {np.mean([j['stages'].get(k, 0.0) for j in jobs]):.2f}" for k in jobs[0]["stages"]))
+        print(
+            f"whole job, one view (pipeline.run, level 1 and 2 starts): {len(jobs)}/{len(result['jobs'])} ran, "
+            f"mean {np.mean([j['seconds'] for j in jobs]):.2f} s, max {np.max([j['seconds'] for j in jobs]):.2f} s, "
+            f"success {np.mean([j['rms'] < SUCCESS_RMS_MM for j in result['jobs']]) * 100:.0f} %, "
+            f"mean RMS {np.mean([j['rms'] for j in jobs]):.3f} mm; per stage "
+            + ", ".join(f"{k} {np.mean([j['stages'].get(k, 0.0) for j in jobs]):.2f}" for k in jobs[0]["stages"])
+        )
         known = [j for j in jobs if j["depth_uncertainty_mm"] is not None]
         if known:
             covered = np.mean([abs(j["depth_error_mm"]) <= j["depth_uncertainty_mm"] for j in known])
-            print(f"depth uncertainty coverage (view 0 ray): {100 * covered:.0f} % of {len(known)} jobs; "
-                  f"|depth error| mean {np.mean([abs(j['depth_error_mm']) for j in known]):.2f} mm, "
-                  f"uncertainty mean {np.mean([j['depth_uncertainty_mm'] for j in known]):.2f} mm")
+            print(
+                f"depth uncertainty coverage (view 0 ray): {100 * covered:.0f} % of {len(known)} jobs; "
+                f"|depth error| mean {np.mean([abs(j['depth_error_mm']) for j in known]):.2f} mm, "
+                f"uncertainty mean {np.mean([j['depth_uncertainty_mm'] for j in known]):.2f} mm"
+            )
         else:
-            print("depth uncertainty coverage: n/a (the report has no depth_uncertainty_mm); "
-                  f"|depth error| mean {np.mean([abs(j['depth_error_mm']) for j in jobs]):.2f} mm")
+            print(
+                "depth uncertainty coverage: n/a (the report has no depth_uncertainty_mm); "
+                f"|depth error| mean {np.mean([abs(j['depth_error_mm']) for j in jobs]):.2f} mm"
+            )
     for label in ("truth", "level1_each", "positioner"):
         rows = [r for r in result.get("two_view", []) if r["start"] == label]
         if not rows:
             continue
         ran = [r for r in rows if "error" not in r]
         ok = [r for r in rows if r["rms"] < SUCCESS_RMS_MM]
-        print(f"two views from {label}: success {len(ok)}/{len(rows)}, RPD RMS ≤ 0.5 mm {sum(r['rms'] <= 0.5 for r in rows)}/{len(rows)}"
-              + (f", RMS mean {np.mean([r['rms'] for r in ran]):.3f} max {np.max([r['rms'] for r in ran]):.3f} mm, "
-                 f"marker TRE mean {np.mean([r['pose_error_mm'] for r in ran]):.2f} max "
-                 f"{np.max([r['pose_error_mm'] for r in ran]):.2f} mm, triangulation error mean "
-                 f"{np.mean([r['marker_3d_error_mm'] for r in ran]):.2f} mm, {np.mean([r['seconds'] for r in ran]):.2f} s/job" if ran else ""))
+        print(
+            f"two views from {label}: success {len(ok)}/{len(rows)}, RPD RMS ≤ 0.5 mm {sum(r['rms'] <= 0.5 for r in rows)}/{len(rows)}"
+            + (
+                f", RMS mean {np.mean([r['rms'] for r in ran]):.3f} max {np.max([r['rms'] for r in ran]):.3f} mm, "
+                f"marker TRE mean {np.mean([r['pose_error_mm'] for r in ran]):.2f} max "
+                f"{np.max([r['pose_error_mm'] for r in ran]):.2f} mm, triangulation error mean "
+                f"{np.mean([r['marker_3d_error_mm'] for r in ran]):.2f} mm, {np.mean([r['seconds'] for r in ran]):.2f} s/job"
+                if ran
+                else ""
+            )
+        )
         for r in rows:
             if r["rms"] >= SUCCESS_RMS_MM or "error" in r:
                 print(f"   case {r['case']}: " + fmt_job(r))
     service = result.get("service") or {}
     if any(service.values()):
         warm = service["one_view"]
-        print("service (created → finished, s): " + "; ".join(f"{k} {', '.join(f'{x:.2f}' for x in v)}" for k, v in service.items())
-              + (f"; cold / warm one-view median: {service['first_job_empty_data'][0] / np.median(warm):.1f}× (empty data folder), "
-                 f"{service['after_worker_restart'][0] / np.median(warm):.1f}× (worker restart)" if warm else ""))
+        print(
+            "service (created → finished, s): "
+            + "; ".join(f"{k} {', '.join(f'{x:.2f}' for x in v)}" for k, v in service.items())
+            + (
+                f"; cold / warm one-view median: {service['first_job_empty_data'][0] / np.median(warm):.1f}× (empty data folder), "
+                f"{service['after_worker_restart'][0] / np.median(warm):.1f}× (worker restart)"
+                if warm
+                else ""
+            )
+        )
     if kind == "realistic":
         for line in targets(result):
             print(line)
     if plot is not None and levels:
         evaluation_plot(
-            {"levels": [{"level": lv, "success_rate": summary[lv]["ours"]["success_rate"],
-                         "mean_rms_success_mm": summary[lv]["ours"]["mean_rms_success_mm"]} for lv in levels]},
+            {
+                "levels": [
+                    {
+                        "level": lv,
+                        "success_rate": summary[lv]["ours"]["success_rate"],
+                        "mean_rms_success_mm": summary[lv]["ours"]["mean_rms_success_mm"],
+                    }
+                    for lv in levels
+                ]
+            },
             path=plot,
         )
 
@@ -529,27 +642,45 @@ def targets(result: dict) -> list[str]:
     for level, rows in sorted((int(k), v) for k, v in result["ours"].items() if v):
         s = summarise(rows)
         mean = s["mean_rms_success_mm"]
-        checks.append((f"one view L{level}: success ≥ 98 %, mean RMS of successes ≤ 0.5 mm",
-                       f"{100 * s['success_rate']:.1f} %, {mean if mean is None else round(mean, 3)} mm",
-                       s["success_rate"] >= 0.98 and mean is not None and mean <= 0.5))
+        checks.append(
+            (
+                f"one view L{level}: success ≥ 98 %, mean RMS of successes ≤ 0.5 mm",
+                f"{100 * s['success_rate']:.1f} %, {mean if mean is None else round(mean, 3)} mm",
+                s["success_rate"] >= 0.98 and mean is not None and mean <= 0.5,
+            )
+        )
     rows = [r for r in result.get("two_view", []) if r["start"] == "level1_each"]
     if rows:
         worst = max(r["rms"] for r in rows)
         tre = [r.get("pose_error_mm", float("inf")) for r in rows]
-        checks.append(("two views, level-1 starts per view: every RPD RMS ≤ 0.5 mm, mean marker TRE ≤ 1.5 mm",
-                       f"worst RMS {worst:.3f} mm, mean marker TRE {np.mean(tre):.2f} mm", worst <= 0.5 and np.mean(tre) <= 1.5))
+        checks.append(
+            (
+                "two views, level-1 starts per view: every RPD RMS ≤ 0.5 mm, mean marker TRE ≤ 1.5 mm",
+                f"worst RMS {worst:.3f} mm, mean marker TRE {np.mean(tre):.2f} mm",
+                worst <= 0.5 and np.mean(tre) <= 1.5,
+            )
+        )
         error = np.mean([r.get("marker_3d_error_mm", float("inf")) for r in rows])
-        checks.append(("the same with the triangulation error for the TRE", f"{error:.2f} mm", worst <= 0.5 and error <= 1.5))
+        checks.append(
+            ("the same with the triangulation error for the TRE", f"{error:.2f} mm", worst <= 0.5 and error <= 1.5)
+        )
     known = [j for j in result["jobs"] if j.get("depth_uncertainty_mm") is not None]
     covered = np.mean([abs(j["depth_error_mm"]) <= j["depth_uncertainty_mm"] for j in known]) if known else None
     if result["jobs"]:
-        checks.append(("one view: depth uncertainty covers the depth error in ≥ 90 % of jobs",
-                       "n/a" if covered is None else f"{100 * covered:.0f} %", covered is not None and covered >= 0.9))
+        checks.append(
+            (
+                "one view: depth uncertainty covers the depth error in ≥ 90 % of jobs",
+                "n/a" if covered is None else f"{100 * covered:.0f} %",
+                covered is not None and covered >= 0.9,
+            )
+        )
     service = result.get("service") or {}
     for label, limit in (("one_view", 3.0), ("two_view", 5.0)):
         if service.get(label):
             warm = float(np.median(service[label]))
-            checks.append((f"service warm {label.replace('_', '-')} job ≤ {limit:.0f} s", f"{warm:.2f} s", warm <= limit))
+            checks.append(
+                (f"service warm {label.replace('_', '-')} job ≤ {limit:.0f} s", f"{warm:.2f} s", warm <= limit)
+            )
     if service.get("one_view"):
         cold = max(service[k][0] for k in ("first_job_empty_data", "after_worker_restart") if service.get(k))
         warm = float(np.median(service["one_view"]))
@@ -562,8 +693,18 @@ def report_saved(paths: list[Path], plot: Path | None) -> None:
     merged: dict[str, dict] = {}
     for offset, path in enumerate(paths):
         for kind, result in json.loads(path.read_text())["sets"].items():
-            into = merged.setdefault(kind, {"ours": {}, "baseline": {}, "points": [], "jobs": [], "segmentation_seconds": [],
-                                            "two_view": [], "service": {}})
+            into = merged.setdefault(
+                kind,
+                {
+                    "ours": {},
+                    "baseline": {},
+                    "points": [],
+                    "jobs": [],
+                    "segmentation_seconds": [],
+                    "two_view": [],
+                    "service": {},
+                },
+            )
             for key in ("ours", "baseline"):
                 for level, rows in result.get(key, {}).items():
                     into[key].setdefault(int(level), []).extend({**r, "tree": (offset, r["tree"])} for r in rows)

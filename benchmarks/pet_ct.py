@@ -55,8 +55,13 @@ from worker.pipelines.pet_ct.mutual_information import MiSettings, register
 from worker.pipelines.pet_ct.params import PetCtParams
 
 #: The issue's targets on the realistic set (mm; time as a ratio to the baseline's).
-TARGETS = {"per_case_margin_mm": 0.01, "mean_mm": 0.25, "worst_point_mm": 0.5, "time_ratio": 0.25,
-           "slice_in_plane_mm": 0.3}
+TARGETS = {
+    "per_case_margin_mm": 0.01,
+    "mean_mm": 0.25,
+    "worst_point_mm": 0.5,
+    "time_ratio": 0.25,
+    "slice_in_plane_mm": 0.3,
+}
 
 
 def _baseline(case, workdir: Path) -> tuple[np.ndarray, float]:
@@ -67,8 +72,12 @@ def _baseline(case, workdir: Path) -> tuple[np.ndarray, float]:
     pmap = {k: tuple(v) for k, v in sitk.GetDefaultParameterMap("rigid").items()}
     pmap["ResampleInterpolator"] = ("FinalNearestNeighborInterpolator",)
     start = time.perf_counter()
-    out = run_elastix(fixed=sitk.Cast(case.ct, sitk.sitkFloat32), moving=moving, parameter_maps=[pmap],
-                      output_dir=workdir / "baseline")
+    out = run_elastix(
+        fixed=sitk.Cast(case.ct, sitk.sitkFloat32),
+        moving=moving,
+        parameter_maps=[pmap],
+        output_dir=workdir / "baseline",
+    )
     seconds = time.perf_counter() - start
     m = transform_map_to_matrix(out.transform_maps[0])
     m[:3, 3] += offset
@@ -91,8 +100,9 @@ def _dicom_inputs(case, directory: Path) -> dict[str, PipelineInput]:
     study = generate_uid()
     inputs = {}
     for role, image, modality in (("fixed", case.ct, "CT"), ("moving", case.pet, "PT")):
-        files = write_dicom_series(image, directory / modality, modality=modality, study_uid=study,
-                                   frame_uid=generate_uid())
+        files = write_dicom_series(
+            image, directory / modality, modality=modality, study_uid=study, frame_uid=generate_uid()
+        )
         upload = ingest(files, workdir=directory / f"{modality}-ingest")
         inputs[role] = PipelineInput(image=upload.image, meta=upload.meta, dicom_files=upload.dicom_files)
     return inputs
@@ -138,8 +148,12 @@ def _compare(case, tmp: Path) -> dict[str, Any]:
     else:
         sl = {"error": error}
     bm, base_s = _baseline(case, tmp)
-    return {"ours": ours, "baseline": {**_errors(case, bm), "seconds": base_s}, "slice": sl,
-            "time_ratio": ours_s / base_s}
+    return {
+        "ours": ours,
+        "baseline": {**_errors(case, bm), "seconds": base_s},
+        "slice": sl,
+        "time_ratio": ours_s / base_s,
+    }
 
 
 def _lost(r: dict[str, Any]) -> bool:
@@ -148,22 +162,34 @@ def _lost(r: dict[str, Any]) -> bool:
 
 def _row_text(label: str, r: dict[str, Any]) -> str:
     o, b, sl = r["ours"], r["baseline"], r["slice"]
-    ours = (f"{o['mean_mm']:9.3f} {o['max_mm']:6.3f}" if "error" not in o else f"{'FAILED':>16}") + f" {o['seconds']:5.1f}"
+    ours = (
+        f"{o['mean_mm']:9.3f} {o['max_mm']:6.3f}" if "error" not in o else f"{'FAILED':>16}"
+    ) + f" {o['seconds']:5.1f}"
     delta = f"{o['mean_mm'] - b['mean_mm']:+7.3f}" if "error" not in o else f"{'':7}"
     slice_ = f"{sl['in_plane_mm']:8.3f} {sl['abs_dz_mm']:6.2f}" if "error" not in sl else f"{'FAILED':>15}"
-    failures = "".join(f"\n{'':>10}   {name} failed: {part['error']}" for name, part in (("mi-3d", o), ("mi-slice", sl))
-                       if "error" in part)
-    return (f"{label:>10} | {ours} | {b['mean_mm']:9.3f} {b['max_mm']:6.3f} {b['seconds']:5.1f} | "
-            f"{r['time_ratio']:5.2f} {delta}{' LOSES' if _lost(r) else '':6} | {slice_}{failures}")
+    failures = "".join(
+        f"\n{'':>10}   {name} failed: {part['error']}"
+        for name, part in (("mi-3d", o), ("mi-slice", sl))
+        if "error" in part
+    )
+    return (
+        f"{label:>10} | {ours} | {b['mean_mm']:9.3f} {b['max_mm']:6.3f} {b['seconds']:5.1f} | "
+        f"{r['time_ratio']:5.2f} {delta}{' LOSES' if _lost(r) else '':6} | {slice_}{failures}"
+    )
 
 
 def realistic_set(size: str, cases: int, seed: int) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Rows and the target summary of ``cases`` realistic cases (seeds ``seed``, ``seed + 1``, …)."""
     g = REALISTIC_SIZES[size]
-    print(f"\n== realistic set, size {size}: CT {g['ct_size']} @ {g['ct_spacing']} mm, "
-          f"PET {g['pet_size']} @ {g['pet_spacing']} mm")
-    print(f"{'case':>10} | {'ours mean':>9} {'max':>6} {'s':>5} | {'base mean':>9} {'max':>6} {'s':>5} | "
-          f"{'t/base':>5} {'Δmean':>7}{'':6} | {'slice xy':>8} {'|dz|':>6} | orientation CT/PET", flush=True)
+    print(
+        f"\n== realistic set, size {size}: CT {g['ct_size']} @ {g['ct_spacing']} mm, "
+        f"PET {g['pet_size']} @ {g['pet_spacing']} mm"
+    )
+    print(
+        f"{'case':>10} | {'ours mean':>9} {'max':>6} {'s':>5} | {'base mean':>9} {'max':>6} {'s':>5} | "
+        f"{'t/base':>5} {'Δmean':>7}{'':6} | {'slice xy':>8} {'|dz|':>6} | orientation CT/PET",
+        flush=True,
+    )
     rows = []
     for i in range(cases):
         case = realistic_phantom(**g, rng=np.random.default_rng(seed + i))
@@ -173,8 +199,11 @@ def realistic_set(size: str, cases: int, seed: int) -> tuple[list[dict[str, Any]
         r.update(seed=seed + i, drawn=d)
         rows.append(r)
         flips = "/".join("RAS" if d[k] else "LPS" for k in ("ct_flipped", "pet_flipped"))
-        print(f"{_row_text(str(seed + i), r)} | {flips} bg {d['background_counts']:.0f} counts, hot "
-              f"{d['activity']['A2']:.1f}/{d['activity']['B2']:.1f}x, CT noise {d['ct_noise_hu']:.0f} HU", flush=True)
+        print(
+            f"{_row_text(str(seed + i), r)} | {flips} bg {d['background_counts']:.0f} counts, hot "
+            f"{d['activity']['A2']:.1f}/{d['activity']['B2']:.1f}x, CT noise {d['ct_noise_hu']:.0f} HU",
+            flush=True,
+        )
     return rows, summarise(rows) if rows else {}
 
 
@@ -192,34 +221,59 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "cases": len(rows),
         "failed_seeds": failed,
         "per_case": {"value": f"{len(rows) - len(losing)}/{len(rows)}", "losing_seeds": losing, "met": not losing},
-        "mean_mm": {"value": float(ours.mean()), "baseline": float(base.mean()),
-                    "met": bool(ours.mean() <= TARGETS["mean_mm"])},
-        "worst_point_mm": {"value": worst, "baseline": max(r["baseline"]["max_mm"] for r in rows),
-                           "met": bool(worst <= TARGETS["worst_point_mm"])},
-        "time_ratio": {"value": ratio, "ours_mean_s": float(np.mean([r["ours"]["seconds"] for r in rows])),
-                       "baseline_mean_s": float(np.mean([r["baseline"]["seconds"] for r in rows])),
-                       "met": bool(ratio <= TARGETS["time_ratio"])},
-        "slice_in_plane_mm": {"value": float(in_plane.mean()), "max": float(in_plane.max()),
-                              "met": bool(in_plane.mean() <= TARGETS["slice_in_plane_mm"])},
+        "mean_mm": {
+            "value": float(ours.mean()),
+            "baseline": float(base.mean()),
+            "met": bool(ours.mean() <= TARGETS["mean_mm"]),
+        },
+        "worst_point_mm": {
+            "value": worst,
+            "baseline": max(r["baseline"]["max_mm"] for r in rows),
+            "met": bool(worst <= TARGETS["worst_point_mm"]),
+        },
+        "time_ratio": {
+            "value": ratio,
+            "ours_mean_s": float(np.mean([r["ours"]["seconds"] for r in rows])),
+            "baseline_mean_s": float(np.mean([r["baseline"]["seconds"] for r in rows])),
+            "met": bool(ratio <= TARGETS["time_ratio"]),
+        },
+        "slice_in_plane_mm": {
+            "value": float(in_plane.mean()),
+            "max": float(in_plane.max()),
+            "met": bool(in_plane.mean() <= TARGETS["slice_in_plane_mm"]),
+        },
     }
 
 
 def print_summary(size: str, s: dict[str, Any]) -> None:
     mark = {True: "met", False: "MISSED"}
-    print(f"-- realistic {size}, {s['cases']} cases; targets:"
-          + (f" (ours FAILED on seeds {s['failed_seeds']})" if s["failed_seeds"] else ""))
+    print(
+        f"-- realistic {size}, {s['cases']} cases; targets:"
+        + (f" (ours FAILED on seeds {s['failed_seeds']})" if s["failed_seeds"] else "")
+    )
     p = s["per_case"]
-    print(f"   per case ours <= baseline + {TARGETS['per_case_margin_mm']} mm: {p['value']} [{mark[p['met']]}]"
-          + (f"; loses on seeds {p['losing_seeds']}" if p["losing_seeds"] else ""))
+    print(
+        f"   per case ours <= baseline + {TARGETS['per_case_margin_mm']} mm: {p['value']} [{mark[p['met']]}]"
+        + (f"; loses on seeds {p['losing_seeds']}" if p["losing_seeds"] else "")
+    )
     m, w, t, sl = s["mean_mm"], s["worst_point_mm"], s["time_ratio"], s["slice_in_plane_mm"]
-    print(f"   mean TRE over cases {m['value']:.3f} mm (baseline {m['baseline']:.3f}) <= {TARGETS['mean_mm']}: "
-          f"[{mark[m['met']]}]")
-    print(f"   worst point {w['value']:.3f} mm (baseline {w['baseline']:.3f}) <= {TARGETS['worst_point_mm']}: "
-          f"[{mark[w['met']]}]")
-    print(f"   registration time {t['ours_mean_s']:.2f} s vs baseline {t['baseline_mean_s']:.2f} s, ratio "
-          f"{t['value']:.3f} <= {TARGETS['time_ratio']}: [{mark[t['met']]}]")
-    print(f"   mi-slice in-plane {sl['value']:.3f} mm (max {sl['max']:.3f}) <= {TARGETS['slice_in_plane_mm']}: "
-          f"[{mark[sl['met']]}]", flush=True)
+    print(
+        f"   mean TRE over cases {m['value']:.3f} mm (baseline {m['baseline']:.3f}) <= {TARGETS['mean_mm']}: "
+        f"[{mark[m['met']]}]"
+    )
+    print(
+        f"   worst point {w['value']:.3f} mm (baseline {w['baseline']:.3f}) <= {TARGETS['worst_point_mm']}: "
+        f"[{mark[w['met']]}]"
+    )
+    print(
+        f"   registration time {t['ours_mean_s']:.2f} s vs baseline {t['baseline_mean_s']:.2f} s, ratio "
+        f"{t['value']:.3f} <= {TARGETS['time_ratio']}: [{mark[t['met']]}]"
+    )
+    print(
+        f"   mi-slice in-plane {sl['value']:.3f} mm (max {sl['max']:.3f}) <= {TARGETS['slice_in_plane_mm']}: "
+        f"[{mark[sl['met']]}]",
+        flush=True,
+    )
 
 
 def anatomy_row() -> dict[str, Any] | None:
@@ -233,18 +287,25 @@ def anatomy_row() -> dict[str, Any] | None:
     with tempfile.TemporaryDirectory(prefix="bench-petct-") as tmp:
         r = _compare(case, Path(tmp))
     r.update(seed=0, drawn=case.drawn)
-    print(f"\n== real-anatomy pair: CT {case.ct.GetSize()} @ {np.round(case.ct.GetSpacing(), 3)} mm, "
-          f"PET {case.pet.GetSize()} @ {np.round(case.pet.GetSpacing(), 3)} mm ({case.drawn['source']})")
+    print(
+        f"\n== real-anatomy pair: CT {case.ct.GetSize()} @ {np.round(case.ct.GetSpacing(), 3)} mm, "
+        f"PET {case.pet.GetSize()} @ {np.round(case.pet.GetSpacing(), 3)} mm ({case.drawn['source']})"
+    )
     print(_row_text("anatomy", r), flush=True)
     return r
 
 
 def clean_set(size: str, args: argparse.Namespace, thresholds: Any) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """The clean protocol on ``args.cases`` thesis phantoms: masks only, + refine, mi-slice, baseline, whole job."""
-    print(f"\n== clean set, size {size}: CT {SIZES[size]['ct_size']} @ {SIZES[size]['ct_spacing']} mm, "
-          f"PET {SIZES[size]['pet_size']} @ {SIZES[size]['pet_spacing']} mm")
-    print(f"{'case':>4} | {'mi-3d mean':>10} {'max':>6} {'s':>5} | {'+refine mean':>12} {'max':>6} {'s':>5} | "
-          f"{'base mean':>9} {'max':>6} {'s':>5} | {'slice xy':>8} {'|dz|':>6} | job s", flush=True)
+    print(
+        f"\n== clean set, size {size}: CT {SIZES[size]['ct_size']} @ {SIZES[size]['ct_spacing']} mm, "
+        f"PET {SIZES[size]['pet_size']} @ {SIZES[size]['pet_spacing']} mm"
+    )
+    print(
+        f"{'case':>4} | {'mi-3d mean':>10} {'max':>6} {'s':>5} | {'+refine mean':>12} {'max':>6} {'s':>5} | "
+        f"{'base mean':>9} {'max':>6} {'s':>5} | {'slice xy':>8} {'|dz|':>6} | job s",
+        flush=True,
+    )
     rows = []
     for i in range(args.cases):
         case = thesis_phantom(**SIZES[size], rng=np.random.default_rng(args.seed + i))
@@ -255,8 +316,9 @@ def clean_set(size: str, args: argparse.Namespace, thresholds: Any) -> tuple[lis
             row: dict[str, Any] = {"seed": args.seed + i}
             matrices = {}
             for name, update in (("masks", {}), ("refine", {"refine": "intensity"}), ("slice", {"method": "mi-slice"})):
-                reg, seconds = _timed(register, **inputs, params=params.model_copy(update=update), progress=silent,
-                                      workdir=tmp / name)
+                reg, seconds = _timed(
+                    register, **inputs, params=params.model_copy(update=update), progress=silent, workdir=tmp / name
+                )
                 row[name] = {**_errors(case, reg.matrix), "seconds": seconds}
                 matrices[name] = reg.matrix
             xy, dz = _slice_errors(case, matrices["slice"])
@@ -266,41 +328,67 @@ def clean_set(size: str, args: argparse.Namespace, thresholds: Any) -> tuple[lis
             job = ""
             if i < args.jobs:
                 progress = Progress()
-                _, job_s = _timed(pipeline.run, inputs=_dicom_inputs(case, tmp / "dicom"),
-                                  params=params.model_copy(update={"refine": "intensity"}), progress=progress,
-                                  workdir=tmp / "job")
+                _, job_s = _timed(
+                    pipeline.run,
+                    inputs=_dicom_inputs(case, tmp / "dicom"),
+                    params=params.model_copy(update={"refine": "intensity"}),
+                    progress=progress,
+                    workdir=tmp / "job",
+                )
                 row["job"] = {"seconds": job_s, "stages": dict(progress.stage_seconds)}
                 job = f"{job_s:.1f} " + str({k: round(v, 1) for k, v in progress.stage_seconds.items()})
         rows.append(row)
-        cols = " | ".join(f"{row[k]['mean_mm']:{w}.3f} {row[k]['max_mm']:6.3f} {row[k]['seconds']:5.1f}"
-                          for k, w in (("masks", 10), ("refine", 12), ("baseline", 9)))
+        cols = " | ".join(
+            f"{row[k]['mean_mm']:{w}.3f} {row[k]['max_mm']:6.3f} {row[k]['seconds']:5.1f}"
+            for k, w in (("masks", 10), ("refine", 12), ("baseline", 9))
+        )
         print(f"{i:>4} | {cols} | {xy:8.3f} {dz:6.3f} | {job}", flush=True)
     summary: dict[str, Any] = {}
     base_s = np.mean([r["baseline"]["seconds"] for r in rows])
     base_mean = np.mean([r["baseline"]["mean_mm"] for r in rows])
-    for key, name in (("masks", "mi-3d (thesis, masks only)"), ("refine", "mi-3d + refine: intensity"),
-                      ("baseline", "baseline")):
+    for key, name in (
+        ("masks", "mi-3d (thesis, masks only)"),
+        ("refine", "mi-3d + refine: intensity"),
+        ("baseline", "baseline"),
+    ):
         means = np.array([r[key]["mean_mm"] for r in rows])
         maxes = np.array([r[key]["max_mm"] for r in rows])
         secs = np.array([r[key]["seconds"] for r in rows])
         ok = int(np.sum((means <= 0.25) & (maxes <= 0.5)))
-        summary[key] = {"mean_mm": float(means.mean()), "worst_case_mean_mm": float(means.max()),
-                        "worst_point_mm": float(maxes.max()), "cases_ok": ok, "seconds": float(secs.mean()),
-                        "time_ratio": float(secs.mean() / base_s), "tre_ratio": float(means.mean() / base_mean)}
-        print(f"-- clean {size} {name}: TRE mean of means {means.mean():.3f} mm, worst case mean {means.max():.3f}, "
-              f"worst max {maxes.max():.3f}; cases meeting mean<=0.25 & max<=0.5: {ok}/{len(rows)}; time mean "
-              f"{secs.mean():.1f} s (max {secs.max():.1f}); ratio to baseline: time {secs.mean() / base_s:.3f}, "
-              f"TRE {means.mean() / base_mean:.3f}")
+        summary[key] = {
+            "mean_mm": float(means.mean()),
+            "worst_case_mean_mm": float(means.max()),
+            "worst_point_mm": float(maxes.max()),
+            "cases_ok": ok,
+            "seconds": float(secs.mean()),
+            "time_ratio": float(secs.mean() / base_s),
+            "tre_ratio": float(means.mean() / base_mean),
+        }
+        print(
+            f"-- clean {size} {name}: TRE mean of means {means.mean():.3f} mm, worst case mean {means.max():.3f}, "
+            f"worst max {maxes.max():.3f}; cases meeting mean<=0.25 & max<=0.5: {ok}/{len(rows)}; time mean "
+            f"{secs.mean():.1f} s (max {secs.max():.1f}); ratio to baseline: time {secs.mean() / base_s:.3f}, "
+            f"TRE {means.mean() / base_mean:.3f}"
+        )
     xy = np.array([r["slice"]["in_plane_mm"] for r in rows])
     dz = np.array([r["slice"]["abs_dz_mm"] for r in rows])
-    summary["slice"] = {"in_plane_mm": float(xy.mean()), "in_plane_max_mm": float(xy.max()), "abs_dz_mm": float(dz.mean())}
-    print(f"-- clean {size} mi-slice: in-plane error on the central slice {xy.mean():.3f} mm (max {xy.max():.3f}), "
-          f"uncorrected |dz| {dz.mean():.3f} mm (max {dz.max():.3f})")
+    summary["slice"] = {
+        "in_plane_mm": float(xy.mean()),
+        "in_plane_max_mm": float(xy.max()),
+        "abs_dz_mm": float(dz.mean()),
+    }
+    print(
+        f"-- clean {size} mi-slice: in-plane error on the central slice {xy.mean():.3f} mm (max {xy.max():.3f}), "
+        f"uncorrected |dz| {dz.mean():.3f} mm (max {dz.max():.3f})"
+    )
     jobs = [r["job"]["seconds"] for r in rows if "job" in r]
     if jobs:
         summary["job_seconds"] = {"mean": float(np.mean(jobs)), "max": float(max(jobs)), "cases": len(jobs)}
-        print(f"-- clean {size} whole job (default params, {len(jobs)} cases): mean {np.mean(jobs):.1f} s, "
-              f"max {max(jobs):.1f} s", flush=True)
+        print(
+            f"-- clean {size} whole job (default params, {len(jobs)} cases): mean {np.mean(jobs):.1f} s, "
+            f"max {max(jobs):.1f} s",
+            flush=True,
+        )
     return rows, summary
 
 
@@ -311,11 +399,18 @@ def main() -> None:
     ap.add_argument("--size", nargs="+", default=["half"], choices=sorted(SIZES))
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--thresholds", choices=["fixed", "auto"], default="fixed", help="clean set's mask thresholds")
-    ap.add_argument("--jobs", type=int, default=3, help="clean set: run the whole job (pipeline.run) on the first N cases")
+    ap.add_argument(
+        "--jobs", type=int, default=3, help="clean set: run the whole job (pipeline.run) on the first N cases"
+    )
     ap.add_argument("--no-anatomy", action="store_true", help="skip the real-anatomy pair")
     ap.add_argument("--json", type=Path, default=None, help="write per-case rows and summaries here")
-    ap.add_argument("--report", type=Path, nargs="+", default=None,
-                    help="only merge saved --json files (e.g. two seed ranges) and print the realistic summaries")
+    ap.add_argument(
+        "--report",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="only merge saved --json files (e.g. two seed ranges) and print the realistic summaries",
+    )
     args = ap.parse_args()
     if args.report:
         runs = [json.loads(path.read_text()) for path in args.report]
@@ -335,11 +430,23 @@ def main() -> None:
             args.json.write_text(json.dumps(report, indent=1, default=float))
         return
     thresholds = "auto" if args.thresholds == "auto" else {"ct": 18, "pet": 20}
-    out: dict[str, Any] = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
-                           "settings": asdict(MiSettings()), "targets": TARGETS, "load_average_start": os.getloadavg(),
-                           "clean": {}, "realistic": {}}
-    print("settings:", asdict(MiSettings()), "clean-set thresholds:", thresholds, "load average:", os.getloadavg(),
-          flush=True)
+    out: dict[str, Any] = {
+        "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+        "settings": asdict(MiSettings()),
+        "targets": TARGETS,
+        "load_average_start": os.getloadavg(),
+        "clean": {},
+        "realistic": {},
+    }
+    print(
+        "settings:",
+        asdict(MiSettings()),
+        "clean-set thresholds:",
+        thresholds,
+        "load average:",
+        os.getloadavg(),
+        flush=True,
+    )
     for size in args.size:
         if args.set in ("clean", "both"):
             rows, summary = clean_set(size, args, thresholds)

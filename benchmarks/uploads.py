@@ -64,8 +64,8 @@ import uvicorn
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tests.integration.data import pet_ct_pair, write_nifti  # noqa: E402
-from tests.integration.stack import KEYS, Stack, wait_final  # noqa: E402
+from tests.integration.data import pet_ct_pair, write_nifti
+from tests.integration.stack import KEYS, Stack, wait_final
 
 SLICE_XY = 512  # a float32 slice of 512×512 voxels is exactly 1 MiB
 SLAB_SLICES = 16  # slices generated and written at a time (16 MiB)
@@ -110,9 +110,14 @@ class Snapshot:
 def snapshot(api_pid: int) -> Snapshot:
     values = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
     idle = values[3] + values[4]
-    return Snapshot(t=time.perf_counter(), api_rss_kib=rss_kib(api_pid), api_cpu_s=cpu_seconds(api_pid),
-                    own_cpu_s=time.process_time(),
-                    machine_busy=sum(values) - idle, machine_total=sum(values))
+    return Snapshot(
+        t=time.perf_counter(),
+        api_rss_kib=rss_kib(api_pid),
+        api_cpu_s=cpu_seconds(api_pid),
+        own_cpu_s=time.process_time(),
+        machine_busy=sum(values) - idle,
+        machine_total=sum(values),
+    )
 
 
 @dataclass(frozen=True)
@@ -128,21 +133,28 @@ class Interval:
     @classmethod
     def between(cls, first: Snapshot, last: Snapshot) -> Interval:
         jiffies = last.machine_total - first.machine_total
-        return cls(seconds=last.t - first.t, api_cpu_s=last.api_cpu_s - first.api_cpu_s,
-                   own_cpu_s=last.own_cpu_s - first.own_cpu_s,
-                   machine_busy=(last.machine_busy - first.machine_busy) / jiffies if jiffies else 0.0,
-                   end_rss_kib=last.api_rss_kib)
+        return cls(
+            seconds=last.t - first.t,
+            api_cpu_s=last.api_cpu_s - first.api_cpu_s,
+            own_cpu_s=last.own_cpu_s - first.own_cpu_s,
+            machine_busy=(last.machine_busy - first.machine_busy) / jiffies if jiffies else 0.0,
+            end_rss_kib=last.api_rss_kib,
+        )
 
     def cpu_rows(self, label: str) -> list[tuple[str, str, str]]:
         """Table rows: API and benchmark CPU as % of one core, the machine as % of all its cores."""
+
         def share(cpu_s: float) -> str:
             return f"s ({100 * cpu_s / self.seconds:.0f}% of one core)" if self.seconds > 0 else "s"
 
         return [
             (f"API CPU, {label}", f"{self.api_cpu_s:.2f}", share(self.api_cpu_s)),
             (f"benchmark CPU, {label}", f"{self.own_cpu_s:.2f}", share(self.own_cpu_s)),
-            (f"machine busy, {label} (all processes)", f"{100 * self.machine_busy:.0f}",
-             f"% of {os.cpu_count()} cores"),
+            (
+                f"machine busy, {label} (all processes)",
+                f"{100 * self.machine_busy:.0f}",
+                f"% of {os.cpu_count()} cores",
+            ),
         ]
 
 
@@ -281,8 +293,11 @@ def upload_streamed(*, stack: Stack, path: Path, expected_sha256: str, expected_
     marks = StreamMarks()
     with httpx.Client(timeout=httpx.Timeout(1800.0)) as client, RssSampler(pid=pid) as sampler:
         start = snapshot(pid)
-        response = client.post(f"{stack.base_url}/v1/images", headers=headers,
-                               content=multipart_body(path=path, head=head, tail=tail, marks=marks, api_pid=pid))
+        response = client.post(
+            f"{stack.base_url}/v1/images",
+            headers=headers,
+            content=multipart_body(path=path, head=head, tail=tail, marks=marks, api_pid=pid),
+        )
         end = snapshot(pid)
     time.sleep(RSS_SETTLE_S)  # is the memory given back once the request is over?
     rss_later = rss_kib(pid) / 1024
@@ -328,8 +343,10 @@ def finished_landmark_job(*, stack: Stack, workdir: Path) -> dict:
                 msg = f"uploading the {role} phantom failed: {answer.status_code} {answer.text[:300]}"
                 raise RuntimeError(msg)
             ids[role] = answer.json()["id"]
-        params = {"method": "landmarks", "landmarks": {"fixed_mm": pair.landmarks_fixed.tolist(),
-                                                       "moving_mm": pair.landmarks_moving.tolist()}}
+        params = {
+            "method": "landmarks",
+            "landmarks": {"fixed_mm": pair.landmarks_fixed.tolist(), "moving_mm": pair.landmarks_moving.tolist()},
+        }
         created = client.post("/v1/jobs", json={"pipeline": "pet-ct", "inputs": ids, "params": params})
         if created.status_code != 202:
             msg = f"creating the job failed: {created.status_code} {created.text[:300]}"
@@ -376,8 +393,9 @@ async def _phase(client: httpx.AsyncClient, *, url: str, clients: int, total: in
     return phase
 
 
-async def _load(*, base_url: str, job_id: str, clients: int, requests: int, warmup: int,
-                api_pid: int) -> tuple[LoadPhase, Interval]:
+async def _load(
+    *, base_url: str, job_id: str, clients: int, requests: int, warmup: int, api_pid: int
+) -> tuple[LoadPhase, Interval]:
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
     headers = {"Authorization": f"Bearer {KEYS['alpha']}"}
     async with httpx.AsyncClient(base_url=base_url, headers=headers, limits=limits, timeout=60) as client:
@@ -388,21 +406,37 @@ async def _load(*, base_url: str, job_id: str, clients: int, requests: int, warm
         return measured, Interval.between(first, snapshot(api_pid))
 
 
-def get_under_load(*, stack: Stack, job_id: str, clients: int, requests: int,
-                   warmup: int) -> tuple[LoadPhase, Interval]:
+def get_under_load(
+    *, stack: Stack, job_id: str, clients: int, requests: int, warmup: int
+) -> tuple[LoadPhase, Interval]:
     """The measured phase of GET /v1/jobs/{id} under ``clients`` concurrent clients, and its CPU figures."""
-    return asyncio.run(_load(base_url=stack.base_url, job_id=job_id, clients=clients, requests=requests,
-                             warmup=warmup, api_pid=stack.api.pid))
+    return asyncio.run(
+        _load(
+            base_url=stack.base_url,
+            job_id=job_id,
+            clients=clients,
+            requests=requests,
+            warmup=warmup,
+            api_pid=stack.api.pid,
+        )
+    )
 
 
 # ------------------------------------------------------------------------------------------ report
 
 
 def machine_facts() -> list[tuple[str, str]]:
-    cpu_model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                      if line.startswith("model name")), "unknown")
-    mem_kib = int(next(line.split()[1] for line in Path("/proc/meminfo").read_text().splitlines()
-                       if line.startswith("MemTotal:")))
+    cpu_model = next(
+        (
+            line.split(":", 1)[1].strip()
+            for line in Path("/proc/cpuinfo").read_text().splitlines()
+            if line.startswith("model name")
+        ),
+        "unknown",
+    )
+    mem_kib = int(
+        next(line.split()[1] for line in Path("/proc/meminfo").read_text().splitlines() if line.startswith("MemTotal:"))
+    )
     return [
         ("nproc (usable cores)", f"{len(os.sched_getaffinity(0))} (os.cpu_count {os.cpu_count()})"),
         ("cpu", cpu_model),
@@ -434,10 +468,16 @@ def upload_rows(up: UploadFigures, *, file_bytes: int, write_s: float) -> list[t
         ("whole request (start -> 201)", f"{total_s:.2f}", "s"),
         ("throughput, whole request", f"{mb / total_s:.1f}", "MB/s"),
         ("API RSS at request start (base)", f"{up.rss_base_mib:.1f}", "MiB"),
-        ("API peak RSS, streaming phase", f"{up.rss_peak_stream_mib:.1f}",
-         f"MiB (+{up.rss_peak_stream_mib - up.rss_base_mib:.1f} over base)"),
-        ("API peak RSS, whole request", f"{up.rss_peak_total_mib:.1f}",
-         f"MiB (+{up.rss_peak_total_mib - up.rss_base_mib:.1f} over base)"),
+        (
+            "API peak RSS, streaming phase",
+            f"{up.rss_peak_stream_mib:.1f}",
+            f"MiB (+{up.rss_peak_stream_mib - up.rss_base_mib:.1f} over base)",
+        ),
+        (
+            "API peak RSS, whole request",
+            f"{up.rss_peak_total_mib:.1f}",
+            f"MiB (+{up.rss_peak_total_mib - up.rss_base_mib:.1f} over base)",
+        ),
         ("API RSS right after the 201", f"{up.rss_after_mib:.1f}", "MiB"),
         (f"API RSS {RSS_SETTLE_S:.0f} s after the 201", f"{up.rss_later_mib:.1f}", "MiB"),
         ("API VmHWM (exact peak since start)", f"{up.api_hwm_mib:.1f}", "MiB"),
@@ -462,8 +502,10 @@ def load_rows(phase: LoadPhase, interval: Interval, *, clients: int, warmup: int
     ]
     if phase.latencies_s:
         lat = np.asarray(phase.latencies_s) * 1000
-        rows += [(f"latency {name}", f"{np.percentile(lat, q):.1f}", "ms")
-                 for name, q in (("p50", 50), ("p90", 90), ("p99", 99), ("max", 100))]
+        rows += [
+            (f"latency {name}", f"{np.percentile(lat, q):.1f}", "ms")
+            for name, q in (("p50", 50), ("p90", 90), ("p99", 99), ("max", 100))
+        ]
     if answered:
         rows.append(("API CPU per answer", f"{1000 * interval.api_cpu_s / answered:.2f}", "ms"))
     return rows + interval.cpu_rows("GET load") + [("API RSS at the end", f"{interval.end_rss_kib / 1024:.1f}", "MiB")]
@@ -488,10 +530,14 @@ def run_benchmark(*, size_mb: int, clients: int, requests: int, warmup: int) -> 
         sha = write_noise_nifti(path=big, slices=size_mb, seed=SEED)
         write_s = time.perf_counter() - start
         file_bytes = big.stat().st_size
-        stack = Stack(data_dir=root / "data", broker_url="embedded", extra_env={
-            "REGISTRAR_MAX_UPLOAD_BYTES": str(file_bytes + 16 * MIB),
-            "REGISTRAR_MAX_VOXELS": str(max(SLICE_XY * SLICE_XY * size_mb, 1024**3)),
-        })
+        stack = Stack(
+            data_dir=root / "data",
+            broker_url="embedded",
+            extra_env={
+                "REGISTRAR_MAX_UPLOAD_BYTES": str(file_bytes + 16 * MIB),
+                "REGISTRAR_MAX_VOXELS": str(max(SLICE_XY * SLICE_XY * size_mb, 1024**3)),
+            },
+        )
         print("starting the API and one worker ...", flush=True)
         stack.start_api()
         stack.start_worker()
@@ -501,18 +547,28 @@ def run_benchmark(*, size_mb: int, clients: int, requests: int, warmup: int) -> 
         print(f"uploading {file_bytes} bytes to {stack.base_url}/v1/images ...", flush=True)
         up = upload_streamed(stack=stack, path=big, expected_sha256=sha, expected_size=[SLICE_XY, SLICE_XY, size_mb])
         big.unlink()
-        print(f"GET /v1/jobs/{job['id']} ({job['status']}): {warmup} + {requests} requests, {clients} clients ...",
-              flush=True)
-        phase, interval = get_under_load(stack=stack, job_id=job["id"], clients=clients, requests=requests,
-                                         warmup=warmup)
+        print(
+            f"GET /v1/jobs/{job['id']} ({job['status']}): {warmup} + {requests} requests, {clients} clients ...",
+            flush=True,
+        )
+        phase, interval = get_under_load(
+            stack=stack, job_id=job["id"], clients=clients, requests=requests, warmup=warmup
+        )
         own_hwm = rss_kib(os.getpid(), field_name="VmHWM") / 1024
-        print_table("machine", [(name, value, "") for name, value in machine_facts()]
-                    + [("load average at start / end (1, 5, 15 min)", f"{load_at_start} / {loadavg()}", "")])
-        print_table(f"upload of a {size_mb} MiB NIfTI (POST /v1/images, streamed multipart, one client)",
-                    upload_rows(up, file_bytes=file_bytes, write_s=write_s)
-                    + [("benchmark process VmHWM (whole run)", f"{own_hwm:.1f}", "MiB")])
-        print_table(f"GET /v1/jobs/{{id}} under load (job {job['status']}, SQLite, embedded broker)",
-                    load_rows(phase, interval, clients=clients, warmup=warmup))
+        print_table(
+            "machine",
+            [(name, value, "") for name, value in machine_facts()]
+            + [("load average at start / end (1, 5, 15 min)", f"{load_at_start} / {loadavg()}", "")],
+        )
+        print_table(
+            f"upload of a {size_mb} MiB NIfTI (POST /v1/images, streamed multipart, one client)",
+            upload_rows(up, file_bytes=file_bytes, write_s=write_s)
+            + [("benchmark process VmHWM (whole run)", f"{own_hwm:.1f}", "MiB")],
+        )
+        print_table(
+            f"GET /v1/jobs/{{id}} under load (job {job['status']}, SQLite, embedded broker)",
+            load_rows(phase, interval, clients=clients, warmup=warmup),
+        )
     finally:
         if stack is not None:
             stack.stop()

@@ -50,8 +50,13 @@ def declare_queue(app: Celery) -> None:
 
 def send_run(app: Celery, job_id: str) -> None:
     """Send the run message for ``job_id`` (API and reaper); the broker connection retries briefly."""
-    app.send_task(RUN_JOB, kwargs=RunJob(job_id=job_id).model_dump(), queue=QUEUE,
-                  retry=True, retry_policy={"max_retries": 3, "interval_start": 0.2, "interval_step": 0.5})
+    app.send_task(
+        RUN_JOB,
+        kwargs=RunJob(job_id=job_id).model_dump(),
+        queue=QUEUE,
+        retry=True,
+        retry_policy={"max_retries": 3, "interval_start": 0.2, "interval_step": 0.5},
+    )
 
 
 def send_callback(app: Celery, job_id: str, *, attempt: int = 1, countdown: float | None = None) -> None:

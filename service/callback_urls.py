@@ -38,7 +38,9 @@ def target(url: str) -> tuple[str, str, int]:
 
 def _listed(host: str, port: int, scheme: str, allowed: frozenset[str]) -> bool:
     bracketed = f"[{host}]" if ":" in host else host
-    return f"{bracketed}:{port}" in allowed or (port == DEFAULT_PORTS[scheme] and (host in allowed or bracketed in allowed))
+    return f"{bracketed}:{port}" in allowed or (
+        port == DEFAULT_PORTS[scheme] and (host in allowed or bracketed in allowed)
+    )
 
 
 def refusal(url: str, allowed: frozenset[str], *, resolve: bool = True) -> str | None:
@@ -60,8 +62,14 @@ def refusal(url: str, allowed: frozenset[str], *, resolve: bool = True) -> str |
         return f"{host} does not resolve"
     for address in addresses:
         ip = ipaddress.ip_address(address.split("%", 1)[0])
-        internal = ip.is_loopback or ip.is_private or ip.is_link_local or ip.is_multicast or ip.is_reserved \
+        internal = (
+            ip.is_loopback
+            or ip.is_private
+            or ip.is_link_local
+            or ip.is_multicast
+            or ip.is_reserved
             or ip.is_unspecified
+        )
         if internal and not _listed(str(ip), port, scheme, allowed):
             return f"{host} resolves to the internal address {ip}, which is not itself allow-listed"
     return None

@@ -120,6 +120,8 @@ def _json_list(value: str, model: type[BaseModel], variable: str) -> list[Any]:
         msg = f"{variable}: names must be unique, got {names}"
         raise ValueError(msg)
     return items
+
+
 # --- end of DICOM and PACS shapes --------------------------------------------------------------------------------
 
 
@@ -187,8 +189,12 @@ class Settings(BaseSettings):
         return peers
 
     pacs_timeout_s: float = 120.0  # one STOW-RS request or C-STORE association to a PACS node
-    pacs_nodes: str = ""  # inline JSON or a path to a JSON file: [{name, tenants, dicomweb_url?, ae_title?, host?, port?}]
-    routes: str = ""  # inline JSON or a path: [{name, tenant, match: {modalities, calling_ae?, study_description_regex?},
+    pacs_nodes: str = (
+        ""  # inline JSON or a path to a JSON file: [{name, tenants, dicomweb_url?, ae_title?, host?, port?}]
+    )
+    routes: str = (
+        ""  # inline JSON or a path: [{name, tenant, match: {modalities, calling_ae?, study_description_regex?},
+    )
     #                   pipeline, params, export?, callback_url?}]
 
     @cached_property

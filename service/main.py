@@ -50,13 +50,20 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
         app.state.celery = celery
         app.state.enqueue = partial(send_run, celery)
         notify = partial(send_callback, celery)
-        reaper = Reaper(app.state.sessionmaker, settings, app.state.enqueue, notify, app.state.store) if run_reaper else None
+        reaper = (
+            Reaper(app.state.sessionmaker, settings, app.state.enqueue, notify, app.state.store) if run_reaper else None
+        )
         if reaper:
             reaper.start()
         scp = None
         if settings.dicom_port is not None:
-            scp = StorageSCP(settings, app.state.sessionmaker, app.state.store, asyncio.get_running_loop(),
-                             on_study_stable=lambda tenant, study, ae: route_received(app.state, tenant, study, ae))
+            scp = StorageSCP(
+                settings,
+                app.state.sessionmaker,
+                app.state.store,
+                asyncio.get_running_loop(),
+                on_study_stable=lambda tenant, study, ae: route_received(app.state, tenant, study, ae),
+            )
             scp.start()
         app.state.dicom_scp = scp
         try:
@@ -69,8 +76,14 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
             engine.dispose()
 
     # Swagger UI and ReDoc load their scripts from a CDN: offered in development mode only.
-    app = FastAPI(title="Registrar", version="1.0.0", description=DESCRIPTION, lifespan=lifespan,
-                  docs_url="/docs" if settings.dev else None, redoc_url="/redoc" if settings.dev else None)
+    app = FastAPI(
+        title="Registrar",
+        version="1.0.0",
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        docs_url="/docs" if settings.dev else None,
+        redoc_url="/redoc" if settings.dev else None,
+    )
     app.state.settings = settings
     app.state.started_at = time.time()
     app.state.keyring = KeyRing(settings.key_digests)

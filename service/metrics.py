@@ -25,7 +25,9 @@ class JobCollector:
         yield jobs
         yield GaugeMetricFamily("registrar_queue_depth", "Jobs queued and not yet started", value=counts["queued"])
         summary = SummaryMetricFamily(
-            "registrar_stage_duration_seconds", "Wall time of pipeline stages of finished jobs", labels=["pipeline", "stage"]
+            "registrar_stage_duration_seconds",
+            "Wall time of pipeline stages of finished jobs",
+            labels=["pipeline", "stage"],
         )
         for pipeline, stage, total, count in stages:
             summary.add_metric([pipeline, stage], count_value=count, sum_value=total)

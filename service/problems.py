@@ -63,7 +63,9 @@ def problem_response(status: int, body: dict[str, Any], request: Request | None 
 # HTTP status of each ImageValidationError code (worker.imaging.errors names codes, never statuses):
 # 400 malformed or unreadable files, 413 over a limit, 422 readable files that cannot be used.
 IMAGE_PROBLEM_STATUS = {
-    **dict.fromkeys(("not-dicom", "truncated-dicom", "not-an-image", "corrupt-zip", "zip-slip", "bad-member-name"), 400),
+    **dict.fromkeys(
+        ("not-dicom", "truncated-dicom", "not-an-image", "corrupt-zip", "zip-slip", "bad-member-name"), 400
+    ),
     **dict.fromkeys(("zip-bomb", "decompression-bomb", "too-many-files", "too-large"), 413),
 }
 
@@ -75,7 +77,13 @@ def image_problem_status(code: str) -> int:
 
 _PIPELINE_TAGS = frozenset({"pet-ct", "dsa-mra"})
 
-_HTTP_CODES = {404: "not-found", 405: "method-not-allowed", 401: "unauthorized", 413: "too-large", 415: "unsupported-media-type"}
+_HTTP_CODES = {
+    404: "not-found",
+    405: "method-not-allowed",
+    401: "unauthorized",
+    413: "too-large",
+    415: "unsupported-media-type",
+}
 
 
 def _field(error: dict[str, Any]) -> str:
@@ -103,14 +111,18 @@ def install_handlers(app: FastAPI) -> None:
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = [{"field": _field(err), "reason": err.get("msg", "")} for err in exc.errors()]
         detail = "; ".join(f"{e['field']}: {e['reason']}" for e in errors) or "invalid request"
-        code = "invalid-params" if errors and all(e["field"].startswith("params") for e in errors) else "invalid-request"
+        code = (
+            "invalid-params" if errors and all(e["field"].startswith("params") for e in errors) else "invalid-request"
+        )
         return problem_response(422, problem(422, code, detail, errors=errors), request)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = _HTTP_CODES.get(exc.status_code, f"http-{exc.status_code}")
         detail = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase
-        return problem_response(exc.status_code, problem(exc.status_code, code, detail), request, getattr(exc, "headers", None))
+        return problem_response(
+            exc.status_code, problem(exc.status_code, code, detail), request, getattr(exc, "headers", None)
+        )
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

@@ -21,15 +21,18 @@ from service.store.models import utcnow
 log = logging.getLogger("registrar.reaper")
 
 
-def reap_once(factory: sessionmaker[Session], settings: Settings, enqueue: Callable[[str], None],
-              notify: Callable[[str], None]) -> job_rows.ReapPlan:
+def reap_once(
+    factory: sessionmaker[Session], settings: Settings, enqueue: Callable[[str], None], notify: Callable[[str], None]
+) -> job_rows.ReapPlan:
     """One pass; ``enqueue`` sends a run message, ``notify`` a callback for a job that reached a final state."""
     with session_scope(factory) as session:
-        plan = job_rows.reap(session, heartbeat_timeout_s=settings.heartbeat_timeout_s,
-                             requeue_after_s=settings.requeue_after_s)
+        plan = job_rows.reap(
+            session, heartbeat_timeout_s=settings.heartbeat_timeout_s, requeue_after_s=settings.requeue_after_s
+        )
     for job_id in plan.exhausted:
-        error = problem(500, "attempts-exhausted",
-                        f"the job's worker was lost on each of its {settings.job_max_attempts} attempts")
+        error = problem(
+            500, "attempts-exhausted", f"the job's worker was lost on each of its {settings.job_max_attempts} attempts"
+        )
         with session_scope(factory) as session:
             failed = job_rows.fail_unclaimable(session, job_id, error)
         if failed:

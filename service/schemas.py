@@ -167,15 +167,19 @@ class _ResultPart(BaseModel):
 
 class PetCtTransform(_ResultPart):
     type: Literal["rigid", "similarity", "affine"]
-    matrix: Matrix4 = Field(description="4×4 row-major: a point of the fixed (CT) space, LPS mm → the moving (PET) space")
+    matrix: Matrix4 = Field(
+        description="4×4 row-major: a point of the fixed (CT) space, LPS mm → the moving (PET) space"
+    )
 
 
 class PetCtResult(_ResultPart):
     """A succeeded ``pet-ct`` job's result."""
 
     transform: PetCtTransform
-    report: dict[str, Any] = Field(description="metric, iterations and time per stage; the thesis' error metrics "
-                                               "(MD_x, MD_y, MD_z, MDE_xy, 3D mean/max, mm) with validation_points")
+    report: dict[str, Any] = Field(
+        description="metric, iterations and time per stage; the thesis' error metrics "
+        "(MD_x, MD_y, MD_z, MDE_xy, 3D mean/max, mm) with validation_points"
+    )
     artifacts: list[str] = Field(description="names under /v1/jobs/{id}/artifacts")
 
 
@@ -189,8 +193,10 @@ class DsaMraResult(_ResultPart):
     """A succeeded ``dsa-mra`` job's result: one entry per DSA view, in the order of ``inputs.dsa``."""
 
     views: list[DsaMraView]
-    report: dict[str, Any] = Field(description="markers' re-projection distances (mm), RMS, success; depth "
-                                               "uncertainty; per-stage times; Table 1 evaluation when asked")
+    report: dict[str, Any] = Field(
+        description="markers' re-projection distances (mm), RMS, success; depth "
+        "uncertainty; per-stage times; Table 1 evaluation when asked"
+    )
     artifacts: list[str] = Field(description="names under /v1/jobs/{id}/artifacts")
 
 
@@ -346,9 +352,12 @@ class NavigatePublic(BaseModel):
 
     epipolar_lines: list[EpipolarLine]
     mra_point_mm: list[float] | None = Field(
-        default=None, description="most intense MRA voxel along the pixel's ray (LPS mm); absent when the ray misses the MRA"
+        default=None,
+        description="most intense MRA voxel along the pixel's ray (LPS mm); absent when the ray misses the MRA",
     )
-    mra_point_index: list[float] | None = Field(default=None, description="that point as a continuous MRA voxel index (i, j, k)")
+    mra_point_index: list[float] | None = Field(
+        default=None, description="that point as a continuous MRA voxel index (i, j, k)"
+    )
     mra_point_px: list[ViewPixel] | None = Field(default=None, description="that point projected into every view")
     mra_point_mip_px: list[float] | None = Field(
         default=None, description="that point on the job's MIP (mip_selection.png), [u, v] pixels"

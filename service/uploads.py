@@ -112,18 +112,29 @@ class _Receiver:
         name = options.get(b"name", b"").decode("utf-8", "replace")
         filename = options.get(b"filename")
         if name != "files":
-            raise ProblemError(422, "unexpected-field", f"only multipart field 'files' is accepted, got {name[:100]!r}",
-                               errors=[{"field": name[:100] or "(unnamed)", "reason": "unexpected field"}])
+            raise ProblemError(
+                422,
+                "unexpected-field",
+                f"only multipart field 'files' is accepted, got {name[:100]!r}",
+                errors=[{"field": name[:100] or "(unnamed)", "reason": "unexpected field"}],
+            )
         if filename is None:
-            raise ProblemError(422, "missing-filename", "each 'files' part needs a filename",
-                               errors=[{"field": "files", "reason": "missing filename"}])
+            raise ProblemError(
+                422,
+                "missing-filename",
+                "each 'files' part needs a filename",
+                errors=[{"field": "files", "reason": "missing filename"}],
+            )
         content_type = parse_options_header(self._headers.get("content-type", ""))[0].decode("latin-1").lower()
         if content_type not in ACCEPTED_PART_TYPES:
-            raise ProblemError(415, "unsupported-media-type",
-                               f"part {len(self.staged.files) + 1} has content type {content_type[:100]!r}; "
-                               "send DICOM, NIfTI or zip as application/octet-stream, application/dicom, "
-                               "application/gzip or application/zip",
-                               errors=[{"field": "files", "reason": f"content type {content_type}"}])
+            raise ProblemError(
+                415,
+                "unsupported-media-type",
+                f"part {len(self.staged.files) + 1} has content type {content_type[:100]!r}; "
+                "send DICOM, NIfTI or zip as application/octet-stream, application/dicom, "
+                "application/gzip or application/zip",
+                errors=[{"field": "files", "reason": f"content type {content_type}"}],
+            )
         if len(self.staged.files) >= self.max_files:
             raise ProblemError(413, "too-many-files", f"at most {self.max_files} files per upload")
         path = self.staged.folder / _staged_name(filename.decode("utf-8", "replace"), len(self.staged.files))
@@ -183,8 +194,12 @@ async def receive(request: Request, *, settings: Settings, store: ArtifactStore)
         raise ProblemError(400, "malformed-multipart", "the multipart body could not be parsed") from exc
     if not staged.files or staged.total_bytes == 0:
         await run_in_threadpool(shutil.rmtree, staged.folder, True)
-        raise ProblemError(422, "empty-upload", "no file content was sent in field 'files'",
-                           errors=[{"field": "files", "reason": "empty"}])
+        raise ProblemError(
+            422,
+            "empty-upload",
+            "no file content was sent in field 'files'",
+            errors=[{"field": "files", "reason": "empty"}],
+        )
     return staged
 
 
@@ -215,11 +230,20 @@ async def ingest_upload(staged: StagedUpload, *, settings: Settings, store: Arti
     try:
         async with _slots:
             meta = await run_in_threadpool(
-                lambda: ingest_isolated(list(staged.files), dest=prepared, workdir=staged.folder / "extracted",
-                                        limits=limits, timeout_s=timeout_s)
+                lambda: ingest_isolated(
+                    list(staged.files),
+                    dest=prepared,
+                    workdir=staged.folder / "extracted",
+                    limits=limits,
+                    timeout_s=timeout_s,
+                )
             )
     except ImageValidationError as exc:
-        raise ProblemError(image_problem_status(exc.code), exc.code, exc.detail,
-                           errors=exc.errors or [{"field": exc.field, "reason": exc.detail}]) from exc
+        raise ProblemError(
+            image_problem_status(exc.code),
+            exc.code,
+            exc.detail,
+            errors=exc.errors or [{"field": exc.field, "reason": exc.detail}],
+        ) from exc
     await run_in_threadpool(store.commit_image_dir, image_id, prepared)
     return StoredImage(image_id=image_id, meta=meta, n_files=len(staged.files))

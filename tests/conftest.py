@@ -15,16 +15,18 @@ INTEGRATION_DIRS = ("integration", "pacs", "ui")
 
 #: Modules whose tests run whole registrations or compile kernels for seconds each (measured with
 #: ``pytest --durations``): below the integration stacks, but not fast.
-SLOW_MODULES = frozenset({
-    "test_cli.py",
-    "kernels/test_warmup.py",
-    "pipelines/dsa_mra/test_pipeline.py",
-    "pipelines/dsa_mra/test_registration.py",
-    "pipelines/dsa_mra/test_energy.py",
-    "pipelines/dsa_mra/test_extraction.py",
-    "pipelines/pet_ct/test_mutual_information.py",
-    "pipelines/pet_ct/test_pipeline_landmarks.py",
-})
+SLOW_MODULES = frozenset(
+    {
+        "test_cli.py",
+        "kernels/test_warmup.py",
+        "pipelines/dsa_mra/test_pipeline.py",
+        "pipelines/dsa_mra/test_registration.py",
+        "pipelines/dsa_mra/test_energy.py",
+        "pipelines/dsa_mra/test_extraction.py",
+        "pipelines/pet_ct/test_mutual_information.py",
+        "pipelines/pet_ct/test_pipeline_landmarks.py",
+    }
+)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

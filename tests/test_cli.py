@@ -17,14 +17,34 @@ def test_run_pet_ct_landmarks(tmp_path):
     ct = write_nifti(pair.ct, tmp_path / "ct.nii.gz")
     pet = write_nifti(pair.pet, tmp_path / "pet.nii.gz")
     landmarks = tmp_path / "landmarks.json"
-    landmarks.write_text(json.dumps({"fixed_mm": pair.landmarks_fixed.tolist(), "moving_mm": pair.landmarks_moving.tolist()}))
+    landmarks.write_text(
+        json.dumps({"fixed_mm": pair.landmarks_fixed.tolist(), "moving_mm": pair.landmarks_moving.tolist()})
+    )
     params = tmp_path / "params.json"
     params.write_text(json.dumps({"method": "landmarks", "landmark_transform": "rigid"}))
     out = tmp_path / "out"
     proc = subprocess.run(
-        [sys.executable, "-m", "service.cli", "run", "pet-ct", "--fixed", str(ct), "--moving", str(pet),
-         "--landmarks", str(landmarks), "--params", str(params), "--out", str(out)],
-        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "run",
+            "pet-ct",
+            "--fixed",
+            str(ct),
+            "--moving",
+            str(pet),
+            "--landmarks",
+            str(landmarks),
+            "--params",
+            str(params),
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
     )
     assert proc.returncode == 0, proc.stderr
     assert "100%" in proc.stderr  # the progress bar reached the end
@@ -35,7 +55,9 @@ def test_run_pet_ct_landmarks(tmp_path):
         assert (out / name).is_file(), name
     resampled = sitk.ReadImage(str(out / "pet_on_ct.nii"))
     assert resampled.GetSize() == pair.ct.GetSize()
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["ct.nii.gz", "pet.nii.gz", "landmarks.json", "params.json", "out"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["ct.nii.gz", "pet.nii.gz", "landmarks.json", "params.json", "out"]
+    )
 
 
 def test_run_reports_pipeline_errors(tmp_path):
@@ -47,9 +69,26 @@ def test_run_reports_pipeline_errors(tmp_path):
     params = tmp_path / "params.json"
     params.write_text(json.dumps({"method": "landmarks"}))
     proc = subprocess.run(
-        [sys.executable, "-m", "service.cli", "run", "pet-ct", "--fixed", str(ct), "--moving", str(ct),
-         "--landmarks", str(landmarks), "--params", str(params), "--out", str(tmp_path / "out")],
-        capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "run",
+            "pet-ct",
+            "--fixed",
+            str(ct),
+            "--moving",
+            str(ct),
+            "--landmarks",
+            str(landmarks),
+            "--params",
+            str(params),
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert proc.returncode != 0
     assert "invalid-params" in proc.stderr and "params.landmarks" in proc.stderr

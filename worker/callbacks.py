@@ -55,8 +55,9 @@ def deliver(ctx: WorkerContext, job_id: str, *, attempt: int) -> str:
             "X-Registrar-Attempt": str(attempt),
         }
         try:
-            response = httpx.post(url, content=body, headers=headers, timeout=ctx.settings.callback_timeout_s,
-                                  follow_redirects=False)
+            response = httpx.post(
+                url, content=body, headers=headers, timeout=ctx.settings.callback_timeout_s, follow_redirects=False
+            )
             record.response_status = response.status_code
             if 200 <= response.status_code < 300:
                 record.delivered, outcome = True, "done"

@@ -37,8 +37,19 @@ def main(argv: list[str] | None = None) -> None:
     settings.ensure_dirs()
     wait_for_schema(make_engine(settings.resolved_database_url))
     app = make_worker_celery(settings)
-    app.worker_main(["worker", "--loglevel", args.loglevel, "-Q", QUEUE, "--concurrency", str(concurrency),
-                     "--without-gossip", "--without-mingle"])
+    app.worker_main(
+        [
+            "worker",
+            "--loglevel",
+            args.loglevel,
+            "-Q",
+            QUEUE,
+            "--concurrency",
+            str(concurrency),
+            "--without-gossip",
+            "--without-mingle",
+        ]
+    )
 
 
 if __name__ == "__main__":

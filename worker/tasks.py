@@ -60,8 +60,11 @@ def warm_up_kernels(**_: Any) -> None:
     from worker.kernels.warmup import warm_up
 
     seconds = warm_up()
-    log.info("numba kernels warm in %.1f s (%s)", seconds["total"],
-             ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items() if k != "total"))
+    log.info(
+        "numba kernels warm in %.1f s (%s)",
+        seconds["total"],
+        ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items() if k != "total"),
+    )
     folder = current_app.conf.registrar_settings.workers_dir
     folder.mkdir(parents=True, exist_ok=True)
     (folder / f"{socket.gethostname()}-{os.getpid()}.ready").write_text(f"{seconds['total']:.3f}\n")
@@ -152,21 +155,36 @@ def run_job(**payload: Any) -> None:
         with session_scope(ctx.sessionmaker) as session:
             job_rows.replace_artifacts(session, job_id, stored)
         result = {**outcome.summary, "artifacts": [f.name for f in stored]}
-        finished = _finish(ctx, job_id, status="succeeded", result=result, log=console.getvalue()[-200_000:],
-                           stage_seconds=progress.stage_seconds)
+        finished = _finish(
+            ctx,
+            job_id,
+            status="succeeded",
+            result=result,
+            log=console.getvalue()[-200_000:],
+            stage_seconds=progress.stage_seconds,
+        )
         if finished and export:
             send_export(current_app, job_id, None)
     except Cancelled:
         finished = _finish(ctx, job_id, status="cancelled", log=console.getvalue()[-200_000:])
     except PipelineError as exc:
         errors = [{"field": exc.field, "reason": exc.detail}] if exc.field else []
-        finished = _finish(ctx, job_id, status="failed", log=console.getvalue()[-200_000:],
-                           error=problem(422, exc.code, exc.detail, errors=errors + exc.errors))
+        finished = _finish(
+            ctx,
+            job_id,
+            status="failed",
+            log=console.getvalue()[-200_000:],
+            error=problem(422, exc.code, exc.detail, errors=errors + exc.errors),
+        )
     except Exception:
         log.exception("job %s failed unexpectedly", job_id)
-        finished = _finish(ctx, job_id, status="failed",
-                           error=problem(500, "internal-error", "the pipeline failed unexpectedly; see the job log"),
-                           log=(console.getvalue() + "\n" + traceback.format_exc())[-200_000:])
+        finished = _finish(
+            ctx,
+            job_id,
+            status="failed",
+            error=problem(500, "internal-error", "the pipeline failed unexpectedly; see the job log"),
+            log=(console.getvalue() + "\n" + traceback.format_exc())[-200_000:],
+        )
     finally:
         os.chdir(cwd)
         beat.stopped.set()

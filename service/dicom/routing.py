@@ -117,13 +117,15 @@ def route_study(
         if not matches(rule, tenant=tenant, calling_ae=calling_ae, modalities=modalities, description=description):
             continue
         try:
-            body = JOB_CREATE.validate_python({
-                "pipeline": rule.pipeline,
-                "inputs": assign_roles(rule.pipeline, images),
-                "params": rule.params,
-                "callback_url": rule.callback_url,
-                "export": rule.export,
-            })
+            body = JOB_CREATE.validate_python(
+                {
+                    "pipeline": rule.pipeline,
+                    "inputs": assign_roles(rule.pipeline, images),
+                    "params": rule.params,
+                    "callback_url": rule.callback_url,
+                    "export": rule.export,
+                }
+            )
             job = submit(
                 body,
                 session=session,
@@ -135,8 +137,12 @@ def route_study(
                 study_instance_uid=study_instance_uid,
             )
         except ValidationError as exc:
-            log.warning("route %s: study %s not routed: the rule makes an invalid job (%d errors)", rule.name,
-                        study_instance_uid, exc.error_count())
+            log.warning(
+                "route %s: study %s not routed: the rule makes an invalid job (%d errors)",
+                rule.name,
+                study_instance_uid,
+                exc.error_count(),
+            )
             continue
         except AmbiguousStudy as exc:
             log.warning("route %s: study %s not routed: %s", rule.name, study_instance_uid, exc.detail)

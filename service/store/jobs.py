@@ -72,7 +72,9 @@ def create(session: Session, job_id: str, new: NewJob) -> tuple[Job, bool]:
         updated_at=now,
     )
     session.add(job)
-    session.add_all(JobInput(job_id=job_id, role=role, image_id=image_id) for role, image_id in new.input_images.items())
+    session.add_all(
+        JobInput(job_id=job_id, role=role, image_id=image_id) for role, image_id in new.input_images.items()
+    )
     session.flush()
     return job, True
 
@@ -83,8 +85,12 @@ def by_idempotency_key(session: Session, tenant: str, key: str) -> Job | None:
 
 def count_active(session: Session, tenant: str) -> int:
     """The tenant's queued and running jobs."""
-    return session.scalar(select(func.count()).select_from(Job).where(
-        Job.tenant == tenant, Job.status.in_(("queued", "running")))) or 0
+    return (
+        session.scalar(
+            select(func.count()).select_from(Job).where(Job.tenant == tenant, Job.status.in_(("queued", "running")))
+        )
+        or 0
+    )
 
 
 def delete(session: Session, job: Job) -> None:
@@ -137,7 +143,9 @@ def list_page(
     return keyset_page(session, query, Job, cursor=cursor, limit=limit)
 
 
-def keyset_page(session: Session, query: Any, model: Any, *, cursor: str | None, limit: int) -> tuple[list[Any], str | None]:
+def keyset_page(
+    session: Session, query: Any, model: Any, *, cursor: str | None, limit: int
+) -> tuple[list[Any], str | None]:
     """One page of ``query`` over ``model`` (a table with ``created_at`` and ``id``), newest first.
 
     Raises ``ValueError`` on a cursor this service did not issue.
@@ -232,7 +240,13 @@ def finish(
     now = utcnow()
     fraction = 1.0 if status == "succeeded" else None
     values: dict[str, Any] = dict(
-        status=status, result=result, error=error, finished_at=now, updated_at=now, heartbeat_at=now, progress_stage=status
+        status=status,
+        result=result,
+        error=error,
+        finished_at=now,
+        updated_at=now,
+        heartbeat_at=now,
+        progress_stage=status,
     )
     if fraction is not None:
         values["progress_fraction"] = fraction
@@ -329,7 +343,9 @@ def deliveries(session: Session, job_id: str) -> list[Delivery]:
 def input_images(session: Session, job_id: str) -> dict[str, tuple[str, dict[str, Any]]]:
     """The job's inputs: role (``"fixed"``, ``"dsa[0]"``, …) -> (image id, the image's stored meta)."""
     rows = session.execute(
-        select(JobInput.role, Image.id, Image.meta).join(Image, Image.id == JobInput.image_id).where(JobInput.job_id == job_id)
+        select(JobInput.role, Image.id, Image.meta)
+        .join(Image, Image.id == JobInput.image_id)
+        .where(JobInput.job_id == job_id)
     ).all()
     return {role: (image_id, meta) for role, image_id, meta in rows}
 

@@ -53,7 +53,10 @@ def test_extracts_files_and_skips_junk(tmp_path):
     )
     dest = tmp_path / "out"
     members = extract_zip(archive, dest=dest, limits=UploadLimits())
-    assert members == [(dest / "study" / "one.dcm", "zip member 2"), (dest / "study" / "sub" / "two.dcm", "zip member 3")]
+    assert members == [
+        (dest / "study" / "one.dcm", "zip member 2"),
+        (dest / "study" / "sub" / "two.dcm", "zip member 3"),
+    ]
     assert members[1][0].read_bytes() == b"second" * 10
     assert sorted(p.relative_to(dest).as_posix() for p in dest.rglob("*")) == [
         "study",

@@ -33,8 +33,11 @@ def _start(tmp_path_factory, flavour: str) -> tuple[Stack, str | None]:
     else:
         redis.Redis.from_url(REDIS_URL).flushdb()
         database = _fresh_postgres()
-        stack = Stack(data_dir=root / "data", broker_url=REDIS_URL,
-                      database_url=f"postgresql+psycopg://postgres@127.0.0.1:5432/{database}")
+        stack = Stack(
+            data_dir=root / "data",
+            broker_url=REDIS_URL,
+            database_url=f"postgresql+psycopg://postgres@127.0.0.1:5432/{database}",
+        )
     stack.start_api()
     stack.start_worker()
     return stack, database

@@ -85,7 +85,9 @@ class Stack:
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self.api = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--no-worker", "--port", str(self.port)],
-            env=self.env(), stdout=self._log("api"), stderr=subprocess.STDOUT,
+            env=self.env(),
+            stdout=self._log("api"),
+            stderr=subprocess.STDOUT,
         )
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
@@ -102,7 +104,10 @@ class Stack:
     def start_worker(self) -> subprocess.Popen:
         proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "worker", "--concurrency", "1", "--loglevel", "INFO"],
-            env=self.env(), stdout=self._log("worker"), stderr=subprocess.STDOUT, start_new_session=True,
+            env=self.env(),
+            stdout=self._log("worker"),
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
         )
         self.workers.append(proc)
         return proc

@@ -66,22 +66,42 @@ def _cases(dicom_parts):
     bomb = _zip({"zeros.dcm": b"\0" * (40 * 1024 * 1024)})
     return {
         "truncated-dicom": ([("x.dcm", series_a[0][:-100], "application/dicom")], 400, "truncated-dicom"),
-        "header-only-dicom": ([("x.dcm", series_a[0][: len(series_a[0]) // 3], "application/dicom")], 400, "truncated-dicom"),
+        "header-only-dicom": (
+            [("x.dcm", series_a[0][: len(series_a[0]) // 3], "application/dicom")],
+            400,
+            "truncated-dicom",
+        ),
         "not-dicom": ([("x.dcm", b"hello, this is not a DICOM file at all" * 10, "application/dicom")], 400, None),
-        "mixed-series": ([(f"{i}.dcm", d, "application/dicom") for i, d in enumerate(series_a[:3] + dicom_parts["b"][:3])], 422, "mixed-series"),
+        "mixed-series": (
+            [(f"{i}.dcm", d, "application/dicom") for i, d in enumerate(series_a[:3] + dicom_parts["b"][:3])],
+            422,
+            "mixed-series",
+        ),
         "slice-gap": ([(f"{i}.dcm", d, "application/dicom") for i, d in enumerate(gap)], 422, "slice-gap"),
-        "4d-nifti": ([("v.nii", _nifti_bytes(np.ones((2, 3, 8, 8), np.float32)), "application/octet-stream")], 422, None),
+        "4d-nifti": (
+            [("v.nii", _nifti_bytes(np.ones((2, 3, 8, 8), np.float32)), "application/octet-stream")],
+            422,
+            None,
+        ),
         "nan-voxels": ([("v.nii", _nifti_bytes(nan), "application/octet-stream")], 422, "non-finite-voxels"),
         "inf-voxels": ([("v.nii.gz", gzip.compress(_nifti_bytes(inf)), "application/gzip")], 422, "non-finite-voxels"),
         "zero-spacing": ([("v.nii", _with_pixdim(good_nifti, 1, 0.0), "application/octet-stream")], 422, "bad-spacing"),
-        "negative-spacing": ([("v.nii", _with_pixdim(good_nifti, 2, -1.0), "application/octet-stream")], 422, "bad-spacing"),
+        "negative-spacing": (
+            [("v.nii", _with_pixdim(good_nifti, 2, -1.0), "application/octet-stream")],
+            422,
+            "bad-spacing",
+        ),
         "truncated-gzip": ([("v.nii.gz", noisy_gz[: len(noisy_gz) // 2], "application/gzip")], 400, None),
         "zip-slip": ([("s.zip", _zip({"../../evil.dcm": series_a[0]}), "application/zip")], 400, "zip-slip"),
         "zip-slip-absolute": ([("s.zip", _zip({"/etc/evil.dcm": series_a[0]}), "application/zip")], 400, "zip-slip"),
         "zip-bomb": ([("b.zip", bomb, "application/zip")], 413, "zip-bomb"),
         "empty-file": ([("e.nii", b"", "application/octet-stream")], 422, "empty-upload"),
         "wrong-part-type": ([("v.nii", good_nifti, "text/plain")], 415, "unsupported-media-type"),
-        "two-niftis": ([("a.nii", good_nifti, "application/octet-stream"), ("b.nii", good_nifti, "application/octet-stream")], 422, None),
+        "two-niftis": (
+            [("a.nii", good_nifti, "application/octet-stream"), ("b.nii", good_nifti, "application/octet-stream")],
+            422,
+            None,
+        ),
     }
 
 
@@ -94,9 +114,25 @@ def upload_state(stack) -> tuple[int, list[str], list[str]]:
     return rows, staging, images
 
 
-CASE_NAMES = ["truncated-dicom", "header-only-dicom", "not-dicom", "mixed-series", "slice-gap", "4d-nifti", "nan-voxels", "inf-voxels",
-              "zero-spacing", "negative-spacing", "truncated-gzip", "zip-slip", "zip-slip-absolute", "zip-bomb",
-              "empty-file", "wrong-part-type", "two-niftis"]
+CASE_NAMES = [
+    "truncated-dicom",
+    "header-only-dicom",
+    "not-dicom",
+    "mixed-series",
+    "slice-gap",
+    "4d-nifti",
+    "nan-voxels",
+    "inf-voxels",
+    "zero-spacing",
+    "negative-spacing",
+    "truncated-gzip",
+    "zip-slip",
+    "zip-slip-absolute",
+    "zip-bomb",
+    "empty-file",
+    "wrong-part-type",
+    "two-niftis",
+]
 
 
 @pytest.mark.parametrize("case", CASE_NAMES)
@@ -117,13 +153,17 @@ def test_bad_upload_refused_cleanly(embedded_stack, dicom_parts, case):
 
 
 def test_not_multipart_is_415(embedded_stack):
-    response = embedded_stack.client().post("/v1/images", content=b"raw", headers={"Content-Type": "application/octet-stream"})
+    response = embedded_stack.client().post(
+        "/v1/images", content=b"raw", headers={"Content-Type": "application/octet-stream"}
+    )
     assert response.status_code == 415
     assert response.json()["type"] == "urn:registrar:problem:unsupported-media-type"
 
 
 def test_unexpected_field_is_422(embedded_stack):
-    response = embedded_stack.client().post("/v1/images", files=[("image", ("a.nii", b"x" * 400, "application/octet-stream"))])
+    response = embedded_stack.client().post(
+        "/v1/images", files=[("image", ("a.nii", b"x" * 400, "application/octet-stream"))]
+    )
     assert response.status_code == 422
     assert response.json()["type"] == "urn:registrar:problem:unexpected-field"
     assert upload_state(embedded_stack)[1] == []
@@ -134,7 +174,7 @@ def test_oversized_upload_is_413_and_leaves_nothing(embedded_stack):
     limit = 64 * 1024 * 1024
 
     def body():
-        yield b"--b\r\nContent-Disposition: form-data; name=\"files\"; filename=\"big.nii\"\r\n"
+        yield b'--b\r\nContent-Disposition: form-data; name="files"; filename="big.nii"\r\n'
         yield b"Content-Type: application/octet-stream\r\n\r\n"
         chunk = b"\0" * (1024 * 1024)
         for _ in range(limit // len(chunk) + 4):
@@ -142,9 +182,15 @@ def test_oversized_upload_is_413_and_leaves_nothing(embedded_stack):
         yield b"\r\n--b--\r\n"
 
     try:
-        response = httpx.post(f"{embedded_stack.base_url}/v1/images", content=body(),
-                              headers={"Authorization": embedded_stack.client().headers["Authorization"],
-                                       "Content-Type": "multipart/form-data; boundary=b"}, timeout=60)
+        response = httpx.post(
+            f"{embedded_stack.base_url}/v1/images",
+            content=body(),
+            headers={
+                "Authorization": embedded_stack.client().headers["Authorization"],
+                "Content-Type": "multipart/form-data; boundary=b",
+            },
+            timeout=60,
+        )
         assert response.status_code == 413
         assert response.json()["type"] == "urn:registrar:problem:too-large"
     except httpx.HTTPError:

@@ -37,11 +37,18 @@ def _start(tmp_path, broker: str, **env) -> Stack:
 def _submit(stack, big_pair) -> str:
     pair, ct_path, pet_path = big_pair
     client = stack.client()
-    ids = [client.post("/v1/images", files=[("files", (p.name, p.read_bytes(), "application/gzip"))]).json()["id"]
-           for p in (ct_path, pet_path)]
-    body = {"pipeline": "pet-ct", "inputs": {"fixed": ids[0], "moving": ids[1]},
-            "params": {"method": "landmarks", "landmarks": {"fixed_mm": pair.landmarks_fixed.tolist(),
-                                                             "moving_mm": pair.landmarks_moving.tolist()}}}
+    ids = [
+        client.post("/v1/images", files=[("files", (p.name, p.read_bytes(), "application/gzip"))]).json()["id"]
+        for p in (ct_path, pet_path)
+    ]
+    body = {
+        "pipeline": "pet-ct",
+        "inputs": {"fixed": ids[0], "moving": ids[1]},
+        "params": {
+            "method": "landmarks",
+            "landmarks": {"fixed_mm": pair.landmarks_fixed.tolist(), "moving_mm": pair.landmarks_moving.tolist()},
+        },
+    }
     return client.post("/v1/jobs", json=body).json()["id"]
 
 

@@ -39,8 +39,10 @@ def job_body(pair, ids, **extra):
     return {
         "pipeline": "pet-ct",
         "inputs": {"fixed": ids["ct"], "moving": ids["pet"]},
-        "params": {"method": "landmarks", "landmarks": {"fixed_mm": pair.landmarks_fixed.tolist(),
-                                                         "moving_mm": pair.landmarks_moving.tolist()}},
+        "params": {
+            "method": "landmarks",
+            "landmarks": {"fixed_mm": pair.landmarks_fixed.tolist(), "moving_mm": pair.landmarks_moving.tolist()},
+        },
         **extra,
     }
 
@@ -168,7 +170,7 @@ class _Receiver(BaseHTTPRequestHandler):
     received: list = []
     fail_first = 0
 
-    def do_POST(self):  # noqa: N802
+    def do_POST(self):
         body = self.rfile.read(int(self.headers["Content-Length"]))
         cls = type(self)
         cls.received.append((dict(self.headers), body))
@@ -185,8 +187,11 @@ def test_signed_callback_with_retries(tmp_path):
     _Receiver.received, _Receiver.fail_first = [], 2
     server = HTTPServer(("127.0.0.1", port), _Receiver)
     threading.Thread(target=server.serve_forever, daemon=True).start()
-    stack = Stack(data_dir=reset_dir(tmp_path / "s") / "data", broker_url="embedded",
-                  extra_env={"REGISTRAR_CALLBACK_ALLOWED_HOSTS": f"127.0.0.1:{port}"})
+    stack = Stack(
+        data_dir=reset_dir(tmp_path / "s") / "data",
+        broker_url="embedded",
+        extra_env={"REGISTRAR_CALLBACK_ALLOWED_HOSTS": f"127.0.0.1:{port}"},
+    )
     stack.start_api()
     stack.start_worker()
     try:
@@ -272,8 +277,10 @@ def test_many_concurrent_readers_all_get_answers(embedded_stack, images):
 
     async def hammer() -> list[int]:
         limits = httpx.Limits(max_connections=100)
-        async with httpx.AsyncClient(base_url=embedded_stack.base_url, headers=dict(client.headers), limits=limits,
-                                     timeout=120) as session:
+        async with httpx.AsyncClient(
+            base_url=embedded_stack.base_url, headers=dict(client.headers), limits=limits, timeout=120
+        ) as session:
+
             async def one(_: int) -> int:
                 return (await session.get(f"/v1/jobs/{job['id']}")).status_code
 

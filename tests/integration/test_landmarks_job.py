@@ -31,8 +31,10 @@ def landmark_params(pair):
     return {
         "method": "landmarks",
         "landmarks": {"fixed_mm": pair.landmarks_fixed.tolist(), "moving_mm": pair.landmarks_moving.tolist()},
-        "validation_points": {"fixed_mm": pair.landmarks_fixed[:4].tolist(),
-                              "moving_mm": pair.landmarks_moving[:4].tolist()},
+        "validation_points": {
+            "fixed_mm": pair.landmarks_fixed[:4].tolist(),
+            "moving_mm": pair.landmarks_moving[:4].tolist(),
+        },
     }
 
 
@@ -59,8 +61,14 @@ def test_landmark_job_nifti(stack, pair, tmp_path):
     assert ct_rec["origin"] == pytest.approx(list(pair.ct.GetOrigin()))
     assert len(ct_rec["sha256"]) == 64
 
-    created = client.post("/v1/jobs", json={"pipeline": "pet-ct", "inputs": {"fixed": ct_rec["id"], "moving": pet.json()["id"]},
-                                            "params": landmark_params(pair)})
+    created = client.post(
+        "/v1/jobs",
+        json={
+            "pipeline": "pet-ct",
+            "inputs": {"fixed": ct_rec["id"], "moving": pet.json()["id"]},
+            "params": landmark_params(pair),
+        },
+    )
     assert created.status_code == 202, created.text
     job_id = created.json()["id"]
     assert created.headers["location"] == f"/v1/jobs/{job_id}"
@@ -99,8 +107,13 @@ def test_landmark_job_nifti(stack, pair, tmp_path):
 def test_landmark_job_dicom_ct(stack, pair, tmp_path):
     client = stack.client()
     ct_array = sitk.GetArrayFromImage(pair.ct)
-    files = write_dicom_series(ct_array.astype(np.int16), directory=tmp_path / "ct", modality="CT",
-                               spacing=pair.ct.GetSpacing(), origin=pair.ct.GetOrigin())
+    files = write_dicom_series(
+        ct_array.astype(np.int16),
+        directory=tmp_path / "ct",
+        modality="CT",
+        spacing=pair.ct.GetSpacing(),
+        origin=pair.ct.GetOrigin(),
+    )
     ct = upload(client, list(reversed(files)), "application/dicom")
     assert ct.status_code == 201, ct.text
     record = ct.json()
@@ -108,8 +121,14 @@ def test_landmark_job_dicom_ct(stack, pair, tmp_path):
     assert record["origin"] == pytest.approx(list(pair.ct.GetOrigin()), abs=1e-4)
     assert record["series_instance_uid"]
     pet = upload(client, [write_nifti(pair.pet, tmp_path / "pet.nii.gz")])
-    job = client.post("/v1/jobs", json={"pipeline": "pet-ct", "inputs": {"fixed": record["id"], "moving": pet.json()["id"]},
-                                        "params": landmark_params(pair)}).json()
+    job = client.post(
+        "/v1/jobs",
+        json={
+            "pipeline": "pet-ct",
+            "inputs": {"fixed": record["id"], "moving": pet.json()["id"]},
+            "params": landmark_params(pair),
+        },
+    ).json()
     job = wait_final(client, job["id"])
     assert job["status"] == "succeeded", job
     assert np.abs(np.array(job["result"]["transform"]["matrix"]) - pair.matrix).max() < 1e-6
@@ -125,8 +144,15 @@ def test_xa_projection_and_zip_series_uploads(embedded_stack, pair, tmp_path):
 
     client = embedded_stack.client()
     frames = np.random.default_rng(0).integers(0, 4000, size=(3, 40, 50)).astype(np.uint16)
-    xa = write_xa(frames, path=tmp_path / "xa.dcm", source_detector_mm=1100.0, source_patient_mm=800.0,
-                  imager_pixel_spacing=(0.3, 0.25), primary_angle_deg=30.0, secondary_angle_deg=-10.0)
+    xa = write_xa(
+        frames,
+        path=tmp_path / "xa.dcm",
+        source_detector_mm=1100.0,
+        source_patient_mm=800.0,
+        imager_pixel_spacing=(0.3, 0.25),
+        primary_angle_deg=30.0,
+        secondary_angle_deg=-10.0,
+    )
     record = upload(client, [xa], "application/dicom")
     assert record.status_code == 201, record.text
     record = record.json()
@@ -136,8 +162,13 @@ def test_xa_projection_and_zip_series_uploads(embedded_stack, pair, tmp_path):
     assert record["carm"]["imager_pixel_spacing"] == pytest.approx([0.3, 0.25])
     assert record["carm"]["primary_angle_deg"] == pytest.approx(30.0)
 
-    files = write_dicom_series(sitk.GetArrayFromImage(pair.ct).astype(np.int16), directory=tmp_path / "ct",
-                               modality="CT", spacing=pair.ct.GetSpacing(), origin=pair.ct.GetOrigin())
+    files = write_dicom_series(
+        sitk.GetArrayFromImage(pair.ct).astype(np.int16),
+        directory=tmp_path / "ct",
+        modality="CT",
+        spacing=pair.ct.GetSpacing(),
+        origin=pair.ct.GetOrigin(),
+    )
     archive = tmp_path / "ct.zip"
     with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED) as zf:
         for index, path in enumerate(files):

@@ -17,8 +17,13 @@ def test_readiness_waits_for_the_workers_kernels(tmp_path):
     port = free_port()
     stack.data_dir.mkdir(parents=True)
     log = open(tmp_path / "serve.log", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
-                            env=stack.env(), stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
+        env=stack.env(),
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
     seen: list[str] = []
     try:
         deadline = time.monotonic() + 300

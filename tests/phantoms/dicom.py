@@ -86,9 +86,7 @@ def _save(ds: Dataset, path: Path, transfer_syntax: UID) -> Path:
     return path
 
 
-def _check_geometry(
-    spacing: Sequence[float], origin: Sequence[float], direction: np.ndarray | None
-) -> np.ndarray:
+def _check_geometry(spacing: Sequence[float], origin: Sequence[float], direction: np.ndarray | None) -> np.ndarray:
     """Return the 3x3 direction (columns = x, y, z axis directions in LPS) after checking shapes."""
     if len(spacing) != 3 or len(origin) != 3:
         msg = f"spacing and origin need 3 entries, got {tuple(spacing)} and {tuple(origin)}"

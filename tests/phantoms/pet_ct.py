@@ -47,12 +47,24 @@ SPHERE_B_CENTRE_MM, SPHERE_B_RADIUS_MM = (1.0, 4.5, 4.0), 5.372  # 0.65 ml
 ACTIVITY = {"C2": 1.0, "B2": 2.0, "A2": 3.0}
 
 SIZES = {
-    "full": {"ct_size": (600, 600, 300), "ct_spacing": (0.083, 0.083, 0.167),
-             "pet_size": (128, 128, 35), "pet_spacing": (0.4, 0.4, 1.5)},
-    "half": {"ct_size": (300, 300, 150), "ct_spacing": (0.166, 0.166, 0.334),
-             "pet_size": (128, 128, 35), "pet_spacing": (0.4, 0.4, 1.5)},
-    "small": {"ct_size": (96, 96, 64), "ct_spacing": (0.52, 0.52, 0.78),
-              "pet_size": (64, 64, 35), "pet_spacing": (0.8, 0.8, 1.5)},
+    "full": {
+        "ct_size": (600, 600, 300),
+        "ct_spacing": (0.083, 0.083, 0.167),
+        "pet_size": (128, 128, 35),
+        "pet_spacing": (0.4, 0.4, 1.5),
+    },
+    "half": {
+        "ct_size": (300, 300, 150),
+        "ct_spacing": (0.166, 0.166, 0.334),
+        "pet_size": (128, 128, 35),
+        "pet_spacing": (0.4, 0.4, 1.5),
+    },
+    "small": {
+        "ct_size": (96, 96, 64),
+        "ct_spacing": (0.52, 0.52, 0.78),
+        "pet_size": (64, 64, 35),
+        "pet_spacing": (0.8, 0.8, 1.5),
+    },
 }
 
 
@@ -98,8 +110,10 @@ def labels(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> dict[str, np.ndarray]
     in_body = in_body | (port_z & (pr2 <= PORT_RADIUS_MM**2))
     in_c2 = in_c2 | (port_z & (pr2 <= PORT_LUMEN_MM**2))
     out = {"body": in_body, "C2": in_c2}
-    for name, centre, radius in (("A2", SPHERE_A_CENTRE_MM, SPHERE_A_RADIUS_MM),
-                                 ("B2", SPHERE_B_CENTRE_MM, SPHERE_B_RADIUS_MM)):
+    for name, centre, radius in (
+        ("A2", SPHERE_A_CENTRE_MM, SPHERE_A_RADIUS_MM),
+        ("B2", SPHERE_B_CENTRE_MM, SPHERE_B_RADIUS_MM),
+    ):
         r2 = (x - centre[0]) ** 2 + (y - centre[1]) ** 2 + (z - centre[2]) ** 2
         out[name + "_shell"] = r2 <= (radius + WALL_MM) ** 2
         out[name] = r2 <= radius**2
@@ -126,8 +140,9 @@ def activity_values(lab: dict[str, np.ndarray], activity: dict[str, float]) -> n
     return act
 
 
-def misalignment_matrix(centre: np.ndarray, rotation_deg: np.ndarray, translation_mm: np.ndarray,
-                        offset_mm: np.ndarray) -> np.ndarray:
+def misalignment_matrix(
+    centre: np.ndarray, rotation_deg: np.ndarray, translation_mm: np.ndarray, offset_mm: np.ndarray
+) -> np.ndarray:
     """4×4 fixed (CT LPS mm) → moving (PET LPS mm): p ↦ R (p − centre) + centre + t + offset."""
     r = euler_zyx(np.asarray(rotation_deg, dtype=float))
     m = np.eye(4)
@@ -146,8 +161,14 @@ def chamber_points(centre: np.ndarray, n: int, rng: np.random.Generator) -> np.n
     return np.asarray(pts)
 
 
-def _ct_array(size: tuple[int, int, int], spacing: tuple[float, float, float], origin: np.ndarray,
-              centre: np.ndarray, noise_hu: float, rng: np.random.Generator) -> np.ndarray:
+def _ct_array(
+    size: tuple[int, int, int],
+    spacing: tuple[float, float, float],
+    origin: np.ndarray,
+    centre: np.ndarray,
+    noise_hu: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """CT in HU as a (z, y, x) int16 array; slice-wise assembly keeps the full size fast."""
     axes = [origin[i] + spacing[i] * np.arange(size[i]) - centre[i] for i in range(3)]
     x, y, z = axes[0][None, :], axes[1][:, None], axes[2]
@@ -161,9 +182,16 @@ def _ct_array(size: tuple[int, int, int], spacing: tuple[float, float, float], o
     return np.round(vol).astype(np.int16)
 
 
-def _pet_array(size: tuple[int, int, int], spacing: tuple[float, float, float], origin: np.ndarray,
-               to_ct: np.ndarray, centre: np.ndarray, fwhm_mm: tuple[float, float, float],
-               noise: float, rng: np.random.Generator) -> np.ndarray:
+def _pet_array(
+    size: tuple[int, int, int],
+    spacing: tuple[float, float, float],
+    origin: np.ndarray,
+    to_ct: np.ndarray,
+    centre: np.ndarray,
+    fwhm_mm: tuple[float, float, float],
+    noise: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """PET activity as a (z, y, x) float32 array in the PET's true physical grid."""
     from scipy.ndimage import gaussian_filter
 
@@ -215,12 +243,14 @@ def thesis_phantom(
     ct_spacing_a = np.asarray(ct_spacing, dtype=float)
     ct_origin = np.array([10.0, -20.0, 30.0]) - ct_spacing_a * (np.asarray(ct_size) - 1) / 2.0
     centre = np.array([10.0, -20.0, 30.0]) + rng.uniform(-1.0, 1.0, 3)
-    rot = np.asarray(rotation_deg if rotation_deg is not None
-                     else rng.uniform(-max_rotation_deg, max_rotation_deg, 3), dtype=float)
-    trans = np.asarray(translation_mm if translation_mm is not None
-                       else rng.uniform(-max_translation_mm, max_translation_mm, 3), dtype=float)
-    dz = float(z_offset_mm if z_offset_mm is not None
-               else rng.uniform(-max_z_offset_mm, max_z_offset_mm))
+    rot = np.asarray(
+        rotation_deg if rotation_deg is not None else rng.uniform(-max_rotation_deg, max_rotation_deg, 3), dtype=float
+    )
+    trans = np.asarray(
+        translation_mm if translation_mm is not None else rng.uniform(-max_translation_mm, max_translation_mm, 3),
+        dtype=float,
+    )
+    dz = float(z_offset_mm if z_offset_mm is not None else rng.uniform(-max_z_offset_mm, max_z_offset_mm))
     offset = np.array([0.0, 0.0, dz])
     m_true = misalignment_matrix(centre, rot, trans, offset)
 
@@ -228,8 +258,9 @@ def thesis_phantom(
     pet_centre = centre + offset
     pet_origin = pet_centre - pet_spacing_a * (np.asarray(pet_size) - 1) / 2.0
     ct_arr = _ct_array(ct_size, tuple(ct_spacing_a), ct_origin, centre, ct_noise_hu, rng)
-    pet_arr = _pet_array(pet_size, tuple(pet_spacing_a), pet_origin, np.linalg.inv(m_true), centre,
-                         pet_fwhm_mm, pet_noise, rng)
+    pet_arr = _pet_array(
+        pet_size, tuple(pet_spacing_a), pet_origin, np.linalg.inv(m_true), centre, pet_fwhm_mm, pet_noise, rng
+    )
 
     ct = sitk.GetImageFromArray(ct_arr)
     ct.SetSpacing(tuple(float(v) for v in ct_spacing_a))
@@ -253,8 +284,16 @@ def thesis_phantom(
 
     pf = chamber_points(centre, n_points, rng)
     pm = pf @ matrix[:3, :3].T + matrix[:3, 3]
-    return PetCtCase(ct=ct, pet=pet, matrix_true=matrix, points_fixed_mm=pf, points_moving_mm=pm,
-                     fov_offset_mm=(0.0, 0.0, dz), scale=scale, centre_mm=centre)
+    return PetCtCase(
+        ct=ct,
+        pet=pet,
+        matrix_true=matrix,
+        points_fixed_mm=pf,
+        points_moving_mm=pm,
+        fov_offset_mm=(0.0, 0.0, dz),
+        scale=scale,
+        centre_mm=centre,
+    )
 
 
 def phantom_volumes_ml() -> dict[str, float]:
@@ -274,8 +313,14 @@ def phantom_volumes_ml() -> dict[str, float]:
 def as_input(image: sitk.Image, *, modality: str, kind: str = "volume") -> PipelineInput:
     """Wrap a phantom image as a pipeline input (no DICOM files), metadata taken from the image;
     ``kind`` "volume" or "projection" (a DSA view)."""
-    meta = ImageMeta(kind=kind, modality=modality, size=image.GetSize(), spacing=image.GetSpacing(),
-                     origin=image.GetOrigin(), direction=image.GetDirection())
+    meta = ImageMeta(
+        kind=kind,
+        modality=modality,
+        size=image.GetSize(),
+        spacing=image.GetSpacing(),
+        origin=image.GetOrigin(),
+        direction=image.GetDirection(),
+    )
     return PipelineInput(image=image, meta=meta)
 
 
@@ -294,6 +339,13 @@ def write_dicom_series(
     else:
         slope = max(float(arr.max()), 1e-12) / 65535.0
         stored = np.round(np.clip(arr, 0, None) / slope).astype(np.uint16)
-    return dicom.write_dicom_series(stored, directory=directory, modality=modality, spacing=image.GetSpacing(),
-                                    origin=image.GetOrigin(), study_uid=study_uid, frame_uid=frame_uid,
-                                    rescale_slope=slope)
+    return dicom.write_dicom_series(
+        stored,
+        directory=directory,
+        modality=modality,
+        spacing=image.GetSpacing(),
+        origin=image.GetOrigin(),
+        study_uid=study_uid,
+        frame_uid=frame_uid,
+        rescale_slope=slope,
+    )

@@ -121,7 +121,9 @@ def _grow_tree(rng: np.random.Generator, lower: np.ndarray, upper: np.ndarray) -
             for _ in range(12):  # the bifurcation plane that leaves both children the most room
                 normal = np.cross(tangent, rng.normal(size=3))
                 normal /= np.linalg.norm(normal)
-                trial = [np.cos(a) * tangent + sign * np.sin(a) * normal for a, sign in zip(angles, (1.0, -1.0), strict=True)]
+                trial = [
+                    np.cos(a) * tangent + sign * np.sin(a) * normal for a, sign in zip(angles, (1.0, -1.0), strict=True)
+                ]
                 room = min(_room(points[-1], d, lo, hi) for d in trial)
                 if room > best_room:
                     best_room, children = room, trial
@@ -158,7 +160,9 @@ def _smooth_field(rng: np.random.Generator, shape: tuple[int, ...], sigma: float
     return noise / (np.abs(noise).max() + 1e-12)
 
 
-def _mra_image(rng: np.random.Generator, tree: list[Branch], grid: sitk.Image, noise: bool) -> tuple[sitk.Image, sitk.Image]:
+def _mra_image(
+    rng: np.random.Generator, tree: list[Branch], grid: sitk.Image, noise: bool
+) -> tuple[sitk.Image, sitk.Image]:
     spacing = np.array(grid.GetSpacing())
     field = _tube_field(tree, grid)
     occupancy = np.clip(0.5 - field / spacing.min(), 0.0, 1.0)
@@ -171,7 +175,9 @@ def _mra_image(rng: np.random.Generator, tree: list[Branch], grid: sitk.Image, n
     for _ in range(int(rng.integers(3, 6))):  # fat-like bright blobs that are not vessels
         centre = rng.uniform(-0.6, 0.6, 3)
         radii = rng.uniform(0.04, 0.09, 3)
-        blob = ((zz - centre[0]) / radii[0]) ** 2 + ((yy - centre[1]) / radii[1]) ** 2 + ((xx - centre[2]) / radii[2]) ** 2
+        blob = (
+            ((zz - centre[0]) / radii[0]) ** 2 + ((yy - centre[1]) / radii[1]) ** 2 + ((xx - centre[2]) / radii[2]) ** 2
+        )
         image = np.where(blob < 1.0, rng.uniform(200.0, 250.0), image)
     radius_map = _nearest_radius(tree, grid, occupancy > 0)
     vessel_level = 260.0 + 50.0 * radius_map / MAX_RADIUS_MM  # inflow: larger vessels brighter
@@ -205,9 +211,14 @@ def _view_pose(rng: np.random.Generator, index: int, centre: np.ndarray, sod_mm:
     primary = [rng.uniform(-25, 25), rng.uniform(70, 95), rng.uniform(30, 55)][index % 3]
     secondary = rng.uniform(-20, 20)
     pose = pose_from_positioner(
-        primary_deg=primary, secondary_deg=secondary, source_patient_mm=sod_mm, isocenter_lps=centre + rng.normal(0, 4, 3)
+        primary_deg=primary,
+        secondary_deg=secondary,
+        source_patient_mm=sod_mm,
+        isocenter_lps=centre + rng.normal(0, 4, 3),
     )
-    roll = rigid_matrix(params=np.r_[rng.normal(0, 3, 2), 0.0, 0.0, 0.0, rng.uniform(-10, 10)], center=[0.0, 0.0, sod_mm])
+    roll = rigid_matrix(
+        params=np.r_[rng.normal(0, 3, 2), 0.0, 0.0, 0.0, rng.uniform(-10, 10)], center=[0.0, 0.0, sod_mm]
+    )
     return roll @ pose
 
 
@@ -304,6 +315,12 @@ def true_vessel_model(case: VesselCase) -> VesselModel:
 def small_vessel_case(*, rng: np.random.Generator, n_views: int = 1, noise: bool = True) -> VesselCase:
     """A fast case for unit tests: 64×64×48 MRA at 1.2 mm, 256×256 DSA at 0.6 mm (same field of view as the default)."""
     return vessel_case(
-        rng=rng, shape=(64, 64, 48), spacing_mm=(1.2, 1.2, 1.2), n_views=n_views, dsa_shape=(256, 256),
-        pixel_mm=0.6, dsa_grid_mm=0.6, noise=noise,
+        rng=rng,
+        shape=(64, 64, 48),
+        spacing_mm=(1.2, 1.2, 1.2),
+        n_views=n_views,
+        dsa_shape=(256, 256),
+        pixel_mm=0.6,
+        dsa_grid_mm=0.6,
+        noise=noise,
     )

@@ -19,8 +19,9 @@ KEYS = {"alpha": "key-alpha-0123456789abcdefghijklmnop", "beta": "key-beta-98765
 
 
 def make_settings(data_dir: Path, **overrides) -> Settings:
-    values = dict(data_dir=data_dir, api_keys=",".join(f"{t}:{k}" for t, k in KEYS.items()),
-                  secret_key="test-secret", dev=False)
+    values = dict(
+        data_dir=data_dir, api_keys=",".join(f"{t}:{k}" for t, k in KEYS.items()), secret_key="test-secret", dev=False
+    )
     return Settings(**(values | overrides))
 
 
@@ -44,12 +45,24 @@ def app_client(tmp_path: Path) -> Iterator[TestClient]:
         yield client
 
 
-def add_image(client: TestClient, *, tenant: str = "alpha", kind: str = "volume", modality: str = "CT",
-              meta: dict | None = None) -> str:
+def add_image(
+    client: TestClient, *, tenant: str = "alpha", kind: str = "volume", modality: str = "CT", meta: dict | None = None
+) -> str:
     """An image row as an upload would leave it (no pixels: the API never reads them to create a job)."""
     image_id = str(uuid.uuid4())
     with client.app.state.sessionmaker() as session:
-        session.add(Image(id=image_id, tenant=tenant, kind=kind, modality=modality, meta=meta or {},
-                          sha256="0" * 64, size_bytes=1, n_files=1, series_instance_uid=None))
+        session.add(
+            Image(
+                id=image_id,
+                tenant=tenant,
+                kind=kind,
+                modality=modality,
+                meta=meta or {},
+                sha256="0" * 64,
+                size_bytes=1,
+                n_files=1,
+                series_instance_uid=None,
+            )
+        )
         session.commit()
     return image_id

@@ -61,8 +61,9 @@ def test_no_plaintext_key_is_kept():
 
 def test_serve_refuses_to_start_without_keys(tmp_path):
     env = {"PATH": "/usr/bin:/bin", "REGISTRAR_DATA_DIR": str(tmp_path), "HOME": str(tmp_path)}
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "serve"], env=env, capture_output=True, text=True,
-                          timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "service.cli", "serve"], env=env, capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode != 0
     assert "refusing to start" in proc.stderr and "no API keys" in proc.stderr
 
@@ -87,7 +88,9 @@ def test_celery_config_from_settings():
 def test_callback_secret_is_per_tenant():
     settings = Settings(dev=False, api_keys=f"a:{K1},b:{K2}", secret_key="server-secret")
     assert settings.callback_secret("a") != settings.callback_secret("b")
-    assert settings.callback_secret("a") == Settings(dev=False, api_keys=f"a:{K1}", secret_key="server-secret").callback_secret("a")
+    assert settings.callback_secret("a") == Settings(
+        dev=False, api_keys=f"a:{K1}", secret_key="server-secret"
+    ).callback_secret("a")
 
 
 def test_signature_is_hmac_over_timestamp_and_body():

@@ -20,8 +20,11 @@ def _problem(response, status: int, code: str | None = None) -> dict:
 
 
 def _pet_ct(client, **params) -> dict:
-    return {"pipeline": "pet-ct", "inputs": {"fixed": add_image(client), "moving": add_image(client, modality="PT")},
-            "params": params}
+    return {
+        "pipeline": "pet-ct",
+        "inputs": {"fixed": add_image(client), "moving": add_image(client, modality="PT")},
+        "params": params,
+    }
 
 
 def test_a_valid_job_is_queued_and_sent(app_client):
@@ -38,12 +41,15 @@ def test_unknown_pipeline_names_the_pipeline_field(app_client):
     assert [e["field"] for e in body["errors"]] == ["pipeline"]
 
 
-@pytest.mark.parametrize(("params", "field"), [
-    ({"method": "mi-4d"}, "params.method"),
-    ({"scale": [1, 1]}, "params.scale"),
-    ({"fusion": {"alpha_ct": 3}}, "params.fusion.alpha_ct"),
-    ({"no_such": 1}, "params.no_such"),
-])
+@pytest.mark.parametrize(
+    ("params", "field"),
+    [
+        ({"method": "mi-4d"}, "params.method"),
+        ({"scale": [1, 1]}, "params.scale"),
+        ({"fusion": {"alpha_ct": 3}}, "params.fusion.alpha_ct"),
+        ({"no_such": 1}, "params.no_such"),
+    ],
+)
 def test_bad_params_name_the_field_as_written(app_client, params, field):
     body = _problem(app_client.post("/v1/jobs", json=_pet_ct(app_client, **params)), 422, "invalid-params")
     assert any(e["field"].startswith(field) for e in body["errors"]), body["errors"]
@@ -58,11 +64,18 @@ def test_missing_and_extra_inputs(app_client):
 
 
 def test_inputs_must_be_the_callers_images_of_the_right_kind(app_client):
-    foreign = {"pipeline": "pet-ct", "inputs": {"fixed": add_image(app_client, tenant="beta"),
-                                                "moving": add_image(app_client)}}
-    assert _problem(app_client.post("/v1/jobs", json=foreign), 422, "unknown-image")["errors"][0]["field"] == "inputs.fixed"
-    projection = {"pipeline": "pet-ct", "inputs": {"fixed": add_image(app_client),
-                                                   "moving": add_image(app_client, kind="projection")}}
+    foreign = {
+        "pipeline": "pet-ct",
+        "inputs": {"fixed": add_image(app_client, tenant="beta"), "moving": add_image(app_client)},
+    }
+    assert (
+        _problem(app_client.post("/v1/jobs", json=foreign), 422, "unknown-image")["errors"][0]["field"]
+        == "inputs.fixed"
+    )
+    projection = {
+        "pipeline": "pet-ct",
+        "inputs": {"fixed": add_image(app_client), "moving": add_image(app_client, kind="projection")},
+    }
     _problem(app_client.post("/v1/jobs", json=projection), 422, "wrong-image-kind")
 
 
@@ -135,8 +148,10 @@ def test_active_jobs_per_tenant_are_capped_with_retry_after(tmp_path):
         response = client.post("/v1/jobs", json=bodies[2])
         assert _problem(response, 429, "too-many-jobs") and response.headers["retry-after"] == "30"
         beta = {"Authorization": f"Bearer {KEYS['beta']}"}
-        other = {"pipeline": "pet-ct", "inputs": {"fixed": add_image(client, tenant="beta"),
-                                                  "moving": add_image(client, tenant="beta")}}
+        other = {
+            "pipeline": "pet-ct",
+            "inputs": {"fixed": add_image(client, tenant="beta"), "moving": add_image(client, tenant="beta")},
+        }
         assert client.post("/v1/jobs", json=other, headers=beta).status_code == 202  # per tenant
 
 
@@ -153,13 +168,16 @@ def test_api_answers_carry_security_headers(app_client):
     assert app_client.get("/docs").status_code == 404  # its scripts come from a CDN: development only
 
 
-@pytest.mark.parametrize(("url", "reason"), [
-    ("http://x:99999/", "not a valid URL"),
-    ("http://[::1", "not a valid URL"),
-    ("ftp://127.0.0.1/", "http(s)"),
-    ("http://127.0.0.1:6379/", "not in REGISTRAR_CALLBACK_ALLOWED_HOSTS"),
-    ("http://user:pw@127.0.0.1/", "credentials"),
-])
+@pytest.mark.parametrize(
+    ("url", "reason"),
+    [
+        ("http://x:99999/", "not a valid URL"),
+        ("http://[::1", "not a valid URL"),
+        ("ftp://127.0.0.1/", "http(s)"),
+        ("http://127.0.0.1:6379/", "not in REGISTRAR_CALLBACK_ALLOWED_HOSTS"),
+        ("http://user:pw@127.0.0.1/", "credentials"),
+    ],
+)
 def test_bad_callback_urls_are_422(app_client, url, reason):
     body = _problem(app_client.post("/v1/jobs", json={**_pet_ct(app_client), "callback_url": url}), 422)
     assert body["errors"][0]["field"] == "callback_url" and reason in body["detail"]
@@ -170,8 +188,9 @@ def test_concurrent_posts_with_one_idempotency_key_make_one_job(app_client):
 
     body = _pet_ct(app_client)
     with ThreadPoolExecutor(8) as pool:
-        responses = list(pool.map(
-            lambda _: app_client.post("/v1/jobs", json=body, headers={"Idempotency-Key": "race"}), range(16)))
+        responses = list(
+            pool.map(lambda _: app_client.post("/v1/jobs", json=body, headers={"Idempotency-Key": "race"}), range(16))
+        )
     assert {r.status_code for r in responses} == {202}, [r.text for r in responses if r.status_code != 202]
     assert len({r.json()["id"] for r in responses}) == 1
     assert len(app_client.sent) == 1

@@ -42,23 +42,62 @@ PET_IMAGE_SOP_CLASS = "1.2.840.10008.5.1.4.1.1.128"
 MANUFACTURER = "Registrar"
 #: Patient and General Study attributes every output copies from its source; Type 2 ones are written empty when the
 #: source lacks them (an empty Type 2 value is conformant, a missing one is not), Type 3 ones only when present.
-_PATIENT_STUDY_TYPE2 = ("PatientName", "PatientID", "PatientBirthDate", "PatientSex", "StudyDate", "StudyTime",
-                        "ReferringPhysicianName", "StudyID", "AccessionNumber")
-_PATIENT_STUDY_TYPE3 = ("StudyInstanceUID", "IssuerOfPatientID", "OtherPatientIDsSequence", "PatientAge", "PatientSize",
-                        "PatientWeight", "EthnicGroup", "PatientComments", "StudyDescription", "PatientIdentityRemoved",
-                        "DeidentificationMethod")
+_PATIENT_STUDY_TYPE2 = (
+    "PatientName",
+    "PatientID",
+    "PatientBirthDate",
+    "PatientSex",
+    "StudyDate",
+    "StudyTime",
+    "ReferringPhysicianName",
+    "StudyID",
+    "AccessionNumber",
+)
+_PATIENT_STUDY_TYPE3 = (
+    "StudyInstanceUID",
+    "IssuerOfPatientID",
+    "OtherPatientIDsSequence",
+    "PatientAge",
+    "PatientSize",
+    "PatientWeight",
+    "EthnicGroup",
+    "PatientComments",
+    "StudyDescription",
+    "PatientIdentityRemoved",
+    "DeidentificationMethod",
+)
 #: PET Series / PET Isotope / NM-PET Patient Orientation / PET Image attributes carried over from the source PET. The
 #: Type 2 ones are written empty when the source lacks them; Type 1 ones (Units, CountsSource, SeriesType,
 #: DecayCorrection, SeriesDate/Time — the decay-correction origin —, FrameReferenceTime) cannot be invented and are
 #: copied only when the source has them. PatientPosition is left out: it may not accompany the (Type 2, always
 #: written) PatientOrientationCodeSequence of a PET.
-_PET_TYPE2 = ("CorrectedImage", "CollimatorType", "RadiopharmaceuticalInformationSequence",
-              "PatientOrientationCodeSequence", "PatientGantryRelationshipCodeSequence", "AcquisitionDate",
-              "AcquisitionTime", "ActualFrameDuration")
-_PET_TYPE1 = ("Units", "CountsSource", "SeriesType", "DecayCorrection", "SeriesDate", "SeriesTime",
-              "FrameReferenceTime", "ReconstructionMethod", "AttenuationCorrectionMethod",
-              "DecayFactor", "DoseCalibrationFactor", "ScatterFractionFactor", "DeadTimeFactor", "PatientWeight",
-              "PatientSize")
+_PET_TYPE2 = (
+    "CorrectedImage",
+    "CollimatorType",
+    "RadiopharmaceuticalInformationSequence",
+    "PatientOrientationCodeSequence",
+    "PatientGantryRelationshipCodeSequence",
+    "AcquisitionDate",
+    "AcquisitionTime",
+    "ActualFrameDuration",
+)
+_PET_TYPE1 = (
+    "Units",
+    "CountsSource",
+    "SeriesType",
+    "DecayCorrection",
+    "SeriesDate",
+    "SeriesTime",
+    "FrameReferenceTime",
+    "ReconstructionMethod",
+    "AttenuationCorrectionMethod",
+    "DecayFactor",
+    "DoseCalibrationFactor",
+    "ScatterFractionFactor",
+    "DeadTimeFactor",
+    "PatientWeight",
+    "PatientSize",
+)
 #: Registration Type codes (DICOM CID 7100), per item of the RegistrationSequence.
 REGISTRATION_TYPES = {
     "identity": ("125021", "Frame of Reference Identity"),
@@ -195,11 +234,14 @@ def write_spatial_registration(
     ds.ContentLabel = "PETCT_REG"
     ds.ContentDescription = "PET registered to CT by Registrar (pet-ct)"
     ds.ContentCreatorName = ""
-    ds.RegistrationSequence = DicomSequence([
-        _registration_item(ct[0].FrameOfReferenceUID, np.eye(4), "RIGID", ct, "identity"),
-        _registration_item(pet[0].FrameOfReferenceUID, np.linalg.inv(m), _MATRIX_TYPES[transform_type], pet,
-                           registration_type),
-    ])
+    ds.RegistrationSequence = DicomSequence(
+        [
+            _registration_item(ct[0].FrameOfReferenceUID, np.eye(4), "RIGID", ct, "identity"),
+            _registration_item(
+                pet[0].FrameOfReferenceUID, np.linalg.inv(m), _MATRIX_TYPES[transform_type], pet, registration_type
+            ),
+        ]
+    )
     same_study, other_studies = [], {}
     for headers in (ct, pet):
         if headers[0].StudyInstanceUID == ds.StudyInstanceUID:

@@ -29,10 +29,10 @@ import numpy as np
 # equals ITK's own (all cores) and only makes the choice explicit.
 os.environ.setdefault("ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS", str(os.cpu_count() or 1))
 
-import SimpleITK as sitk  # noqa: E402  (must follow the environment setting above)
+import SimpleITK as sitk
 
-from worker.imaging.transforms import matrix_to_sitk  # noqa: E402
-from worker.pipelines.errors import PipelineError  # noqa: E402
+from worker.imaging.transforms import matrix_to_sitk
+from worker.pipelines.errors import PipelineError
 
 ParameterMap = Mapping[str, str | float | int | bool | Sequence[str | float | int | bool]]
 
@@ -260,4 +260,3 @@ def write_transform_parameter_file(*, matrix4: np.ndarray, reference: sitk.Image
     path = Path(path)
     sitk.WriteParameterFile(pmap, str(path))
     return path
-

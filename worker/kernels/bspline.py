@@ -35,8 +35,12 @@ def _line(flat, p, w0, w1, w2, w3):
 @njit(cache=True, inline="always")
 def _plane(flat, p, sy, wx0, wx1, wx2, wx3, wy0, wy1, wy2, wy3):
     """Weighted sum over the 4×4 coefficients of one z plane starting at flat index ``p`` (row stride ``sy``)."""
-    return (wy0 * _line(flat, p, wx0, wx1, wx2, wx3) + wy1 * _line(flat, p + sy, wx0, wx1, wx2, wx3)
-            + wy2 * _line(flat, p + 2 * sy, wx0, wx1, wx2, wx3) + wy3 * _line(flat, p + 3 * sy, wx0, wx1, wx2, wx3))
+    return (
+        wy0 * _line(flat, p, wx0, wx1, wx2, wx3)
+        + wy1 * _line(flat, p + sy, wx0, wx1, wx2, wx3)
+        + wy2 * _line(flat, p + 2 * sy, wx0, wx1, wx2, wx3)
+        + wy3 * _line(flat, p + 3 * sy, wx0, wx1, wx2, wx3)
+    )
 
 
 @njit(cache=True, parallel=True)
@@ -72,8 +76,10 @@ def resample_bspline3(coefficients, start, steps, size, floor, outside, out):
                 wx0, wx1, wx2, wx3 = _weights(x - fx)
                 wy0, wy1, wy2, wy3 = _weights(y - fy)
                 wz0, wz1, wz2, wz3 = _weights(z - fz)
-                total = (wz0 * _plane(flat, p, sy, wx0, wx1, wx2, wx3, wy0, wy1, wy2, wy3)
-                         + wz1 * _plane(flat, p + sz, sy, wx0, wx1, wx2, wx3, wy0, wy1, wy2, wy3)
-                         + wz2 * _plane(flat, p + 2 * sz, sy, wx0, wx1, wx2, wx3, wy0, wy1, wy2, wy3)
-                         + wz3 * _plane(flat, p + 3 * sz, sy, wx0, wx1, wx2, wx3, wy0, wy1, wy2, wy3))
+                total = (
+                    wz0 * _plane(flat, p, sy, wx0, wx1, wx2, wx3, wy0, wy1, wy2, wy3)
+                    + wz1 * _plane(flat, p + sz, sy, wx0, wx1, wx2, wx3, wy0, wy1, wy2, wy3)
+                    + wz2 * _plane(flat, p + 2 * sz, sy, wx0, wx1, wx2, wx3, wy0, wy1, wy2, wy3)
+                    + wz3 * _plane(flat, p + 3 * sz, sy, wx0, wx1, wx2, wx3, wy0, wy1, wy2, wy3)
+                )
                 out[k, j, i] = max(total, floor)

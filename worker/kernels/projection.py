@@ -165,15 +165,34 @@ def gather_gradient(points, weights, rot, drot, centre, trans, fu, fv, cu, cv, s
     partial = np.zeros((GATHER_CHUNKS, 8))
     for chunk in prange(GATHER_CHUNKS):
         for i in range(chunk * n // GATHER_CHUNKS, (chunk + 1) * n // GATHER_CHUNKS):
-            _gather_point(points, weights, i, rot, drot, centre, trans, fu, fv, cu, cv, scale, half_x, half_y, field,
-                          rows, cols, partial[chunk])
+            _gather_point(
+                points,
+                weights,
+                i,
+                rot,
+                drot,
+                centre,
+                trans,
+                fu,
+                fv,
+                cu,
+                cv,
+                scale,
+                half_x,
+                half_y,
+                field,
+                rows,
+                cols,
+                partial[chunk],
+            )
     for k in range(8):
         grad[k] = partial[:, k].sum()
 
 
 @njit(cache=True, inline="always")
-def _gather_point(points, weights, i, rot, drot, centre, trans, fu, fv, cu, cv, scale, half_x, half_y, field, rows, cols,
-                  grad):
+def _gather_point(
+    points, weights, i, rot, drot, centre, trans, fu, fv, cu, cv, scale, half_x, half_y, field, rows, cols, grad
+):
     """Add point ``i``'s share of :func:`gather_gradient` to ``grad`` (8,)."""
     x, y, z, u, v = _project(points, i, rot, centre, trans, fu, fv, cu, cv)
     if z <= 0.0:

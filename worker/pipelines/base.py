@@ -16,7 +16,6 @@ from typing import Any, Protocol
 import SimpleITK as sitk
 
 from worker.imaging.meta import ImageMeta
-from worker.pipelines.errors import Cancelled
 
 
 @dataclass(frozen=True)
@@ -77,6 +76,4 @@ class Progress:
 class Pipeline(Protocol):
     """What every pipeline's ``run`` is: pure over its inputs, writing files only inside ``workdir``."""
 
-    def __call__(
-        self, inputs: dict[str, Any], params: Any, progress: Progress, workdir: Path
-    ) -> PipelineResult: ...
+    def __call__(self, inputs: dict[str, Any], params: Any, progress: Progress, workdir: Path) -> PipelineResult: ...

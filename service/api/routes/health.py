@@ -72,8 +72,12 @@ def _worker_warm(folder, since: float) -> bool:
         return False
 
 
-@router.get("/metrics", operation_id="metrics", response_class=Response,
-            responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format"}})
+@router.get(
+    "/metrics",
+    operation_id="metrics",
+    response_class=Response,
+    responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format"}},
+)
 async def prometheus(request: Request) -> Response:
     """Job counts per status, queue depth and stage durations; behind ``REGISTRAR_METRICS_TOKEN`` when set."""
     token = request.app.state.settings.metrics_token
@@ -81,7 +85,11 @@ async def prometheus(request: Request) -> Response:
         scheme, _, presented = request.headers.get("authorization", "").partition(" ")
         expected = token.get_secret_value().encode()
         if scheme.lower() != "bearer" or not hmac.compare_digest(presented.strip().encode(), expected):
-            raise ProblemError(401, "unauthorized", "send Authorization: Bearer <metrics token>",
-                               headers={"WWW-Authenticate": "Bearer"})
+            raise ProblemError(
+                401,
+                "unauthorized",
+                "send Authorization: Bearer <metrics token>",
+                headers={"WWW-Authenticate": "Bearer"},
+            )
     body = await run_in_threadpool(metrics.render, request.app.state.sessionmaker)
     return Response(body, media_type=CONTENT_TYPE_LATEST)

@@ -17,7 +17,10 @@ from service.uploads import ingest_upload, receive
 from worker.imaging.meta import meta_to_json
 
 router = APIRouter(prefix="/v1/images", tags=["images"])
-PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}} for code in (400, 401, 404, 409, 413, 415, 422)}
+PROBLEMS = {
+    code: {"model": Problem, "content": {"application/problem+json": {}}}
+    for code in (400, 401, 404, 409, 413, 415, 422)
+}
 
 UPLOAD_BODY = {
     "requestBody": {
@@ -60,18 +63,32 @@ def to_public(row: Image) -> ImagePublic:
     )
 
 
-@router.post("", status_code=201, response_model=ImagePublic, responses=PROBLEMS, openapi_extra=UPLOAD_BODY,
-             operation_id="upload_image")
-async def upload_image(request: Request, tenant: TenantDep, session: SessionDep, settings: SettingsDep,
-                       store: StoreDep) -> ImagePublic:
+@router.post(
+    "",
+    status_code=201,
+    response_model=ImagePublic,
+    responses=PROBLEMS,
+    openapi_extra=UPLOAD_BODY,
+    operation_id="upload_image",
+)
+async def upload_image(
+    request: Request, tenant: TenantDep, session: SessionDep, settings: SettingsDep, store: StoreDep
+) -> ImagePublic:
     """Upload one image: a NIfTI, the DICOM files of one series, or a zip of them (multipart field ``files``)."""
     staged = await receive(request, settings=settings, store=store)
     try:
         stored = await ingest_upload(staged, settings=settings, store=store)
     finally:  # file work and the commit run off the event loop: other requests keep being served
         await run_in_threadpool(shutil.rmtree, staged.folder, True)
-    row = image_rows.new(image_id=stored.image_id, tenant=tenant, meta=stored.meta, meta_json=meta_to_json(stored.meta),
-                         sha256=staged.sha256, size_bytes=staged.total_bytes, n_files=stored.n_files)
+    row = image_rows.new(
+        image_id=stored.image_id,
+        tenant=tenant,
+        meta=stored.meta,
+        meta_json=meta_to_json(stored.meta),
+        sha256=staged.sha256,
+        size_bytes=staged.total_bytes,
+        n_files=stored.n_files,
+    )
     await run_in_threadpool(image_rows.commit_new, session, row, store)
     return to_public(row)
 
@@ -89,11 +106,18 @@ def list_images(
     """The caller's images, newest first; pass ``next_cursor`` back as ``cursor`` for the next page."""
     try:
         rows, next_cursor = image_rows.list_page(
-            session, tenant, study_instance_uid=study_instance_uid, series_instance_uid=series_instance_uid,
-            modality=modality, cursor=cursor, limit=limit,
+            session,
+            tenant,
+            study_instance_uid=study_instance_uid,
+            series_instance_uid=series_instance_uid,
+            modality=modality,
+            cursor=cursor,
+            limit=limit,
         )
     except ValueError as exc:
-        raise ProblemError(422, "invalid-cursor", f"cursor: {exc}", errors=[{"field": "cursor", "reason": str(exc)}]) from exc
+        raise ProblemError(
+            422, "invalid-cursor", f"cursor: {exc}", errors=[{"field": "cursor", "reason": str(exc)}]
+        ) from exc
     return ImagesPublic(data=[to_public(row) for row in rows], next_cursor=next_cursor)
 
 

@@ -41,7 +41,8 @@ from worker.pipelines import PIPELINES
 router = APIRouter(prefix="/v1", tags=["jobs"])
 log = logging.getLogger("registrar.jobs")
 PROBLEMS: dict[int | str, dict[str, Any]] = {
-    code: {"model": Problem, "content": {"application/problem+json": {}}} for code in (400, 401, 404, 409, 413, 422, 429)
+    code: {"model": Problem, "content": {"application/problem+json": {}}}
+    for code in (400, 401, 404, 409, 413, 422, 429)
 }
 #: Seconds a client told ``429 too-many-jobs`` waits before trying again.
 RETRY_AFTER_S = 30
@@ -66,9 +67,13 @@ def _check_active_jobs(session, tenant: str, settings: Settings) -> None:
     """At most ``max_active_jobs_per_tenant`` queued + running jobs per tenant: more waits (429)."""
     active = job_rows.count_active(session, tenant)
     if active >= settings.max_active_jobs_per_tenant:
-        raise ProblemError(429, "too-many-jobs",
-                           f"{active} jobs are queued or running (the limit is {settings.max_active_jobs_per_tenant}); "
-                           "retry when some have finished", headers={"Retry-After": str(RETRY_AFTER_S)})
+        raise ProblemError(
+            429,
+            "too-many-jobs",
+            f"{active} jobs are queued or running (the limit is {settings.max_active_jobs_per_tenant}); "
+            "retry when some have finished",
+            headers={"Retry-After": str(RETRY_AFTER_S)},
+        )
 
 
 def _resolve_inputs(body: JobCreate, session, tenant: str) -> dict[str, str]:
@@ -103,11 +108,19 @@ def _check_views(body: DsaMraJobCreate, session, tenant: str) -> None:
         return
     for index, image_id in enumerate(body.inputs.dsa):
         carm = (image_rows.get(session, tenant, image_id).meta or {}).get("carm") or {}
-        missing = [tag for key, tag in (("source_detector_mm", "DistanceSourceToDetector (0018,1110)"),
-                                        ("imager_pixel_spacing", "ImagerPixelSpacing (0018,1164)")) if carm.get(key) is None]
+        missing = [
+            tag
+            for key, tag in (
+                ("source_detector_mm", "DistanceSourceToDetector (0018,1110)"),
+                ("imager_pixel_spacing", "ImagerPixelSpacing (0018,1164)"),
+            )
+            if carm.get(key) is None
+        ]
         if missing:
             reason = f"view {index} has no {' and no '.join(missing)}; give params.geometry (one entry per view)"
-            raise ProblemError(422, "missing-geometry", reason, errors=[{"field": f"params.geometry[{index}]", "reason": reason}])
+            raise ProblemError(
+                422, "missing-geometry", reason, errors=[{"field": f"params.geometry[{index}]", "reason": reason}]
+            )
 
 
 def _check_export(nodes: list[str] | None, settings: Settings, tenant: str) -> None:
@@ -192,16 +205,24 @@ def create_job(
     idempotency_key: Annotated[str | None, Header(max_length=255)] = None,
 ) -> JobPublic:
     """Queue a registration job. The same ``Idempotency-Key`` with the same body returns the same job."""
-    job = submit(body, session=session, settings=settings, tenant=tenant, enqueue=request.app.state.enqueue,
-                 idempotency_key=idempotency_key)
+    job = submit(
+        body,
+        session=session,
+        settings=settings,
+        tenant=tenant,
+        enqueue=request.app.state.enqueue,
+        idempotency_key=idempotency_key,
+    )
     response.headers["Location"] = f"/v1/jobs/{job.id}"
     return JobPublic.model_validate(job)
 
 
-@router.post("/jobs/{job_id}/export", status_code=202, response_model=JobPublic, responses=PROBLEMS,
-             operation_id="export_job")
-def export_job(job_id: str, body: ExportRequest, request: Request, tenant: TenantDep, session: SessionDep,
-               settings: SettingsDep) -> JobPublic:
+@router.post(
+    "/jobs/{job_id}/export", status_code=202, response_model=JobPublic, responses=PROBLEMS, operation_id="export_job"
+)
+def export_job(
+    job_id: str, body: ExportRequest, request: Request, tenant: TenantDep, session: SessionDep, settings: SettingsDep
+) -> JobPublic:
     """Send a succeeded job's DICOM outputs again: to ``nodes``, or by default to its failed exports."""
     job = _owned(session, tenant, job_id)
     if job.status != "succeeded":
@@ -231,7 +252,9 @@ def list_jobs(
 ) -> JobsPublic:
     """The caller's jobs, newest first; pass ``next_cursor`` back as ``cursor`` for the next page."""
     try:
-        rows, next_cursor = job_rows.list_page(session, tenant, status=status, pipeline=pipeline, cursor=cursor, limit=limit)
+        rows, next_cursor = job_rows.list_page(
+            session, tenant, status=status, pipeline=pipeline, cursor=cursor, limit=limit
+        )
     except ValueError as exc:
         raise _invalid("cursor", str(exc)) from exc
     return JobsPublic(data=[JobPublic.model_validate(job) for job in rows], next_cursor=next_cursor)
@@ -250,8 +273,13 @@ def get_job(job_id: str, tenant: TenantDep, session: SessionDep) -> JobPublic:
     return JobPublic.model_validate(job)
 
 
-@router.delete("/jobs/{job_id}", status_code=202, response_model=JobPublic, operation_id="cancel_job",
-               responses={**PROBLEMS, 204: {"description": "a finished job: deleted with its result and artifacts"}})
+@router.delete(
+    "/jobs/{job_id}",
+    status_code=202,
+    response_model=JobPublic,
+    operation_id="cancel_job",
+    responses={**PROBLEMS, 204: {"description": "a finished job: deleted with its result and artifacts"}},
+)
 def cancel_job(job_id: str, tenant: TenantDep, session: SessionDep, store: StoreDep) -> JobPublic | Response:
     """Cancel a queued job now or a running one at its next stage boundary (``202``); delete a finished one (``204``)."""
     job = _owned(session, tenant, job_id)
@@ -308,14 +336,21 @@ async def job_events(job_id: str, request: Request, tenant: TenantDep, session: 
     return StreamingResponse(stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})
 
 
-@router.get("/jobs/{job_id}/artifacts", response_model=ArtifactsPublic, responses=PROBLEMS, operation_id="list_artifacts")
+@router.get(
+    "/jobs/{job_id}/artifacts", response_model=ArtifactsPublic, responses=PROBLEMS, operation_id="list_artifacts"
+)
 def list_artifacts(job_id: str, tenant: TenantDep, session: SessionDep) -> ArtifactsPublic:
     _owned(session, tenant, job_id)
     rows = job_rows.artifacts(session, job_id)
     return ArtifactsPublic(
         data=[
-            ArtifactPublic(name=r.name, media_type=r.media_type, size=r.size_bytes, sha256=r.sha256,
-                           url=f"/v1/jobs/{job_id}/artifacts/{r.name}")
+            ArtifactPublic(
+                name=r.name,
+                media_type=r.media_type,
+                size=r.size_bytes,
+                sha256=r.sha256,
+                url=f"/v1/jobs/{job_id}/artifacts/{r.name}",
+            )
             for r in rows
         ]
     )

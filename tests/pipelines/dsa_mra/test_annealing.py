@@ -15,8 +15,15 @@ def _double_well(x: np.ndarray) -> tuple[float, np.ndarray]:
 
 def _run(rng, **overrides):
     kwargs = dict(
-        energy=_double_well, x0=np.array([1.0, 0.5]), scales=np.array([1.0, 1.0]), n_trajectories=300,
-        leapfrog_steps=5, step_size=0.3, temperature_start=0.5, temperature_end=0.001, rng=rng,
+        energy=_double_well,
+        x0=np.array([1.0, 0.5]),
+        scales=np.array([1.0, 1.0]),
+        n_trajectories=300,
+        leapfrog_steps=5,
+        step_size=0.3,
+        temperature_start=0.5,
+        temperature_end=0.001,
+        rng=rng,
     )
     kwargs.update(overrides)
     return hybrid_annealing(**kwargs)

@@ -30,9 +30,7 @@ def _pose(rng: np.random.Generator) -> np.ndarray:
 def test_intrinsics_and_default_principal_point():
     geometry = _geometry()
     assert geometry.principal_point_px == (255.5, 239.5)
-    np.testing.assert_allclose(
-        geometry.intrinsics(), [[1000 / 0.3, 0, 255.5], [0, 1000 / 0.35, 239.5], [0, 0, 1]]
-    )
+    np.testing.assert_allclose(geometry.intrinsics(), [[1000 / 0.3, 0, 255.5], [0, 1000 / 0.35, 239.5], [0, 0, 1]])
 
 
 def test_projection_matches_contract_formula_and_matrix():
@@ -43,15 +41,17 @@ def test_projection_matches_contract_formula_and_matrix():
     carm = points @ transform[:3, :3].T + transform[:3, 3]
     np.testing.assert_allclose(pixels[:, 0], 255.5 + 1000 * carm[:, 0] / (carm[:, 2] * 0.3))
     np.testing.assert_allclose(pixels[:, 1], 239.5 + 1000 * carm[:, 1] / (carm[:, 2] * 0.35))
-    homogeneous = np.column_stack((points, np.ones(len(points)))) @ projection_matrix(
-        geometry=geometry, transform=transform
-    ).T
+    homogeneous = (
+        np.column_stack((points, np.ones(len(points)))) @ projection_matrix(geometry=geometry, transform=transform).T
+    )
     np.testing.assert_allclose(homogeneous[:, :2] / homogeneous[:, 2:], pixels, rtol=1e-12)
 
 
 def test_point_behind_source_has_no_projection():
     geometry = _geometry()
-    pixels = project_points(points_mm=np.array([[0.0, 0.0, -10.0], [1.0, 1.0, 500.0]]), geometry=geometry, transform=np.eye(4))
+    pixels = project_points(
+        points_mm=np.array([[0.0, 0.0, -10.0], [1.0, 1.0, 500.0]]), geometry=geometry, transform=np.eye(4)
+    )
     assert np.all(np.isnan(pixels[0])) and np.all(np.isfinite(pixels[1]))
 
 

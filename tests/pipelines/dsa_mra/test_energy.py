@@ -40,7 +40,9 @@ def test_binary_energy_is_zero_at_truth_and_grows_with_perturbation(case):
     assert binary_energy(vessel=model, mask=mask, geometry=view.geometry, transform=view.transform_true) == 0
     values = [
         binary_energy(
-            vessel=model, mask=mask, geometry=view.geometry,
+            vessel=model,
+            mask=mask,
+            geometry=view.geometry,
             transform=rigid_matrix(params=[0, 0, 5 * k, k, -k, k], center=centre) @ view.transform_true,
         )
         for k in (1, 2, 4)
@@ -51,7 +53,12 @@ def test_binary_energy_is_zero_at_truth_and_grows_with_perturbation(case):
 def test_binary_energy_checks_shape(case):
     view = case.views[0]
     with pytest.raises(ValueError, match="got"):
-        binary_energy(vessel=true_vessel_model(case), mask=np.zeros((3, 3), bool), geometry=view.geometry, transform=view.transform_true)
+        binary_energy(
+            vessel=true_vessel_model(case),
+            mask=np.zeros((3, 3), bool),
+            geometry=view.geometry,
+            transform=view.transform_true,
+        )
 
 
 @pytest.mark.parametrize("sigma", [12.0, 3.0, 1.5])
@@ -66,7 +73,13 @@ def test_smooth_gradient_matches_finite_differences(case, sigma):
 def test_smooth_energy_is_lowest_near_truth_and_moving_away_is_not_rewarded(case):
     energy, _ = _energy(case, true_vessel_model(case), 3.0)
     at_truth = energy(np.zeros(6))[0]
-    for params in ([0, 0, 60, 0, 0, 0], [0, 0, -60, 0, 0, 0], [2, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 3], [0, 0, 0, 4, 0, 0]):
+    for params in (
+        [0, 0, 60, 0, 0, 0],
+        [0, 0, -60, 0, 0, 0],
+        [2, 0, 0, 0, 0, 0],
+        [0, 0, 0, 0, 0, 3],
+        [0, 0, 0, 4, 0, 0],
+    ):
         assert energy(np.array(params, float))[0] > at_truth + 0.01
 
 
@@ -74,7 +87,9 @@ def test_smooth_energy_is_lowest_near_truth_and_moving_away_is_not_rewarded(case
 def test_fused_soft_residual_kernel_matches_the_scipy_formula(ratio):
     rng = np.random.default_rng(ratio)
     target = ndimage.gaussian_filter(rng.uniform(size=(37, 29)), 2.0)
-    density = np.where(rng.uniform(size=(37 * ratio, 29 * ratio)) < 0.2, rng.uniform(0, 3, (37 * ratio, 29 * ratio)), 0.0)
+    density = np.where(
+        rng.uniform(size=(37 * ratio, 29 * ratio)) < 0.2, rng.uniform(0, 3, (37 * ratio, 29 * ratio)), 0.0
+    )
     sigma, kappa, scale = 1.7, 3.0, -0.37
     soft = -np.expm1(-kappa * density)
     blurred = ndimage.gaussian_filter(block_mean(image=soft, factor=ratio), sigma, mode="constant", truncate=3.0)
@@ -82,7 +97,15 @@ def test_fused_soft_residual_kernel_matches_the_scipy_formula(ratio):
     back = ndimage.gaussian_filter(residual, sigma, mode="constant", truncate=3.0)
     back = np.repeat(np.repeat(back, ratio, axis=0), ratio, axis=1) / ratio**2
     field = np.empty_like(density)
-    total = soft_residual(density, ratio, kappa, target, gaussian_weights(sigma=sigma), scale, field,
-                          *(np.empty(target.shape) for _ in range(3)))
+    total = soft_residual(
+        density,
+        ratio,
+        kappa,
+        target,
+        gaussian_weights(sigma=sigma),
+        scale,
+        field,
+        *(np.empty(target.shape) for _ in range(3)),
+    )
     np.testing.assert_allclose(total, np.sum(residual**2), rtol=1e-12)
     np.testing.assert_allclose(field, scale * back * (1.0 - soft), rtol=1e-10, atol=1e-15)

@@ -26,7 +26,12 @@ def test_extraction_and_reconstruction_recover_a_straight_tube():
     volume, tube = _tube_volume()
     mip = maximum_intensity_projection(volume=volume, axis=0)
     growth = GrowthSettings(background_window_mm=11)
-    region = grow_region(contrast=contrast_image(image=mip.image, pixel_mm=1.0, settings=growth), seeds_rc=np.array([[9, 15]]), settings=growth, field="f")
+    region = grow_region(
+        contrast=contrast_image(image=mip.image, pixel_mm=1.0, settings=growth),
+        seeds_rc=np.array([[9, 15]]),
+        settings=growth,
+        field="f",
+    )
     assert region.mask[9, 3:27].all()
     assert not region.mask[20, 15]  # the blob is not selected
     extraction = extract_vessel(volume=volume, mip=mip, selection=region.mask, settings=ExtractionSettings())
@@ -40,7 +45,9 @@ def test_extraction_and_reconstruction_recover_a_straight_tube():
     image.SetOrigin((-5.0, 12.0, 40.0))
     grid = VoxelGrid.from_image(image)
     domain = footprint(mip=mip, selection=region.mask, shape=volume.shape, margin_px=1)
-    result = reconstruct_vessel(volume=volume, grid=grid, seeds=extraction.mask, domain=domain, settings=ReconstructionSettings())
+    result = reconstruct_vessel(
+        volume=volume, grid=grid, seeds=extraction.mask, domain=domain, settings=ReconstructionSettings()
+    )
     dice = 2 * (result.mask & tube).sum() / (result.mask.sum() + tube.sum())
     assert dice > 0.9
     first = tuple(int(i) for i in np.argwhere(result.mask)[0][::-1])
@@ -72,14 +79,17 @@ def test_reconstruction_stays_within_wall_voxels_of_the_core_where_the_vessel_to
     grid = VoxelGrid.from_image(sitk.GetImageFromArray(volume))
     seeds = tube & ((z - 8) ** 2 + (y - 8) ** 2 <= 1)  # the extracted core
     domain = np.ones(shape, dtype=bool)
-    loose = reconstruct_vessel(volume=volume, grid=grid, seeds=seeds, domain=domain,
-                               settings=ReconstructionSettings(wall_voxels=50))
+    loose = reconstruct_vessel(
+        volume=volume, grid=grid, seeds=seeds, domain=domain, settings=ReconstructionSettings(wall_voxels=50)
+    )
     assert loose.mask[slab].mean() > 0.5  # the slab leaks in without a limit
-    kept = reconstruct_vessel(volume=volume, grid=grid, seeds=seeds, domain=domain,
-                              settings=ReconstructionSettings())
+    kept = reconstruct_vessel(volume=volume, grid=grid, seeds=seeds, domain=domain, settings=ReconstructionSettings())
     assert kept.mask[slab & (z >= 12)].sum() == 0 and kept.mask[tube].mean() > 0.9
-    core_only = reconstruct_vessel(volume=volume, grid=grid, seeds=seeds, domain=domain,
-                                   settings=ReconstructionSettings(wall_voxels=0))
+    core_only = reconstruct_vessel(
+        volume=volume, grid=grid, seeds=seeds, domain=domain, settings=ReconstructionSettings(wall_voxels=0)
+    )
     np.testing.assert_array_equal(core_only.mask, seeds)
     with pytest.raises(ValueError, match="wall_voxels"):
-        reconstruct_vessel(volume=volume, grid=grid, seeds=seeds, domain=domain, settings=ReconstructionSettings(wall_voxels=-1))
+        reconstruct_vessel(
+            volume=volume, grid=grid, seeds=seeds, domain=domain, settings=ReconstructionSettings(wall_voxels=-1)
+        )

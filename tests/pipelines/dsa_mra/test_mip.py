@@ -73,7 +73,9 @@ def test_virtual_dsa_is_a_conic_mip_and_overlays_keep_the_dsa():
     image.SetOrigin((-20.0, 10.0, 5.0))
     grid = VoxelGrid.from_image(image)
     geometry = make_geometry(source_detector_mm=1000.0, pixel_spacing_mm=(0.5, 0.5), shape=(120, 140))
-    pose = pose_from_positioner(primary_deg=20.0, secondary_deg=10.0, source_patient_mm=700.0, isocenter_lps=grid.center_lps())
+    pose = pose_from_positioner(
+        primary_deg=20.0, secondary_deg=10.0, source_patient_mm=700.0, isocenter_lps=grid.center_lps()
+    )
     virtual = virtual_dsa(mra=image, geometry=geometry, transform=pose, step_mm=0.25)
     assert virtual.shape == (120, 140)
     cube_centre = grid.index_to_lps(np.array([[18.5, 9.5, 24.5]]))

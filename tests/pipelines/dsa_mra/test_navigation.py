@@ -18,7 +18,9 @@ GEOMETRY = make_geometry(source_detector_mm=1000.0, pixel_spacing_mm=(0.3, 0.3),
 
 
 def _pose(primary, secondary):
-    return pose_from_positioner(primary_deg=primary, secondary_deg=secondary, source_patient_mm=750.0, isocenter_lps=CENTRE)
+    return pose_from_positioner(
+        primary_deg=primary, secondary_deg=secondary, source_patient_mm=750.0, isocenter_lps=CENTRE
+    )
 
 
 def _grid(shape=(20, 24, 28), spacing=1.0):
@@ -75,10 +77,14 @@ def test_space_carving_keeps_the_object_seen_by_every_view():
     masks = []
     for pose in poses:
         mask = np.zeros(GEOMETRY.shape, dtype=bool)
-        pixels = np.rint(project_points(points_mm=grid.index_to_lps(np.argwhere(truth)), geometry=GEOMETRY, transform=pose)).astype(int)
+        pixels = np.rint(
+            project_points(points_mm=grid.index_to_lps(np.argwhere(truth)), geometry=GEOMETRY, transform=pose)
+        ).astype(int)
         mask[pixels[:, 1], pixels[:, 0]] = True
         masks.append(mask)
     carved = space_carving(masks=masks, geometries=[GEOMETRY] * 3, transforms=poses, grid=grid)
     assert carved[truth].all()
     assert carved.sum() < 1.2 * truth.sum()
-    assert space_carving(masks=masks[:1], geometries=[GEOMETRY], transforms=poses[:1], grid=grid).sum() > 2 * truth.sum()
+    assert (
+        space_carving(masks=masks[:1], geometries=[GEOMETRY], transforms=poses[:1], grid=grid).sum() > 2 * truth.sum()
+    )

@@ -11,8 +11,13 @@ from worker.imaging.carm import project_points, reprojection_distances
 @pytest.fixture(scope="module")
 def case():
     return vessel_case(
-        rng=np.random.default_rng(7), shape=(64, 64, 48), spacing_mm=(1.4, 1.4, 1.4), n_views=2,
-        dsa_shape=(200, 220), pixel_mm=0.7, dsa_grid_mm=0.7,
+        rng=np.random.default_rng(7),
+        shape=(64, 64, 48),
+        spacing_mm=(1.4, 1.4, 1.4),
+        n_views=2,
+        dsa_shape=(200, 220),
+        pixel_mm=0.7,
+        dsa_grid_mm=0.7,
     )
 
 
@@ -61,7 +66,9 @@ def test_views_differ_and_true_model_matches_mask(case):
     assert np.degrees(np.arccos(np.clip(a @ b, -1, 1))) > 30
     model = true_vessel_model(case)
     assert len(model.points_mm) == int(sitk.GetArrayViewFromImage(case.vessel_mask_true).sum())
-    pixels = project_points(points_mm=model.points_mm, geometry=case.views[0].geometry, transform=case.views[0].transform_true)
+    pixels = project_points(
+        points_mm=model.points_mm, geometry=case.views[0].geometry, transform=case.views[0].transform_true
+    )
     inside = np.all((pixels >= 0) & (pixels < [220, 200]), axis=1)
     u, v = np.round(pixels[inside]).astype(int).T
     assert case.views[0].vessel_mask_true[v, u].mean() > 0.95

@@ -47,7 +47,9 @@ def _inputs(case, carm: CArmTags | None = None):
 
 def _geometry(case):
     g = case.views[0].geometry
-    return [{"source_detector_mm": g.source_detector_mm, "pixel_spacing_mm": list(g.pixel_spacing_mm)}] * len(case.views)
+    return [{"source_detector_mm": g.source_detector_mm, "pixel_spacing_mm": list(g.pixel_spacing_mm)}] * len(
+        case.views
+    )
 
 
 def _perturbed(case, params):
@@ -66,7 +68,12 @@ def three_views():
 @pytest.fixture(scope="module")
 def small():
     return vessel_case(
-        rng=np.random.default_rng(5), shape=(48, 48, 40), spacing_mm=(1.5, 1.5, 1.5), dsa_shape=(96, 96), pixel_mm=1.5, dsa_grid_mm=1.0
+        rng=np.random.default_rng(5),
+        shape=(48, 48, 40),
+        spacing_mm=(1.5, 1.5, 1.5),
+        dsa_shape=(96, 96),
+        pixel_mm=1.5,
+        dsa_grid_mm=1.0,
     )
 
 
@@ -102,12 +109,16 @@ def test_three_views_recover_a_moderate_perturbation_and_write_every_artifact(th
     assert refinement["applied"] is True
     assert len(report["registration"]["passes"]) == (2 if refinement["accepted"] else 1)
     assert sum(v["energy"] for v in result.summary["views"]) == (
-        refinement["energy_refined_pose"] if refinement["accepted"] else sum(report["registration"]["passes"][0]["energies"])
+        refinement["energy_refined_pose"]
+        if refinement["accepted"]
+        else sum(report["registration"]["passes"][0]["energies"])
     )
     assert len(result.summary["views"]) == 3
     for view, entry in zip(case.views, result.summary["views"], strict=True):
         transform = np.asarray(entry["transform"])
-        np.testing.assert_allclose(entry["projection_matrix"], projection_matrix(geometry=view.geometry, transform=transform))
+        np.testing.assert_allclose(
+            entry["projection_matrix"], projection_matrix(geometry=view.geometry, transform=transform)
+        )
         assert entry["auto_seed"] is False
         pixels = project_points(points_mm=case.markers_mm, geometry=view.geometry, transform=transform)
         assert np.sqrt(np.mean(np.sum((pixels - view.markers_px) ** 2, axis=1))) < 5.0  # pixels of 0.6 mm
@@ -194,7 +205,13 @@ def test_views_from_dicom_tags_and_a_multi_frame_stack(small):
     dsa = small.views[0].dsa
     stack = np.stack([np.full_like(dsa, np.median(dsa)), dsa, 0.5 * (dsa + np.median(dsa))]).astype(np.float32)
     image = sitk.GetImageFromArray(stack)  # frames along z
-    tags = CArmTags(source_detector_mm=1100.0, source_patient_mm=780.0, imager_pixel_spacing=(0.4, 0.3), primary_angle_deg=30.0, secondary_angle_deg=-10.0)
+    tags = CArmTags(
+        source_detector_mm=1100.0,
+        source_patient_mm=780.0,
+        imager_pixel_spacing=(0.4, 0.3),
+        primary_angle_deg=30.0,
+        secondary_angle_deg=-10.0,
+    )
     inputs = [PipelineInput(image=image, meta=_meta(image, "projection", tags, frames=3))]
     grid = VoxelGrid.from_image(small.mra)
     (view,) = prepare_views(dsa=inputs, grid=grid, params=DsaMraParams())
@@ -203,7 +220,9 @@ def test_views_from_dicom_tags_and_a_multi_frame_stack(small):
     assert view.geometry.pixel_spacing_mm == (0.3, 0.4)  # (du, dv) from DICOM's [dv, du]
     assert view.geometry.source_detector_mm == 1100.0
     assert view.geometry.principal_point_px == ((dsa.shape[1] - 1) / 2.0, (dsa.shape[0] - 1) / 2.0)
-    expected = pose_from_positioner(primary_deg=30.0, secondary_deg=-10.0, source_patient_mm=780.0, isocenter_lps=grid.center_lps())
+    expected = pose_from_positioner(
+        primary_deg=30.0, secondary_deg=-10.0, source_patient_mm=780.0, isocenter_lps=grid.center_lps()
+    )
     np.testing.assert_allclose(view.initial_transform, expected)
     (chosen,) = prepare_views(dsa=inputs, grid=grid, params=DsaMraParams(frame=2))
     assert chosen.frame == 2
@@ -213,7 +232,11 @@ def test_views_from_dicom_tags_and_a_multi_frame_stack(small):
 
 def test_bright_polarity_selects_the_same_vessel_as_dark(small):
     grid = VoxelGrid.from_image(small.mra)
-    base = {"geometry": _geometry(small), "initial_transform": [small.views[0].transform_true.tolist()], "dsa_seed": [small.dsa_seed_px[0].tolist()]}
+    base = {
+        "geometry": _geometry(small),
+        "initial_transform": [small.views[0].transform_true.tolist()],
+        "dsa_seed": [small.dsa_seed_px[0].tolist()],
+    }
     dark = DsaMraParams.model_validate(base)
     bright = DsaMraParams.model_validate({**base, "dsa_polarity": "bright"})
     (view,) = prepare_views(dsa=_inputs(small)["dsa"], grid=grid, params=dark)
@@ -232,9 +255,17 @@ def test_one_view_from_a_dicom_cine_uses_its_tags_and_its_opacified_frame(three_
     background = np.full_like(view.dsa, np.median(view.dsa))
     cine = np.rint(4000.0 * np.stack([background, view.dsa, 0.5 * (view.dsa + background)])).astype(np.uint16)
     dv, du = view.geometry.pixel_spacing_mm[::-1]
-    path = write_xa(cine, path=tmp_path / "xa.dcm", source_detector_mm=view.geometry.source_detector_mm, imager_pixel_spacing=(dv, du))
+    path = write_xa(
+        cine,
+        path=tmp_path / "xa.dcm",
+        source_detector_mm=view.geometry.source_detector_mm,
+        imager_pixel_spacing=(dv, du),
+    )
     uploaded = ingest([path], workdir=tmp_path / "staging")
-    assert uploaded.meta.number_of_frames == 3 and uploaded.meta.carm.source_detector_mm == view.geometry.source_detector_mm
+    assert (
+        uploaded.meta.number_of_frames == 3
+        and uploaded.meta.carm.source_detector_mm == view.geometry.source_detector_mm
+    )
     inputs = {
         "mra": PipelineInput(image=case.mra, meta=_meta(case.mra, "volume")),
         "dsa": [PipelineInput(image=uploaded.image, meta=uploaded.meta, dicom_files=uploaded.dicom_files)],
@@ -265,6 +296,8 @@ def test_every_optimizer_setting_reaches_the_annealing_settings():
 
     exposed = set(DsaMraParams.model_fields["optimizer"].annotation.model_fields) - {"random_seed"}
     assert exposed == {f.name for f in dataclasses.fields(AnnealingSettings)}
-    params = DsaMraParams.model_validate({"optimizer": {"refine_iterations": 0, "restarts": 2, "joint_sigmas_px": [6, 3]}})
+    params = DsaMraParams.model_validate(
+        {"optimizer": {"refine_iterations": 0, "restarts": 2, "joint_sigmas_px": [6, 3]}}
+    )
     settings = params.optimizer.settings()
     assert settings.refine_iterations == 0 and settings.restarts == 2 and settings.joint_sigmas_px == (6.0, 3.0)

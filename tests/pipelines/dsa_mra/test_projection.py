@@ -20,7 +20,9 @@ def _pose() -> np.ndarray:
 def test_single_point_footprint_is_centred_and_sized():
     pose = np.eye(4)
     pose[:3, 3] = [0.0, 0.0, 500.0]
-    vessel = VesselModel(points_mm=np.array([[0.0, 0.0, 0.0]]), voxel_size_mm=np.array([1.0, 1.0, 1.0]), membership=np.ones(1))
+    vessel = VesselModel(
+        points_mm=np.array([[0.0, 0.0, 0.0]]), voxel_size_mm=np.array([1.0, 1.0, 1.0]), membership=np.ones(1)
+    )
     image = binary_projection(vessel=vessel, geometry=GEOMETRY, transform=pose)
     rows, cols = np.nonzero(image)
     # 1 mm voxel at 500 mm with SID 1000 and 0.5 mm pixels: 4 px wide, centred on the principal point (69.5, 59.5)
@@ -39,7 +41,9 @@ def test_projection_covers_the_projected_points():
 
 def test_footprint_grows_with_rotation_of_a_voxel():
     flat = footprint_half_extent(voxel_size_mm=np.ones(3), transform=np.eye(4))
-    turned = footprint_half_extent(voxel_size_mm=np.ones(3), transform=rigid_matrix(params=[0, 0, 0, 0, 0, 45], center=np.zeros(3)))
+    turned = footprint_half_extent(
+        voxel_size_mm=np.ones(3), transform=rigid_matrix(params=[0, 0, 0, 0, 0, 45], center=np.zeros(3))
+    )
     np.testing.assert_allclose(flat, [0.5, 0.5, 0.5])
     np.testing.assert_allclose(turned[:2], [np.sqrt(0.5)] * 2)
 

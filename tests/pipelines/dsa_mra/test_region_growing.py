@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from worker.pipelines.errors import PipelineError
 from worker.pipelines.dsa_mra.region_growing import (
     GrowthSettings,
     automatic_seed,
@@ -12,6 +11,7 @@ from worker.pipelines.dsa_mra.region_growing import (
     refine_to_projection,
     vessel_positive,
 )
+from worker.pipelines.errors import PipelineError
 
 TOY = GrowthSettings(smoothing_px=0.0, background_window_mm=3, max_fraction=0.5)
 
@@ -26,7 +26,12 @@ def test_bright_cross_grows_to_exactly_the_cross():
     cross = np.zeros((7, 7), dtype=bool)
     cross[3, :] = cross[:, 3] = True
     image[cross] += 1.0
-    region = grow_region(contrast=contrast_image(image=image, pixel_mm=1.0, settings=TOY), seeds_rc=np.array([[3, 1]]), settings=TOY, field="params.mra_seed")
+    region = grow_region(
+        contrast=contrast_image(image=image, pixel_mm=1.0, settings=TOY),
+        seeds_rc=np.array([[3, 1]]),
+        settings=TOY,
+        field="params.mra_seed",
+    )
     np.testing.assert_array_equal(region.mask, cross)
 
 
@@ -36,7 +41,12 @@ def test_diagonal_pixels_join_by_eight_connectivity_and_separate_objects_do_not(
     diagonal = np.eye(8, dtype=bool)
     image[2:10, 2:10][diagonal] += 1.0
     image[1, 10] += 1.0  # an isolated bright pixel, not touching the diagonal
-    region = grow_region(contrast=contrast_image(image=image, pixel_mm=1.0, settings=TOY), seeds_rc=np.array([[2, 2]]), settings=TOY, field="f")
+    region = grow_region(
+        contrast=contrast_image(image=image, pixel_mm=1.0, settings=TOY),
+        seeds_rc=np.array([[2, 2]]),
+        settings=TOY,
+        field="f",
+    )
     assert region.mask.sum() == 8
     assert not region.mask[1, 10]
 
@@ -68,7 +78,13 @@ def test_seed_in_background_is_a_pipeline_error_naming_the_field():
     image[15, 3:27] += 1.0
     contrast = contrast_image(image=image, pixel_mm=1.0, settings=TOY)
     with pytest.raises(PipelineError) as caught:
-        grow_region(contrast=contrast, seeds_rc=np.array([[4, 4]]), settings=TOY, field="params.dsa_seed[0]", seed_labels=["[4, 4]"])
+        grow_region(
+            contrast=contrast,
+            seeds_rc=np.array([[4, 4]]),
+            settings=TOY,
+            field="params.dsa_seed[0]",
+            seed_labels=["[4, 4]"],
+        )
     assert caught.value.code == "seed-outside-vessel"
     assert caught.value.field == "params.dsa_seed[0]"
     assert "[4, 4]" in caught.value.detail
@@ -82,7 +98,12 @@ def test_region_exploding_into_the_background_is_refused():
     image[:, :12] += 1.0  # a plateau over 40 % of the image, not a vessel
     settings = GrowthSettings(smoothing_px=0.0, background_window_mm=61)
     with pytest.raises(PipelineError, match="covers"):
-        grow_region(contrast=contrast_image(image=image, pixel_mm=1.0, settings=settings), seeds_rc=np.array([[15, 10]]), settings=settings, field="f")
+        grow_region(
+            contrast=contrast_image(image=image, pixel_mm=1.0, settings=settings),
+            seeds_rc=np.array([[15, 10]]),
+            settings=settings,
+            field="f",
+        )
 
 
 def test_automatic_seed_is_on_the_widest_vessel_not_on_a_brighter_speck():
@@ -113,6 +134,8 @@ def test_refinement_takes_the_faint_branch_the_projection_covers_and_nothing_far
     projection = np.zeros(image.shape, dtype=bool)
     projection[10:13, 2:38] = True
     projection[13:30, 21] = True  # the registered projection of the branch, one pixel off
-    refined = refine_to_projection(contrast=contrast, projection=projection, seed_level=float(first.levels[0]), settings=settings)
+    refined = refine_to_projection(
+        contrast=contrast, projection=projection, seed_level=float(first.levels[0]), settings=settings
+    )
     assert refined[13:30, 20].all() and refined[10:13, 2:38].all()
     assert not refined[35].any()

@@ -45,11 +45,19 @@ def test_moderate_perturbation_is_recovered_from_one_view(case):
     start = _perturbed(case, [0, 0, 10, 3, -3, 3])
     fractions = []
     result = register(
-        vessel=true_vessel_model(case), views=_views(case, 1), initial_transform=start,
-        settings=AnnealingSettings(), rng=np.random.default_rng(0), progress=fractions.append,
+        vessel=true_vessel_model(case),
+        views=_views(case, 1),
+        initial_transform=start,
+        settings=AnnealingSettings(),
+        rng=np.random.default_rng(0),
+        progress=fractions.append,
     )
-    before = marker_report(markers_mm=case.markers_mm, markers_px=[case.views[0].markers_px],
-                           geometries=[case.views[0].geometry], transforms=[start])["rms_mm"]
+    before = marker_report(
+        markers_mm=case.markers_mm,
+        markers_px=[case.views[0].markers_px],
+        geometries=[case.views[0].geometry],
+        transforms=[start],
+    )["rms_mm"]
     assert before > 2.0
     assert _rms(case, result, 1) < 1.0
     assert fractions[-1] == 1.0 and fractions == sorted(fractions)
@@ -60,8 +68,11 @@ def test_moderate_perturbation_is_recovered_from_one_view(case):
 def test_two_views_register_jointly_and_keep_their_mutual_geometry(case):
     views = _views(case, 2)
     result = register(
-        vessel=true_vessel_model(case), views=views, initial_transform=_perturbed(case, [0, 0, 30, -6, 5, 6]),
-        settings=AnnealingSettings(view_sigmas_px=()), rng=np.random.default_rng(1),
+        vessel=true_vessel_model(case),
+        views=views,
+        initial_transform=_perturbed(case, [0, 0, 30, -6, 5, 6]),
+        settings=AnnealingSettings(view_sigmas_px=()),
+        rng=np.random.default_rng(1),
     )
     assert _rms(case, result, 2) < 1.0
     np.testing.assert_allclose(result.view_transforms[1], views[1].relative_pose @ result.transform)
@@ -74,8 +85,11 @@ def test_a_start_at_the_truth_stays_there_with_two_views():
     from the start when that has the lower joint energy, and no pose worse than the start is kept."""
     case = small_vessel_case(rng=np.random.default_rng(41), n_views=2)
     result = register(
-        vessel=true_vessel_model(case), views=_views(case, 2), initial_transform=case.views[0].transform_true,
-        settings=AnnealingSettings(depth_scan_mm=0.0), rng=np.random.default_rng(0),
+        vessel=true_vessel_model(case),
+        views=_views(case, 2),
+        initial_transform=case.views[0].transform_true,
+        settings=AnnealingSettings(depth_scan_mm=0.0),
+        rng=np.random.default_rng(0),
     )
     assert _rms(case, result, 2) < 1.0
 
@@ -93,12 +107,17 @@ def test_per_view_offsets_of_the_initial_transforms_are_recovered(case):
         for v, r in zip(case.views, relative_poses(transforms=starts), strict=True)
     ]
     result = register(
-        vessel=true_vessel_model(case), views=views, initial_transform=starts[0], settings=AnnealingSettings(),
+        vessel=true_vessel_model(case),
+        views=views,
+        initial_transform=starts[0],
+        settings=AnnealingSettings(),
         rng=np.random.default_rng(0),
     )
     for index in range(2):
         rms = marker_report(
-            markers_mm=case.markers_mm, markers_px=[case.views[index].markers_px], geometries=[case.views[index].geometry],
+            markers_mm=case.markers_mm,
+            markers_px=[case.views[index].markers_px],
+            geometries=[case.views[index].geometry],
             transforms=[result.view_transforms[index]],
         )["rms_mm"]
         assert rms < 1.0
@@ -107,8 +126,12 @@ def test_per_view_offsets_of_the_initial_transforms_are_recovered(case):
 
 
 def test_same_rng_same_result(case):
-    kwargs = dict(vessel=true_vessel_model(case), views=_views(case, 1), initial_transform=_perturbed(case, [0, 0, 5, 1, 1, 1]),
-                  settings=AnnealingSettings(sigmas_px=(6.0,), trajectories_per_level=3, refine_iterations=2))
+    kwargs = dict(
+        vessel=true_vessel_model(case),
+        views=_views(case, 1),
+        initial_transform=_perturbed(case, [0, 0, 5, 1, 1, 1]),
+        settings=AnnealingSettings(sigmas_px=(6.0,), trajectories_per_level=3, refine_iterations=2),
+    )
     one = register(rng=np.random.default_rng(3), **kwargs)
     two = register(rng=np.random.default_rng(3), **kwargs)
     np.testing.assert_array_equal(one.transform, two.transform)
@@ -118,8 +141,13 @@ def test_empty_mask_is_refused(case):
     view = _views(case, 1)[0]
     empty = View(mask=np.zeros_like(view.mask), geometry=view.geometry, relative_pose=view.relative_pose)
     with pytest.raises(ValueError, match="empty"):
-        register(vessel=true_vessel_model(case), views=[empty], initial_transform=case.views[0].transform_true,
-                 settings=AnnealingSettings(), rng=np.random.default_rng(0))
+        register(
+            vessel=true_vessel_model(case),
+            views=[empty],
+            initial_transform=case.views[0].transform_true,
+            settings=AnnealingSettings(),
+            rng=np.random.default_rng(0),
+        )
 
 
 def test_relative_poses_and_view_separation(case):
@@ -139,16 +167,25 @@ def test_table1_perturbations_stay_in_range_and_turn_about_the_volume_centre(cas
     assert np.abs(draws[:, 2]).max() > 60 and np.abs(draws[:, 3:]).max() > 10
     gold = case.views[0].transform_true
     start = perturbed_start(gold_transform=gold, center_mm=case.volume_centre_mm, params=np.r_[0, 0, 0, 5, -7, 9])
-    np.testing.assert_allclose(start @ np.r_[case.volume_centre_mm, 1], gold @ np.r_[case.volume_centre_mm, 1], atol=1e-9)
+    np.testing.assert_allclose(
+        start @ np.r_[case.volume_centre_mm, 1], gold @ np.r_[case.volume_centre_mm, 1], atol=1e-9
+    )
     with pytest.raises(ValueError, match="got 5"):
         perturbation(level=5, rng=rng)
 
 
 def test_evaluation_protocol_reports_success_and_plots(case, tmp_path):
     result = evaluate(
-        vessel=true_vessel_model(case), views=_views(case, 1), gold_transform=case.views[0].transform_true,
-        markers_mm=case.markers_mm, markers_px=[case.views[0].markers_px], center_mm=case.volume_centre_mm,
-        levels=[1], starts=2, settings=AnnealingSettings(), rng=np.random.default_rng(4),
+        vessel=true_vessel_model(case),
+        views=_views(case, 1),
+        gold_transform=case.views[0].transform_true,
+        markers_mm=case.markers_mm,
+        markers_px=[case.views[0].markers_px],
+        center_mm=case.volume_centre_mm,
+        levels=[1],
+        starts=2,
+        settings=AnnealingSettings(),
+        rng=np.random.default_rng(4),
     )
     assert result["gold_rms_mm"] < 1e-9
     row = result["levels"][0]
@@ -162,13 +199,22 @@ def test_bad_relative_pose_is_refused(case):
     view = _views(case, 1)[0]
     bad = View(mask=view.mask, geometry=view.geometry, relative_pose=np.eye(3))
     with pytest.raises(ValueError, match="relative_pose"):
-        register(vessel=true_vessel_model(case), views=[bad], initial_transform=case.views[0].transform_true,
-                 settings=AnnealingSettings(), rng=np.random.default_rng(0))
+        register(
+            vessel=true_vessel_model(case),
+            views=[bad],
+            initial_transform=case.views[0].transform_true,
+            settings=AnnealingSettings(),
+            rng=np.random.default_rng(0),
+        )
 
 
 def test_restarts_only_when_the_final_energy_is_high(case):
-    kwargs = dict(vessel=true_vessel_model(case), views=_views(case, 1), initial_transform=_perturbed(case, [0, 0, 5, 1, 1, 1]),
-                  rng=np.random.default_rng(2))
+    kwargs = dict(
+        vessel=true_vessel_model(case),
+        views=_views(case, 1),
+        initial_transform=_perturbed(case, [0, 0, 5, 1, 1, 1]),
+        rng=np.random.default_rng(2),
+    )
     quick = dict(sigmas_px=(6.0,), trajectories_per_level=2, refine_iterations=2)
     never = register(settings=AnnealingSettings(restart_energy=10.0, **quick), **kwargs)
     always = register(settings=AnnealingSettings(restart_energy=1e-9, restarts=1, **quick), **kwargs)
@@ -181,8 +227,11 @@ def test_two_views_recover_the_depth_one_view_leaves_free():
     it back (the per-view refinement, off here, may then trade some depth for each view's fit)."""
     case = small_vessel_case(rng=np.random.default_rng(41), n_views=2)
     result = register(
-        vessel=true_vessel_model(case), views=_views(case, 2), initial_transform=_perturbed(case, [0, 0, 10, 3, -3, 3]),
-        settings=AnnealingSettings(view_sigmas_px=()), rng=np.random.default_rng(0),
+        vessel=true_vessel_model(case),
+        views=_views(case, 2),
+        initial_transform=_perturbed(case, [0, 0, 10, 3, -3, 3]),
+        settings=AnnealingSettings(view_sigmas_px=()),
+        rng=np.random.default_rng(0),
     )
     assert _rms(case, result, 2) < 1.0
     centre = np.r_[case.volume_centre_mm, 1.0]
@@ -195,9 +244,15 @@ def test_depth_scan_slides_along_the_view_0_ray_to_the_lowest_energy(case):
     gold = case.views[0].transform_true
     centre = (gold @ np.r_[case.volume_centre_mm, 1.0])[:3]
     ray = centre / np.linalg.norm(centre)
-    energy = SmoothEnergy(points_mm=model.points_mm, weights=model.membership.astype(float), voxel_size_mm=model.voxel_size_mm,
-                          reference=gold, center=centre, relative_poses=[v.relative_pose for v in views],
-                          geometries=[v.geometry for v in views])
+    energy = SmoothEnergy(
+        points_mm=model.points_mm,
+        weights=model.membership.astype(float),
+        voxel_size_mm=model.voxel_size_mm,
+        reference=gold,
+        center=centre,
+        relative_poses=[v.relative_pose for v in views],
+        geometries=[v.geometry for v in views],
+    )
     energy.set_level([blurred_mask(mask=v.mask, sigma_px=6.0) for v in views])
     off = np.r_[40.0 * ray, 0, 0, 0]
     found, value = depth_scan(energy=energy, params=off, step_mm=1.0, range_mm=60.0, source_detector_mm=1000.0)
@@ -215,9 +270,15 @@ def test_depth_interval_covers_the_true_depth_and_narrows_with_a_second_view(cas
     widths = []
     for count in (1, 2):
         views = _views(case, count)
-        energy = SmoothEnergy(points_mm=model.points_mm, weights=model.membership.astype(float), voxel_size_mm=model.voxel_size_mm,
-                              reference=gold, center=centre, relative_poses=[v.relative_pose for v in views],
-                              geometries=[v.geometry for v in views])
+        energy = SmoothEnergy(
+            points_mm=model.points_mm,
+            weights=model.membership.astype(float),
+            voxel_size_mm=model.voxel_size_mm,
+            reference=gold,
+            center=centre,
+            relative_poses=[v.relative_pose for v in views],
+            geometries=[v.geometry for v in views],
+        )
         energy.set_level([blurred_mask(mask=v.mask, sigma_px=1.5) for v in views])
         off = np.r_[3.0 * ray, 0, 0, 0]  # 3 mm too far from the source along view 0's ray
         behind, ahead = depth_interval(energy=energy, params=off, step_mm=0.5, rise=0.25, max_steps=40)

@@ -24,8 +24,14 @@ FAST = MiSettings(iterations=(120, 120))
 
 def _register(case, tmp_path: Path, settings: MiSettings = FAST, **params):
     p = PetCtParams(fov_offset_mm=case.fov_offset_mm, thresholds={"ct": 18, "pet": 20}, **params)
-    return register(fixed=as_input(case.ct, modality="CT"), moving=as_input(case.pet, modality="PT"),
-                    params=p, progress=lambda stage, fraction: None, workdir=tmp_path, settings=settings)
+    return register(
+        fixed=as_input(case.ct, modality="CT"),
+        moving=as_input(case.pet, modality="PT"),
+        params=p,
+        progress=lambda stage, fraction: None,
+        workdir=tmp_path,
+        settings=settings,
+    )
 
 
 def _errors(case, matrix: np.ndarray) -> np.ndarray:
@@ -34,8 +40,13 @@ def _errors(case, matrix: np.ndarray) -> np.ndarray:
 
 
 def test_mi_3d_recovers_a_known_misalignment_within_two_ct_voxels(tmp_path: Path) -> None:
-    case = thesis_phantom(**SMALL, rotation_deg=(3.0, -2.0, 4.0), translation_mm=(2.5, -3.0, 1.5),
-                          z_offset_mm=7.0, rng=np.random.default_rng(3))
+    case = thesis_phantom(
+        **SMALL,
+        rotation_deg=(3.0, -2.0, 4.0),
+        translation_mm=(2.5, -3.0, 1.5),
+        z_offset_mm=7.0,
+        rng=np.random.default_rng(3),
+    )
     before = _errors(case, np.eye(4) + np.pad(np.array(case.fov_offset_mm)[:, None], ((0, 1), (3, 0))))
     assert (before.max(axis=0) > 2 * CT_VOXEL).any()  # the offset alone does not align them
     result = _register(case, tmp_path)
@@ -56,27 +67,49 @@ def test_mi_3d_recovers_a_known_misalignment_within_two_ct_voxels(tmp_path: Path
 @pytest.mark.parametrize("refine", ["intensity", "none"])
 def test_mi_3d_captures_a_misalignment_wider_than_the_sampling_band(tmp_path: Path, refine: str) -> None:
     # 6–10° and 5–7 mm per axis: a mask pass sampled only in the 1.5 mm band sees a constant PET mask
-    case = thesis_phantom(**SMALL, rotation_deg=(8.0, -6.0, 10.0), translation_mm=(6.0, -7.0, 5.0),
-                          z_offset_mm=6.0, rng=np.random.default_rng(0))
+    case = thesis_phantom(
+        **SMALL,
+        rotation_deg=(8.0, -6.0, 10.0),
+        translation_mm=(6.0, -7.0, 5.0),
+        z_offset_mm=6.0,
+        rng=np.random.default_rng(0),
+    )
     result = _register(case, tmp_path, refine=refine)
     assert (_errors(case, result.matrix) <= 2 * CT_VOXEL).all()
     assert list(result.report["iterations"]) == ["prepass", "refine" if refine == "intensity" else "masks"]
 
 
 def test_mi_3d_without_fov_offset_uses_centres_of_mass(tmp_path: Path) -> None:
-    case = thesis_phantom(**SMALL, rotation_deg=(1.0, 2.0, -3.0), translation_mm=(1.0, 2.0, -1.0),
-                          z_offset_mm=6.0, rng=np.random.default_rng(4))
+    case = thesis_phantom(
+        **SMALL,
+        rotation_deg=(1.0, 2.0, -3.0),
+        translation_mm=(1.0, 2.0, -1.0),
+        z_offset_mm=6.0,
+        rng=np.random.default_rng(4),
+    )
     p = PetCtParams(thresholds={"ct": 18, "pet": 20})
-    result = register(fixed=as_input(case.ct, modality="CT"), moving=as_input(case.pet, modality="PT"),
-                      params=p, progress=lambda stage, fraction: None, workdir=tmp_path, settings=FAST)
+    result = register(
+        fixed=as_input(case.ct, modality="CT"),
+        moving=as_input(case.pet, modality="PT"),
+        params=p,
+        progress=lambda stage, fraction: None,
+        workdir=tmp_path,
+        settings=FAST,
+    )
     assert result.report["steps"][0]["params"]["source"] == "centres_of_mass"
     assert (_errors(case, result.matrix) <= 2 * CT_VOXEL).all()
 
 
 def test_mi_3d_with_a_wrong_pet_header_and_scale_is_affine_in_header_space(tmp_path: Path) -> None:
     # the magnification case: the header says 1/3.4 of the true in-plane size, scale restores it
-    case = thesis_phantom(**SMALL, pet_header_spacing=(0.8 / 3.4, 0.8 / 3.4, 1.5), rotation_deg=(0.0, 0.0, 3.0),
-                          translation_mm=(1.0, -1.0, 0.5), z_offset_mm=2.0, rng=np.random.default_rng(5))
+    case = thesis_phantom(
+        **SMALL,
+        pet_header_spacing=(0.8 / 3.4, 0.8 / 3.4, 1.5),
+        rotation_deg=(0.0, 0.0, 3.0),
+        translation_mm=(1.0, -1.0, 0.5),
+        z_offset_mm=2.0,
+        rng=np.random.default_rng(5),
+    )
     result = _register(case, tmp_path, scale=case.scale)
     assert result.transform_type == "affine"
     np.testing.assert_allclose(result.matrix, case.matrix_true, atol=0.5)
@@ -99,7 +132,9 @@ def test_transform_parameter_file_resamples_like_the_matrix(tmp_path: Path) -> N
     moving.SetSpacing((0.6, 0.65, 1.0))
     moving.SetOrigin((-3.5, 3.0, 9.5))
     m = np.eye(4)  # an affine map: rotation with slight scaling
-    m[:3, :3] = np.reshape(sitk.Euler3DTransform((0, 0, 0), 0.05, -0.03, 0.08).GetMatrix(), (3, 3)) @ np.diag([1.03, 0.98, 1.0])
+    m[:3, :3] = np.reshape(sitk.Euler3DTransform((0, 0, 0), 0.05, -0.03, 0.08).GetMatrix(), (3, 3)) @ np.diag(
+        [1.03, 0.98, 1.0]
+    )
     m[:3, 3] = (0.4, -0.3, 0.6)
     path = write_transform_parameter_file(matrix4=m, reference=fixed, path=tmp_path / "TransformParameters.txt")
     tmap = sitk.ReadParameterFile(str(path))
@@ -123,8 +158,13 @@ def test_transform_parameter_file_resamples_like_the_matrix(tmp_path: Path) -> N
 
 def test_mi_slice_recovers_an_in_plane_misalignment(tmp_path: Path) -> None:
     # z is exactly right after the FOV offset: only rotation about z and an x/y shift remain
-    case = thesis_phantom(**SMALL, rotation_deg=(0.0, 0.0, 4.0), translation_mm=(3.0, -2.0, 0.0),
-                          z_offset_mm=5.0, rng=np.random.default_rng(6))
+    case = thesis_phantom(
+        **SMALL,
+        rotation_deg=(0.0, 0.0, 4.0),
+        translation_mm=(3.0, -2.0, 0.0),
+        z_offset_mm=5.0,
+        rng=np.random.default_rng(6),
+    )
     result = _register(case, tmp_path, method="mi-slice")
     err = _errors(case, result.matrix)
     assert (err <= 2 * CT_VOXEL).all()
@@ -133,15 +173,25 @@ def test_mi_slice_recovers_an_in_plane_misalignment(tmp_path: Path) -> None:
 
 
 def test_mi_slice_captures_a_wide_in_plane_misalignment(tmp_path: Path) -> None:
-    case = thesis_phantom(**SMALL, rotation_deg=(0.0, 0.0, -10.0), translation_mm=(8.0, -8.0, 0.0),
-                          z_offset_mm=5.0, rng=np.random.default_rng(6))
+    case = thesis_phantom(
+        **SMALL,
+        rotation_deg=(0.0, 0.0, -10.0),
+        translation_mm=(8.0, -8.0, 0.0),
+        z_offset_mm=5.0,
+        rng=np.random.default_rng(6),
+    )
     result = _register(case, tmp_path, method="mi-slice")
     assert (_errors(case, result.matrix) <= 2 * CT_VOXEL).all()
 
 
 def test_mi_slice_cannot_correct_z(tmp_path: Path) -> None:
-    case = thesis_phantom(**SMALL, rotation_deg=(0.0, 0.0, 2.0), translation_mm=(1.0, 1.0, 3.0),
-                          z_offset_mm=5.0, rng=np.random.default_rng(7))
+    case = thesis_phantom(
+        **SMALL,
+        rotation_deg=(0.0, 0.0, 2.0),
+        translation_mm=(1.0, 1.0, 3.0),
+        z_offset_mm=5.0,
+        rng=np.random.default_rng(7),
+    )
     result = _register(case, tmp_path, method="mi-slice")
     err = _errors(case, result.matrix)
     assert (err[:, :2] <= 2 * CT_VOXEL[:2]).all()
@@ -152,8 +202,13 @@ def test_elastix_writes_nothing_into_the_working_directory(tmp_path: Path, monke
     cwd = tmp_path / "cwd"
     cwd.mkdir()
     monkeypatch.chdir(cwd)
-    case = thesis_phantom(**SMALL, rotation_deg=(0.0, 0.0, 1.0), translation_mm=(0.5, 0.0, 0.0),
-                          z_offset_mm=0.0, rng=np.random.default_rng(8))
+    case = thesis_phantom(
+        **SMALL,
+        rotation_deg=(0.0, 0.0, 1.0),
+        translation_mm=(0.5, 0.0, 0.0),
+        z_offset_mm=0.0,
+        rng=np.random.default_rng(8),
+    )
     work = tmp_path / "work"
     work.mkdir()
     before = sorted(os.listdir(cwd))
@@ -175,9 +230,12 @@ def test_elastix_failure_becomes_a_pipeline_error_with_log_lines(tmp_path: Path)
 
 
 def test_euler_map_converts_to_the_itk_matrix() -> None:
-    tmap = {"Transform": ("EulerTransform",), "FixedImageDimension": ("3",),
-            "TransformParameters": ("0.1", "-0.05", "0.2", "1", "2", "3"),
-            "CenterOfRotationPoint": ("5", "6", "7")}
+    tmap = {
+        "Transform": ("EulerTransform",),
+        "FixedImageDimension": ("3",),
+        "TransformParameters": ("0.1", "-0.05", "0.2", "1", "2", "3"),
+        "CenterOfRotationPoint": ("5", "6", "7"),
+    }
     m = transform_map_to_matrix(tmap)
     tx = sitk.Euler3DTransform((5, 6, 7), 0.1, -0.05, 0.2, (1, 2, 3))
     p = np.array([1.0, -4.0, 9.0])
@@ -192,8 +250,13 @@ def test_parameter_map_refuses_unknown_choices() -> None:
 
 
 def test_refine_and_nonrigid_passes(tmp_path: Path) -> None:
-    case = thesis_phantom(**SMALL, rotation_deg=(2.0, 1.0, -3.0), translation_mm=(1.5, -1.0, 1.0),
-                          z_offset_mm=4.0, rng=np.random.default_rng(9))
+    case = thesis_phantom(
+        **SMALL,
+        rotation_deg=(2.0, 1.0, -3.0),
+        translation_mm=(1.5, -1.0, 1.0),
+        z_offset_mm=4.0,
+        rng=np.random.default_rng(9),
+    )
     light = MiSettings(iterations=(100, 100), samples=2000, refine_iterations=60, nonrigid_iterations=20)
     result = _register(case, tmp_path, settings=light, refine="intensity", nonrigid=True)
     assert (_errors(case, result.matrix) <= 2 * CT_VOXEL).all()  # the linear part
@@ -210,8 +273,13 @@ def test_refine_and_nonrigid_passes(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(("transform", "metric"), [("similarity", "ncc"), ("affine", "msd")])
 def test_other_transforms_and_metrics(tmp_path: Path, transform: str, metric: str) -> None:
-    case = thesis_phantom(**SMALL, rotation_deg=(1.0, -2.0, 2.0), translation_mm=(1.0, 1.5, -1.0),
-                          z_offset_mm=2.0, rng=np.random.default_rng(10))
+    case = thesis_phantom(
+        **SMALL,
+        rotation_deg=(1.0, -2.0, 2.0),
+        translation_mm=(1.0, 1.5, -1.0),
+        z_offset_mm=2.0,
+        rng=np.random.default_rng(10),
+    )
     result = _register(case, tmp_path, transform=transform, metric=metric)
     assert result.transform_type == transform
     assert result.report["metric"]["name"] in {"AdvancedNormalizedCorrelation", "AdvancedMeanSquares"}
@@ -219,8 +287,13 @@ def test_other_transforms_and_metrics(tmp_path: Path, transform: str, metric: st
 
 
 def test_elastix_console_output_goes_to_the_run_log_not_stdout(tmp_path: Path, capfd) -> None:
-    case = thesis_phantom(**SMALL, rotation_deg=(1.0, 0.0, 1.0), translation_mm=(0.5, 0.0, 0.0),
-                          z_offset_mm=1.0, rng=np.random.default_rng(8))
+    case = thesis_phantom(
+        **SMALL,
+        rotation_deg=(1.0, 0.0, 1.0),
+        translation_mm=(0.5, 0.0, 0.0),
+        z_offset_mm=1.0,
+        rng=np.random.default_rng(8),
+    )
     result = _register(case, tmp_path, refine="none")
     captured = capfd.readouterr()
     assert "Writing image" not in captured.out and "Writing image" not in captured.err

@@ -314,7 +314,10 @@ def test_a_few_stray_bright_voxels_do_not_stretch_the_montage(tmp_path, finished
     for index in ((0, 0, 0), (63, 63, 47), (0, 63, 1)):
         ct[index] = 400.0
     result = run({"fixed": _input(ct, "CT"), "moving": inputs["moving"]}, _params(truth), Progress(), tmp_path)
-    assert result.summary["report"]["fusion"]["montage_axial"] == finished.result.summary["report"]["fusion"]["montage_axial"]
+    assert (
+        result.summary["report"]["fusion"]["montage_axial"]
+        == finished.result.summary["report"]["fusion"]["montage_axial"]
+    )
 
 
 def test_params_load_without_simpleitk_or_numba():

@@ -38,7 +38,9 @@ def test_centres_of_mass_are_aligned_without_an_offset() -> None:
     fixed = _box(cube=((2, 6), (2, 6), (2, 4)))  # centre index (3.5, 3.5, 2.5) -> (3.5, 3.5, 5.0) mm
     moving = _box(origin=(10.0, 0.0, 0.0), cube=((4, 8), (2, 6), (2, 4)))  # (15.5, 3.5, 5.0) mm
     np.testing.assert_allclose(centre_of_mass_mm(fixed), [3.5, 3.5, 5.0])
-    t, source = initial_translation(fixed=fixed, moving=moving, fov_offset_mm=None, fixed_mask=fixed, moving_mask=moving)
+    t, source = initial_translation(
+        fixed=fixed, moving=moving, fov_offset_mm=None, fixed_mask=fixed, moving_mask=moving
+    )
     np.testing.assert_allclose(t, [12.0, 0.0, 0.0])
     assert source == "centres_of_mass"
 

@@ -169,8 +169,12 @@ def test_bspline_resampling_matches_itk():
     itk = sitk.GetArrayFromImage(sitk.Resample(moving, reference, transform, sitk.sitkBSpline3, 0.0, sitk.sitkFloat32))
     ones = sitk.Image(moving.GetSize(), sitk.sitkUInt8) + 1
     ones.CopyInformation(moving)
-    inside = sitk.GetArrayViewFromImage(
-        sitk.Resample(ones, reference, transform, sitk.sitkNearestNeighbor, 0, sitk.sitkUInt8)) > 0
+    inside = (
+        sitk.GetArrayViewFromImage(
+            sitk.Resample(ones, reference, transform, sitk.sitkNearestNeighbor, 0, sitk.sitkUInt8)
+        )
+        > 0
+    )
     assert 0.2 < inside.mean() < 0.9  # both the inside and the outside rule are exercised
     np.maximum(itk, sitk.GetArrayViewFromImage(moving).min(), out=itk, where=inside)
     assert np.max(np.abs(ours - itk)) < 1e-5 * 8.0  # 8 = the moving value range

@@ -11,9 +11,21 @@ from service.store.models import Job, utcnow
 
 def _new(session, *, max_attempts: int = 3) -> str:
     job_id = str(uuid.uuid4())
-    job_rows.create(session, job_id, job_rows.NewJob(
-        tenant="t", pipeline="pet-ct", inputs={}, params={}, input_images={}, callback_url=None,
-        idempotency_key=None, request_hash="h", max_attempts=max_attempts))
+    job_rows.create(
+        session,
+        job_id,
+        job_rows.NewJob(
+            tenant="t",
+            pipeline="pet-ct",
+            inputs={},
+            params={},
+            input_images={},
+            callback_url=None,
+            idempotency_key=None,
+            request_hash="h",
+            max_attempts=max_attempts,
+        ),
+    )
     session.commit()
     return job_id
 

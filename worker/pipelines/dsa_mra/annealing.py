@@ -179,7 +179,9 @@ def hybrid_annealing(
             accepted += 1
         history.append((float(e), float(temperature)))
         temperature *= cooling
-    return AnnealingResult(x=best_y * scales, energy=float(best_e), acceptance=accepted / n_trajectories, history=history)
+    return AnnealingResult(
+        x=best_y * scales, energy=float(best_e), acceptance=accepted / n_trajectories, history=history
+    )
 
 
 def anneal_level(

@@ -222,7 +222,13 @@ class SmoothEnergy:
             # soft projection, block mean, blur, residual and ∂E/∂D on the splat grid in one kernel
             field = np.empty(target.splat_shape)
             squares = smoothing.soft_residual(
-                density, ratio, SATURATION, target.image, target.weights, -2.0 * SATURATION / target.norm, field,
+                density,
+                ratio,
+                SATURATION,
+                target.image,
+                target.weights,
+                -2.0 * SATURATION / target.norm,
+                field,
                 *(np.empty(target.image.shape) for _ in range(3)),
             )
             total += squares / target.norm + LOST_WEIGHT * (1.0 - inside / area if area > 0 else 1.0)
@@ -257,5 +263,11 @@ def binary_energy(*, vessel: VesselModel, mask: np.ndarray, geometry: CArmGeomet
         msg = f"mask shape must match the view geometry {geometry.shape}, got {binary.shape}"
         raise ValueError(msg)
     projection = np.zeros(geometry.shape, dtype=np.uint8)
-    splat_into(points_mm=vessel.points_mm, voxel_size_mm=vessel.voxel_size_mm, geometry=geometry, transform=transform, out=projection)
+    splat_into(
+        points_mm=vessel.points_mm,
+        voxel_size_mm=vessel.voxel_size_mm,
+        geometry=geometry,
+        transform=transform,
+        out=projection,
+    )
     return int(kernels.mismatch_count(np.ascontiguousarray(binary, dtype=np.uint8), projection))

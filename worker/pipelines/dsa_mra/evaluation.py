@@ -80,7 +80,9 @@ def evaluate(
     geometries = [view.geometry for view in views]
 
     def rms(transforms: list[np.ndarray]) -> float:
-        return marker_report(markers_mm=markers_mm, markers_px=markers_px, geometries=geometries, transforms=transforms)["rms_mm"]
+        return marker_report(
+            markers_mm=markers_mm, markers_px=markers_px, geometries=geometries, transforms=transforms
+        )["rms_mm"]
 
     results = []
     total, done = len(levels) * int(starts), 0
@@ -88,7 +90,9 @@ def evaluate(
         depth, angle = TABLE1_LEVELS[level]
         errors, seconds = [], []
         for _ in range(int(starts)):
-            start = perturbed_start(gold_transform=gold_transform, center_mm=center_mm, params=perturbation(level=level, rng=rng))
+            start = perturbed_start(
+                gold_transform=gold_transform, center_mm=center_mm, params=perturbation(level=level, rng=rng)
+            )
             began = time.perf_counter()
             registration = register(vessel=vessel, views=views, initial_transform=start, settings=settings, rng=rng)
             seconds.append(time.perf_counter() - began)
@@ -110,7 +114,11 @@ def evaluate(
                 "seconds": seconds,
             }
         )
-    return {"levels": results, "gold_rms_mm": rms(view_transforms(transform=gold_transform, relative=relative)), "success_threshold_mm": SUCCESS_RMS_MM}
+    return {
+        "levels": results,
+        "gold_rms_mm": rms(view_transforms(transform=gold_transform, relative=relative)),
+        "success_threshold_mm": SUCCESS_RMS_MM,
+    }
 
 
 def evaluation_plot(evaluation: dict, *, path: Path | None = None, label: str = "HSA") -> bytes:

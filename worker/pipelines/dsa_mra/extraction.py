@@ -60,9 +60,7 @@ def footprint(*, mip: Mip, selection: np.ndarray, shape: tuple[int, int, int], m
     return np.broadcast_to(np.expand_dims(region, mip.axis), shape)
 
 
-def extract_vessel(
-    *, volume: np.ndarray, mip: Mip, selection: np.ndarray, settings: ExtractionSettings
-) -> Extraction:
+def extract_vessel(*, volume: np.ndarray, mip: Mip, selection: np.ndarray, settings: ExtractionSettings) -> Extraction:
     """Voxels of the vessel selected on ``mip`` (``selection``: bool, MIP shape) in ``volume`` (z, y, x)."""
     if settings.connectivity not in (6, 26):
         msg = f"connectivity must be 6 or 26, got {settings.connectivity}"

@@ -38,7 +38,9 @@ def marker_report(
         msg = f"markers_mm must have shape (n, 3) with n >= 1, got {points.shape}"
         raise ValueError(msg)
     distances = [
-        reprojection_distances(points_mm=points, pixels=np.asarray(pixels, dtype=np.float64), geometry=geometry, transform=transform)
+        reprojection_distances(
+            points_mm=points, pixels=np.asarray(pixels, dtype=np.float64), geometry=geometry, transform=transform
+        )
         for pixels, geometry, transform in zip(markers_px, geometries, transforms, strict=True)
     ]
     rms = float(np.sqrt(np.mean(np.concatenate(distances) ** 2)))

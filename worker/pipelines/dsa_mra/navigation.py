@@ -81,7 +81,13 @@ def triangulate(*, projections: list[np.ndarray], pixels: np.ndarray) -> np.ndar
 
 
 def ray_maximum(
-    *, pixel: np.ndarray, geometry: CArmGeometry, transform: np.ndarray, volume: np.ndarray, grid: VoxelGrid, step_mm: float
+    *,
+    pixel: np.ndarray,
+    geometry: CArmGeometry,
+    transform: np.ndarray,
+    volume: np.ndarray,
+    grid: VoxelGrid,
+    step_mm: float,
 ) -> tuple[np.ndarray, float]:
     """The MRA point (LPS mm, (3,)) of maximum intensity along the ray of ``pixel`` ``[u, v]``, and that intensity.
 
@@ -93,7 +99,9 @@ def ray_maximum(
     rotation, translation = matrix[:3, :3], matrix[:3, 3]
     source = -rotation.T @ translation
     direction = rotation.T @ pixel_rays(pixels=np.asarray(pixel, dtype=np.float64).reshape(1, 2), geometry=geometry)[0]
-    corners = grid.index_to_lps(np.array(np.meshgrid(*[[0, n - 1] for n in grid.shape], indexing="ij")).reshape(3, -1).T)
+    corners = grid.index_to_lps(
+        np.array(np.meshgrid(*[[0, n - 1] for n in grid.shape], indexing="ij")).reshape(3, -1).T
+    )
     depths = (corners - source) @ direction
     reach = np.linalg.norm(corners - source, axis=1).max()
     start = max(float(depths.min()) - 1.0, 0.0)
@@ -122,7 +130,9 @@ def space_carving(
     index = np.argwhere(carved)
     for mask, geometry, transform in zip(masks, geometries, transforms, strict=True):
         alive = np.flatnonzero(flat)
-        pixels = np.rint(project_points(points_mm=grid.index_to_lps(index[alive]), geometry=geometry, transform=transform))
+        pixels = np.rint(
+            project_points(points_mm=grid.index_to_lps(index[alive]), geometry=geometry, transform=transform)
+        )
         rows, cols = geometry.shape
         ok = np.isfinite(pixels).all(axis=1)
         ok[ok] = (pixels[ok, 0] >= 0) & (pixels[ok, 0] < cols) & (pixels[ok, 1] >= 0) & (pixels[ok, 1] < rows)

@@ -55,7 +55,9 @@ class GeometryParams(_Frozen):
     ``[cu, cv]`` (pixels; default the image centre)."""
 
     source_detector_mm: Annotated[float, Field(gt=0, le=10_000, allow_inf_nan=False)]
-    pixel_spacing_mm: tuple[Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)], ...] = Field(min_length=2, max_length=2)
+    pixel_spacing_mm: tuple[Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)], ...] = Field(
+        min_length=2, max_length=2
+    )
     principal_point_px: Pixel | None = None
 
 
@@ -149,7 +151,9 @@ class ReconstructionParams(_Frozen):
         """The :class:`ExtractionSettings` these parameters describe (worker side)."""
         from worker.pipelines.dsa_mra.extraction import ExtractionSettings  # noqa: PLC0415 (see TYPE_CHECKING)
 
-        given = self.model_dump(exclude_none=True, include={"extraction_tolerance", "connectivity", "footprint_margin_px"})
+        given = self.model_dump(
+            exclude_none=True, include={"extraction_tolerance", "connectivity", "footprint_margin_px"}
+        )
         if "extraction_tolerance" in given:
             given["tolerance"] = given.pop("extraction_tolerance")
         return ExtractionSettings(**given)
@@ -159,7 +163,9 @@ class ReconstructionParams(_Frozen):
         from worker.pipelines.dsa_mra.reconstruction import ReconstructionSettings  # noqa: PLC0415 (see TYPE_CHECKING)
 
         return ReconstructionSettings(
-            **self.model_dump(exclude_none=True, include={"threshold", "feature_scale", "homogeneity_scale", "wall_voxels"})
+            **self.model_dump(
+                exclude_none=True, include={"threshold", "feature_scale", "homogeneity_scale", "wall_voxels"}
+            )
         )
 
 
@@ -169,7 +175,10 @@ class EvaluationParams(_Frozen):
     of about a second stay inside the job time limit)."""
 
     levels: list[Literal[1, 2, 3, 4]] = Field(
-        default_factory=lambda: [1, 2, 3, 4], min_length=1, max_length=4, description="Table 1 levels 1–4, each level at most once"
+        default_factory=lambda: [1, 2, 3, 4],
+        min_length=1,
+        max_length=4,
+        description="Table 1 levels 1–4, each level at most once",
     )
     starts: int = Field(default=10, ge=1, le=100)
 
@@ -230,7 +239,11 @@ class DsaMraParams(_Frozen):
                 msg = f"initial_transform[{index}] must be a 4x4 matrix, got shape {matrix.shape}"
                 raise ValueError(msg)
             rotation = matrix[:3, :3]
-            if not np.allclose(matrix[3], [0.0, 0.0, 0.0, 1.0]) or not np.allclose(rotation.T @ rotation, np.eye(3), atol=1e-4) or np.linalg.det(rotation) <= 0:
+            if (
+                not np.allclose(matrix[3], [0.0, 0.0, 0.0, 1.0])
+                or not np.allclose(rotation.T @ rotation, np.eye(3), atol=1e-4)
+                or np.linalg.det(rotation) <= 0
+            ):
                 msg = f"initial_transform[{index}] must be rigid (orthonormal rotation, last row 0 0 0 1), got {matrix.tolist()}"
                 raise ValueError(msg)
         return value

@@ -66,7 +66,13 @@ SELECTION_PASS_LEVELS = 1
 
 
 def _view_summary(
-    view: DsaView, transform: np.ndarray, segment: DsaSegment, mask: np.ndarray, energy: int, seeds_mm: np.ndarray, mra_auto: bool
+    view: DsaView,
+    transform: np.ndarray,
+    segment: DsaSegment,
+    mask: np.ndarray,
+    energy: int,
+    seeds_mm: np.ndarray,
+    mra_auto: bool,
 ) -> dict[str, Any]:
     return {
         "transform": transform.tolist(),
@@ -85,9 +91,13 @@ def _view_summary(
     }
 
 
-
 def register_selections(
-    *, vessel: Reconstruction, views: list[DsaView], segments: list[DsaSegment], params: DsaMraParams, progress: Progress,
+    *,
+    vessel: Reconstruction,
+    views: list[DsaView],
+    segments: list[DsaSegment],
+    params: DsaMraParams,
+    progress: Progress,
 ) -> tuple[list[Registration], list[np.ndarray], dict[str, Any]]:
     """Register the vessel to the DSA selections; with ``refine_selection``, re-grow every selection
     around the registered projection (:func:`region_growing.refine_to_projection`) and refine the
@@ -109,7 +119,10 @@ def register_selections(
         relative = relative_poses(transforms=starts)
         return register(
             vessel=vessel.model,
-            views=[View(mask=m, geometry=v.geometry, relative_pose=r) for m, v, r in zip(masks, views, relative, strict=True)],
+            views=[
+                View(mask=m, geometry=v.geometry, relative_pose=r)
+                for m, v, r in zip(masks, views, relative, strict=True)
+            ],
             initial_transform=starts[0],
             settings=pass_settings,
             rng=rng,
@@ -123,10 +136,19 @@ def register_selections(
     for dsa_segment, view, transform, mask in zip(segments, views, first.view_transforms, first_masks, strict=True):
         projection = binary_projection(vessel=vessel.model, geometry=view.geometry, transform=transform)
         grown = refine_to_projection(
-            contrast=dsa_segment.contrast, projection=projection, seed_level=float(dsa_segment.region.levels.min()), settings=growth
+            contrast=dsa_segment.contrast,
+            projection=projection,
+            seed_level=float(dsa_segment.region.levels.min()),
+            settings=growth,
         )
         refined.append(grown if grown.any() else mask)
-    second = one_pass(first.view_transforms, refined, replace(settings, sigmas_px=settings.sigmas_px[-SELECTION_PASS_LEVELS:]), span, 0.6)
+    second = one_pass(
+        first.view_transforms,
+        refined,
+        replace(settings, sigmas_px=settings.sigmas_px[-SELECTION_PASS_LEVELS:]),
+        span,
+        0.6,
+    )
     before = sum(
         binary_energy(vessel=vessel.model, mask=m, geometry=v.geometry, transform=t)
         for m, v, t in zip(refined, views, first.view_transforms, strict=True)
@@ -142,7 +164,6 @@ def register_selections(
     if after < before:
         return [first, second], refined, note
     return [first], first_masks, note
-
 
 
 def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdir: Path) -> PipelineResult:
@@ -173,7 +194,10 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
             relative = relative_poses(transforms=transforms)
             report["evaluation"] = evaluate(
                 vessel=vessel.model,
-                views=[View(mask=m, geometry=v.geometry, relative_pose=r) for m, v, r in zip(masks, views, relative, strict=True)],
+                views=[
+                    View(mask=m, geometry=v.geometry, relative_pose=r)
+                    for m, v, r in zip(masks, views, relative, strict=True)
+                ],
                 gold_transform=registration.transform,
                 markers_mm=np.asarray(params.markers.mra_mm),
                 markers_px=[np.asarray(p) for p in params.markers.dsa_px],
@@ -184,19 +208,31 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
                 rng=np.random.default_rng(params.optimizer.random_seed + 1),
                 progress=lambda f: progress("evaluate", 0.6 + 0.3 * f),
             )
-            report["evaluation"]["gold"] = "the registered pose of this job (its final masks, one registration pass per start)"
+            report["evaluation"]["gold"] = (
+                "the registered pose of this job (its final masks, one registration pass per start)"
+            )
             path = workdir / "evaluation_plot.png"
             evaluation_plot(report["evaluation"], path=path)
             artifacts.append(Artifact(name="evaluation_plot.png", path=path, media_type=PNG))
     with progress.stage("render", 0.9):
         pictures, rendered = render(
-            workdir=workdir, mra=mra.image, grid=grid, views=views, masks=masks, transforms=transforms,
-            vessel=vessel, mip_image=mip.image, mra_region=mra_region, passes=passes,
+            workdir=workdir,
+            mra=mra.image,
+            grid=grid,
+            views=views,
+            masks=masks,
+            transforms=transforms,
+            vessel=vessel,
+            mip_image=mip.image,
+            mra_region=mra_region,
+            passes=passes,
         )
         artifacts.extend(pictures)
         report.update(rendered)
         if params.navigation is not None:
-            report["navigation"] = navigation(params=params, views=views, transforms=transforms, volume=volume, grid=grid)
+            report["navigation"] = navigation(
+                params=params, views=views, transforms=transforms, volume=volume, grid=grid
+            )
 
     report.update(
         {

@@ -39,7 +39,13 @@ def binary_projection(*, vessel: VesselModel, geometry: CArmGeometry, transform:
     perspective image (voxel size × SID / depth, in pixels); see ``kernels.splat_binary``.
     """
     image = np.zeros(geometry.shape, dtype=np.uint8)
-    splat_into(points_mm=vessel.points_mm, voxel_size_mm=vessel.voxel_size_mm, geometry=geometry, transform=transform, out=image)
+    splat_into(
+        points_mm=vessel.points_mm,
+        voxel_size_mm=vessel.voxel_size_mm,
+        geometry=geometry,
+        transform=transform,
+        out=image,
+    )
     return image.astype(bool)
 
 

@@ -195,11 +195,16 @@ def grow_region(
         levels.append(level)
         thresholds.append(threshold)
     return Region(
-        mask=mask, seeds=np.asarray(snapped, dtype=np.int64), levels=np.asarray(levels), thresholds=np.asarray(thresholds)
+        mask=mask,
+        seeds=np.asarray(snapped, dtype=np.int64),
+        levels=np.asarray(levels),
+        thresholds=np.asarray(thresholds),
     )
 
 
-def refine_to_projection(*, contrast: Contrast, projection: np.ndarray, seed_level: float, settings: GrowthSettings) -> np.ndarray:
+def refine_to_projection(
+    *, contrast: Contrast, projection: np.ndarray, seed_level: float, settings: GrowthSettings
+) -> np.ndarray:
     """The DSA selection re-grown to match the registered projection of the MRA vessel (bool, image shape).
 
     Pixels with contrast at least ``max(refine_fraction · seed_level, noise_floor · sigma)`` within

@@ -118,7 +118,9 @@ def _validate(vessel: VesselModel, views: list[View], initial_transform: np.ndar
     return matrix
 
 
-def pixel_sensitivity(*, points_carm: np.ndarray, weights: np.ndarray, center: np.ndarray, views: list[View]) -> np.ndarray:
+def pixel_sensitivity(
+    *, points_carm: np.ndarray, weights: np.ndarray, center: np.ndarray, views: list[View]
+) -> np.ndarray:
     """(6,) how far the projected vessel moves per unit of each parameter: for (tx, ty, tz) per mm and
     (θ, φ, ψ) per degree, the weighted RMS displacement (detector pixels) of the projected points,
     the largest over the views (central differences of ±0.1 mm / ±0.1°). ``points_carm`` are in
@@ -140,7 +142,9 @@ def pixel_sensitivity(*, points_carm: np.ndarray, weights: np.ndarray, center: n
     return np.maximum(sensitivity, 1e-9)
 
 
-def polish(energy: Callable[[np.ndarray], tuple[float, np.ndarray]], params: np.ndarray, scales: np.ndarray, iterations: int) -> tuple[np.ndarray, float]:
+def polish(
+    energy: Callable[[np.ndarray], tuple[float, np.ndarray]], params: np.ndarray, scales: np.ndarray, iterations: int
+) -> tuple[np.ndarray, float]:
     """BFGS on ``energy`` (``params -> (E, ∇E)``) from ``params`` in units ``scales``; keeps the start if BFGS ends higher."""
     start_value = energy(params)[0]
 
@@ -181,7 +185,9 @@ def depth_scan(
     return best, float(best_value)
 
 
-def depth_interval(*, energy: SmoothEnergy, params: np.ndarray, step_mm: float, rise: float, max_steps: int) -> tuple[float, float]:
+def depth_interval(
+    *, energy: SmoothEnergy, params: np.ndarray, step_mm: float, rise: float, max_steps: int
+) -> tuple[float, float]:
     """How far (mm) the pose may slide along view 0's ray through the moved rotation centre before
     ``energy`` rises by the fraction ``rise`` of its value at ``params``: (behind ≤ 0, ahead ≥ 0).
 
@@ -250,8 +256,12 @@ def register(
     # with the BFGS polish (AnnealingSettings)
     counts = [(1, settings.sigmas_px)] + ([(len(views), settings.joint_sigmas_px)] if len(views) > 1 else [])
     stages = [
-        (count, energy_of(views[:count]),
-         pixel_sensitivity(points_carm=carm, weights=weights, center=center, views=views[:count]), levels)
+        (
+            count,
+            energy_of(views[:count]),
+            pixel_sensitivity(points_carm=carm, weights=weights, center=center, views=views[:count]),
+            levels,
+        )
         for count, levels in counts
     ]
     total = sum(len(levels) + 1 for *_, levels in stages)
@@ -277,8 +287,11 @@ def register(
                 if settings.depth_scan_mm > 0:
                     # the depth left free by view 0: slide along its ray at the first joint blur
                     params, value = depth_scan(
-                        energy=energy, params=params, step_mm=0.5 * sigma / sensitivity[2],
-                        range_mm=settings.depth_scan_mm, source_detector_mm=views[0].geometry.source_detector_mm,
+                        energy=energy,
+                        params=params,
+                        step_mm=0.5 * sigma / sensitivity[2],
+                        range_mm=settings.depth_scan_mm,
+                        source_detector_mm=views[0].geometry.source_detector_mm,
                     )
             for sigma in levels:
                 set_level(energy, count, sigma)
@@ -290,7 +303,9 @@ def register(
                     report(done / (total + 1))
             if settings.refine_iterations > 0:
                 set_level(energy, count, settings.refine_sigma_px)
-                params, value = polish(energy, params, settings.refine_sigma_px / sensitivity, settings.refine_iterations)
+                params, value = polish(
+                    energy, params, settings.refine_sigma_px / sensitivity, settings.refine_iterations
+                )
             done += 1
         return params, value
 
@@ -306,15 +321,20 @@ def register(
         if attempts == 0:
             again = attempt(progress, np.zeros(6))[0]
         else:
-            kick = np.r_[0.0, 0.0, rng.uniform(-1.0, 1.0) * RESTART_KICK[0], rng.uniform(-1.0, 1.0, 3) * RESTART_KICK[1]]
+            kick = np.r_[
+                0.0, 0.0, rng.uniform(-1.0, 1.0) * RESTART_KICK[0], rng.uniform(-1.0, 1.0, 3) * RESTART_KICK[1]
+            ]
             again = attempt(None, params + kick)[0]
         attempts += 1
         again_value = judge(again)[0]
         if again_value < value:  # never a pose worse than the start or an earlier attempt
             params, value = again, again_value
     depth = depth_interval(
-        energy=judge, params=params, step_mm=DEPTH_STEP * settings.refine_sigma_px / stages[-1][2][2],
-        rise=settings.depth_rise, max_steps=DEPTH_MAX_STEPS,
+        energy=judge,
+        params=params,
+        step_mm=DEPTH_STEP * settings.refine_sigma_px / stages[-1][2][2],
+        rise=settings.depth_rise,
+        max_steps=DEPTH_MAX_STEPS,
     )
     transform = rigid_matrix(params=params, center=center) @ initial
     joint_transforms = [np.asarray(view.relative_pose, dtype=np.float64) @ transform for view in views]
@@ -322,13 +342,18 @@ def register(
     if len(views) > 1 and settings.view_sigmas_px:
         for index, view in enumerate(views):
             refined, correction = refine_view(
-                points_mm=points, weights=weights, voxel_size_mm=vessel.voxel_size_mm, transform=joint_transforms[index],
+                points_mm=points,
+                weights=weights,
+                voxel_size_mm=vessel.voxel_size_mm,
+                transform=joint_transforms[index],
                 geometry=view.geometry,
                 level=lambda sigma, index=index: level_of(index, sigma),
                 sensitivity=lambda carm_k, centre_k, view=view: pixel_sensitivity(
                     points_carm=carm_k, weights=weights, center=centre_k, views=[replace(view, relative_pose=np.eye(4))]
                 ),
-                settings=settings, rng=rng, polish=polish,
+                settings=settings,
+                rng=rng,
+                polish=polish,
             )
             view_transforms[index] = refined
             corrections.append(correction.to_dict())

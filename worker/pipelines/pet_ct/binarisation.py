@@ -79,12 +79,16 @@ def binarise(*, image: sitk.Image, threshold: float | str, which: str) -> Binari
     fraction = float(fg.mean())
     label = f"{which.upper()} threshold {used:.1f}" + (" (auto, Otsu)" if threshold == "auto" else "")
     if fraction == 0.0:
-        raise PipelineError("empty-mask", f"{label} on the 0-255 rescaled range leaves no foreground voxel",
-                            field="params.thresholds")
+        raise PipelineError(
+            "empty-mask", f"{label} on the 0-255 rescaled range leaves no foreground voxel", field="params.thresholds"
+        )
     if fraction > MAX_FOREGROUND_FRACTION:
-        raise PipelineError("full-mask", f"{label} on the 0-255 rescaled range makes {100 * fraction:.2f}% of "
-                            f"the voxels foreground (at most {100 * MAX_FOREGROUND_FRACTION:.1f}% allowed)",
-                            field="params.thresholds")
+        raise PipelineError(
+            "full-mask",
+            f"{label} on the 0-255 rescaled range makes {100 * fraction:.2f}% of "
+            f"the voxels foreground (at most {100 * MAX_FOREGROUND_FRACTION:.1f}% allowed)",
+            field="params.thresholds",
+        )
     mask = sitk.GetImageFromArray(fg.astype(np.uint8))
     mask.CopyInformation(image)
     return Binarised(mask=mask, threshold=used, foreground_fraction=fraction)

@@ -106,25 +106,49 @@ def _linear_passes(
     dimension = masks[0].GetDimension()
 
     def mask_pass(name: str, band_mm: float | None, initial: Path | None, **schedule: Any) -> ElastixRun:
-        pmap = parameter_map(dimension=dimension, transform=transform, metric=metric, settings=settings,
-                             **schedule)
+        pmap = parameter_map(dimension=dimension, transform=transform, metric=metric, settings=settings, **schedule)
         sampled = band(distance, band_mm)
         pmap["ImageSampler"] = sampler_for(sampled)
-        return run_elastix(fixed=masks[0], moving=masks[1], parameter_maps=[pmap], output_dir=output_dir / name,
-                           initial_transform=initial, fixed_mask=sampled)
+        return run_elastix(
+            fixed=masks[0],
+            moving=masks[1],
+            parameter_maps=[pmap],
+            output_dir=output_dir / name,
+            initial_transform=initial,
+            fixed_mask=sampled,
+        )
 
     iterations = settings.prepass_iterations if dimension == 3 else settings.slice_prepass_iterations
-    prepass = mask_pass("prepass", settings.prepass_band_mm, None, shrink=settings.prepass_shrink,
-                        iterations=iterations, samples=settings.prepass_samples)
+    prepass = mask_pass(
+        "prepass",
+        settings.prepass_band_mm,
+        None,
+        shrink=settings.prepass_shrink,
+        iterations=iterations,
+        samples=settings.prepass_samples,
+    )
     start = prepass.transform_paths[-1]
     if intensities is None:
         return [("prepass", prepass), ("masks", mask_pass("masks", settings.boundary_band_mm, start))]
-    rmap = parameter_map(dimension=dimension, transform="rigid", metric="mi", settings=settings, shrink=(1,),
-                         iterations=(settings.refine_iterations,), samples=settings.refine_samples)
+    rmap = parameter_map(
+        dimension=dimension,
+        transform="rigid",
+        metric="mi",
+        settings=settings,
+        shrink=(1,),
+        iterations=(settings.refine_iterations,),
+        samples=settings.refine_samples,
+    )
     sampled = region(distance, settings.refine_margin_mm)
     rmap["ImageSampler"] = sampler_for(sampled)
-    refine = run_elastix(fixed=intensities[0], moving=intensities[1], parameter_maps=[rmap],
-                         output_dir=output_dir / "refine", initial_transform=start, fixed_mask=sampled)
+    refine = run_elastix(
+        fixed=intensities[0],
+        moving=intensities[1],
+        parameter_maps=[rmap],
+        output_dir=output_dir / "refine",
+        initial_transform=start,
+        fixed_mask=sampled,
+    )
     return [("prepass", prepass), ("refine", refine)]
 
 
@@ -166,30 +190,46 @@ def register(
     fixed_w = working_grid(image=fixed_img, spacing_mm=settings.working_spacing_mm)
     masks = None
     if params.fov_offset_mm is None:
-        masks = (binarise(image=fixed_w, threshold=thresholds["ct"], which="ct"),
-                 binarise(image=moving_true, threshold=thresholds["pet"], which="pet"))
+        masks = (
+            binarise(image=fixed_w, threshold=thresholds["ct"], which="ct"),
+            binarise(image=moving_true, threshold=thresholds["pet"], which="pet"),
+        )
     t0, source = initial_translation(
-        fixed=fixed_img, moving=moving_true, fov_offset_mm=params.fov_offset_mm,
-        fixed_mask=masks[0].mask if masks else None, moving_mask=masks[1].mask if masks else None,
+        fixed=fixed_img,
+        moving=moving_true,
+        fov_offset_mm=params.fov_offset_mm,
+        fixed_mask=masks[0].mask if masks else None,
+        moving_mask=masks[1].mask if masks else None,
     )
     step("prealign", 1, t, source=source, translation_mm=[round(float(v), 4) for v in t0])
 
     # 2. scaling / resampling onto the working grid
     t = time.perf_counter()
     moving_w = resample_into(moving=moving_true, reference=fixed_w, translation_mm=t0)
-    step("scaling", 2, t, scale=list(params.scale) if params.scale else None,
-         pet_spacing_mm=[round(v, 5) for v in moving_true.GetSpacing()],
-         working_spacing_mm=[round(v, 5) for v in fixed_w.GetSpacing()],
-         working_size=list(fixed_w.GetSize()), interpolation="bspline3")
+    step(
+        "scaling",
+        2,
+        t,
+        scale=list(params.scale) if params.scale else None,
+        pet_spacing_mm=[round(v, 5) for v in moving_true.GetSpacing()],
+        working_spacing_mm=[round(v, 5) for v in fixed_w.GetSpacing()],
+        working_size=list(fixed_w.GetSize()),
+        interpolation="bspline3",
+    )
 
     # 3. binarisation
     t = time.perf_counter()
     ct_bin = binarise(image=fixed_w, threshold=thresholds["ct"], which="ct")
     pet_bin = binarise(image=moving_w, threshold=thresholds["pet"], which="pet")
-    step("binarisation", 3, t, range="min-max to 0-255",
-         thresholds={"ct": round(ct_bin.threshold, 3), "pet": round(pet_bin.threshold, 3)},
-         requested=dict(thresholds),
-         foreground_fraction={"ct": round(ct_bin.foreground_fraction, 5), "pet": round(pet_bin.foreground_fraction, 5)})
+    step(
+        "binarisation",
+        3,
+        t,
+        range="min-max to 0-255",
+        thresholds={"ct": round(ct_bin.threshold, 3), "pet": round(pet_bin.threshold, 3)},
+        requested=dict(thresholds),
+        foreground_fraction={"ct": round(ct_bin.foreground_fraction, 5), "pet": round(pet_bin.foreground_fraction, 5)},
+    )
 
     # 4. hole filling
     t = time.perf_counter()
@@ -207,8 +247,10 @@ def register(
         masks = (sitk.Cast(ct_object, sitk.sitkFloat32), sitk.Cast(central_slice(pet_object, k), sitk.sitkFloat32))
         distance = surface_distance(ct_object)
         intensities = None
-        method_info: dict[str, Any] = {"central_slice_index": k,
-                                      "central_slice_z_mm": round(fixed_w.TransformIndexToPhysicalPoint((0, 0, k))[2], 4)}
+        method_info: dict[str, Any] = {
+            "central_slice_index": k,
+            "central_slice_z_mm": round(fixed_w.TransformIndexToPhysicalPoint((0, 0, k))[2], 4),
+        }
     else:
         # the box is the PET object's plus the margin: the CT around it (the table) holds nothing to match
         index, size = object_box(pet_object, margin_mm=settings.crop_margin_mm)
@@ -218,9 +260,15 @@ def register(
         distance = surface_distance(ct_object)
         intensities = (crop(fixed_w), crop(moving_w)) if refine == "intensity" else None
         method_info = {"box_voxels": {"index": index, "size": size}}  # working-grid (x, y, z) voxels
-    runs = _linear_passes(masks=masks, intensities=intensities, distance=distance,
-                          transform=transform if method == "mi-3d" else "rigid", metric=metric,
-                          settings=settings, output_dir=workdir / "elastix")
+    runs = _linear_passes(
+        masks=masks,
+        intensities=intensities,
+        distance=distance,
+        transform=transform if method == "mi-3d" else "rigid",
+        metric=metric,
+        settings=settings,
+        output_dir=workdir / "elastix",
+    )
     dimension = masks[0].GetDimension()
     linear = np.eye(dimension + 1)
     for _, run in runs:
@@ -229,20 +277,38 @@ def register(
     if nonrigid:  # mi-3d only (params refuse it with mi-slice)
         # on the images of the last linear pass, with a bending-energy penalty: binary masks say
         # nothing about the interior, and an unpenalised B-spline drifts there
-        images = ((fixed_w, moving_w) if refine == "intensity"
-                  else (sitk.Cast(ct_mask, sitk.sitkFloat32), sitk.Cast(pet_mask, sitk.sitkFloat32)))
-        bmap = parameter_map(dimension=3, transform="rigid", metric="mi" if refine == "intensity" else metric,
-                             settings=settings, shrink=(2, 1), iterations=(settings.nonrigid_iterations,) * 2)
-        bmap.update({"Registration": "MultiMetricMultiResolutionRegistration",
-                     "Metric": [bmap["Metric"], "TransformBendingEnergyPenalty"],
-                     "Metric0Weight": 1.0, "Metric1Weight": settings.nonrigid_bending_weight,
-                     "ASGDParameterEstimationMethod": "DisplacementDistribution",  # fast with many parameters
-                     "NoiseCompensation": False,
-                     "Transform": "BSplineTransform",
-                     "FinalGridSpacingInPhysicalUnits": settings.nonrigid_grid_spacing_mm})
-        run = run_elastix(fixed=images[0], moving=images[1], parameter_maps=[bmap],
-                          output_dir=workdir / "elastix" / "nonrigid",
-                          initial_transform=runs[-1][1].transform_paths[-1])
+        images = (
+            (fixed_w, moving_w)
+            if refine == "intensity"
+            else (sitk.Cast(ct_mask, sitk.sitkFloat32), sitk.Cast(pet_mask, sitk.sitkFloat32))
+        )
+        bmap = parameter_map(
+            dimension=3,
+            transform="rigid",
+            metric="mi" if refine == "intensity" else metric,
+            settings=settings,
+            shrink=(2, 1),
+            iterations=(settings.nonrigid_iterations,) * 2,
+        )
+        bmap.update(
+            {
+                "Registration": "MultiMetricMultiResolutionRegistration",
+                "Metric": [bmap["Metric"], "TransformBendingEnergyPenalty"],
+                "Metric0Weight": 1.0,
+                "Metric1Weight": settings.nonrigid_bending_weight,
+                "ASGDParameterEstimationMethod": "DisplacementDistribution",  # fast with many parameters
+                "NoiseCompensation": False,
+                "Transform": "BSplineTransform",
+                "FinalGridSpacingInPhysicalUnits": settings.nonrigid_grid_spacing_mm,
+            }
+        )
+        run = run_elastix(
+            fixed=images[0],
+            moving=images[1],
+            parameter_maps=[bmap],
+            output_dir=workdir / "elastix" / "nonrigid",
+            initial_transform=runs[-1][1].transform_paths[-1],
+        )
         runs.append(("nonrigid", run))
     outer = header_from_true(image=moving_img, scale=params.scale)
     pre = np.eye(4)
@@ -250,8 +316,18 @@ def register(
     matrix = outer @ pre @ inner
     iterations = {name: [len(v) for levels in r.metric_values for v in levels] for name, r in runs}
     finals = {name: [round(v, 6) for v in final_metric_values(r)] for name, r in runs}
-    step("registration", 5, t, method=method, transform=transform if method == "mi-3d" else "rigid-2d",
-         metric=metric, refine=refine, nonrigid=nonrigid, settings=asdict(settings), **method_info)
+    step(
+        "registration",
+        5,
+        t,
+        method=method,
+        transform=transform if method == "mi-3d" else "rigid-2d",
+        metric=metric,
+        refine=refine,
+        nonrigid=nonrigid,
+        settings=asdict(settings),
+        **method_info,
+    )
 
     # outputs
     artifacts = []
@@ -264,8 +340,9 @@ def register(
     artifacts.append(Artifact("mask_pet.png", save_mask_png(pet_mask, workdir / "mask_pet.png"), "image/png"))
     artifacts.append(Artifact("metric_plot.png", metric_plot(runs, workdir / "metric_plot.png"), "image/png"))
     if nonrigid:
-        path = deformation_field(run=last, reference=fixed_w, outer=outer, t0=t0,
-                                  path=workdir / "deformation_field.nii.gz")
+        path = deformation_field(
+            run=last, reference=fixed_w, outer=outer, t0=t0, path=workdir / "deformation_field.nii.gz"
+        )
         artifacts.append(Artifact("deformation_field.nii.gz", path, "application/gzip"))
 
     linear_type = "rigid" if method == "mi-slice" else transform
@@ -273,20 +350,25 @@ def register(
     report = {
         "method": method,
         "steps": steps,
-        "metric": {"name": METRICS[metric], "value": finals[runs[-1][0]][-1] if finals[runs[-1][0]] else None,
-                   "final_value_per_pass": finals},
+        "metric": {
+            "name": METRICS[metric],
+            "value": finals[runs[-1][0]][-1] if finals[runs[-1][0]] else None,
+            "final_value_per_pass": finals,
+        },
         "iterations": iterations,
         "registration_seconds": round(sum(r.seconds for _, r in runs), 4),
         "pass_seconds": {name: round(r.seconds, 4) for name, r in runs},
         "transform_parameter_file": "TransformParameters.txt is result.matrix (the linear part with nonrigid) "
-                                    "for transformix, on the uploaded CT's grid with a cubic B-spline: "
-                                    "transformix -in <uploaded PET> -tp TransformParameters.txt resamples the "
-                                    "PET onto the CT; the passes' own elastix maps (CT working grid → PET "
-                                    "resampled through the pre-alignment) are in elastix.log",
+        "for transformix, on the uploaded CT's grid with a cubic B-spline: "
+        "transformix -in <uploaded PET> -tp TransformParameters.txt resamples the "
+        "PET onto the CT; the passes' own elastix maps (CT working grid → PET "
+        "resampled through the pre-alignment) are in elastix.log",
     }
     if nonrigid:
-        report["nonrigid"] = ("matrix is the LINEAR part only; deformation_field.nii.gz holds the full "
-                              "displacement u (mm, LPS) on the CT working grid: p + u(p) is the PET point")
+        report["nonrigid"] = (
+            "matrix is the LINEAR part only; deformation_field.nii.gz holds the full "
+            "displacement u (mm, LPS) on the CT working grid: p + u(p) is the PET point"
+        )
     if method == "mi-slice":
         report["limitation"] = "mi-slice finds a 2D rigid transform on the central axial slice; z is not corrected"
     return Registration(matrix=matrix, transform_type=transform_type, report=report, artifacts=artifacts)

@@ -96,7 +96,9 @@ class Thresholds(_Frozen):
     """
 
     ct: Intensity = Field(default=18.0, description="CT threshold in [0, 255] on the rescaled range, or 'auto' (Otsu)")
-    pet: Intensity = Field(default=20.0, description="PET threshold in [0, 255] on the rescaled range, or 'auto' (Otsu)")
+    pet: Intensity = Field(
+        default=20.0, description="PET threshold in [0, 255] on the rescaled range, or 'auto' (Otsu)"
+    )
 
     @field_validator("ct", "pet")
     @classmethod

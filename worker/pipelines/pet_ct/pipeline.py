@@ -108,8 +108,11 @@ def write_outputs(
     if all(dicom_files):
         with progress.stage("dicom", STAGES["dicom"]):
             dicom_outputs = _write_dicom(
-                fixed_files=dicom_files[0], moving_files=dicom_files[1], pet_on_ct=pet_on_ct,
-                registration=registration, workdir=workdir,
+                fixed_files=dicom_files[0],
+                moving_files=dicom_files[1],
+                pet_on_ct=pet_on_ct,
+                registration=registration,
+                workdir=workdir,
                 registration_type="fiducials" if params.method == "landmarks" else "image",
             )
     with progress.stage("report", STAGES["report"]):
@@ -150,17 +153,26 @@ def _write_dicom(
     ``"fiducials"`` for landmarks, ``"image"`` for mutual information.
     """
     reg = dicom_out.write_spatial_registration(
-        fixed_files=fixed_files, moving_files=moving_files, matrix=np.asarray(registration.matrix, dtype=float),
-        transform_type=registration.transform_type, path=workdir / "registration.dcm",
+        fixed_files=fixed_files,
+        moving_files=moving_files,
+        matrix=np.asarray(registration.matrix, dtype=float),
+        transform_type=registration.transform_type,
+        path=workdir / "registration.dcm",
         registration_type=registration_type,
     )
     series = dicom_out.write_pet_series_zip(
-        pet_on_ct=pet_on_ct, fixed_files=fixed_files, moving_files=moving_files, path=workdir / "pet_on_ct_dicom.zip",
+        pet_on_ct=pet_on_ct,
+        fixed_files=fixed_files,
+        moving_files=moving_files,
+        path=workdir / "pet_on_ct_dicom.zip",
     )
     with Image.open(workdir / "fusion_montage.png") as png:
         rgb = np.asarray(png.convert("RGB"))
     sc = dicom_out.write_secondary_capture(
-        rgb=rgb, fixed_files=fixed_files, path=workdir / "fusion_montage_sc.dcm", description="PET/CT fusion montage",
+        rgb=rgb,
+        fixed_files=fixed_files,
+        path=workdir / "fusion_montage_sc.dcm",
+        description="PET/CT fusion montage",
     )
     return [
         Artifact(reg.name, reg, "application/dicom"),

@@ -32,8 +32,10 @@ def centre_of_mass_mm(mask: sitk.Image) -> np.ndarray:
     if total <= 0:
         msg = f"mask has no foreground, got a total of {total}"
         raise ValueError(msg)
-    idx_zyx = [np.sum(arr.sum(axis=tuple(a for a in range(3) if a != ax)) * np.arange(arr.shape[ax])) / total
-               for ax in range(3)]
+    idx_zyx = [
+        np.sum(arr.sum(axis=tuple(a for a in range(3) if a != ax)) * np.arange(arr.shape[ax])) / total
+        for ax in range(3)
+    ]
     return np.asarray(mask.TransformContinuousIndexToPhysicalPoint(tuple(float(v) for v in idx_zyx[::-1])))
 
 

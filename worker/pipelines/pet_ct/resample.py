@@ -59,15 +59,27 @@ def resample_onto(
             raise ValueError(msg)
     transform = matrix_to_sitk(matrix)  # also refuses a malformed matrix
     if interpolator != "bspline":
-        return sitk.Resample(sitk.Cast(moving, sitk.sitkFloat32), reference, transform, _INTERPOLATORS[interpolator],
-                             float(outside), sitk.sitkFloat32)
+        return sitk.Resample(
+            sitk.Cast(moving, sitk.sitkFloat32),
+            reference,
+            transform,
+            _INTERPOLATORS[interpolator],
+            float(outside),
+            sitk.sitkFloat32,
+        )
     values = sitk.GetArrayViewFromImage(moving).astype(np.float64)  # [z, y, x]
-    coefficients = np.pad(ndimage.spline_filter(values, order=3, output=np.float64, mode="mirror"), PAD,
-                          mode="reflect")
+    coefficients = np.pad(ndimage.spline_filter(values, order=3, output=np.float64, mode="mirror"), PAD, mode="reflect")
     start, steps = _index_map(moving=moving, reference=reference, matrix=np.asarray(matrix, dtype=float))
     out = np.empty(reference.GetSize()[::-1], dtype=np.float32)
-    resample_bspline3(coefficients, start, steps, np.asarray(moving.GetSize(), dtype=np.float64),
-                      float(values.min()), float(outside), out)
+    resample_bspline3(
+        coefficients,
+        start,
+        steps,
+        np.asarray(moving.GetSize(), dtype=np.float64),
+        float(values.min()),
+        float(outside),
+        out,
+    )
     result = sitk.GetImageFromArray(out)
     result.CopyInformation(reference)
     return result
@@ -79,11 +91,13 @@ def _index_map(*, moving: sitk.Image, reference: sitk.Image, matrix: np.ndarray)
     A reference index v is at p = O_r + D_r S_r v (LPS mm), maps to q = M p + m in the moving
     space, which is the continuous moving index (D_m S_m)⁻¹ (q − O_m).
     """
+
     def index_to_point(image: sitk.Image) -> np.ndarray:
         return np.asarray(image.GetDirection(), dtype=float).reshape(3, 3) * np.asarray(image.GetSpacing())
 
     to_moving_index = np.linalg.inv(index_to_point(moving))
     steps = to_moving_index @ matrix[:3, :3] @ index_to_point(reference)
-    start = to_moving_index @ (matrix[:3, :3] @ np.asarray(reference.GetOrigin()) + matrix[:3, 3]
-                               - np.asarray(moving.GetOrigin()))
+    start = to_moving_index @ (
+        matrix[:3, :3] @ np.asarray(reference.GetOrigin()) + matrix[:3, 3] - np.asarray(moving.GetOrigin())
+    )
     return start, np.ascontiguousarray(steps)
