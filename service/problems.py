@@ -67,6 +67,8 @@ IMAGE_PROBLEM_STATUS = {
         ("not-dicom", "truncated-dicom", "not-an-image", "corrupt-zip", "zip-slip", "bad-member-name"), 400
     ),
     **dict.fromkeys(("zip-bomb", "decompression-bomb", "too-many-files", "too-large"), 413),
+    "storage-full": 507,
+    "server-busy": 503,
 }
 
 

@@ -26,7 +26,7 @@ from starlette.concurrency import run_in_threadpool
 from service.config import Settings
 from service.problems import ProblemError, image_problem_status
 from service.store.artifacts import ArtifactStore
-from worker.imaging.errors import ImageValidationError, UploadLimits
+from worker.imaging.errors import ImageValidationError, UploadLimits, resource_error
 from worker.imaging.sandbox import ingest_isolated
 
 ACCEPTED_PART_TYPES = frozenset(
@@ -160,6 +160,14 @@ class _Receiver:
             self._fh.close()
 
 
+def _resource_problem(error: OSError) -> ProblemError:
+    """``507 storage-full`` (disk full) or ``503 server-busy`` (out of descriptors, or any other OSError while
+    staging): the server's trouble, told in a generic text that names no path."""
+    refusal = resource_error(error) or ImageValidationError("server-busy", "the upload could not be staged; try again")
+    headers = {"Retry-After": "30"} if image_problem_status(refusal.code) == 503 else None
+    return ProblemError(image_problem_status(refusal.code), refusal.code, refusal.detail, headers=headers)
+
+
 async def feed_multipart(request: Request, parser: MultipartParser) -> None:
     """Stream the request body through ``parser`` in ``_FEED_BYTES`` pieces, parsing off the event loop."""
     pending = bytearray()
@@ -180,7 +188,10 @@ async def receive(request: Request, *, settings: Settings, store: ArtifactStore)
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > settings.max_upload_bytes + 1024 * 1024:
         raise ProblemError(413, "too-large", f"upload exceeds the limit of {settings.max_upload_bytes} bytes")
-    staged = StagedUpload(folder=await run_in_threadpool(store.new_staging_dir))
+    try:
+        staged = StagedUpload(folder=await run_in_threadpool(store.new_staging_dir))
+    except OSError as exc:
+        raise _resource_problem(exc) from None
     receiver = _Receiver(staged, max_bytes=settings.max_upload_bytes, max_files=settings.max_upload_files)
     try:
         await feed_multipart(request, MultipartParser(options[b"boundary"], receiver.callbacks()))
@@ -188,6 +199,10 @@ async def receive(request: Request, *, settings: Settings, store: ArtifactStore)
         receiver.close()
         await run_in_threadpool(shutil.rmtree, staged.folder, True)
         raise
+    except OSError as exc:  # the disk or the descriptors ran out while staging: not the client's fault
+        receiver.close()
+        await run_in_threadpool(shutil.rmtree, staged.folder, True)
+        raise _resource_problem(exc) from None
     except Exception as exc:
         receiver.close()
         await run_in_threadpool(shutil.rmtree, staged.folder, True)

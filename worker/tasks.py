@@ -21,12 +21,13 @@ from celery import current_app, shared_task
 from celery.signals import worker_process_init
 
 from service.broker import send_callback, send_export
-from service.problems import problem
+from service.problems import image_problem_status, problem
 from service.schemas import RunJob
 from service.store import jobs as job_rows
 from service.store.db import session_scope
 from service.store.models import utcnow
 from worker.context import WorkerContext, context
+from worker.imaging.errors import resource_error
 
 log = logging.getLogger("registrar.worker")
 
@@ -176,13 +177,19 @@ def run_job(**payload: Any) -> None:
             log=console.getvalue()[-200_000:],
             error=problem(422, exc.code, exc.detail, errors=errors + exc.errors),
         )
-    except Exception:
-        log.exception("job %s failed unexpectedly", job_id)
+    except Exception as exc:
+        refusal = resource_error(exc) if isinstance(exc, OSError) else None
+        if refusal is None:
+            log.exception("job %s failed unexpectedly", job_id)
+            error = problem(500, "internal-error", "the pipeline failed unexpectedly; see the job log")
+        else:  # the disk or the descriptors ran out: the job fails with a clear problem, not a bug report
+            log.warning("job %s failed: %s", job_id, refusal.detail)
+            error = problem(image_problem_status(refusal.code), refusal.code, refusal.detail)
         finished = _finish(
             ctx,
             job_id,
             status="failed",
-            error=problem(500, "internal-error", "the pipeline failed unexpectedly; see the job log"),
+            error=error,
             log=(console.getvalue() + "\n" + traceback.format_exc())[-200_000:],
         )
     finally:

@@ -6,6 +6,7 @@ to statuses (``service.problems.IMAGE_PROBLEM_STATUS``), a DICOM gateway to its 
 
 from __future__ import annotations
 
+import errno
 from dataclasses import dataclass
 from typing import Any
 
@@ -66,3 +67,18 @@ class ImageValidationError(Exception):
 
     def __reduce__(self):  # keyword arguments survive pickling (the ingest runs in a child process)
         return type(self), (self.code, self.detail), {"field": self.field, "errors": self.errors}
+
+
+#: ``OSError`` numbers that mean the machine ran out of something, not that the upload is bad.
+STORAGE_FULL = frozenset({errno.ENOSPC, errno.EDQUOT})
+TOO_MANY_FILES = frozenset({errno.EMFILE, errno.ENFILE})
+
+
+def resource_error(error: OSError) -> ImageValidationError | None:
+    """The refusal for an ``OSError`` caused by the server's resources (disk full: ``storage-full``;
+    out of file descriptors: ``server-busy``), or None for any other. The text never names a path."""
+    if error.errno in STORAGE_FULL:
+        return ImageValidationError("storage-full", "the service's storage is full; try again later")
+    if error.errno in TOO_MANY_FILES:
+        return ImageValidationError("server-busy", "the service is out of file handles; try again shortly")
+    return None

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
 
-from worker.imaging.errors import ImageValidationError, UploadLimits
+from worker.imaging.errors import ImageValidationError, UploadLimits, resource_error
 from worker.imaging.meta import ImageMeta
 
 _context = None
@@ -43,6 +43,9 @@ def _child(sender: Connection, paths: list[Path], dest: Path, workdir: Path, lim
         outcome = ("refused", error)
     except MemoryError:
         outcome = ("refused", ImageValidationError("too-large", "the image does not fit in the memory available"))
+    except OSError as error:
+        refusal = resource_error(error)
+        outcome = ("refused", refusal) if refusal is not None else ("failed", type(error).__name__)
     except Exception as error:  # noqa: BLE001  (a bug: reported by type only, its text may name server paths)
         outcome = ("failed", type(error).__name__)
     sender.send(outcome)
