@@ -21,12 +21,16 @@ from pathlib import Path
 import anyio
 from fastapi import Request
 from python_multipart.multipart import MultipartParser, parse_options_header
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from service.config import Settings
 from service.problems import ProblemError, image_problem_status
+from service.store import images as image_rows
 from service.store.artifacts import ArtifactStore
+from service.store.models import Image
 from worker.imaging.errors import ImageValidationError, UploadLimits, resource_error
+from worker.imaging.meta import meta_to_json
 from worker.imaging.sandbox import ingest_isolated
 
 ACCEPTED_PART_TYPES = frozenset(
@@ -262,3 +266,23 @@ async def ingest_upload(staged: StagedUpload, *, settings: Settings, store: Arti
         ) from exc
     await run_in_threadpool(store.commit_image_dir, image_id, prepared)
     return StoredImage(image_id=image_id, meta=meta, n_files=len(staged.files))
+
+
+async def record_image(
+    staged: StagedUpload, *, tenant: str, session: Session, settings: Settings, store: ArtifactStore
+) -> Image:
+    """Ingest ``staged`` and commit the tenant's image row — the one way an upload, a STOW-RS series or a
+    C-STORE series becomes an image. The files move into the store before the row is committed; the
+    commit runs off the event loop. Raises ``ProblemError`` when the files fail validation."""
+    stored = await ingest_upload(staged, settings=settings, store=store)
+    row = image_rows.new(
+        image_id=stored.image_id,
+        tenant=tenant,
+        meta=stored.meta,
+        meta_json=meta_to_json(stored.meta),
+        sha256=staged.sha256,
+        size_bytes=staged.total_bytes,
+        n_files=stored.n_files,
+    )
+    await run_in_threadpool(image_rows.commit_new, session, row, store)
+    return row

@@ -10,7 +10,7 @@ Two steps, for the storage SCP and STOW-RS alike:
   as long as Rows × Columns × frames × BitsAllocated needs (a fork per instance cost ~0.2 s on a
   loaded machine, 4 instances/s). A refused instance raises :class:`InstanceRejected`; nothing of
   it is kept. Geometry and the series as a whole are checked by :func:`store_series`.
-- :func:`store_series` — the files of one series through ``service.uploads.ingest_upload`` (the
+- :func:`store_series` — the files of one series through ``service.uploads.record_image`` (the
   upload path itself: series-level checks, canonical image, DICOM originals kept) and one image row
   of the tenant. On any failure nothing is kept.
 
@@ -28,12 +28,10 @@ from pydicom.errors import InvalidDicomError
 from sqlalchemy.orm import Session
 
 from service.config import Settings
-from service.store import images as image_rows
 from service.store.artifacts import ArtifactStore, sha256_file
 from service.store.models import Image
-from service.uploads import INGEST_BASE_TIMEOUT_S, INGEST_BYTES_PER_S, StagedUpload, ingest_upload
+from service.uploads import INGEST_BASE_TIMEOUT_S, INGEST_BYTES_PER_S, StagedUpload, record_image
 from worker.imaging.errors import ImageValidationError, UploadLimits
-from worker.imaging.meta import meta_to_json
 from worker.imaging.sandbox import ingest_isolated
 
 _DEFER_BYTES = 64 * 1024  # elements larger than this (Pixel Data) are not read when checking an instance
@@ -167,15 +165,4 @@ async def store_series(
         digests=[sha256_file(f) for f in files],
         total_bytes=sum(f.stat().st_size for f in files),
     )
-    stored = await ingest_upload(staged, settings=settings, store=store)
-    row = image_rows.new(
-        image_id=stored.image_id,
-        tenant=tenant,
-        meta=stored.meta,
-        meta_json=meta_to_json(stored.meta),
-        sha256=staged.sha256,
-        size_bytes=staged.total_bytes,
-        n_files=stored.n_files,
-    )
-    image_rows.commit_new(session, row, store)
-    return row
+    return await record_image(staged, tenant=tenant, session=session, settings=settings, store=store)

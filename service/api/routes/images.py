@@ -13,8 +13,7 @@ from service.problems import ProblemError
 from service.schemas import ImagePublic, ImagesPublic, Problem
 from service.store import images as image_rows
 from service.store.models import Image
-from service.uploads import ingest_upload, receive
-from worker.imaging.meta import meta_to_json
+from service.uploads import receive, record_image
 
 router = APIRouter(prefix="/v1/images", tags=["images"])
 PROBLEMS = {
@@ -77,19 +76,9 @@ async def upload_image(
     """Upload one image: a NIfTI, the DICOM files of one series, or a zip of them (multipart field ``files``)."""
     staged = await receive(request, settings=settings, store=store)
     try:
-        stored = await ingest_upload(staged, settings=settings, store=store)
-    finally:  # file work and the commit run off the event loop: other requests keep being served
+        row = await record_image(staged, tenant=tenant, session=session, settings=settings, store=store)
+    finally:  # file work runs off the event loop: other requests keep being served
         await run_in_threadpool(shutil.rmtree, staged.folder, True)
-    row = image_rows.new(
-        image_id=stored.image_id,
-        tenant=tenant,
-        meta=stored.meta,
-        meta_json=meta_to_json(stored.meta),
-        sha256=staged.sha256,
-        size_bytes=staged.total_bytes,
-        n_files=stored.n_files,
-    )
-    await run_in_threadpool(image_rows.commit_new, session, row, store)
     return to_public(row)
 
 
