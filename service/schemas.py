@@ -156,50 +156,6 @@ JobCreate = Annotated[PetCtJobCreate | DsaMraJobCreate, Field(discriminator="pip
 JOB_CREATE: TypeAdapter[PetCtJobCreate | DsaMraJobCreate] = TypeAdapter(JobCreate)
 
 
-Matrix4 = Annotated[list[Annotated[list[float], Field(min_length=4, max_length=4)]], Field(min_length=4, max_length=4)]
-Matrix34 = Annotated[list[Annotated[list[float], Field(min_length=4, max_length=4)]], Field(min_length=3, max_length=3)]
-
-
-class _ResultPart(BaseModel):
-    # Pipelines add report keys over time: the typed fields are the contract, the rest passes through.
-    model_config = ConfigDict(extra="allow")
-
-
-class PetCtTransform(_ResultPart):
-    type: Literal["rigid", "similarity", "affine"]
-    matrix: Matrix4 = Field(
-        description="4×4 row-major: a point of the fixed (CT) space, LPS mm → the moving (PET) space"
-    )
-
-
-class PetCtResult(_ResultPart):
-    """A succeeded ``pet-ct`` job's result."""
-
-    transform: PetCtTransform
-    report: dict[str, Any] = Field(
-        description="metric, iterations and time per stage; the thesis' error metrics "
-        "(MD_x, MD_y, MD_z, MDE_xy, 3D mean/max, mm) with validation_points"
-    )
-    artifacts: list[str] = Field(description="names under /v1/jobs/{id}/artifacts")
-
-
-class DsaMraView(_ResultPart):
-    transform: Matrix4 = Field(description="4×4: MRA physical space (LPS mm) → this view's C-arm frame (mm)")
-    projection_matrix: Matrix34 = Field(description="3×4: MRA LPS mm (homogeneous) → this view's pixels [u, v]")
-    energy: float = Field(description="the seed paper's eq. (1) at the registered pose")
-
-
-class DsaMraResult(_ResultPart):
-    """A succeeded ``dsa-mra`` job's result: one entry per DSA view, in the order of ``inputs.dsa``."""
-
-    views: list[DsaMraView]
-    report: dict[str, Any] = Field(
-        description="markers' re-projection distances (mm), RMS, success; depth "
-        "uncertainty; per-stage times; Table 1 evaluation when asked"
-    )
-    artifacts: list[str] = Field(description="names under /v1/jobs/{id}/artifacts")
-
-
 class JobProgress(BaseModel):
     stage: str
     fraction: float
@@ -238,7 +194,7 @@ class JobPublic(BaseModel):
     created_at: datetime
     started_at: datetime | None = None
     finished_at: datetime | None = None
-    result: PetCtResult | DsaMraResult | None = None
+    result: dict[str, Any] | None = None
     error: Problem | None = None
     callback_url: str | None = None
     deliveries: list[DeliveryPublic] = Field(default_factory=list)
