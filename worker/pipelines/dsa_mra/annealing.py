@@ -47,7 +47,9 @@ class AnnealingSettings:
     ``view_sigmas_px``: with several views, the HSA levels of the per-view refinement after the
     joint stage (``view_refinement``; empty turns it off); ``view_prior``: the expected size of a
     per-view correction (tx, ty, tz mm, θ, φ, ψ deg, view-k C-arm frame) its regulariser is
-    scaled by: wide enough for a level-1 error of each view's own depth and angles.
+    scaled by: wide in-plane and in angle (a level-1 error of each view), tight in depth (5 mm): one
+    view hardly sees its own depth, so a loose depth prior let each view slide 4–6 mm along its ray
+    while its projection still fitted (the two-view service test ended 3.6 mm off with 30 mm).
     ``depth_rise``: the relative rise of the final smooth energy that bounds the reported depth
     uncertainty along view 0's ray (``registration.depth_interval``).
     The temperatures span the energy differences between nearby poses (~10⁻²…10⁻⁴). How the
@@ -68,7 +70,7 @@ class AnnealingSettings:
     restarts: int = 1
     depth_scan_mm: float = 150.0
     view_sigmas_px: tuple[float, ...] = (6.0, 3.0)
-    view_prior: tuple[float, ...] = (20.0, 20.0, 30.0, 8.0, 8.0, 8.0)
+    view_prior: tuple[float, ...] = (20.0, 20.0, 5.0, 8.0, 8.0, 8.0)
     depth_rise: float = 0.25
 
     def __post_init__(self) -> None:
