@@ -16,7 +16,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_simpleitk_has_elastix():
-    assert hasattr(SimpleITK, "ElastixImageFilter"), "plain SimpleITK replaced SimpleITK-SimpleElastix (HAZARDS.md)"
+    assert hasattr(SimpleITK, "ElastixImageFilter"), (
+        "plain SimpleITK replaced SimpleITK-SimpleElastix (docs/hazards.md)"
+    )
     assert hasattr(SimpleITK, "TransformixImageFilter")
 
 

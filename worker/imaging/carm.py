@@ -1,6 +1,6 @@
 """C-arm geometry: intrinsics K, projection K·[R|t], pixel rays, re-projection distance, rigid poses.
 
-Frames and units (CONTRACT.md, "C-arm geometry"):
+Frames and units (docs/api.md, "C-arm geometry"):
 
 - MRA physical space: LPS patient, mm.
 - C-arm frame of one view: origin at the X-ray source, +z from the source through the principal

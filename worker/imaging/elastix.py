@@ -1,6 +1,6 @@
 """A small SimpleElastix runner: one output directory per run, log captured, failures typed.
 
-HAZARDS.md rules applied here: elastix never writes into the current directory (every run gets
+docs/hazards.md rules applied here: elastix never writes into the current directory (every run gets
 its own ``output_dir`` with ``LogToConsoleOff()`` / ``LogToFileOn()``); parameter maps are plain
 dicts (``ParameterObject`` cannot be pickled); the thread count is set once per process through
 ``ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS`` (``SetNumberOfThreads`` per run is sticky and is not
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-# Once per process (HAZARDS.md). ITK reads this when its global thread pool first starts, so a
+# Once per process (docs/hazards.md). ITK reads this when its global thread pool first starts, so a
 # worker that wants another count sets it in its environment before starting; the default here
 # equals ITK's own (all cores) and only makes the choice explicit.
 os.environ.setdefault("ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS", str(os.cpu_count() or 1))
@@ -94,7 +94,7 @@ def _console_into(path: Path) -> Iterator[None]:
 
     elastix's C++ code still prints ("Writing image ...") with console logging off; those lines
     belong in the job's log, not in the worker's output. File-descriptor level, so it affects the
-    whole process: one registration per worker process at a time is the rule anyway (HAZARDS.md).
+    whole process: one registration per worker process at a time is the rule anyway (docs/hazards.md).
     """
     sys.stdout.flush()
     sys.stderr.flush()
@@ -166,7 +166,7 @@ def run_elastix(
             errors=[{"log_line": line} for line in lines],
         ) from exc
     seconds = time.perf_counter() - start
-    for result in output_dir.glob("result.*"):  # written whatever WriteResultImage says (HAZARDS.md)
+    for result in output_dir.glob("result.*"):  # written whatever WriteResultImage says (docs/hazards.md)
         result.unlink()
     log = log_path.read_text(errors="replace") if log_path.exists() else ""
     if console_path.exists() and console_path.stat().st_size:

@@ -1,7 +1,7 @@
 """numba kernels: private, contiguous arrays in, arrays out; public wrappers validate and convert.
 
 Importing this package points numba's on-disk cache at a writable folder before any kernel is
-compiled (``cache=True`` fails at import on a read-only install otherwise; HAZARDS.md):
+compiled (``cache=True`` fails at import on a read-only install otherwise; docs/hazards.md):
 ``$NUMBA_CACHE_DIR`` if set, else ``$REGISTRAR_DATA_DIR/numba-cache``, else ``./data/numba-cache``.
 """
 

@@ -3,7 +3,7 @@
 Private numba kernels over contiguous float64/uint8 arrays; the validated public wrappers are in
 ``worker.pipelines.dsa_mra.projection`` and ``worker.pipelines.dsa_mra.energy``. Intrinsics are
 passed as ``(fu, fv, cu, cv)`` with ``fu = SID/du`` and ``fv = SID/dv`` (pixels), a pose as the
-3×3 rotation ``rot`` and translation ``trans`` of MRA LPS mm → C-arm mm (CONTRACT.md).
+3×3 rotation ``rot`` and translation ``trans`` of MRA LPS mm → C-arm mm (docs/api.md).
 """
 
 from __future__ import annotations

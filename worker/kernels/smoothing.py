@@ -7,7 +7,7 @@ the grid, as ``scipy.ndimage.gaussian_filter(mode="constant")`` with the same we
 residual against the blurred DSA mask and its sum of squares, the blur of the residual (the
 blur is symmetric, so it is its own adjoint) and the gradient field on the splat grid. Rows are
 shared over numba's threads (``parallel=True``: never call it in a process that forks workers
-afterwards, HAZARDS.md; the Celery pool children run it).
+afterwards, docs/hazards.md; the Celery pool children run it).
 """
 
 from __future__ import annotations

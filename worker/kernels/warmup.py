@@ -75,7 +75,7 @@ def warm_up() -> dict[str, float]:
     Returns the seconds spent per kernel group (``projection``, ``smoothing``, ``fuzzy``,
     ``bspline``) and their ``total``. Safe to call more than once (later calls take microseconds).
     Call it in the process that runs the jobs (a pool child), after ``NUMBA_NUM_THREADS`` is set;
-    with ``parallel=True`` kernels never before forking further workers (HAZARDS.md).
+    with ``parallel=True`` kernels never before forking further workers (docs/hazards.md).
     """
     seconds: dict[str, float] = {}
     begin = time.perf_counter()

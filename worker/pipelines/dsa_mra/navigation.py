@@ -14,7 +14,7 @@
   reconstruction) and is exact for the projection model the registration already uses; with few
   views it over-estimates (the visual hull), which the report states with the voxel count.
 
-Pixels are ``[u, v]`` (u the column), 0-based, centres at integers (CONTRACT.md).
+Pixels are ``[u, v]`` (u the column), 0-based, centres at integers (docs/api.md).
 """
 
 from __future__ import annotations

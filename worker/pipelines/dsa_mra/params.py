@@ -1,4 +1,4 @@
-"""Job parameters of the ``dsa-mra`` pipeline (CONTRACT.md), validated with pydantic v2.
+"""Job parameters of the ``dsa-mra`` pipeline (docs/api.md), validated with pydantic v2.
 
 Everything is optional unless the DICOM lacks geometry. Per-view lists (``geometry``,
 ``initial_transform``, ``dsa_seed``, ``markers.dsa_px``, ``frame`` as a list) follow the order
@@ -207,7 +207,7 @@ class NavigationParams(_Frozen):
 
 
 class DsaMraParams(_Frozen):
-    """All ``dsa-mra`` parameters (CONTRACT.md). ``mra_seed``: one LPS point or a list (a vessel
+    """All ``dsa-mra`` parameters (docs/api.md). ``mra_seed``: one LPS point or a list (a vessel
     tree); ``dsa_seed``: per view one pixel ``[u, v]`` or a list of pixels. ``frame``: the frame of a
     multi-frame DSA (0-based; one for all views or one per view), default the frame of maximum
     opacification. ``dsa_polarity``: ``"dark"`` (default, vessels darker than the background) or

@@ -1,6 +1,6 @@
 """Parameters of the ``pet-ct`` pipeline: the contract's ``params`` object as a frozen pydantic model.
 
-All fields are optional (CONTRACT.md, ``pet-ct``). Points are LPS mm in the physical space of the
+All fields are optional (docs/api.md, ``pet-ct``). Points are LPS mm in the physical space of the
 uploaded image they belong to (``fixed`` = CT, ``moving`` = PET), as the image records report it.
 Validation errors name the offending field through pydantic's error location (``loc``).
 This module imports neither SimpleITK nor numba: the API validates job parameters with it.
