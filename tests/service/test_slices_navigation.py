@@ -180,7 +180,7 @@ def test_epipolar_line_of_each_marker_passes_near_its_true_pixel(jobs, client):
 def test_triangulating_the_true_match_finds_the_marker(jobs, client):
     """Within the registration's own error: each view's back-projected ray misses the marker by its
     re-projection distance, so two rays crossing near a right angle meet within the sum of the two misses
-    of it (plus 0.5 mm for the marker pixels' rounding)."""
+    of it (plus 0.5 mm for the marker pixels' rounding), and re-project within the larger miss."""
     job, case = jobs.dsa_job, jobs.dsa_case
     distances = np.array(job["result"]["report"]["markers"]["distances_mm"])  # (views, markers)
     for m, marker in enumerate(case.markers_mm):
@@ -196,7 +196,9 @@ def test_triangulating_the_true_match_finds_the_marker(jobs, client):
         )
         error = np.linalg.norm(np.array(answer["triangulated_mm"]) - marker)
         assert error < distances[:, m].sum() + 0.5, (m, error, distances[:, m])
-        assert len(answer["residual_px"]) == 2 and max(answer["residual_px"]) < 3.0
+        # residuals in pixels: at most the larger re-projection miss, in pixels at the object, plus 1 px
+        miss_px = max(distances[v, m] / job["result"]["views"][v]["object_pixel_mm"] for v in (0, 1))
+        assert len(answer["residual_px"]) == 2 and max(answer["residual_px"]) < miss_px + 1.0, (m, miss_px)
 
 
 def test_mra_point_is_the_brightest_vessel_on_the_ray(jobs, client):

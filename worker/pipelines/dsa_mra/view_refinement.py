@@ -110,6 +110,13 @@ def refine_view(
     energy.set_level([level(settings.refine_sigma_px)])
     before = energy(np.zeros(6))[0]
     params = np.zeros(6)
+    if before <= settings.restart_energy:
+        # The joint pose already fits this view as well as a registered pose does: the views' mutual
+        # geometry is right, and a refinement could only trade the views' consistency (their epipolar
+        # geometry, the depth the other views fix) for noise in this view's own fit.
+        return matrix, ViewCorrection(
+            params=params, center_mm=center, energy_before=float(before), energy_after=float(before)
+        )
     for sigma in settings.view_sigmas_px:
         energy.set_level([level(sigma)])
         result = anneal_level(energy=regularised, x0=params, scales=sigma / units, settings=settings, rng=rng)
