@@ -30,7 +30,7 @@ from service.store import images as image_rows
 from service.store.artifacts import ArtifactStore
 from service.store.models import Image
 from worker.imaging.errors import ImageValidationError, UploadLimits, resource_error
-from worker.imaging.meta import meta_to_json
+from worker.imaging.meta import ImageMeta, meta_to_json
 from worker.imaging.sandbox import ingest_isolated
 
 ACCEPTED_PART_TYPES = frozenset(
@@ -225,7 +225,7 @@ async def receive(request: Request, *, settings: Settings, store: ArtifactStore)
 @dataclass(frozen=True)
 class StoredImage:
     image_id: str
-    meta: object
+    meta: ImageMeta
     n_files: int
 
 

@@ -37,6 +37,7 @@ def _child(sender: Connection, paths: list[Path], dest: Path, workdir: Path, lim
     # imported here, not at the top: the calling process (the API) never loads SimpleITK or numpy
     from worker.imaging.ingest import ingest_to  # noqa: PLC0415
 
+    outcome: tuple[str, object]
     try:
         outcome = ("ok", ingest_to(paths, dest=dest, workdir=workdir, limits=limits))
     except ImageValidationError as error:
