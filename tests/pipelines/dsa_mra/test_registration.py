@@ -238,12 +238,12 @@ def test_two_views_recover_the_depth_one_view_leaves_free():
     assert np.linalg.norm((result.transform @ centre)[:3] - (case.views[0].transform_true @ centre)[:3]) < 2.0
 
 
-def test_depth_scan_slides_along_the_view_0_ray_to_the_lowest_energy(case):
-    views = _views(case, 2)
+def _energy_at_truth(case, views) -> tuple[SmoothEnergy, np.ndarray]:
+    """The smooth energy of ``views`` about the true pose, rotating about the volume centre, and view 0's
+    unit ray through that centre (view-0 C-arm frame)."""
     model = true_vessel_model(case)
     gold = case.views[0].transform_true
     centre = (gold @ np.r_[case.volume_centre_mm, 1.0])[:3]
-    ray = centre / np.linalg.norm(centre)
     energy = SmoothEnergy(
         points_mm=model.points_mm,
         weights=model.membership.astype(float),
@@ -253,6 +253,12 @@ def test_depth_scan_slides_along_the_view_0_ray_to_the_lowest_energy(case):
         relative_poses=[v.relative_pose for v in views],
         geometries=[v.geometry for v in views],
     )
+    return energy, centre / np.linalg.norm(centre)
+
+
+def test_depth_scan_slides_along_the_view_0_ray_to_the_lowest_energy(case):
+    views = _views(case, 2)
+    energy, ray = _energy_at_truth(case, views)
     energy.set_level([blurred_mask(mask=v.mask, sigma_px=6.0) for v in views])
     off = np.r_[40.0 * ray, 0, 0, 0]
     found, value = depth_scan(energy=energy, params=off, step_mm=1.0, range_mm=60.0, source_detector_mm=1000.0)
@@ -263,22 +269,10 @@ def test_depth_scan_slides_along_the_view_0_ray_to_the_lowest_energy(case):
 
 
 def test_depth_interval_covers_the_true_depth_and_narrows_with_a_second_view(case):
-    model = true_vessel_model(case)
-    gold = case.views[0].transform_true
-    centre = (gold @ np.r_[case.volume_centre_mm, 1.0])[:3]
-    ray = centre / np.linalg.norm(centre)
     widths = []
     for count in (1, 2):
         views = _views(case, count)
-        energy = SmoothEnergy(
-            points_mm=model.points_mm,
-            weights=model.membership.astype(float),
-            voxel_size_mm=model.voxel_size_mm,
-            reference=gold,
-            center=centre,
-            relative_poses=[v.relative_pose for v in views],
-            geometries=[v.geometry for v in views],
-        )
+        energy, ray = _energy_at_truth(case, views)
         energy.set_level([blurred_mask(mask=v.mask, sigma_px=1.5) for v in views])
         off = np.r_[3.0 * ray, 0, 0, 0]  # 3 mm too far from the source along view 0's ray
         behind, ahead = depth_interval(energy=energy, params=off, step_mm=0.5, rise=0.25, max_steps=40)
