@@ -4,6 +4,8 @@ Usage: ``python benchmarks/dsa_mra.py [--set clean|realistic|both] [--trees 10] 
 [--baseline-starts 2] [--levels 1 2 3 4] [--seed 100] [--segmentation pipeline|true]
 [--two-view-cases 8] [--service-jobs 3] [--no-numba] [--json out.json] [--plot fig5.png]``; ``--report a.json
 b.json`` merges and prints saved runs (e.g. two processes over different ``--seed`` ranges).
+One file of about 580 lines on purpose: every protocol (Table 1, two views, service jobs) and its
+report share the case loop, the baseline and the JSON that ``--report`` merges.
 
 Sets: ``clean`` is ``tests.phantoms.vessels.vessel_case`` (axis-aligned 0.8 mm MRA, fixed
 geometry, exact markers); ``realistic`` is ``tests.phantoms.vessels_realistic.realistic_case``

@@ -2,6 +2,8 @@
 
 Usage (from the repo root): ``.venv/bin/python benchmarks/uploads.py [--size-mb 1024] [--clients 100]
 [--requests 5000] [--warmup 200]``
+(About 540 lines: the upload measurement and the read-load measurement share one service stack and
+its RSS sampling.)
 
 It starts the real service as the integration tests do (``tests.integration.stack.Stack``: one API
 process ``registrar serve --no-worker`` plus one Celery worker, embedded broker, SQLite, a temporary

@@ -1,5 +1,7 @@
 """A hostile upload corpus against the real API: every request a 4xx problem, the API unharmed.
 
+About 700 lines because most of it is the corpus itself: one builder per hostile case, one table.
+
 Categories (issue 12): NIfTI header fuzz (bitpix/datatype mismatch, huge declared dimensions in a
 small .nii.gz, NaN or degenerate qform/sform, NIfTI-2 (refused: ITK here reads NIfTI-1 only)), DICOM truncations, absurd Rows/Columns/
 frames, bogus JPEG 2000 / JPEG-LS / RLE / JPEG fragments (one junk JPEG 2000 codestream makes
