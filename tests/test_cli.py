@@ -12,6 +12,27 @@ import SimpleITK as sitk
 from tests.integration.data import pet_ct_pair, write_nifti
 
 
+def _run_pet_ct(*, fixed, moving, landmarks, params, out, cwd=None) -> subprocess.CompletedProcess[str]:
+    """``registrar run pet-ct`` in a fresh process (from ``cwd``), its output captured."""
+    argv = [
+        "run",
+        "pet-ct",
+        "--fixed",
+        str(fixed),
+        "--moving",
+        str(moving),
+        "--landmarks",
+        str(landmarks),
+        "--params",
+        str(params),
+        "--out",
+        str(out),
+    ]
+    return subprocess.run(
+        [sys.executable, "-m", "service.cli", *argv], capture_output=True, text=True, timeout=300, cwd=cwd
+    )
+
+
 def test_run_pet_ct_landmarks(tmp_path):
     pair = pet_ct_pair(np.random.default_rng(21))
     ct = write_nifti(pair.ct, tmp_path / "ct.nii.gz")
@@ -23,29 +44,7 @@ def test_run_pet_ct_landmarks(tmp_path):
     params = tmp_path / "params.json"
     params.write_text(json.dumps({"method": "landmarks", "landmark_transform": "rigid"}))
     out = tmp_path / "out"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "service.cli",
-            "run",
-            "pet-ct",
-            "--fixed",
-            str(ct),
-            "--moving",
-            str(pet),
-            "--landmarks",
-            str(landmarks),
-            "--params",
-            str(params),
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=tmp_path,
-    )
+    proc = _run_pet_ct(fixed=ct, moving=pet, landmarks=landmarks, params=params, out=out, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "100%" in proc.stderr  # the progress bar reached the end
     result = json.loads((out / "result.json").read_text())
@@ -68,27 +67,6 @@ def test_run_reports_pipeline_errors(tmp_path):
     landmarks.write_text(json.dumps({"fixed_mm": flat, "moving_mm": flat}))
     params = tmp_path / "params.json"
     params.write_text(json.dumps({"method": "landmarks"}))
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "service.cli",
-            "run",
-            "pet-ct",
-            "--fixed",
-            str(ct),
-            "--moving",
-            str(ct),
-            "--landmarks",
-            str(landmarks),
-            "--params",
-            str(params),
-            "--out",
-            str(tmp_path / "out"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    proc = _run_pet_ct(fixed=ct, moving=ct, landmarks=landmarks, params=params, out=tmp_path / "out")
     assert proc.returncode != 0
     assert "invalid-params" in proc.stderr and "params.landmarks" in proc.stderr
