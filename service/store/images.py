@@ -7,10 +7,11 @@ from typing import Any
 
 from sqlalchemy import delete as sql_delete
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.store.artifacts import ArtifactStore
-from service.store.jobs import keyset_page
+from service.store.jobs import FINAL, keyset_page
 from service.store.models import Image, Job, JobInput
 
 
@@ -82,10 +83,25 @@ def in_use(session: Session, image_id: str) -> bool:
     return session.scalar(query) is not None
 
 
+class ImageInUse(Exception):
+    """A queued or running job links the image (the database's foreign key refused its deletion)."""
+
+
 def delete(session: Session, image: Image) -> None:
-    """Remove the row; finished jobs keep their inputs' ids in ``jobs.inputs`` but lose the link."""
-    session.execute(sql_delete(JobInput).where(JobInput.image_id == image.id))
-    session.execute(sql_delete(Image).where(Image.id == image.id))
+    """Remove the row; finished jobs keep their inputs' ids in ``jobs.inputs`` but lose the link.
+
+    Only finished jobs' links are removed: the link of a job created since the caller's :func:`in_use` check
+    stays, and its foreign key makes the delete fail with :class:`ImageInUse` (the session is rolled back)
+    instead of leaving that job without its input.
+    """
+    finished = select(Job.id).where(Job.status.in_(FINAL))
+    try:
+        session.execute(sql_delete(JobInput).where(JobInput.image_id == image.id, JobInput.job_id.in_(finished)))
+        session.execute(sql_delete(Image).where(Image.id == image.id))
+        session.flush()
+    except IntegrityError as exc:
+        session.rollback()
+        raise ImageInUse(image.id) from exc
 
 
 def created_before(session: Session, cutoff: datetime) -> list[Image]:

@@ -126,9 +126,13 @@ def get_image(image_id: str, tenant: TenantDep, session: SessionDep) -> ImagePub
 def delete_image(image_id: str, tenant: TenantDep, session: SessionDep, store: StoreDep) -> Response:
     """Delete the image; refused with 409 while a queued or running job uses it."""
     row = _owned(session, tenant, image_id)
+    in_use = ProblemError(409, "image-in-use", f"image {image_id} is an input of a queued or running job")
     if image_rows.in_use(session, image_id):
-        raise ProblemError(409, "image-in-use", f"image {image_id} is an input of a queued or running job")
-    image_rows.delete(session, row)
-    session.commit()
+        raise in_use
+    try:
+        image_rows.delete(session, row)
+        session.commit()
+    except image_rows.ImageInUse as exc:  # a job taking it was created since the check
+        raise in_use from exc
     store.delete_image(image_id)
     return Response(status_code=204)
