@@ -153,7 +153,8 @@ class Settings(BaseSettings):
     max_zip_ratio: float = 200.0
     max_voxels: int = 1024**3
 
-    job_time_limit_s: int = 1800
+    job_time_limit_s: int = 1800  # soft: the job fails with a time-limit problem
+    job_time_limit_grace_s: int = 60  # then the hard limit: the pool child is killed, the reaper fails the job
     job_max_attempts: int = 3
     heartbeat_interval_s: float = 5.0
     heartbeat_timeout_s: float = 60.0
@@ -269,7 +270,7 @@ class Settings(BaseSettings):
         transport_options: dict[str, Any] = {}
         if self.resolved_broker_url.startswith(("redis://", "rediss://")):
             # A task whose worker died is redelivered after visibility_timeout: keep it above the hard limit.
-            transport_options["visibility_timeout"] = self.job_time_limit_s + 600
+            transport_options["visibility_timeout"] = self.job_hard_time_limit_s + 600
         return {
             "broker_url": self.resolved_broker_url,
             "broker_transport_options": transport_options,
@@ -280,7 +281,8 @@ class Settings(BaseSettings):
             "task_acks_late": True,
             "task_reject_on_worker_lost": True,
             "worker_prefetch_multiplier": 1,
-            "task_time_limit": self.job_time_limit_s,
+            "task_soft_time_limit": self.job_time_limit_s,
+            "task_time_limit": self.job_hard_time_limit_s,
             "worker_max_tasks_per_child": self.worker_max_tasks_per_child,
             # A pool child warms every numba kernel before it takes a job (seconds from the cache, up to a
             # minute compiling into an empty one): Celery must not take that for a hung child.
@@ -289,6 +291,11 @@ class Settings(BaseSettings):
             "worker_hijack_root_logger": False,
             "task_default_queue": "registrar",
         }
+
+    @property
+    def job_hard_time_limit_s(self) -> int:
+        """Seconds after which Celery kills a job's pool child: the soft limit plus its grace."""
+        return self.job_time_limit_s + self.job_time_limit_grace_s
 
     @property
     def workers_dir(self) -> Path:

@@ -54,6 +54,11 @@ class ProblemError(Exception):
         self.headers = headers
 
 
+def time_limit_problem(limit_s: float) -> dict[str, Any]:
+    """The error of a job stopped by its time limit (``REGISTRAR_JOB_TIME_LIMIT_S``, in seconds)."""
+    return problem(504, "time-limit", f"the job ran longer than its time limit of {limit_s:g} s and was stopped")
+
+
 def problem_response(status: int, body: dict[str, Any], request: Request | None = None, headers=None) -> JSONResponse:
     if request is not None:
         body = {**body, "instance": request.url.path}

@@ -11,7 +11,7 @@ from datetime import timedelta
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.config import Settings
-from service.problems import problem
+from service.problems import problem, time_limit_problem
 from service.store import images as image_rows
 from service.store import jobs as job_rows
 from service.store.artifacts import ArtifactStore
@@ -22,23 +22,37 @@ log = logging.getLogger("registrar.reaper")
 
 
 def reap_once(
-    factory: sessionmaker[Session], settings: Settings, enqueue: Callable[[str], None], notify: Callable[[str], None]
+    factory: sessionmaker[Session],
+    settings: Settings,
+    enqueue: Callable[[str], None],
+    notify: Callable[[str], None],
+    store: ArtifactStore,
 ) -> job_rows.ReapPlan:
-    """One pass; ``enqueue`` sends a run message, ``notify`` a callback for a job that reached a final state."""
+    """One pass; ``enqueue`` sends a run message, ``notify`` a callback for a job that reached a final state.
+
+    The scratch directories of jobs this pass finalizes go too (their attempts' workers are dead).
+    """
     with session_scope(factory) as session:
         plan = job_rows.reap(
-            session, heartbeat_timeout_s=settings.heartbeat_timeout_s, requeue_after_s=settings.requeue_after_s
+            session,
+            heartbeat_timeout_s=settings.heartbeat_timeout_s,
+            requeue_after_s=settings.requeue_after_s,
+            time_limit_error=time_limit_problem(settings.job_time_limit_s),
         )
     for job_id in plan.exhausted:
         error = problem(
             500, "attempts-exhausted", f"the job's worker was lost on each of its {settings.job_max_attempts} attempts"
         )
         with session_scope(factory) as session:
-            failed = job_rows.fail_unclaimable(session, job_id, error)
+            failed = job_rows.fail_unclaimable(session, job_id, error, stale_before=plan.stale_before)
         if failed:
             log.warning("job %s failed: attempts exhausted", job_id)
+            store.delete_work(job_id)
             notify(job_id)
-    for job_id in plan.cancelled:
+    for job_id in plan.timed_out:
+        log.warning("job %s failed: killed by its hard time limit", job_id)
+    for job_id in plan.finalized:
+        store.delete_work(job_id)
         notify(job_id)
     for job_id in plan.requeue:
         log.warning("job %s re-queued (worker lost or message lost)", job_id)
@@ -75,7 +89,7 @@ class Reaper(threading.Thread):
 
     def __init__(self, factory, settings: Settings, enqueue, notify, store: ArtifactStore) -> None:
         super().__init__(daemon=True, name="reaper")
-        self.args = (factory, settings, enqueue, notify)
+        self.args = (factory, settings, enqueue, notify, store)
         self.store = store
         self.interval = settings.reaper_interval_s
         self.stopped = threading.Event()

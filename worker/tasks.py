@@ -18,10 +18,11 @@ from datetime import timedelta
 from typing import Any
 
 from celery import current_app, shared_task
+from celery.exceptions import SoftTimeLimitExceeded
 from celery.signals import worker_process_init
 
 from service.broker import send_callback, send_export
-from service.problems import image_problem_status, problem
+from service.problems import image_problem_status, problem, time_limit_problem
 from service.schemas import RunJob
 from service.store import jobs as job_rows
 from service.store.db import session_scope
@@ -127,7 +128,9 @@ def run_job(**payload: Any) -> None:
     ctx = context(settings)
     stale_before = utcnow() - timedelta(seconds=settings.heartbeat_timeout_s)
     with session_scope(ctx.sessionmaker) as session:
-        job = job_rows.claim(session, job_id, ctx.worker_id, stale_before=stale_before)
+        job = job_rows.claim(
+            session, job_id, ctx.worker_id, stale_before=stale_before, hard_limit_s=settings.job_hard_time_limit_s
+        )
         if job is None:
             log.info("job %s not claimable (taken, finished, cancelled or out of attempts); message dropped", job_id)
             return
@@ -168,6 +171,15 @@ def run_job(**payload: Any) -> None:
             send_export(current_app, job_id, None)
     except Cancelled:
         finished = _finish(ctx, job_id, status="cancelled", log=console.getvalue()[-200_000:])
+    except SoftTimeLimitExceeded:
+        log.warning("job %s failed: it reached its time limit of %d s", job_id, settings.job_time_limit_s)
+        finished = _finish(
+            ctx,
+            job_id,
+            status="failed",
+            error=time_limit_problem(settings.job_time_limit_s),
+            log=console.getvalue()[-200_000:],
+        )
     except PipelineError as exc:
         errors = [{"field": exc.field, "reason": exc.detail}] if exc.field else []
         finished = _finish(

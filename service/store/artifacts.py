@@ -87,6 +87,10 @@ class ArtifactStore:
     def delete_job(self, job_id: str) -> None:
         """Remove a job's artifacts and any scratch left by its attempts."""
         shutil.rmtree(self.job_dir(job_id), ignore_errors=True)
+        self.delete_work(job_id)
+
+    def delete_work(self, job_id: str) -> None:
+        """Remove the scratch directories of all of a job's attempts."""
         shutil.rmtree(self.root / "work" / job_id, ignore_errors=True)
 
     def work_dir(self, job_id: str, attempt: int) -> Path:

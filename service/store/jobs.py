@@ -10,10 +10,10 @@ from __future__ import annotations
 import base64
 import json
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy import and_, case, func, or_, select, update
 from sqlalchemy import delete as sa_delete
 from sqlalchemy.orm import Session, selectinload
 
@@ -159,25 +159,47 @@ def keyset_page(
 
 
 def request_cancel(session: Session, job: Job) -> Job:
-    """Queued jobs are cancelled now; running ones stop at their next stage boundary."""
+    """Queued jobs are cancelled now; running ones stop at their next stage boundary.
+
+    One UPDATE decides on the row's status at that moment, not on the status this session read: a worker
+    claiming the job in between cannot make the cancel disappear. It always sets ``cancel_requested``
+    (which a claim and the worker's progress reports obey); ``cancelled`` only where the job is still queued.
+    """
     now = utcnow()
-    if job.status == "queued":
-        session.execute(
-            update(Job)
-            .where(Job.id == job.id, Job.status == "queued")
-            .values(status="cancelled", finished_at=now, updated_at=now, progress_stage="cancelled")
+    queued = Job.status == "queued"
+    session.execute(
+        update(Job)
+        .where(Job.id == job.id, Job.status.in_(("queued", "running")))
+        .values(
+            cancel_requested=True,
+            updated_at=now,
+            status=case((queued, "cancelled"), else_=Job.status),
+            finished_at=case((queued, now), else_=Job.finished_at),
+            progress_stage=case((queued, "cancelled"), else_=Job.progress_stage),
         )
-    elif job.status == "running":
-        session.execute(update(Job).where(Job.id == job.id).values(cancel_requested=True, updated_at=now))
+        .execution_options(synchronize_session=False)
+    )
     session.flush()
     session.refresh(job)
     return job
 
 
-def claim(session: Session, job_id: str, worker_id: str, *, stale_before: datetime) -> Job | None:
-    """Take the job for this worker: atomically, and only if queued or abandoned (stale heartbeat)."""
+def claim(
+    session: Session, job_id: str, worker_id: str, *, stale_before: datetime, hard_limit_s: float | None = None
+) -> Job | None:
+    """Take the job for this worker: atomically, and only if queued or abandoned (stale heartbeat).
+
+    ``hard_limit_s`` sets this attempt's ``deadline_at``. An abandoned job past its deadline is not taken
+    again: its worker was killed by the hard time limit, and :func:`reap` fails it with a time-limit problem.
+    """
     now = utcnow()
-    claimable = or_(Job.status == "queued", and_(Job.status == "running", Job.heartbeat_at < stale_before))
+    abandoned = and_(
+        Job.status == "running",
+        Job.heartbeat_at < stale_before,
+        or_(Job.deadline_at.is_(None), Job.deadline_at > now),
+    )
+    claimable = or_(Job.status == "queued", abandoned)
+    deadline = None if hard_limit_s is None else now + timedelta(seconds=hard_limit_s)
     result = session.execute(
         update(Job)
         .where(Job.id == job_id, claimable, Job.cancel_requested.is_(False), Job.attempts < Job.max_attempts)
@@ -187,9 +209,11 @@ def claim(session: Session, job_id: str, worker_id: str, *, stale_before: dateti
             worker_id=worker_id,
             started_at=now,
             heartbeat_at=now,
+            deadline_at=deadline,
             updated_at=now,
             progress_stage="starting",
             progress_fraction=0.0,
+            resends=0,
         )
         # The database decides; objects already in this session are refreshed from it, not evaluated
         # in Python (SQLite hands back naive datetimes, which cannot be compared with aware ones).
@@ -263,15 +287,26 @@ def finish(
     return True
 
 
-def fail_unclaimable(session: Session, job_id: str, error: dict[str, Any]) -> bool:
-    """Fail a job that can never run again (attempts exhausted) unless it already reached a final state."""
+def fail_unclaimable(session: Session, job_id: str, error: dict[str, Any], *, stale_before: datetime) -> bool:
+    """Fail a job that can never run again (attempts exhausted) unless it reached a final state or is alive again.
+
+    Guarded like the re-queue in :func:`reap`: a running job whose heartbeat came back since it was found stale
+    (a worker that was only slow) is left to finish.
+    """
     now = utcnow()
     res = session.execute(
         update(Job)
-        .where(Job.id == job_id, Job.status.in_(("queued", "running")))
+        .where(
+            Job.id == job_id,
+            or_(Job.status == "queued", and_(Job.status == "running", Job.heartbeat_at < stale_before)),
+        )
         .values(status="failed", error=error, finished_at=now, updated_at=now, progress_stage="failed")
     )
     return res.rowcount == 1
+
+
+#: Re-sends of a queued job's run message back off 1, 2, 4 … up to this many doublings × ``requeue_after_s``.
+MAX_RESEND_DOUBLINGS = 6
 
 
 @dataclass(frozen=True)
@@ -279,29 +314,53 @@ class ReapPlan:
     requeue: list[str]
     exhausted: list[str]
     cancelled: list[str]
+    stale_before: datetime
+    timed_out: list[str]  # failed with a time-limit problem (their attempt's hard limit killed the worker)
+
+    @property
+    def finalized(self) -> list[str]:
+        """Jobs this pass moved to a final state (their callback is due, their scratch can go)."""
+        return self.cancelled + self.timed_out
 
 
-def reap(session: Session, *, heartbeat_timeout_s: float, requeue_after_s: float) -> ReapPlan:
+def reap(
+    session: Session,
+    *,
+    heartbeat_timeout_s: float,
+    requeue_after_s: float,
+    time_limit_error: dict[str, Any] | None = None,
+) -> ReapPlan:
     """Find abandoned work: running jobs with a stale heartbeat, queued jobs whose message may be lost.
 
     Stale running jobs go back to ``queued`` (or fail when their attempts are used up; or are
-    cancelled when a cancel was requested). Returns the ids to enqueue again.
+    cancelled when a cancel was requested; or fail with ``time_limit_error`` once past their attempt's
+    ``deadline_at``, attempts unchanged). Returns the ids to enqueue again.
+
+    A queued job's message is sent again ``requeue_after_s`` after it was last sent, then after twice, four
+    times … that (``jobs.resends`` counts them; a claim resets it), so a long backlog that is only slow is not
+    multiplied. Each row is taken by one conditional UPDATE on the ``enqueued_at`` this pass read: of several
+    API replicas reaping at once, one sends.
     """
     now = utcnow()
     stale_before = now - timedelta(seconds=heartbeat_timeout_s)
     requeue: list[str] = []
     exhausted: list[str] = []
     cancelled: list[str] = []
+    timed_out: list[str] = []
     stale = session.scalars(select(Job).where(Job.status == "running", Job.heartbeat_at < stale_before)).all()
     for job in stale:
         if job.cancel_requested:
-            values = dict(status="cancelled", finished_at=now, progress_stage="cancelled")
+            values: dict[str, Any] = dict(status="cancelled", finished_at=now, progress_stage="cancelled")
             bucket = cancelled
+        elif job.deadline_at is not None and _aware(job.deadline_at) <= now:
+            error = time_limit_error or {"type": "time-limit"}
+            values = dict(status="failed", error=error, finished_at=now, progress_stage="failed")
+            bucket = timed_out
         elif job.attempts >= job.max_attempts:
             exhausted.append(job.id)
             continue
         else:
-            values = dict(status="queued", worker_id=None, enqueued_at=now, progress_stage="requeued")
+            values = dict(status="queued", worker_id=None, enqueued_at=now, resends=0, progress_stage="requeued")
             bucket = requeue
         res = session.execute(
             update(Job)
@@ -310,11 +369,30 @@ def reap(session: Session, *, heartbeat_timeout_s: float, requeue_after_s: float
         )
         if res.rowcount == 1:
             bucket.append(job.id)
-    lost_before = now - timedelta(seconds=requeue_after_s)
-    for job in session.scalars(select(Job).where(Job.status == "queued", Job.enqueued_at < lost_before)).all():
-        session.execute(update(Job).where(Job.id == job.id, Job.status == "queued").values(enqueued_at=now))
-        requeue.append(job.id)
-    return ReapPlan(requeue=requeue, exhausted=exhausted, cancelled=cancelled)
+    # a message last sent before this is presumed lost: requeue_after_s × 2**resends ago (capped)
+    lost_before = case(
+        *((Job.resends == k, now - timedelta(seconds=requeue_after_s * 2**k)) for k in range(MAX_RESEND_DOUBLINGS)),
+        else_=now - timedelta(seconds=requeue_after_s * 2**MAX_RESEND_DOUBLINGS),
+    )
+    candidates = session.execute(
+        select(Job.id, Job.enqueued_at).where(Job.status == "queued", Job.enqueued_at < lost_before)
+    ).all()
+    for job_id, enqueued_at in candidates:
+        res = session.execute(
+            update(Job)
+            .where(Job.id == job_id, Job.status == "queued", Job.enqueued_at == enqueued_at)
+            .values(enqueued_at=now, resends=Job.resends + 1)
+        )
+        if res.rowcount == 1:
+            requeue.append(job_id)
+    return ReapPlan(
+        requeue=requeue, exhausted=exhausted, cancelled=cancelled, stale_before=stale_before, timed_out=timed_out
+    )
+
+
+def _aware(moment: datetime) -> datetime:
+    """A stored timestamp as aware UTC (SQLite hands back naive ones)."""
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
 def counts_by_status(session: Session) -> dict[str, int]:

@@ -73,9 +73,11 @@ class Job(Base):
     error: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     log: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
-    enqueued_at: Mapped[datetime | None]
+    enqueued_at: Mapped[datetime | None]  # when its run message was last sent
+    resends: Mapped[int] = mapped_column(Integer, default=0, server_default="0")  # re-sends since then (backoff)
     started_at: Mapped[datetime | None]
     heartbeat_at: Mapped[datetime | None]
+    deadline_at: Mapped[datetime | None]  # this attempt's hard time limit: past it the job fails, never re-runs
     finished_at: Mapped[datetime | None]
     updated_at: Mapped[datetime] = mapped_column(default=utcnow)
     # PACS: the nodes its DICOM outputs go to, the routing rule that made it and the study it ran on

@@ -1,0 +1,104 @@
+"""``registrar.run_job`` in-process on SQLite, with a stand-in pipeline: time limits and lost claims.
+
+The task runs as a Celery worker's pool child would run it (``run_job.run``); the stand-in pipeline
+stands where the registration would, so each test can put a fault at an exact point of a job's life.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+from celery.exceptions import SoftTimeLimitExceeded
+from pydantic import BaseModel
+
+import worker.tasks as tasks
+from service.broker import make_celery
+from service.store import jobs as job_rows
+from service.store.artifacts import ArtifactStore
+from service.store.db import make_engine, make_sessionmaker, upgrade
+from service.store.models import Job
+from tests.service.conftest import make_settings
+from worker.context import WorkerContext
+from worker.pipelines import PIPELINES
+from worker.pipelines.base import Artifact, PipelineResult
+
+
+class _NoParams(BaseModel):
+    pass
+
+
+@dataclass
+class _StandIn:
+    """A pipeline spec whose run is ``body(out)``, returning the artifacts it names."""
+
+    body: Callable[[Path], list[Artifact]]
+
+    def load_params_model(self) -> type[BaseModel]:
+        return _NoParams
+
+    def load_run(self) -> Callable[..., PipelineResult]:
+        def run(inputs: Any, params: Any, progress: Any, out: Path) -> PipelineResult:
+            return PipelineResult(summary={}, artifacts=self.body(out))
+
+        return run
+
+
+@pytest.fixture
+def worker(tmp_path, monkeypatch):
+    """A worker context on a migrated SQLite database; ``worker.as_(worker_id)`` is another worker's."""
+    settings = make_settings(tmp_path / "data", heartbeat_interval_s=3600, heartbeat_timeout_s=60)
+    settings.ensure_dirs()
+    engine = make_engine(settings.resolved_database_url)
+    upgrade(engine)
+    ctx = WorkerContext(settings, make_sessionmaker(engine), ArtifactStore(settings.data_dir), "w1")
+    current = [ctx]
+    monkeypatch.setattr(tasks, "context", lambda _settings: current[0])
+    monkeypatch.setattr(tasks, "send_callback", lambda *a, **k: None)
+    make_celery(settings)  # the current app: run_job reads its settings from it
+    yield current
+    engine.dispose()
+
+
+def _job(ctx: WorkerContext) -> str:
+    job_id = str(uuid.uuid4())
+    new = job_rows.NewJob(
+        tenant="t",
+        pipeline="pet-ct",
+        inputs={},
+        params={},
+        input_images={},
+        callback_url=None,
+        idempotency_key=None,
+        request_hash="h",
+        max_attempts=3,
+    )
+    with ctx.sessionmaker() as session:
+        job_rows.create(session, job_id, new)
+        session.commit()
+    return job_id
+
+
+def _row(ctx: WorkerContext, job_id: str) -> Job:
+    with ctx.sessionmaker() as session:
+        return session.get(Job, job_id)
+
+
+def test_the_soft_time_limit_fails_the_job_once_with_a_time_limit_problem(worker, monkeypatch):
+    ctx = worker[0]
+    job_id = _job(ctx)
+
+    def overruns(out: Path) -> list[Artifact]:
+        raise SoftTimeLimitExceeded
+
+    monkeypatch.setitem(PIPELINES, "pet-ct", _StandIn(overruns))
+    tasks.run_job.run(job_id=job_id)
+    job = _row(ctx, job_id)
+    assert job.status == "failed" and job.attempts == 1
+    assert job.error["type"].endswith(":time-limit") and job.error["status"] == 504
+    assert str(ctx.settings.job_time_limit_s) in job.error["detail"]
+    assert not (ctx.settings.data_dir / "work" / job_id).exists()
