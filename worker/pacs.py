@@ -43,7 +43,8 @@ _CHUNK = 1 << 20
 
 def dicom_outputs(ctx: WorkerContext, job: Job, folder: Path) -> list[Path]:
     """The job's DICOM outputs as files (unpacked or written into ``folder``); empty when its inputs were not DICOM."""
-    artifacts = {name: ctx.store.artifact_path(job.id, name) for name in (job.result or {}).get("artifacts", [])}
+    names = (job.result or {}).get("artifacts", [])
+    artifacts = {name: ctx.store.artifact_path(job.id, job.artifact_attempt, name) for name in names}
     if job.pipeline == "pet-ct":
         files = [artifacts[name] for name in _PET_CT_FILES if artifacts.get(name)]
         if artifacts.get("pet_on_ct_dicom.zip"):

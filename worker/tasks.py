@@ -155,9 +155,8 @@ def run_job(**payload: Any) -> None:
         with contextlib.redirect_stdout(console):
             outcome = spec.load_run()(inputs, params, progress, out)
         progress("storing", 0.99)
-        stored = ctx.store.put_job_artifacts(job_id, [(a.name, a.path, a.media_type) for a in outcome.artifacts])
-        with session_scope(ctx.sessionmaker) as session:
-            job_rows.replace_artifacts(session, job_id, stored)
+        files = [(a.name, a.path, a.media_type) for a in outcome.artifacts]
+        stored = ctx.store.put_job_artifacts(job_id, attempt, files)
         result = {**outcome.summary, "artifacts": [f.name for f in stored]}
         finished = _finish(
             ctx,
@@ -166,7 +165,12 @@ def run_job(**payload: Any) -> None:
             result=result,
             log=console.getvalue()[-200_000:],
             stage_seconds=progress.stage_seconds,
+            artifacts=(attempt, stored),
         )
+        if finished:  # the row names this set now: earlier attempts' sets go
+            ctx.store.keep_only_attempt(job_id, attempt)
+        else:  # another attempt owns the job: what this one stored is never served
+            ctx.store.delete_attempt(job_id, attempt)
         if finished and export:
             send_export(current_app, job_id, None)
     except Cancelled:

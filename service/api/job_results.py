@@ -69,7 +69,7 @@ def input_image(session: Session, store: ArtifactStore, job: Job, role: str) -> 
 
 def artifact_file(store: ArtifactStore, job: Job, name: str) -> Path:
     """The stored artifact ``name`` of ``job`` (``410`` when it is gone)."""
-    path = store.artifact_path(job.id, name)
+    path = store.artifact_path(job.id, job.artifact_attempt, name)
     if path is None:
         raise ProblemError(410, "artifact-missing", f"job {job.id} has no stored {name}")
     return path

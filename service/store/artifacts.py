@@ -1,6 +1,6 @@
 """The artifact store: a local folder holding uploaded images and job outputs (content hashed).
 
-Layout under ``root``: ``images/<id>/image.mha`` (+ ``dicom/`` originals), ``artifacts/<job id>/<name>``,
+Layout under ``root``: ``images/<id>/image.mha`` (+ ``dicom/`` originals), ``artifacts/<job id>/attempt-<n>/<name>``,
 ``staging/`` for uploads in flight, ``work/`` for job scratch directories. Writes go to a temporary
 sibling and are renamed into place, so a reader never sees half a file set.
 """
@@ -99,10 +99,18 @@ class ArtifactStore:
         path.mkdir(parents=True)
         return path
 
-    def put_job_artifacts(self, job_id: str, files: list[tuple[str, Path, str]]) -> list[StoredFile]:
-        """Copy ``(name, path, media_type)`` files in as one set, replacing an earlier attempt's set."""
-        final = self.job_dir(job_id)
-        tmp = final.with_name(f".{job_id}.{uuid.uuid4().hex}")
+    def attempt_dir(self, job_id: str, attempt: int | None) -> Path:
+        """Where attempt ``attempt``'s artifact set lives (None: a job stored before sets were per attempt)."""
+        return self.job_dir(job_id) if attempt is None else self.job_dir(job_id) / f"attempt-{attempt}"
+
+    def put_job_artifacts(self, job_id: str, attempt: int, files: list[tuple[str, Path, str]]) -> list[StoredFile]:
+        """Copy ``(name, path, media_type)`` files in as attempt ``attempt``'s set, beside any other attempt's.
+
+        Nothing is replaced: the job's set is the one its row names (``jobs.artifact_attempt``, switched by
+        the fenced finish), so a worker that lost its claim can store a set but never make it the job's.
+        """
+        final = self.attempt_dir(job_id, attempt)
+        tmp = final.with_name(f".{final.name}.{uuid.uuid4().hex}")
         tmp.mkdir(parents=True)
         stored = []
         try:
@@ -112,20 +120,29 @@ class ArtifactStore:
                     raise ValueError(msg)
                 shutil.copyfile(path, tmp / name)
                 stored.append(StoredFile(name, media_type, (tmp / name).stat().st_size, sha256_file(tmp / name)))
-            old = final.with_name(f".{job_id}.old.{uuid.uuid4().hex}")
-            if final.exists():
-                os.replace(final, old)
+            shutil.rmtree(final, ignore_errors=True)  # a set this same attempt left half-stored before
             os.replace(tmp, final)
-            shutil.rmtree(old, ignore_errors=True)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         return stored
 
-    def artifact_path(self, job_id: str, name: str) -> Path | None:
+    def keep_only_attempt(self, job_id: str, attempt: int) -> None:
+        """Remove every artifact set of the job but attempt ``attempt``'s (once the row names that one)."""
+        folder = self.job_dir(job_id)
+        for entry in folder.iterdir() if folder.is_dir() else ():
+            if entry.name != f"attempt-{attempt}":
+                shutil.rmtree(entry) if entry.is_dir() else entry.unlink(missing_ok=True)
+
+    def delete_attempt(self, job_id: str, attempt: int) -> None:
+        """Remove one attempt's artifact set (a worker that lost its claim drops what it stored)."""
+        shutil.rmtree(self.attempt_dir(job_id, attempt), ignore_errors=True)
+
+    def artifact_path(self, job_id: str, attempt: int | None, name: str) -> Path | None:
+        """The stored file ``name`` of the job's set ``attempt`` (``jobs.artifact_attempt``), if it exists."""
         if Path(name).name != name or name.startswith("."):
             return None
-        path = self.job_dir(job_id) / name
+        path = self.attempt_dir(job_id, attempt) / name
         return path if path.is_file() else None
 
     def writable(self) -> bool:

@@ -259,8 +259,13 @@ def finish(
     error: dict[str, Any] | None = None,
     log: str | None = None,
     stage_seconds: dict[str, float] | None = None,
+    artifacts: tuple[int, list[StoredFile]] | None = None,
 ) -> bool:
-    """Write the final state, if this worker still owns the job."""
+    """Write the final state, if this worker still owns the job.
+
+    ``artifacts`` ``(attempt, files)``: the set that attempt stored becomes the job's (``artifact_attempt`` and the
+    artifact rows) in the same transaction as the fenced UPDATE, so only the owner's set is ever switched to.
+    """
     now = utcnow()
     fraction = 1.0 if status == "succeeded" else None
     values: dict[str, Any] = dict(
@@ -276,6 +281,8 @@ def finish(
         values["progress_fraction"] = fraction
     if log is not None:
         values["log"] = log
+    if artifacts is not None:
+        values["artifact_attempt"] = artifacts[0]
     res = session.execute(
         update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running").values(**values)
     )
@@ -284,6 +291,12 @@ def finish(
     job = session.get(Job, job_id)
     for stage, seconds in (stage_seconds or {}).items():
         session.merge(StageTiming(job_id=job_id, stage=stage, pipeline=job.pipeline, seconds=seconds))
+    if artifacts is not None:
+        session.execute(sa_delete(ArtifactRow).where(ArtifactRow.job_id == job_id))
+        session.add_all(
+            ArtifactRow(job_id=job_id, name=f.name, media_type=f.media_type, size_bytes=f.size_bytes, sha256=f.sha256)
+            for f in artifacts[1]
+        )
     return True
 
 
@@ -426,15 +439,6 @@ def input_images(session: Session, job_id: str) -> dict[str, tuple[str, dict[str
         .where(JobInput.job_id == job_id)
     ).all()
     return {role: (image_id, meta) for role, image_id, meta in rows}
-
-
-def replace_artifacts(session: Session, job_id: str, stored: list[StoredFile]) -> None:
-    """Record ``stored`` as the job's artifacts, dropping rows of an earlier attempt."""
-    session.execute(sa_delete(ArtifactRow).where(ArtifactRow.job_id == job_id))
-    session.add_all(
-        ArtifactRow(job_id=job_id, name=f.name, media_type=f.media_type, size_bytes=f.size_bytes, sha256=f.sha256)
-        for f in stored
-    )
 
 
 def artifacts(session: Session, job_id: str) -> list[ArtifactRow]:

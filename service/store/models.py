@@ -72,6 +72,8 @@ class Job(Base):
     result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     error: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     log: Mapped[str | None] = mapped_column(Text)
+    # the attempt whose artifact set (artifacts/<id>/attempt-<n>/) is the job's; None: stored flat, before sets
+    artifact_attempt: Mapped[int | None] = mapped_column(Integer)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     enqueued_at: Mapped[datetime | None]  # when its run message was last sent
     resends: Mapped[int] = mapped_column(Integer, default=0, server_default="0")  # re-sends since then (backoff)

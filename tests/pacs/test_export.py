@@ -82,7 +82,7 @@ def _succeed(api: TestClient, job_id: str, ids: dict[str, str], tmp_path: Path) 
             description="fusion",
         ),
     ]
-    stored = store.put_job_artifacts(job_id, [(f.name, f, "application/dicom") for f in files])
+    stored = store.put_job_artifacts(job_id, 1, [(f.name, f, "application/dicom") for f in files])
     with api.app.state.sessionmaker() as session:
         session.add_all(
             ArtifactRow(job_id=job_id, name=f.name, media_type=f.media_type, size_bytes=f.size_bytes, sha256=f.sha256)
@@ -91,7 +91,7 @@ def _succeed(api: TestClient, job_id: str, ids: dict[str, str], tmp_path: Path) 
         session.execute(
             update(Job)
             .where(Job.id == job_id)
-            .values(status="succeeded", result={"artifacts": [f.name for f in stored]})
+            .values(status="succeeded", result={"artifacts": [f.name for f in stored]}, artifact_attempt=1)
         )
         session.commit()
 
@@ -174,6 +174,7 @@ def test_dsa_mra_overlays_become_secondary_captures_in_the_mra_study(api, tmp_pa
                 request_hash="h",
                 max_attempts=1,
                 result={"artifacts": ["virtual_dsa_overlay_0.png", "vessel_contour_0.png", "annealing.png"]},
+                artifact_attempt=1,
             )
         )
         session.commit()
@@ -181,7 +182,7 @@ def test_dsa_mra_overlays_become_secondary_captures_in_the_mra_study(api, tmp_pa
     for name in ("virtual_dsa_overlay_0.png", "vessel_contour_0.png", "annealing.png"):
         PilImage.fromarray(np.full((12, 20, 3), 80, np.uint8)).save(tmp_path / name)
         pngs.append((name, tmp_path / name, "image/png"))
-    api.app.state.store.put_job_artifacts("dsa-job", pngs)
+    api.app.state.store.put_job_artifacts("dsa-job", 1, pngs)
     with api.app.state.sessionmaker() as session:
         job = session.get(Job, "dsa-job")
         out = tmp_path / "sc"

@@ -78,10 +78,14 @@ def test_keyring_matches_and_rejects():
 
 
 def test_celery_config_from_settings():
-    conf = Settings(dev=True, broker_url="redis://127.0.0.1:6379/0", job_time_limit_s=100).celery_config()
+    settings = Settings(
+        dev=True, broker_url="redis://127.0.0.1:6379/0", job_time_limit_s=100, job_time_limit_grace_s=30
+    )
+    conf = settings.celery_config()
     assert conf["task_acks_late"] and conf["task_reject_on_worker_lost"]
-    assert conf["worker_prefetch_multiplier"] == 1 and conf["task_time_limit"] == 100
-    assert conf["broker_transport_options"]["visibility_timeout"] > 100
+    assert conf["worker_prefetch_multiplier"] == 1
+    assert conf["task_soft_time_limit"] == 100 and conf["task_time_limit"] == 130  # soft, then hard after the grace
+    assert conf["broker_transport_options"]["visibility_timeout"] > 130
     assert conf["accept_content"] == ["json"] and conf["task_serializer"] == "json"
 
 

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -19,9 +20,9 @@ from pydantic import BaseModel
 import worker.tasks as tasks
 from service.broker import make_celery
 from service.store import jobs as job_rows
-from service.store.artifacts import ArtifactStore
+from service.store.artifacts import ArtifactStore, sha256_file
 from service.store.db import make_engine, make_sessionmaker, upgrade
-from service.store.models import Job
+from service.store.models import Job, utcnow
 from tests.service.conftest import make_settings
 from worker.context import WorkerContext
 from worker.pipelines import PIPELINES
@@ -102,3 +103,59 @@ def test_the_soft_time_limit_fails_the_job_once_with_a_time_limit_problem(worker
     assert job.error["type"].endswith(":time-limit") and job.error["status"] == 504
     assert str(ctx.settings.job_time_limit_s) in job.error["detail"]
     assert not (ctx.settings.data_dir / "work" / job_id).exists()
+
+
+def _writes(folder: Path, tag: str) -> Callable[[Path], list[Artifact]]:
+    """A pipeline body whose one artifact, ``result.txt``, holds ``tag``."""
+
+    def body(out: Path) -> list[Artifact]:
+        path = folder / f"{tag}.txt"
+        path.write_text(tag)
+        return [Artifact("result.txt", path, "text/plain")]
+
+    return body
+
+
+def test_a_worker_that_lost_its_claim_cannot_replace_the_owners_artifacts(worker, monkeypatch, tmp_path):
+    """w1 stalls right after reporting ``storing``; w2 takes the job over and finishes it; then w1 stores."""
+    from service.api.job_results import artifact_file
+
+    w1 = worker[0]
+    w2 = replace(w1, worker_id="w2")
+    job_id = _job(w1)
+    outputs = tmp_path / "outputs"
+    outputs.mkdir()
+    monkeypatch.setitem(PIPELINES, "pet-ct", _StandIn(_writes(outputs, "attempt-1")))
+
+    def take_over() -> None:
+        with w1.sessionmaker() as session:
+            session.get(Job, job_id).heartbeat_at = utcnow() - timedelta(seconds=120)
+            session.commit()
+        worker[0] = w2
+        monkeypatch.setitem(PIPELINES, "pet-ct", _StandIn(_writes(outputs, "attempt-2")))
+        tasks.run_job.run(job_id=job_id)
+        worker[0] = w1
+
+    reporter = tasks._reporter
+
+    def stalls_after_storing(ctx, job_id_):
+        report = reporter(ctx, job_id_)
+
+        def wrapped(stage: str, fraction: float) -> None:
+            report(stage, fraction)
+            if ctx.worker_id == "w1" and stage == "storing":
+                take_over()
+
+        return wrapped
+
+    monkeypatch.setattr(tasks, "_reporter", stalls_after_storing)
+    tasks.run_job.run(job_id=job_id)
+    job = _row(w1, job_id)
+    assert job.status == "succeeded" and job.worker_id == "w2" and job.attempts == 2
+    served = artifact_file(w1.store, job, "result.txt")
+    assert served.read_text() == "attempt-2"
+    with w1.sessionmaker() as session:
+        (row,) = job_rows.artifacts(session, job_id)
+    assert row.sha256 == sha256_file(outputs / "attempt-2.txt") and row.size_bytes == len("attempt-2")
+    kept = sorted(p.read_text() for p in (w1.settings.data_dir / "artifacts" / job_id).rglob("*") if p.is_file())
+    assert kept == ["attempt-2"]  # the zombie's set is not left behind either

@@ -365,9 +365,9 @@ def list_artifacts(job_id: str, tenant: TenantDep, session: SessionDep) -> Artif
     operation_id="get_artifact",
 )
 def get_artifact(job_id: str, name: str, tenant: TenantDep, session: SessionDep, store: StoreDep) -> FileResponse:
-    _owned(session, tenant, job_id)
+    job = _owned(session, tenant, job_id)
     row = job_rows.artifact(session, job_id, name)
-    path = store.artifact_path(job_id, name) if row is not None else None
+    path = store.artifact_path(job_id, job.artifact_attempt, name) if row is not None else None
     if path is None:
         raise ProblemError(404, "not-found", f"job {job_id} has no artifact {name!r}")
     return FileResponse(path, media_type=row.media_type, filename=name)
