@@ -1,4 +1,4 @@
-"""Per-process worker resources (engine, sessions, store), built lazily after the pool forks."""
+"""Per-process worker resources (engine, sessions, store, heartbeat process), built lazily after the pool forks."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.config import Settings
 from service.store.artifacts import ArtifactStore
 from service.store.db import make_engine, make_sessionmaker
+from worker.heartbeat import HeartbeatProcess
 
 
 @dataclass(frozen=True)
@@ -20,6 +21,7 @@ class WorkerContext:
     sessionmaker: sessionmaker[Session]
     store: ArtifactStore
     worker_id: str
+    heartbeat: HeartbeatProcess  # this pool child's heartbeat process
 
 
 _contexts: dict[int, WorkerContext] = {}
@@ -35,5 +37,6 @@ def context(settings: Settings) -> WorkerContext:
             sessionmaker=make_sessionmaker(make_engine(settings.resolved_database_url)),
             store=ArtifactStore(settings.data_dir),
             worker_id=f"{socket.gethostname()}:{pid}:{uuid.uuid4().hex[:8]}",
+            heartbeat=HeartbeatProcess(settings.resolved_database_url, settings.heartbeat_interval_s),
         )
     return _contexts[pid]

@@ -12,7 +12,6 @@ import logging
 import os
 import shutil
 import socket
-import threading
 import traceback
 from datetime import timedelta
 from typing import Any
@@ -33,30 +32,13 @@ from worker.imaging.errors import resource_error
 log = logging.getLogger("registrar.worker")
 
 
-class _Heartbeat(threading.Thread):
-    """Refreshes the job's heartbeat every ``interval`` seconds while the pipeline runs."""
-
-    def __init__(self, ctx: WorkerContext, job_id: str) -> None:
-        super().__init__(daemon=True, name=f"heartbeat-{job_id}")
-        self.ctx, self.job_id = ctx, job_id
-        self.stopped = threading.Event()
-
-    def run(self) -> None:
-        while not self.stopped.wait(self.ctx.settings.heartbeat_interval_s):
-            try:
-                with session_scope(self.ctx.sessionmaker) as session:
-                    job_rows.heartbeat(session, self.job_id, self.ctx.worker_id)
-            except Exception:
-                log.warning("heartbeat failed for job %s", self.job_id, exc_info=True)
-
-
 @worker_process_init.connect
 def warm_up_kernels(**_: Any) -> None:
     """Compile, or load from the cache, every numba kernel before this pool child takes its first job.
 
     A first job would otherwise spend seconds (from the cache) to a minute (empty cache) compiling.
     Runs after the fork, in the child that will run the jobs (numba's threads never start before a
-    fork). Then leaves ``<host>-<pid>.ready`` in the data folder's ``workers/``, which ``/readyz`` of
+    fork), and starts this child's heartbeat process. Then leaves ``<host>-<pid>.ready`` in the data folder's ``workers/``, which ``/readyz`` of
     ``registrar serve`` waits for.
     """
     from worker.kernels.warmup import warm_up
@@ -67,7 +49,9 @@ def warm_up_kernels(**_: Any) -> None:
         seconds["total"],
         ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items() if k != "total"),
     )
-    folder = current_app.conf.registrar_settings.workers_dir
+    settings = current_app.conf.registrar_settings
+    context(settings).heartbeat.start()  # before the first job, so its first beat is not late
+    folder = settings.workers_dir
     folder.mkdir(parents=True, exist_ok=True)
     (folder / f"{socket.gethostname()}-{os.getpid()}.ready").write_text(f"{seconds['total']:.3f}\n")
 
@@ -137,8 +121,7 @@ def run_job(**payload: Any) -> None:
         pipeline, inputs_json, params_json, attempt = job.pipeline, job.inputs, job.params, job.attempts
         export = bool(job.export)
     log.info("job %s attempt %d: %s", job_id, attempt, pipeline)
-    beat = _Heartbeat(ctx, job_id)
-    beat.start()
+    ctx.heartbeat.beat_for(job_id, ctx.worker_id)
     workdir = ctx.store.work_dir(job_id, attempt)
     console = io.StringIO()
     progress = Progress(_reporter(ctx, job_id))
@@ -210,7 +193,7 @@ def run_job(**payload: Any) -> None:
         )
     finally:
         os.chdir(cwd)
-        beat.stopped.set()
+        ctx.heartbeat.stop()
         # The owner of the final state also clears scratch left by earlier attempts whose worker died.
         shutil.rmtree(workdir.parent if finished else workdir, ignore_errors=True)
 

@@ -6,16 +6,19 @@ stands where the registration would, so each test can put a fault at an exact po
 
 from __future__ import annotations
 
+import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from datetime import timedelta
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
+import numba
 import pytest
 from celery.exceptions import SoftTimeLimitExceeded
 from pydantic import BaseModel
+from sqlalchemy import text
 
 import worker.tasks as tasks
 from service.broker import make_celery
@@ -25,6 +28,7 @@ from service.store.db import make_engine, make_sessionmaker, upgrade
 from service.store.models import Job, utcnow
 from tests.service.conftest import make_settings
 from worker.context import WorkerContext
+from worker.heartbeat import HeartbeatProcess
 from worker.pipelines import PIPELINES
 from worker.pipelines.base import Artifact, PipelineResult
 
@@ -52,16 +56,19 @@ class _StandIn:
 @pytest.fixture
 def worker(tmp_path, monkeypatch):
     """A worker context on a migrated SQLite database; ``worker.as_(worker_id)`` is another worker's."""
-    settings = make_settings(tmp_path / "data", heartbeat_interval_s=3600, heartbeat_timeout_s=60)
+    settings = make_settings(tmp_path / "data", heartbeat_interval_s=0.1, heartbeat_timeout_s=60)
     settings.ensure_dirs()
     engine = make_engine(settings.resolved_database_url)
     upgrade(engine)
-    ctx = WorkerContext(settings, make_sessionmaker(engine), ArtifactStore(settings.data_dir), "w1")
+    heartbeat = HeartbeatProcess(settings.resolved_database_url, settings.heartbeat_interval_s)
+    heartbeat.start()  # as worker_process_init does
+    ctx = WorkerContext(settings, make_sessionmaker(engine), ArtifactStore(settings.data_dir), "w1", heartbeat)
     current = [ctx]
     monkeypatch.setattr(tasks, "context", lambda _settings: current[0])
     monkeypatch.setattr(tasks, "send_callback", lambda *a, **k: None)
     make_celery(settings)  # the current app: run_job reads its settings from it
     yield current
+    heartbeat.close()
     engine.dispose()
 
 
@@ -159,3 +166,51 @@ def test_a_worker_that_lost_its_claim_cannot_replace_the_owners_artifacts(worker
     assert row.sha256 == sha256_file(outputs / "attempt-2.txt") and row.size_bytes == len("attempt-2")
     kept = sorted(p.read_text() for p in (w1.settings.data_dir / "artifacts" / job_id).rglob("*") if p.is_file())
     assert kept == ["attempt-2"]  # the zombie's set is not left behind either
+
+
+@numba.njit(cache=False)
+def _holds_the_gil(n: int) -> float:
+    """``n`` steps of a recurrence in nopython mode without ``nogil``: the GIL is held throughout, like the kernels."""
+    x = 0.5
+    for _ in range(n):
+        x = 3.9 * x * (1.0 - x)
+    return x
+
+
+def test_the_heartbeat_keeps_beating_while_a_kernel_holds_the_gil(worker, monkeypatch):
+    """Every heartbeat write is logged by a trigger; none may be missing for the length of the kernel call."""
+    ctx = worker[0]
+    job_id = _job(ctx)
+    with ctx.sessionmaker() as session:
+        session.execute(text("CREATE TABLE beats (at TEXT)"))
+        session.execute(
+            text(
+                "CREATE TRIGGER log_beat AFTER UPDATE OF heartbeat_at ON jobs "
+                "BEGIN INSERT INTO beats VALUES (new.heartbeat_at); END"
+            )
+        )
+        session.commit()
+    _holds_the_gil(10)  # compiled before the job starts
+    start = time.perf_counter()
+    _holds_the_gil(10_000_000)
+    steps = int(10_000_000 * 3.0 / (time.perf_counter() - start))  # about 3 s
+    window: list[datetime] = []
+
+    def kernel(out: Path) -> list[Artifact]:
+        window.append(utcnow())
+        _holds_the_gil(steps)
+        window.append(utcnow())
+        return []
+
+    monkeypatch.setitem(PIPELINES, "pet-ct", _StandIn(kernel))
+    tasks.run_job.run(job_id=job_id)
+    assert _row(ctx, job_id).status == "succeeded"
+    with ctx.sessionmaker() as session:
+        beats = [datetime.fromisoformat(at).replace(tzinfo=UTC) for at in session.scalars(text("SELECT at FROM beats"))]
+    start_at, end_at = window
+    inside = sorted(b for b in beats if start_at < b < end_at)
+    marks = [start_at, *inside, end_at]
+    longest_gap = max((b - a).total_seconds() for a, b in zip(marks, marks[1:], strict=False))
+    call_s = (end_at - start_at).total_seconds()
+    assert call_s > 1.0
+    assert longest_gap < call_s / 2, (longest_gap, call_s, len(inside))
