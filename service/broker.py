@@ -7,6 +7,8 @@ Messages carry only ``{"job_id": …}``: pixels never travel through the broker.
 
 from __future__ import annotations
 
+import logging
+
 from celery import Celery
 from kombu import Queue
 
@@ -17,6 +19,8 @@ RUN_JOB = "registrar.run_job"
 DELIVER_CALLBACK = "registrar.deliver_callback"
 EXPORT_RESULTS = "registrar.export_results"
 QUEUE = "registrar"
+
+log = logging.getLogger("registrar.broker")
 
 
 def make_celery(settings: Settings, *, task_modules: tuple[str, ...] = ()) -> Celery:
@@ -59,9 +63,18 @@ def send_run(app: Celery, job_id: str) -> None:
     )
 
 
-def send_callback(app: Celery, job_id: str, *, attempt: int = 1, countdown: float | None = None) -> None:
-    """Queue the delivery of ``job_id``'s callback (attempt ``attempt``, after ``countdown`` seconds)."""
-    app.send_task(DELIVER_CALLBACK, kwargs={"job_id": job_id, "attempt": attempt}, queue=QUEUE, countdown=countdown)
+def send_callback(app: Celery, delivery_id: str, *, countdown: float | None = None) -> None:
+    """Queue an attempt at the outbox row ``delivery_id`` (after ``countdown`` seconds)."""
+    app.send_task(DELIVER_CALLBACK, kwargs={"delivery_id": delivery_id}, queue=QUEUE, countdown=countdown)
+
+
+def send_callbacks(app: Celery, delivery_ids: list[str]) -> None:
+    """Best effort, right after the commit that wrote them: a message lost here is sent again by the relay."""
+    for delivery_id in delivery_ids:
+        try:
+            send_callback(app, delivery_id)
+        except Exception:
+            log.warning("could not queue callback %s; the relay will", delivery_id, exc_info=True)
 
 
 def send_export(app: Celery, job_id: str, nodes: list[str] | None) -> None:

@@ -14,6 +14,7 @@ from service.config import Settings
 from service.problems import problem, time_limit_problem
 from service.store import images as image_rows
 from service.store import jobs as job_rows
+from service.store import outbox
 from service.store.artifacts import ArtifactStore
 from service.store.db import session_scope
 from service.store.models import utcnow
@@ -28,9 +29,10 @@ def reap_once(
     notify: Callable[[str], None],
     store: ArtifactStore,
 ) -> job_rows.ReapPlan:
-    """One pass; ``enqueue`` sends a run message, ``notify`` a callback for a job that reached a final state.
+    """One pass; ``enqueue`` sends a run message, ``notify`` a callback (an outbox row's delivery id).
 
-    The scratch directories of jobs this pass finalizes go too (their attempts' workers are dead).
+    The scratch directories of jobs this pass finalizes go too (their attempts' workers are dead). Callbacks
+    still pending whose message is ``requeue_after_s`` old (lost, or the broker was down) are sent again.
     """
     with session_scope(factory) as session:
         plan = job_rows.reap(
@@ -39,6 +41,7 @@ def reap_once(
             requeue_after_s=settings.requeue_after_s,
             time_limit_error=time_limit_problem(settings.job_time_limit_s),
         )
+    finalized = list(plan.finalized)
     for job_id in plan.exhausted:
         error = problem(
             500, "attempts-exhausted", f"the job's worker was lost on each of its {settings.job_max_attempts} attempts"
@@ -47,13 +50,15 @@ def reap_once(
             failed = job_rows.fail_unclaimable(session, job_id, error, stale_before=plan.stale_before)
         if failed:
             log.warning("job %s failed: attempts exhausted", job_id)
-            store.delete_work(job_id)
-            notify(job_id)
+            finalized.append(job_id)
     for job_id in plan.timed_out:
         log.warning("job %s failed: killed by its hard time limit", job_id)
-    for job_id in plan.finalized:
+    for job_id in finalized:
         store.delete_work(job_id)
-        notify(job_id)
+    with session_scope(factory) as session:
+        due = outbox.pending(session, finalized) + outbox.relay(session, lost_after_s=settings.requeue_after_s)
+    for delivery_id in dict.fromkeys(due):
+        notify(delivery_id)
     for job_id in plan.requeue:
         log.warning("job %s re-queued (worker lost or message lost)", job_id)
         enqueue(job_id)

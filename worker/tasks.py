@@ -20,10 +20,11 @@ from celery import current_app, shared_task
 from celery.exceptions import SoftTimeLimitExceeded
 from celery.signals import worker_process_init
 
-from service.broker import send_callback, send_export
+from service.broker import send_callback, send_callbacks, send_export
 from service.problems import image_problem_status, problem, time_limit_problem
 from service.schemas import RunJob
 from service.store import jobs as job_rows
+from service.store import outbox
 from service.store.db import session_scope
 from service.store.models import utcnow
 from worker.context import WorkerContext, context
@@ -93,10 +94,11 @@ def _load_inputs(ctx: WorkerContext, job_id: str, job_inputs: dict[str, Any]):
 
 
 def _finish(ctx: WorkerContext, job_id: str, **values: Any) -> bool:
-    """Write the final state (if this worker still owns the job) and queue its callback."""
+    """Write the final state with its callback's outbox row (if this worker still owns the job), then send it."""
     with session_scope(ctx.sessionmaker) as session:
         owned = job_rows.finish(session, job_id, ctx.worker_id, **values)
-    send_callback(current_app, job_id)
+        due = outbox.pending(session, [job_id]) if owned else []
+    send_callbacks(current_app, due)
     return owned
 
 
@@ -199,16 +201,14 @@ def run_job(**payload: Any) -> None:
 
 
 @shared_task(name="registrar.deliver_callback", bind=True, acks_late=True, ignore_result=True)
-def deliver_callback(self, *, job_id: str, attempt: int = 1) -> None:
-    """POST the final job record to its ``callback_url``, signed; retried with exponential backoff."""
+def deliver_callback(self, *, delivery_id: str) -> None:
+    """POST the final job record of outbox row ``delivery_id`` to its ``callback_url``, signed; retried with backoff."""
     from worker.callbacks import deliver
 
-    settings = current_app.conf.registrar_settings
-    ctx = context(settings)
-    outcome = deliver(ctx, job_id, attempt=attempt)
-    if outcome == "retry" and attempt < settings.callback_max_attempts:
-        delay = settings.callback_backoff_s * 2 ** (attempt - 1)
-        send_callback(current_app, job_id, attempt=attempt + 1, countdown=delay)
+    ctx = context(current_app.conf.registrar_settings)
+    retry_in = deliver(ctx, delivery_id)
+    if retry_in is not None:
+        send_callback(current_app, delivery_id, countdown=retry_in)
 
 
 __all__ = ["deliver_callback", "run_job"]

@@ -17,8 +17,19 @@ from sqlalchemy import and_, case, func, or_, select, update
 from sqlalchemy import delete as sa_delete
 from sqlalchemy.orm import Session, selectinload
 
+from service.store import outbox
 from service.store.artifacts import StoredFile
-from service.store.models import ArtifactRow, Delivery, ExportRow, Image, Job, JobInput, StageTiming, utcnow
+from service.store.models import (
+    ArtifactRow,
+    CallbackOutbox,
+    Delivery,
+    ExportRow,
+    Image,
+    Job,
+    JobInput,
+    StageTiming,
+    utcnow,
+)
 
 FINAL = frozenset({"succeeded", "failed", "cancelled"})
 STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
@@ -94,8 +105,8 @@ def count_active(session: Session, tenant: str) -> int:
 
 
 def delete(session: Session, job: Job) -> None:
-    """Delete a finished job's row and everything hanging off it (inputs, artifacts, timings, deliveries, exports)."""
-    for table in (JobInput, ArtifactRow, StageTiming, Delivery, ExportRow):
+    """Delete a finished job's row and everything hanging off it (inputs, artifacts, timings, callbacks, exports)."""
+    for table in (JobInput, ArtifactRow, StageTiming, Delivery, CallbackOutbox, ExportRow):
         session.execute(sa_delete(table).where(table.job_id == job.id))
     session.delete(job)
 
@@ -163,11 +174,12 @@ def request_cancel(session: Session, job: Job) -> Job:
 
     One UPDATE decides on the row's status at that moment, not on the status this session read: a worker
     claiming the job in between cannot make the cancel disappear. It always sets ``cancel_requested``
-    (which a claim and the worker's progress reports obey); ``cancelled`` only where the job is still queued.
+    (which a claim and the worker's progress reports obey); ``cancelled`` only where the job is still queued,
+    and then its callback is queued in the outbox.
     """
     now = utcnow()
     queued = Job.status == "queued"
-    session.execute(
+    after = session.execute(
         update(Job)
         .where(Job.id == job.id, Job.status.in_(("queued", "running")))
         .values(
@@ -177,8 +189,11 @@ def request_cancel(session: Session, job: Job) -> Job:
             finished_at=case((queued, now), else_=Job.finished_at),
             progress_stage=case((queued, "cancelled"), else_=Job.progress_stage),
         )
+        .returning(Job.status, Job.callback_url)
         .execution_options(synchronize_session=False)
-    )
+    ).first()
+    if after is not None and after.status == "cancelled":  # it was queued: cancelled by this statement
+        outbox.add(session, job.id, "cancelled", after.callback_url)
     session.flush()
     session.refresh(job)
     return job
@@ -261,7 +276,7 @@ def finish(
     stage_seconds: dict[str, float] | None = None,
     artifacts: tuple[int, list[StoredFile]] | None = None,
 ) -> bool:
-    """Write the final state, if this worker still owns the job.
+    """Write the final state and queue its callback in the outbox, if this worker still owns the job.
 
     ``artifacts`` ``(attempt, files)``: the set that attempt stored becomes the job's (``artifact_attempt`` and the
     artifact rows) in the same transaction as the fenced UPDATE, so only the owner's set is ever switched to.
@@ -289,6 +304,7 @@ def finish(
     if res.rowcount != 1:
         return False
     job = session.get(Job, job_id)
+    outbox.add(session, job_id, status, job.callback_url)
     for stage, seconds in (stage_seconds or {}).items():
         session.merge(StageTiming(job_id=job_id, stage=stage, pipeline=job.pipeline, seconds=seconds))
     if artifacts is not None:
@@ -315,7 +331,10 @@ def fail_unclaimable(session: Session, job_id: str, error: dict[str, Any], *, st
         )
         .values(status="failed", error=error, finished_at=now, updated_at=now, progress_stage="failed")
     )
-    return res.rowcount == 1
+    if res.rowcount != 1:
+        return False
+    outbox.add(session, job_id, "failed", session.scalar(select(Job.callback_url).where(Job.id == job_id)))
+    return True
 
 
 #: Re-sends of a queued job's run message back off 1, 2, 4 … up to this many doublings × ``requeue_after_s``.
@@ -382,6 +401,8 @@ def reap(
         )
         if res.rowcount == 1:
             bucket.append(job.id)
+            if values["status"] != "queued":
+                outbox.add(session, job.id, values["status"], job.callback_url)
     # a message last sent before this is presumed lost: requeue_after_s × 2**resends ago (capped)
     lost_before = case(
         *((Job.resends == k, now - timedelta(seconds=requeue_after_s * 2**k)) for k in range(MAX_RESEND_DOUBLINGS)),

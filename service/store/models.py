@@ -1,4 +1,4 @@
-"""ORM tables: images, jobs and their inputs, artifacts, stage timings, callback deliveries."""
+"""ORM tables: images, jobs and their inputs, artifacts, stage timings, callbacks due and their deliveries."""
 
 from __future__ import annotations
 
@@ -134,6 +134,27 @@ class Delivery(Base):
     delivered: Mapped[bool] = mapped_column(Boolean, default=False)
     sent_at: Mapped[datetime] = mapped_column(default=utcnow)
     seconds: Mapped[float] = mapped_column(Float, default=0.0)
+
+
+class CallbackOutbox(Base):
+    """A callback due: written in the transaction that gives the job the final ``status`` it announces.
+
+    ``id`` is the delivery id the receiver sees (``X-Registrar-Delivery``; the same on every retry of this
+    announcement). ``state``: ``pending`` (to be POSTed at ``next_at``), ``delivered`` or ``failed`` (attempts
+    used up, or the URL refused). ``sent_at``: when the last run message for it was sent or is scheduled.
+    """
+
+    __tablename__ = "callback_outbox"
+    __table_args__ = (Index("ix_callback_outbox_state_next", "state", "next_at"),)
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    status: Mapped[str] = mapped_column(String(16))
+    state: Mapped[str] = mapped_column(String(16), default="pending")
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    next_at: Mapped[datetime] = mapped_column(default=utcnow)
+    sent_at: Mapped[datetime] = mapped_column(default=utcnow)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 class ReceivedSeries(Base):

@@ -6,11 +6,16 @@ stands where the registration would, so each test can put a fault at an exact po
 
 from __future__ import annotations
 
+import hashlib
+import hmac
+import json
+import threading
 import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime, timedelta
+from http.server import BaseHTTPRequestHandler, HTTPServer
 from pathlib import Path
 from typing import Any
 
@@ -18,14 +23,15 @@ import numba
 import pytest
 from celery.exceptions import SoftTimeLimitExceeded
 from pydantic import BaseModel
-from sqlalchemy import text
+from sqlalchemy import select, text
 
 import worker.tasks as tasks
+from service import broker, reaper
 from service.broker import make_celery
 from service.store import jobs as job_rows
 from service.store.artifacts import ArtifactStore, sha256_file
 from service.store.db import make_engine, make_sessionmaker, upgrade
-from service.store.models import Job, utcnow
+from service.store.models import CallbackOutbox, Job, utcnow
 from tests.service.conftest import make_settings
 from worker.context import WorkerContext
 from worker.heartbeat import HeartbeatProcess
@@ -53,26 +59,70 @@ class _StandIn:
         return run
 
 
+class _Receiver(BaseHTTPRequestHandler):
+    """A callback receiver answering ``status``; records ``(headers, body)`` of every POST."""
+
+    received: list[tuple[dict[str, str], bytes]]
+    status = 200
+
+    def do_POST(self) -> None:
+        body = self.rfile.read(int(self.headers["Content-Length"]))
+        type(self).received.append((dict(self.headers), body))
+        self.send_response(type(self).status)
+        self.end_headers()
+
+    def log_message(self, *args: Any) -> None:
+        pass
+
+
 @pytest.fixture
-def worker(tmp_path, monkeypatch):
-    """A worker context on a migrated SQLite database; ``worker.as_(worker_id)`` is another worker's."""
-    settings = make_settings(tmp_path / "data", heartbeat_interval_s=0.1, heartbeat_timeout_s=60)
+def receiver():
+    _Receiver.received, _Receiver.status = [], 200
+    server = HTTPServer(("127.0.0.1", 0), _Receiver)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield server
+    server.shutdown()
+    thread.join()
+
+
+@pytest.fixture
+def worker(tmp_path, monkeypatch, receiver):
+    """A worker context on a migrated SQLite database (``worker[0]``; tests swap in another worker's).
+
+    Callback messages are recorded in ``worker.sent`` instead of going to a broker.
+    """
+    settings = make_settings(
+        tmp_path / "data",
+        heartbeat_interval_s=0.1,
+        heartbeat_timeout_s=60,
+        callback_allowed_hosts=f"127.0.0.1:{receiver.server_port}",
+    )
     settings.ensure_dirs()
     engine = make_engine(settings.resolved_database_url)
     upgrade(engine)
     heartbeat = HeartbeatProcess(settings.resolved_database_url, settings.heartbeat_interval_s)
     heartbeat.start()  # as worker_process_init does
     ctx = WorkerContext(settings, make_sessionmaker(engine), ArtifactStore(settings.data_dir), "w1", heartbeat)
-    current = [ctx]
+    current = _Current([ctx])
     monkeypatch.setattr(tasks, "context", lambda _settings: current[0])
-    monkeypatch.setattr(tasks, "send_callback", lambda *a, **k: None)
+    monkeypatch.setattr(broker, "send_callback", lambda _app, delivery_id, **_: current.sent.append(delivery_id))
+    monkeypatch.setattr(tasks, "send_callback", broker.send_callback)
     make_celery(settings)  # the current app: run_job reads its settings from it
     yield current
     heartbeat.close()
     engine.dispose()
 
 
-def _job(ctx: WorkerContext) -> str:
+class _Current(list):
+    """``[the worker context run_job uses]``, and the callback messages sent."""
+
+    def __init__(self, contexts: list[WorkerContext]) -> None:
+        super().__init__(contexts)
+        self.sent: list[str] = []
+
+
+def _job(ctx: WorkerContext, callback_url: str | None = None) -> str:
     job_id = str(uuid.uuid4())
     new = job_rows.NewJob(
         tenant="t",
@@ -80,7 +130,7 @@ def _job(ctx: WorkerContext) -> str:
         inputs={},
         params={},
         input_images={},
-        callback_url=None,
+        callback_url=callback_url,
         idempotency_key=None,
         request_hash="h",
         max_attempts=3,
@@ -129,7 +179,7 @@ def test_a_worker_that_lost_its_claim_cannot_replace_the_owners_artifacts(worker
 
     w1 = worker[0]
     w2 = replace(w1, worker_id="w2")
-    job_id = _job(w1)
+    job_id = _job(w1, callback_url="http://127.0.0.1:9/hook")
     outputs = tmp_path / "outputs"
     outputs.mkdir()
     monkeypatch.setitem(PIPELINES, "pet-ct", _StandIn(_writes(outputs, "attempt-1")))
@@ -166,6 +216,8 @@ def test_a_worker_that_lost_its_claim_cannot_replace_the_owners_artifacts(worker
     assert row.sha256 == sha256_file(outputs / "attempt-2.txt") and row.size_bytes == len("attempt-2")
     kept = sorted(p.read_text() for p in (w1.settings.data_dir / "artifacts" / job_id).rglob("*") if p.is_file())
     assert kept == ["attempt-2"]  # the zombie's set is not left behind either
+    (row,) = _outbox(w1, job_id)  # one callback: the owner's; the zombie's fenced finish queued none
+    assert row.status == "succeeded" and worker.sent == [row.id]
 
 
 @numba.njit(cache=False)
@@ -214,3 +266,88 @@ def test_the_heartbeat_keeps_beating_while_a_kernel_holds_the_gil(worker, monkey
     call_s = (end_at - start_at).total_seconds()
     assert call_s > 1.0
     assert longest_gap < call_s / 2, (longest_gap, call_s, len(inside))
+
+
+def _outbox(ctx: WorkerContext, job_id: str) -> list[CallbackOutbox]:
+    with ctx.sessionmaker() as session:
+        return list(session.scalars(select(CallbackOutbox).where(CallbackOutbox.job_id == job_id)))
+
+
+def _hook(receiver) -> str:
+    return f"http://127.0.0.1:{receiver.server_port}/hook"
+
+
+def _check_signed(ctx: WorkerContext, headers: dict[str, str], body: bytes, delivery_id: str) -> None:
+    """Both signatures as a receiver checks them, with the tenant's secret."""
+    secret = ctx.settings.callback_secret("t").encode()
+    stamp = headers["X-Registrar-Timestamp"]
+    mac = hmac.new(secret, f"{stamp}.".encode() + body, hashlib.sha256).hexdigest()
+    assert headers["X-Registrar-Signature"] == f"sha256={mac}"
+    assert headers["X-Registrar-Delivery"] == delivery_id
+    mac = hmac.new(secret, f"{stamp}.{delivery_id}.".encode() + body, hashlib.sha256).hexdigest()
+    assert headers["X-Registrar-Delivery-Signature"] == f"sha256={mac}"
+
+
+def test_a_job_cancelled_while_queued_gets_its_callback_once(worker, receiver):
+    ctx = worker[0]
+    job_id = _job(ctx, callback_url=_hook(receiver))
+    with ctx.sessionmaker() as session:
+        job_rows.request_cancel(session, session.get(Job, job_id))
+        session.commit()
+    (row,) = _outbox(ctx, job_id)
+    assert row.status == "cancelled" and row.state == "pending"
+    tasks.deliver_callback.run(delivery_id=row.id)
+    tasks.deliver_callback.run(delivery_id=row.id)  # a duplicate message sends nothing
+    (headers, body), *more = _Receiver.received
+    assert more == [] and json.loads(body)["status"] == "cancelled"
+    _check_signed(ctx, headers, body, row.id)
+    assert [r.state for r in _outbox(ctx, job_id)] == ["delivered"]
+
+
+def test_a_broker_outage_at_finish_loses_no_callback(worker, receiver, monkeypatch, tmp_path):
+    ctx = worker[0]
+    job_id = _job(ctx, callback_url=_hook(receiver))
+    monkeypatch.setitem(PIPELINES, "pet-ct", _StandIn(lambda out: []))
+
+    def broker_down(*args: Any, **kwargs: Any) -> None:
+        raise ConnectionError("broker unreachable")
+
+    monkeypatch.setattr(broker, "send_callback", broker_down)
+    tasks.run_job.run(job_id=job_id)
+    assert _row(ctx, job_id).status == "succeeded" and _Receiver.received == []
+    (row,) = _outbox(ctx, job_id)
+    with ctx.sessionmaker() as session:  # the broker is back after requeue_after_s
+        session.get(CallbackOutbox, row.id).sent_at = utcnow() - timedelta(seconds=ctx.settings.requeue_after_s + 1)
+        session.commit()
+    relayed: list[str] = []
+    reaper.reap_once(ctx.sessionmaker, ctx.settings, enqueue=relayed.append, notify=relayed.append, store=ctx.store)
+    assert relayed == [row.id]
+    reaper.reap_once(ctx.sessionmaker, ctx.settings, enqueue=relayed.append, notify=relayed.append, store=ctx.store)
+    assert relayed == [row.id]  # sent again once, not on every pass
+    tasks.deliver_callback.run(delivery_id=row.id)
+    ((headers, body),) = _Receiver.received
+    assert json.loads(body)["status"] == "succeeded" and headers["X-Registrar-Delivery"] == row.id
+
+
+def test_a_failed_delivery_is_retried_with_the_same_delivery_id(worker, receiver):
+    ctx = worker[0]
+    job_id = _job(ctx, callback_url=_hook(receiver))
+    with ctx.sessionmaker() as session:
+        job_rows.request_cancel(session, session.get(Job, job_id))
+        session.commit()
+    (row,) = _outbox(ctx, job_id)
+    _Receiver.status = 503
+    tasks.deliver_callback.run(delivery_id=row.id)
+    assert worker.sent == [row.id]  # the retry, with its countdown
+    tasks.deliver_callback.run(delivery_id=row.id)  # too early: not due yet
+    assert len(_Receiver.received) == 1
+    with ctx.sessionmaker() as session:
+        session.get(CallbackOutbox, row.id).next_at = utcnow()
+        session.commit()
+    _Receiver.status = 200
+    tasks.deliver_callback.run(delivery_id=row.id)
+    ids = [headers["X-Registrar-Delivery"] for headers, _ in _Receiver.received]
+    assert ids == [row.id, row.id]
+    with ctx.sessionmaker() as session:
+        history = job_rows.deliveries(session, job_id)
+    assert [(d.attempt, d.response_status, d.delivered) for d in history] == [(1, 503, False), (2, 200, True)]

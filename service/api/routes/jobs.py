@@ -16,7 +16,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service import callback_urls
 from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
-from service.broker import send_export
+from service.broker import send_callbacks, send_export
 from service.config import Settings
 from service.problems import ProblemError
 from service.schemas import (
@@ -35,6 +35,7 @@ from service.schemas import (
 from service.store import exports as export_rows
 from service.store import images as image_rows
 from service.store import jobs as job_rows
+from service.store import outbox
 from service.store.models import Job
 from worker.pipelines import PIPELINES
 
@@ -282,7 +283,9 @@ def get_job(job_id: str, tenant: TenantDep, session: SessionDep) -> JobPublic:
     operation_id="cancel_job",
     responses={**PROBLEMS, 204: {"description": "a finished job: deleted with its result and artifacts"}},
 )
-def cancel_job(job_id: str, tenant: TenantDep, session: SessionDep, store: StoreDep) -> JobPublic | Response:
+def cancel_job(
+    job_id: str, request: Request, tenant: TenantDep, session: SessionDep, store: StoreDep
+) -> JobPublic | Response:
     """Cancel a queued job now or a running one at its next stage boundary (``202``); delete a finished one (``204``)."""
     job = _owned(session, tenant, job_id)
     if job.status in job_rows.FINAL:
@@ -292,6 +295,7 @@ def cancel_job(job_id: str, tenant: TenantDep, session: SessionDep, store: Store
         return Response(status_code=204)
     job = job_rows.request_cancel(session, job)
     session.commit()
+    send_callbacks(request.app.state.celery, outbox.pending(session, [job_id]))  # cancelled while queued
     return JobPublic.model_validate(job)
 
 

@@ -238,10 +238,10 @@ def test_a_job_killed_by_its_hard_time_limit_fails_once_and_its_scratch_goes(fac
         s.commit()
         # the message redelivered after the kill does not start a second attempt
         assert job_rows.claim(s, job_id, "w2", stale_before=utcnow() - timedelta(seconds=60), hard_limit_s=90) is None
-    notified: list[str] = []
+    sent: list[str] = []
     settings = make_settings(tmp_path / "data", heartbeat_timeout_s=60, job_time_limit_s=30)
-    plan = reaper.reap_once(factory, settings, enqueue=notified.append, notify=notified.append, store=store)
-    assert plan.timed_out == [job_id] and plan.requeue == [] and notified == [job_id]
+    plan = reaper.reap_once(factory, settings, enqueue=sent.append, notify=sent.append, store=store)
+    assert plan.timed_out == [job_id] and plan.requeue == [] and sent == []  # no run message, no callback URL
     with factory() as s:
         job = s.get(Job, job_id)
         assert job.status == "failed" and job.attempts == 1 and job.error["type"].endswith(":time-limit")
