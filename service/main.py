@@ -48,6 +48,7 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
         app.state.sessionmaker = make_sessionmaker(engine)
         app.state.store = ArtifactStore(settings.data_dir)
         app.state.celery = celery
+        app.state.ingests = set()  # respond-async uploads being ingested
         app.state.enqueue = partial(send_run, celery)
         notify = partial(send_callback, celery)
         reaper = (

@@ -34,15 +34,21 @@ class Problem(BaseModel):
 
 
 class ImagePublic(BaseModel):
-    """An uploaded image. ``size``/``spacing``/``origin`` in (x, y[, z]) order; mm; LPS as ITK reads it."""
+    """An uploaded image. ``size``/``spacing``/``origin`` in (x, y[, z]) order; mm; LPS as ITK reads it.
+
+    ``status`` ``ready``; an upload sent with ``Prefer: respond-async`` is ``pending`` (no geometry yet) until
+    it becomes ``ready`` or ``failed`` (``error``: the problem the synchronous upload would have answered).
+    """
 
     id: str
-    kind: Literal["volume", "projection"]
-    modality: str
-    size: list[int]
-    spacing: list[float]
-    origin: list[float]
-    direction: list[float]
+    status: Literal["pending", "ready", "failed"] = "ready"
+    error: dict[str, Any] | None = Field(default=None, description="a failed image's problem (RFC 9457)")
+    kind: Literal["volume", "projection"] | None
+    modality: str | None
+    size: list[int] | None
+    spacing: list[float] | None
+    origin: list[float] | None
+    direction: list[float] | None
     sha256: str
     series_instance_uid: str | None = None
     study_instance_uid: str | None = None

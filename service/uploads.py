@@ -13,6 +13,7 @@ into the store; on any failure the caller removes the staging folder and no row 
 from __future__ import annotations
 
 import hashlib
+import logging
 import shutil
 import uuid
 from dataclasses import dataclass, field
@@ -21,17 +22,19 @@ from pathlib import Path
 import anyio
 from fastapi import Request
 from python_multipart.multipart import MultipartParser, parse_options_header
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
 from service.config import Settings
-from service.problems import ProblemError, image_problem_status
+from service.problems import ProblemError, image_problem_status, problem
 from service.store import images as image_rows
 from service.store.artifacts import ArtifactStore
 from service.store.models import Image
 from worker.imaging.errors import ImageValidationError, UploadLimits, resource_error
 from worker.imaging.meta import ImageMeta, meta_to_json
 from worker.imaging.sandbox import ingest_isolated
+
+log = logging.getLogger("registrar.uploads")
 
 ACCEPTED_PART_TYPES = frozenset(
     {
@@ -229,7 +232,9 @@ class StoredImage:
     n_files: int
 
 
-async def ingest_upload(staged: StagedUpload, *, settings: Settings, store: ArtifactStore) -> StoredImage:
+async def ingest_upload(
+    staged: StagedUpload, *, settings: Settings, store: ArtifactStore, image_id: str | None = None
+) -> StoredImage:
     """Validate the staged files and move the canonical image (and DICOM originals) into the store.
 
     The ingest runs in a child process (``worker.imaging.sandbox``), at most ``INGEST_SLOTS`` at a
@@ -243,7 +248,7 @@ async def ingest_upload(staged: StagedUpload, *, settings: Settings, store: Arti
         max_zip_ratio=settings.max_zip_ratio,
         max_voxels=settings.max_voxels,
     )
-    image_id = str(uuid.uuid4())
+    image_id = image_id or str(uuid.uuid4())
     prepared = staged.folder / "prepared"
     timeout_s = INGEST_BASE_TIMEOUT_S + staged.total_bytes / INGEST_BYTES_PER_S
     try:
@@ -286,3 +291,45 @@ async def record_image(
     )
     await run_in_threadpool(image_rows.commit_new, session, row, store)
     return row
+
+
+def pending_image(staged: StagedUpload, *, tenant: str) -> Image:
+    """The row of a ``Prefer: respond-async`` upload whose files are staged but not yet validated."""
+    return Image(
+        id=str(uuid.uuid4()),
+        tenant=tenant,
+        status="pending",
+        kind="",
+        modality="",
+        meta={},
+        sha256=staged.sha256,
+        size_bytes=staged.total_bytes,
+        n_files=len(staged.files),
+    )
+
+
+async def settle_pending(
+    staged: StagedUpload, image_id: str, *, factory: sessionmaker[Session], settings: Settings, store: ArtifactStore
+) -> None:
+    """The second half of a respond-async upload: ingest ``staged``; the pending row becomes ready, or failed
+    with the problem the synchronous upload would have answered. The staged files go in every case."""
+    try:
+        stored = await ingest_upload(staged, settings=settings, store=store, image_id=image_id)
+        ready = image_rows.new(
+            image_id=image_id,
+            tenant="",
+            meta=stored.meta,
+            meta_json=meta_to_json(stored.meta),
+            sha256=staged.sha256,
+            size_bytes=staged.total_bytes,
+            n_files=stored.n_files,
+        )
+        await run_in_threadpool(image_rows.settle, factory, image_id, ready=ready, error=None, store=store)
+    except ProblemError as exc:
+        await run_in_threadpool(image_rows.settle, factory, image_id, ready=None, error=exc.body, store=store)
+    except Exception:
+        log.exception("respond-async ingest of image %s failed", image_id)
+        error = problem(500, "internal-error", "the image could not be stored")
+        await run_in_threadpool(image_rows.settle, factory, image_id, ready=None, error=error, store=store)
+    finally:
+        await run_in_threadpool(shutil.rmtree, staged.folder, True)

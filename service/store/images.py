@@ -6,9 +6,9 @@ from datetime import datetime
 from typing import Any
 
 from sqlalchemy import delete as sql_delete
-from sqlalchemy import select
+from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, sessionmaker
 
 from service.store.artifacts import ArtifactStore
 from service.store.jobs import FINAL, keyset_page
@@ -102,6 +102,37 @@ def delete(session: Session, image: Image) -> None:
     except IntegrityError as exc:
         session.rollback()
         raise ImageInUse(image.id) from exc
+
+
+def settle(
+    factory: sessionmaker[Session],
+    image_id: str,
+    *,
+    ready: Image | None,
+    error: dict[str, Any] | None,
+    store: ArtifactStore,
+) -> None:
+    """A pending image becomes ``ready`` with ``ready``'s kind, modality and meta, or ``failed`` with ``error``.
+
+    When the row is no longer pending (gone), the stored folder of ``ready`` is removed: nothing is left unowned.
+    """
+    if ready is not None:
+        values: dict[str, Any] = dict(
+            status="ready",
+            kind=ready.kind,
+            modality=ready.modality,
+            meta=ready.meta,
+            n_files=ready.n_files,
+            series_instance_uid=ready.series_instance_uid,
+            study_instance_uid=ready.study_instance_uid,
+        )
+    else:
+        values = dict(status="failed", error=error)
+    with factory() as session:
+        res = session.execute(update(Image).where(Image.id == image_id, Image.status == "pending").values(**values))
+        session.commit()
+    if res.rowcount != 1 and ready is not None:
+        store.delete_image(image_id)
 
 
 def created_before(session: Session, cutoff: datetime) -> list[Image]:

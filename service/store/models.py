@@ -44,6 +44,10 @@ class Image(Base):
     series_instance_uid: Mapped[str | None] = mapped_column(String(64))
     study_instance_uid: Mapped[str | None] = mapped_column(String(64), index=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    # ``ready``; or, for an upload with ``Prefer: respond-async``, ``pending`` (kind, modality and meta empty
+    # until the ingest ends) then ``ready`` or ``failed`` (``error``: the problem a synchronous upload got)
+    status: Mapped[str] = mapped_column(String(16), default="ready", server_default="ready")
+    error: Mapped[dict[str, Any] | None] = mapped_column(JSON)
 
 
 class Job(Base):

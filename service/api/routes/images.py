@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import asyncio
 import shutil
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Request, Response
+from fastapi import APIRouter, Header, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
@@ -13,7 +14,7 @@ from service.problems import ProblemError
 from service.schemas import ImagePublic, ImagesPublic, Problem
 from service.store import images as image_rows
 from service.store.models import Image
-from service.uploads import receive, record_image
+from service.uploads import pending_image, receive, record_image, settle_pending
 
 router = APIRouter(prefix="/v1/images", tags=["images"])
 PROBLEMS = {
@@ -44,6 +45,20 @@ UPLOAD_BODY = {
 
 
 def to_public(row: Image) -> ImagePublic:
+    if row.status != "ready":  # pending or failed: no geometry
+        return ImagePublic(
+            id=row.id,
+            status=row.status,
+            error=row.error,
+            kind=None,
+            modality=None,
+            size=None,
+            spacing=None,
+            origin=None,
+            direction=None,
+            sha256=row.sha256,
+            created_at=row.created_at,
+        )
     meta = row.meta
     return ImagePublic(
         id=row.id,
@@ -62,19 +77,51 @@ def to_public(row: Image) -> ImagePublic:
     )
 
 
+def wants_async(prefer: str | None) -> bool:
+    """Whether a ``Prefer`` header (RFC 7240) asks for ``respond-async``."""
+    tokens = (part.split(";")[0].strip().lower() for part in (prefer or "").split(","))
+    return "respond-async" in tokens
+
+
 @router.post(
     "",
     status_code=201,
     response_model=ImagePublic,
-    responses=PROBLEMS,
+    responses={**PROBLEMS, 202: {"model": ImagePublic, "description": "Prefer: respond-async: a pending image"}},
     openapi_extra=UPLOAD_BODY,
     operation_id="upload_image",
 )
 async def upload_image(
-    request: Request, tenant: TenantDep, session: SessionDep, settings: SettingsDep, store: StoreDep
+    request: Request,
+    response: Response,
+    tenant: TenantDep,
+    session: SessionDep,
+    settings: SettingsDep,
+    store: StoreDep,
+    prefer: Annotated[str | None, Header()] = None,
 ) -> ImagePublic:
-    """Upload one image: a NIfTI, the DICOM files of one series, or a zip of them (multipart field ``files``)."""
+    """Upload one image: a NIfTI, the DICOM files of one series, or a zip of them (multipart field ``files``).
+
+    With ``Prefer: respond-async`` the answer comes once the files are received: ``202``, ``Location`` and a
+    ``pending`` image that becomes ``ready``, or ``failed`` with the problem this request would have answered.
+    """
     staged = await receive(request, settings=settings, store=store)
+    if wants_async(prefer):
+        try:
+            row = pending_image(staged, tenant=tenant)
+            await run_in_threadpool(image_rows.commit_new, session, row, store)
+        except BaseException:
+            await run_in_threadpool(shutil.rmtree, staged.folder, True)
+            raise
+        factory = request.app.state.sessionmaker
+        task = asyncio.create_task(settle_pending(staged, row.id, factory=factory, settings=settings, store=store))
+        ingests: set[asyncio.Task] = request.app.state.ingests
+        ingests.add(task)  # held until done: the loop keeps only weak references to tasks
+        task.add_done_callback(ingests.discard)
+        response.status_code = 202
+        response.headers["Location"] = f"/v1/images/{row.id}"
+        response.headers["Preference-Applied"] = "respond-async"
+        return to_public(row)
     try:
         row = await record_image(staged, tenant=tenant, session=session, settings=settings, store=store)
     finally:  # file work runs off the event loop: other requests keep being served
@@ -126,6 +173,8 @@ def get_image(image_id: str, tenant: TenantDep, session: SessionDep) -> ImagePub
 def delete_image(image_id: str, tenant: TenantDep, session: SessionDep, store: StoreDep) -> Response:
     """Delete the image; refused with 409 while a queued or running job uses it."""
     row = _owned(session, tenant, image_id)
+    if row.status == "pending":
+        raise ProblemError(409, "image-pending", f"image {image_id} is still being validated; delete it once it is not")
     in_use = ProblemError(409, "image-in-use", f"image {image_id} is an input of a queued or running job")
     if image_rows.in_use(session, image_id):
         raise in_use

@@ -89,6 +89,8 @@ def _resolve_inputs(body: JobCreate, session, tenant: str) -> dict[str, str]:
             row = image_rows.get(session, tenant, image_id)
             if row is None:
                 raise _invalid(field, f"no image {image_id}", "unknown-image")
+            if row.status != "ready":
+                raise _invalid(field, f"image {image_id} is {row.status}, not ready", "image-not-ready")
             if row.kind != role.kind:
                 raise _invalid(field, f"must be a {role.kind} image, got a {row.kind}", "wrong-image-kind")
             links[f"{role.name}[{index}]" if role.many else role.name] = image_id

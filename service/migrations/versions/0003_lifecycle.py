@@ -1,4 +1,4 @@
-"""Job lifecycle: re-sends of a queued job's message counted (backoff); each attempt's hard time limit; artifact sets per attempt; the callback outbox
+"""Job lifecycle and respond-async uploads: re-sends of a queued job's message counted (backoff); each attempt's hard time limit; artifact sets per attempt; the callback outbox; images.status and images.error (pending uploads)
 
 Revision ID: 0003_lifecycle
 Revises: 0002_pacs
@@ -37,7 +37,15 @@ def upgrade() -> None:
         batch_op.add_column(sa.Column("artifact_attempt", sa.Integer(), nullable=True))
 
 
+    with op.batch_alter_table("images", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("status", sa.String(length=16), server_default="ready", nullable=False))
+        batch_op.add_column(sa.Column("error", sa.JSON(), nullable=True))
+
+
 def downgrade() -> None:
+    with op.batch_alter_table("images", schema=None) as batch_op:
+        batch_op.drop_column("error")
+        batch_op.drop_column("status")
     op.drop_table("callback_outbox")
     with op.batch_alter_table("jobs", schema=None) as batch_op:
         batch_op.drop_column("artifact_attempt")
