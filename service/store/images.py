@@ -11,6 +11,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.store.artifacts import ArtifactStore
+from service.store.db import changed
 from service.store.jobs import FINAL, keyset_page
 from service.store.models import Image, Job, JobInput
 
@@ -131,7 +132,7 @@ def settle(
     with factory() as session:
         res = session.execute(update(Image).where(Image.id == image_id, Image.status == "pending").values(**values))
         session.commit()
-    if res.rowcount != 1 and ready is not None:
+    if changed(res) != 1 and ready is not None:
         store.delete_image(image_id)
 
 

@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session, selectinload
 
 from service.store import outbox
 from service.store.artifacts import StoredFile
+from service.store.db import changed
 from service.store.models import (
     ArtifactRow,
     CallbackOutbox,
@@ -304,6 +305,7 @@ def finish(
     if res.rowcount != 1:
         return False
     job = session.get(Job, job_id)
+    assert job is not None  # the UPDATE just matched it
     outbox.add(session, job_id, status, job.callback_url)
     for stage, seconds in (stage_seconds or {}).items():
         session.merge(StageTiming(job_id=job_id, stage=stage, pipeline=job.pipeline, seconds=seconds))
@@ -417,7 +419,7 @@ def reap(
             .where(Job.id == job_id, Job.status == "queued", Job.enqueued_at == enqueued_at)
             .values(enqueued_at=now, resends=Job.resends + 1)
         )
-        if res.rowcount == 1:
+        if changed(res) == 1:
             requeue.append(job_id)
     return ReapPlan(
         requeue=requeue, exhausted=exhausted, cancelled=cancelled, stale_before=stale_before, timed_out=timed_out

@@ -14,6 +14,7 @@ from datetime import datetime, timedelta
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
+from service.store.db import changed
 from service.store.models import CallbackOutbox, Delivery, utcnow
 
 
@@ -44,7 +45,7 @@ def take(session: Session, delivery_id: str, *, lease_s: float) -> CallbackOutbo
         .where(CallbackOutbox.id == delivery_id, CallbackOutbox.state == "pending", CallbackOutbox.next_at <= now)
         .values(attempts=CallbackOutbox.attempts + 1, next_at=now + timedelta(seconds=lease_s))
     )
-    if res.rowcount != 1:
+    if changed(res) != 1:
         return None
     return session.get(CallbackOutbox, delivery_id, populate_existing=True)
 
@@ -78,6 +79,6 @@ def relay(session: Session, *, lost_after_s: float) -> list[str]:
             .where(CallbackOutbox.id == delivery_id, CallbackOutbox.sent_at == sent_at)
             .values(sent_at=now)
         )
-        if res.rowcount == 1:  # of several API replicas relaying at once, one sends
+        if changed(res) == 1:  # of several API replicas relaying at once, one sends
             sent.append(delivery_id)
     return sent
