@@ -1,0 +1,289 @@
+"""Fault campaign: jobs run while random SIGKILLs hit worker main and pool processes; nothing may be lost.
+
+``python benchmarks/faults.py [--jobs 50] [--kills 20] [--workers 2] [--seed 0] [--json out.json]``
+
+Starts a private PostgreSQL (``initdb`` in a temporary folder; as the ``postgres`` user when run as root)
+and a private Redis, both on 127.0.0.1 at free ports, then the real API and ``--workers`` worker processes
+as the integration tests do (``tests.integration.stack.Stack``), with a callback receiver. The same
+``--jobs`` landmark pet-ct jobs run twice in this process: with no fault (the baseline), then with
+``--kills`` SIGKILLs, each 1–4 s after the last, of a random worker's main process (the worker is restarted)
+or of one of its pool children (Celery starts another). Each row counts:
+
+- **lost**: jobs that did not succeed; **duplicated**: jobs with more than one stored artifact set or more
+  than one delivered success callback; **callbacks lost**: succeeded jobs whose callback never arrived;
+- **max attempts** (the cap is ``REGISTRAR_JOB_MAX_ATTEMPTS``, 3); **recovery**: the last job's finish
+  after the last kill; **time**: first submit to last finish, and its ratio to the baseline's.
+
+The heartbeat timeout is 10 s and lost messages are re-sent after 15 s (production: 60 s and 120 s). Jobs
+are submitted once every worker has warmed its kernels (cached in ``~/.cache/registrar/numba-faults``);
+callbacks are awaited up to 75 s after the last job ends.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from datetime import datetime
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import numpy as np
+import psycopg
+import redis
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tests.integration.data import pet_ct_pair, write_nifti
+from tests.integration.stack import Stack, descendants, free_port
+
+HEARTBEAT_TIMEOUT_S = 10
+REQUEUE_AFTER_S = 15  # lost run and callback messages are sent again after this
+NUMBA_CACHE = Path.home() / ".cache" / "registrar" / "numba-faults"  # compiled kernels, kept between runs
+FINAL = ("succeeded", "failed", "cancelled")
+
+
+def _as_postgres(cmd: list[str]) -> list[str]:
+    """PostgreSQL refuses to run as root: run its tools as the ``postgres`` user then."""
+    return ["runuser", "-u", "postgres", "--", *cmd] if os.geteuid() == 0 else cmd
+
+
+class PrivatePostgres:
+    """A throwaway cluster on 127.0.0.1:``port`` (trust auth, fsync off); its socket in its own folder."""
+
+    def __init__(self, root: Path) -> None:
+        self.dir, self.port = root / "pg", free_port()
+        root.mkdir(parents=True, exist_ok=True)
+        if os.geteuid() == 0:
+            shutil.chown(root, "postgres")
+        subprocess.run(
+            _as_postgres(["initdb", "-D", str(self.dir), "-U", "postgres", "--auth=trust", "-E", "UTF8"]),
+            check=True,
+            capture_output=True,
+        )
+        options = f"-c listen_addresses=127.0.0.1 -p {self.port} -k {self.dir} -c fsync=off -c max_connections=300"
+        start = ["pg_ctl", "-D", str(self.dir), "-o", options, "-l", str(self.dir / "log"), "-w", "start"]
+        subprocess.run(_as_postgres(start), check=True, capture_output=True)
+
+    def url(self, database: str) -> str:
+        return f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/{database}"
+
+    def create(self, database: str) -> str:
+        with psycopg.connect(f"host=127.0.0.1 port={self.port} user=postgres dbname=postgres", autocommit=True) as c:
+            c.execute(f'CREATE DATABASE "{database}"')
+        return self.url(database)
+
+    def stop(self) -> None:
+        subprocess.run(_as_postgres(["pg_ctl", "-D", str(self.dir), "-m", "fast", "stop"]), capture_output=True)
+
+
+class PrivateRedis:
+    """A throwaway Redis on 127.0.0.1:``port``, nothing persisted."""
+
+    def __init__(self, root: Path) -> None:
+        self.port = free_port()
+        args = ["--bind", "127.0.0.1", "--port", str(self.port), "--save", "", "--appendonly", "no"]
+        self.proc = subprocess.Popen(
+            ["redis-server", *args, "--dir", str(root)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                redis.Redis.from_url(self.url).ping()
+                return
+            except redis.ConnectionError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.1)
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(timeout=10)
+
+
+class Receiver(BaseHTTPRequestHandler):
+    """Callback receiver: records ``(delivery id, job id, status)`` of every POST and answers 200."""
+
+    received: list[tuple[str, str, str]] = []
+    lock = threading.Lock()
+
+    def do_POST(self) -> None:
+        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        with self.lock:
+            type(self).received.append((self.headers["X-Registrar-Delivery"], body["id"], body["status"]))
+        self.send_response(200)
+        self.end_headers()
+
+    def log_message(self, *args: object) -> None:
+        pass
+
+
+def _pool_children(proc: subprocess.Popen) -> list[int]:
+    """The worker main process's direct children (its pool processes)."""
+    children = []
+    for pid in descendants(proc.pid):
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == proc.pid:
+            children.append(pid)
+    return children
+
+
+def _kill_one(stack: Stack, rng: random.Random) -> str:
+    """SIGKILL a random worker's main process (and restart the worker) or one of its pool children."""
+    alive = [p for p in stack.workers if p.poll() is None]
+    victim = rng.choice(alive)
+    children = _pool_children(victim)
+    if children and rng.random() < 0.5:
+        os.kill(rng.choice(children), signal.SIGKILL)
+        return "pool"
+    stack.kill_worker(victim)
+    stack.start_worker()
+    return "main"
+
+
+def _wait_ready(stack: Stack, workers: int, timeout_s: float = 900) -> None:
+    """Until ``workers`` pool children have warmed their kernels (``workers/*.ready``), so time is job time."""
+    deadline = time.monotonic() + timeout_s
+    while len(list((stack.data_dir / "workers").glob("*.ready"))) < workers:
+        if time.monotonic() > deadline:
+            raise TimeoutError("workers not ready")
+        time.sleep(0.5)
+
+
+def campaign(root: Path, pg: PrivatePostgres, rd: PrivateRedis, args, *, kills: int, receiver_port: int) -> dict:
+    """One run of ``args.jobs`` jobs with ``kills`` SIGKILLs; returns its row."""
+    name = f"faults_{kills}_{int(time.time())}"
+    redis.Redis.from_url(rd.url).flushall()
+    Receiver.received = []
+    stack = Stack(
+        data_dir=root / name / "data",
+        broker_url=rd.url,
+        database_url=pg.create(name),
+        extra_env={
+            "REGISTRAR_HEARTBEAT_TIMEOUT_S": str(HEARTBEAT_TIMEOUT_S),
+            "REGISTRAR_CALLBACK_ALLOWED_HOSTS": f"127.0.0.1:{receiver_port}",
+            "REGISTRAR_REQUEUE_AFTER_S": str(REQUEUE_AFTER_S),
+            "NUMBA_NUM_THREADS": "1",
+            "NUMBA_CACHE_DIR": str(NUMBA_CACHE),
+        },
+    )
+    rng = random.Random(args.seed)
+    stack.start_api()
+    try:
+        for _ in range(args.workers):
+            stack.start_worker()
+        _wait_ready(stack, args.workers)
+        client = stack.client()
+        pair = pet_ct_pair(np.random.default_rng(args.seed))
+        ids = {}
+        for role, image in (("fixed", pair.ct), ("moving", pair.pet)):
+            path = write_nifti(image, root / name / f"{role}.nii.gz")
+            ids[role] = client.post("/v1/images", files=[("files", (path.name, path.read_bytes()))]).json()["id"]
+        landmarks = {"fixed_mm": pair.landmarks_fixed.tolist(), "moving_mm": pair.landmarks_moving.tolist()}
+        body = {
+            "pipeline": "pet-ct",
+            "inputs": ids,
+            "params": {"method": "landmarks", "landmarks": landmarks},
+            "callback_url": f"http://127.0.0.1:{receiver_port}/hook",
+        }
+        started = time.time()
+        job_ids = [client.post("/v1/jobs", json=body).json()["id"] for _ in range(args.jobs)]
+        kinds: list[str] = []
+        last_kill = started
+        deadline = time.monotonic() + args.timeout_s
+        jobs: dict[str, dict] = {}
+        while time.monotonic() < deadline:
+            jobs = {job_id: client.get(f"/v1/jobs/{job_id}").json() for job_id in job_ids}
+            if all(job["status"] in FINAL for job in jobs.values()):
+                break
+            if len(kinds) < kills and any(job["status"] == "running" for job in jobs.values()):
+                time.sleep(rng.uniform(1.0, 4.0))
+                kinds.append(_kill_one(stack, rng))
+                last_kill = time.time()
+            else:
+                time.sleep(0.5)
+        succeeded = [job_id for job_id, job in jobs.items() if job["status"] == "succeeded"]
+        wait_callbacks = time.monotonic() + REQUEUE_AFTER_S + 60  # a lost message is relayed, a taken row's lease ends
+        while time.monotonic() < wait_callbacks and not set(succeeded) <= {r[1] for r in Receiver.received}:
+            time.sleep(0.5)
+        finished = [datetime.fromisoformat(j["finished_at"]).timestamp() for j in jobs.values() if j["finished_at"]]
+        delivered: dict[str, set[str]] = {}
+        for delivery_id, job_id, status in Receiver.received:
+            if status == "succeeded":
+                delivered.setdefault(job_id, set()).add(delivery_id)
+        sets = {j: len(list((stack.data_dir / "artifacts" / j).iterdir())) for j in succeeded}
+        duplicated = [j for j in succeeded if sets[j] > 1 or len(delivered.get(j, ())) > 1]
+        return {
+            "fault": f"{len(kinds)} SIGKILLs ({kinds.count('main')} main, {kinds.count('pool')} pool)"
+            if kills
+            else "none",
+            "jobs": args.jobs,
+            "lost": args.jobs - len(succeeded),
+            "duplicated": len(duplicated),
+            "callbacks_lost": sum(1 for j in succeeded if j not in delivered),
+            "max_attempts": max(job["attempts"] for job in jobs.values()),
+            "recovery_s": round(max(finished) - last_kill, 1) if kills and finished else None,
+            "time_s": round(max(finished) - started, 1) if finished else None,
+            "statuses": {s: sum(1 for j in jobs.values() if j["status"] == s) for s in (*FINAL, "queued", "running")},
+        }
+    finally:
+        stack.stop()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--jobs", type=int, default=50)
+    parser.add_argument("--kills", type=int, default=20)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--timeout-s", type=float, default=1800)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    root = Path(tempfile.mkdtemp(prefix="registrar-faults-"))
+    root.chmod(0o755)  # the postgres user reaches its cluster folder inside
+    server = ThreadingHTTPServer(("127.0.0.1", 0), Receiver)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    pg = PrivatePostgres(root / "postgres")
+    rd = PrivateRedis(root)
+    try:
+        load = " ".join(Path("/proc/loadavg").read_text().split()[:3])
+        rows = [
+            campaign(root, pg, rd, args, kills=0, receiver_port=server.server_port),
+            campaign(root, pg, rd, args, kills=args.kills, receiver_port=server.server_port),
+        ]
+    finally:
+        server.shutdown()
+        rd.stop()
+        pg.stop()
+        shutil.rmtree(root, ignore_errors=True)
+    base = rows[0]["time_s"]
+    print(f"fault campaign, {args.jobs} jobs, {args.workers} workers, load {load}")
+    print(
+        "| fault | jobs | lost | duplicated | callbacks lost | max attempts | recovery (s) | time (s) | vs baseline |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for row in rows:
+        ratio = f"{row['time_s'] / base:.2f}x" if base and row["time_s"] else "-"
+        print(
+            f"| {row['fault']} | {row['jobs']} | {row['lost']} | {row['duplicated']} | {row['callbacks_lost']} | "
+            f"{row['max_attempts']} | {row['recovery_s'] if row['recovery_s'] is not None else '-'} | "
+            f"{row['time_s']} | {ratio} |"
+        )
+    if args.json:
+        args.json.write_text(json.dumps({"load": load, "rows": rows}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
