@@ -288,13 +288,19 @@ def _check_signed(ctx: WorkerContext, headers: dict[str, str], body: bytes, deli
     assert headers["X-Registrar-Delivery-Signature"] == f"sha256={mac}"
 
 
-def test_a_job_cancelled_while_queued_gets_its_callback_once(worker, receiver):
-    ctx = worker[0]
+def _cancelled_while_queued(ctx: WorkerContext, receiver) -> tuple[str, CallbackOutbox]:
+    """A job with a callback URL cancelled before any worker took it, and its one outbox row."""
     job_id = _job(ctx, callback_url=_hook(receiver))
     with ctx.sessionmaker() as session:
         job_rows.request_cancel(session, session.get(Job, job_id))
         session.commit()
     (row,) = _outbox(ctx, job_id)
+    return job_id, row
+
+
+def test_a_job_cancelled_while_queued_gets_its_callback_once(worker, receiver):
+    ctx = worker[0]
+    job_id, row = _cancelled_while_queued(ctx, receiver)
     assert row.status == "cancelled" and row.state == "pending"
     tasks.deliver_callback.run(delivery_id=row.id)
     tasks.deliver_callback.run(delivery_id=row.id)  # a duplicate message sends nothing
@@ -331,11 +337,7 @@ def test_a_broker_outage_at_finish_loses_no_callback(worker, receiver, monkeypat
 
 def test_a_failed_delivery_is_retried_with_the_same_delivery_id(worker, receiver):
     ctx = worker[0]
-    job_id = _job(ctx, callback_url=_hook(receiver))
-    with ctx.sessionmaker() as session:
-        job_rows.request_cancel(session, session.get(Job, job_id))
-        session.commit()
-    (row,) = _outbox(ctx, job_id)
+    job_id, row = _cancelled_while_queued(ctx, receiver)
     _Receiver.status = 503
     tasks.deliver_callback.run(delivery_id=row.id)
     assert worker.sent == [row.id]  # the retry, with its countdown
