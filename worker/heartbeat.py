@@ -97,7 +97,10 @@ def serve(fd: int) -> None:
                 if config is None:
                     config = json.loads(line)
                     factory = make_sessionmaker(make_engine(config["database_url"], pool_size=1))
-                    os.write(1, b"ready\n")
+                    try:
+                        os.write(1, b"ready\n")
+                    except BrokenPipeError:
+                        return  # the pool child died while starting it
                 else:
                     parts = line.decode().split()
                     claim = (parts[0], parts[1]) if len(parts) == 2 else None
