@@ -6,7 +6,7 @@ Starts a private PostgreSQL (``initdb`` in a temporary folder; as the ``postgres
 and a private Redis, both on 127.0.0.1 at free ports, then the real API and ``--workers`` worker processes
 as the integration tests do (``tests.integration.stack.Stack``), with a callback receiver. The same
 ``--jobs`` landmark pet-ct jobs run twice in this process: with no fault (the baseline), then with
-``--kills`` SIGKILLs, each 1–4 s after the last, of a random worker's main process (the worker is restarted)
+``--kills`` SIGKILLs, each 0.5–3 s after the last, of a random worker's main process (the worker is restarted)
 or of one of its pool children (Celery starts another). Each row counts:
 
 - **lost**: jobs that did not succeed; **duplicated**: jobs with more than one stored artifact set or more
@@ -16,7 +16,7 @@ or of one of its pool children (Celery starts another). Each row counts:
 
 The heartbeat timeout is 10 s and lost messages are re-sent after 15 s (production: 60 s and 120 s). Jobs
 are submitted once every worker has warmed its kernels (cached in ``~/.cache/registrar/numba-faults``);
-callbacks are awaited up to 75 s after the last job ends.
+callbacks are awaited up to 300 s after the last job ends (``last_callback_after_s`` in the JSON).
 """
 
 from __future__ import annotations
@@ -46,7 +46,9 @@ from tests.integration.data import pet_ct_pair, write_nifti
 from tests.integration.stack import Stack, descendants, free_port
 
 HEARTBEAT_TIMEOUT_S = 10
+CT_SHAPE = (80, 192, 192)  # z, y, x: a job resamples and fuses for a second or more, room to be killed
 REQUEUE_AFTER_S = 15  # lost run and callback messages are sent again after this
+CALLBACK_WAIT_S = 300  # after the last job: restarted workers may still be warming their kernels
 NUMBA_CACHE = Path.home() / ".cache" / "registrar" / "numba-faults"  # compiled kernels, kept between runs
 FINAL = ("succeeded", "failed", "cancelled")
 
@@ -153,6 +155,26 @@ def _kill_one(stack: Stack, rng: random.Random) -> str:
     return "main"
 
 
+def _outbox_rows(pg: PrivatePostgres, database: str, job_ids: list[str]) -> list[dict]:
+    """The outbox rows and delivery attempts of ``job_ids`` (why a callback did not arrive)."""
+    if not job_ids:
+        return []
+    dsn = f"host=127.0.0.1 port={pg.port} user=postgres dbname={database}"
+    with psycopg.connect(dsn) as conn:
+        rows = conn.execute(
+            "SELECT job_id, state, attempts, next_at, sent_at, created_at FROM callback_outbox WHERE job_id = ANY(%s)",
+            (job_ids,),
+        ).fetchall()
+        tries = conn.execute(
+            "SELECT job_id, attempt, response_status, error FROM deliveries WHERE job_id = ANY(%s)", (job_ids,)
+        ).fetchall()
+    names = ("job_id", "state", "attempts", "next_at", "sent_at", "created_at")
+    out = [dict(zip(names, map(str, row), strict=True)) for row in rows]
+    for row in out:
+        row["deliveries"] = [list(map(str, t[1:])) for t in tries if t[0] == row["job_id"]]
+    return out
+
+
 def _wait_ready(stack: Stack, workers: int, timeout_s: float = 900) -> None:
     """Until ``workers`` pool children have warmed their kernels (``workers/*.ready``), so time is job time."""
     deadline = time.monotonic() + timeout_s
@@ -186,7 +208,7 @@ def campaign(root: Path, pg: PrivatePostgres, rd: PrivateRedis, args, *, kills: 
             stack.start_worker()
         _wait_ready(stack, args.workers)
         client = stack.client()
-        pair = pet_ct_pair(np.random.default_rng(args.seed))
+        pair = pet_ct_pair(np.random.default_rng(args.seed), ct_shape=CT_SHAPE)
         ids = {}
         for role, image in (("fixed", pair.ct), ("moving", pair.pet)):
             path = write_nifti(image, root / name / f"{role}.nii.gz")
@@ -208,16 +230,17 @@ def campaign(root: Path, pg: PrivatePostgres, rd: PrivateRedis, args, *, kills: 
             jobs = {job_id: client.get(f"/v1/jobs/{job_id}").json() for job_id in job_ids}
             if all(job["status"] in FINAL for job in jobs.values()):
                 break
-            if len(kinds) < kills and any(job["status"] == "running" for job in jobs.values()):
-                time.sleep(rng.uniform(1.0, 4.0))
+            if len(kinds) < kills:
+                time.sleep(rng.uniform(0.5, 3.0))
                 kinds.append(_kill_one(stack, rng))
                 last_kill = time.time()
             else:
                 time.sleep(0.5)
         succeeded = [job_id for job_id, job in jobs.items() if job["status"] == "succeeded"]
-        wait_callbacks = time.monotonic() + REQUEUE_AFTER_S + 60  # a lost message is relayed, a taken row's lease ends
+        wait_callbacks = time.monotonic() + CALLBACK_WAIT_S
         while time.monotonic() < wait_callbacks and not set(succeeded) <= {r[1] for r in Receiver.received}:
             time.sleep(0.5)
+        callbacks_done = time.time()
         finished = [datetime.fromisoformat(j["finished_at"]).timestamp() for j in jobs.values() if j["finished_at"]]
         delivered: dict[str, set[str]] = {}
         for delivery_id, job_id, status in Receiver.received:
@@ -225,6 +248,7 @@ def campaign(root: Path, pg: PrivatePostgres, rd: PrivateRedis, args, *, kills: 
                 delivered.setdefault(job_id, set()).add(delivery_id)
         sets = {j: len(list((stack.data_dir / "artifacts" / j).iterdir())) for j in succeeded}
         duplicated = [j for j in succeeded if sets[j] > 1 or len(delivered.get(j, ())) > 1]
+        missing = [j for j in succeeded if j not in delivered]
         return {
             "fault": f"{len(kinds)} SIGKILLs ({kinds.count('main')} main, {kinds.count('pool')} pool)"
             if kills
@@ -232,7 +256,9 @@ def campaign(root: Path, pg: PrivatePostgres, rd: PrivateRedis, args, *, kills: 
             "jobs": args.jobs,
             "lost": args.jobs - len(succeeded),
             "duplicated": len(duplicated),
-            "callbacks_lost": sum(1 for j in succeeded if j not in delivered),
+            "callbacks_lost": len(missing),
+            "last_callback_after_s": round(callbacks_done - max(finished), 1) if finished else None,
+            "callbacks_missing": _outbox_rows(pg, name, missing),
             "max_attempts": max(job["attempts"] for job in jobs.values()),
             "recovery_s": round(max(finished) - last_kill, 1) if kills and finished else None,
             "time_s": round(max(finished) - started, 1) if finished else None,
