@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> None:
         out.mkdir(parents=True, exist_ok=True)
         for artifact in result.artifacts:
             shutil.copyfile(artifact.path, out / artifact.name)
-        summary = {**result.summary, "artifacts": [a.name for a in result.artifacts]}
+        summary = spec.result_document({**result.summary, "artifacts": [a.name for a in result.artifacts]})
         (out / "result.json").write_text(json.dumps(summary, indent=2))
     except ValidationError as exc:
         fields = "; ".join(f"params.{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())

@@ -5,10 +5,22 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, field_serializer, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializeAsAny,
+    SkipValidation,
+    TypeAdapter,
+    field_serializer,
+    field_validator,
+    model_validator,
+)
 
 from worker.pipelines.dsa_mra.params import DsaMraParams
+from worker.pipelines.dsa_mra.result import DsaMraResult
 from worker.pipelines.pet_ct.params import PetCtParams
+from worker.pipelines.pet_ct.result import PetCtResult
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
@@ -179,7 +191,9 @@ class DeliveryPublic(BaseModel):
 class JobPublic(BaseModel):
     """The public job record, read straight from the job row (``JobPublic.model_validate(row, from_attributes=True)``).
 
-    ``result`` is shown only once the job succeeded and ``error`` only when it failed.
+    ``result`` is shown only once the job succeeded and ``error`` only when it failed. Its schema is the
+    pipeline's typed result model; a read returns what the worker stored, which that model already accepted
+    when it was stored (``PipelineSpec.result_document``), so a read neither validates it again nor fails on it.
     """
 
     model_config = ConfigDict(from_attributes=True)
@@ -194,7 +208,9 @@ class JobPublic(BaseModel):
     created_at: datetime
     started_at: datetime | None = None
     finished_at: datetime | None = None
-    result: dict[str, Any] | None = None
+    result: SkipValidation[SerializeAsAny[PetCtResult | DsaMraResult]] | None = Field(
+        default=None, description="PetCtResult for pet-ct jobs, DsaMraResult for dsa-mra jobs"
+    )
     error: Problem | None = None
     callback_url: str | None = None
     deliveries: list[DeliveryPublic] = Field(default_factory=list)

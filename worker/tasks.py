@@ -151,11 +151,11 @@ def run_job(**payload: Any) -> None:
         out.mkdir()
         with contextlib.redirect_stdout(console):
             outcome = spec.load_run()(inputs, params, progress, out)
+        result = spec.result_document({**outcome.summary, "artifacts": [a.name for a in outcome.artifacts]})
         progress("storing", 0.99)
         stored = ctx.store.put_job_artifacts(job_id, [(a.name, a.path, a.media_type) for a in outcome.artifacts])
         with session_scope(ctx.sessionmaker) as session:
             job_rows.replace_artifacts(session, job_id, stored)
-        result = {**outcome.summary, "artifacts": [f.name for f in stored]}
         finished = _finish(
             ctx,
             job_id,

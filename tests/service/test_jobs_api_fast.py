@@ -194,3 +194,33 @@ def test_concurrent_posts_with_one_idempotency_key_make_one_job(app_client):
     assert {r.status_code for r in responses} == {202}, [r.text for r in responses if r.status_code != 202]
     assert len({r.json()["id"] for r in responses}) == 1
     assert len(app_client.sent) == 1
+
+
+def test_a_read_returns_a_stored_result_as_stored_even_one_an_older_worker_wrote(app_client):
+    from service.store.models import Job
+
+    stored = {
+        "transform": {
+            "type": "rigid",
+            "matrix": [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+        },
+        "legacy_key": [1, 2],
+    }  # no report: older shape
+    with app_client.app.state.sessionmaker() as session:
+        session.add(
+            Job(
+                id="00000000-0000-4000-8000-000000000001",
+                tenant="alpha",
+                pipeline="pet-ct",
+                status="succeeded",
+                inputs={},
+                params={},
+                request_hash="0" * 64,
+                max_attempts=1,
+                result=stored,
+            )
+        )
+        session.commit()
+    response = app_client.get("/v1/jobs/00000000-0000-4000-8000-000000000001")
+    assert response.status_code == 200, response.text
+    assert response.json()["result"] == stored

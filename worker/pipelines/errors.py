@@ -29,3 +29,7 @@ class PipelineError(Exception):
         self.detail = detail
         self.field = field
         self.errors = errors or []
+
+
+class ResultContractError(RuntimeError):
+    """A pipeline produced a result its typed model refuses: a bug of the pipeline, never of the inputs."""

@@ -13,6 +13,7 @@ from tests.phantoms.vessels import vessel_case
 from worker.imaging.carm import pose_from_positioner, project_points, projection_matrix, rigid_matrix
 from worker.imaging.ingest import ingest
 from worker.imaging.meta import CArmTags, ImageMeta
+from worker.pipelines import PIPELINES
 from worker.pipelines.base import PipelineInput, Progress
 from worker.pipelines.dsa_mra.mip import VoxelGrid
 from worker.pipelines.dsa_mra.params import DsaMraParams
@@ -114,6 +115,8 @@ def test_three_views_recover_a_moderate_perturbation_and_write_every_artifact(th
         else sum(report["registration"]["passes"][0]["energies"])
     )
     assert len(result.summary["views"]) == 3
+    document = {**result.summary, "artifacts": [a.name for a in result.artifacts]}
+    assert PIPELINES["dsa-mra"].result_document(document) == document
     for view, entry in zip(case.views, result.summary["views"], strict=True):
         transform = np.asarray(entry["transform"])
         np.testing.assert_allclose(

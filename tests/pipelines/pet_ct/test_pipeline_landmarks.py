@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from worker.imaging.meta import ImageMeta
 from worker.imaging.transforms import apply_matrix, sitk_to_matrix
+from worker.pipelines import PIPELINES
 from worker.pipelines.base import Artifact, PipelineInput, Progress
 from worker.pipelines.errors import Cancelled, PipelineError
 from worker.pipelines.pet_ct import mutual_information
@@ -188,6 +189,8 @@ def test_report_holds_fre_validation_stages_and_fused_slices(finished):
     for key in ("MD_x", "MD_y", "MD_z", "MDE_xy", "mean_3d_mm", "max_3d_mm"):
         assert validation[key] < 1e-6
     assert set(report["stage_seconds"]) == {"register", "resample", "fuse", "report"}
+    document = {**finished.result.summary, "artifacts": [a.name for a in finished.result.artifacts]}
+    assert PIPELINES["pet-ct"].result_document(document) == document
     assert [stage for stage, _ in finished.calls] == ["register", "resample", "fuse", "report"]
     fractions = [fraction for _, fraction in finished.calls]
     assert fractions == sorted(fractions)
