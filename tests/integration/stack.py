@@ -50,6 +50,9 @@ class Stack:
     broker_url: str
     database_url: str | None = None
     extra_env: dict[str, str] = field(default_factory=dict)
+    #: Compiled numba kernels, shared by every stack of every run (a fresh cache costs minutes of compiling
+    #: per stack); a test of the cold start passes an empty folder of its own.
+    numba_cache_dir: Path = field(default_factory=lambda: Path.home() / ".cache" / "registrar" / "numba-tests")
     port: int = field(default_factory=free_port)
     api: subprocess.Popen | None = None
     workers: list[subprocess.Popen] = field(default_factory=list)
@@ -71,7 +74,7 @@ class Stack:
             REGISTRAR_REQUEUE_AFTER_S="60",
             REGISTRAR_CALLBACK_BACKOFF_S="0.2",
             REGISTRAR_MAX_UPLOAD_BYTES=str(64 * 1024 * 1024),
-            NUMBA_CACHE_DIR=str(self.data_dir.parent / "numba-cache"),
+            NUMBA_CACHE_DIR=str(self.numba_cache_dir),
         )
         if self.database_url:
             env["REGISTRAR_DATABASE_URL"] = self.database_url

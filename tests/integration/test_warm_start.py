@@ -13,7 +13,9 @@ from tests.integration.stack import Stack, free_port, reset_dir
 
 
 def test_readiness_waits_for_the_workers_kernels(tmp_path):
-    stack = Stack(data_dir=reset_dir(tmp_path / "s") / "data", broker_url="embedded")
+    stack = Stack(
+        data_dir=reset_dir(tmp_path / "s") / "data", broker_url="embedded", numba_cache_dir=tmp_path / "numba-cache"
+    )
     port = free_port()
     stack.data_dir.mkdir(parents=True)
     log = open(tmp_path / "serve.log", "wb")
