@@ -148,6 +148,9 @@ class Settings(BaseSettings):
     retention_days: float | None = None  # images and finished jobs older than this are purged, files too
 
     api_threads: int = 32  # threads serving sync routes; the DB pool holds as many connections
+    read_threads: int = 8  # threads of the job reads (GET /v1/jobs[/{id}], event streams); as many more connections
+    sse_max_streams_per_tenant: int = 20  # open event streams per tenant and API process; more is a 429
+    sse_max_duration_s: float = 600.0  # an event stream ends after this long (the client resumes by Last-Event-ID)
     max_upload_bytes: int = 2 * 1024**3
     max_upload_files: int = 4096
     max_zip_ratio: float = 200.0
@@ -230,6 +233,13 @@ class Settings(BaseSettings):
         _ = self.pacs_node_list, self.route_list  # refuse malformed PACS nodes and routes at start
         if self.dicom_port is not None and not self.dicom_peer_tenants:
             msg = "REGISTRAR_DICOM_PORT is set but REGISTRAR_DICOM_PEERS lists no calling AE titles (AE:tenant,…)"
+            raise ValueError(msg)
+        for name in ("api_threads", "read_threads", "sse_max_streams_per_tenant"):
+            if getattr(self, name) < 1:
+                msg = f"REGISTRAR_{name.upper()} must be at least 1, got {getattr(self, name)}"
+                raise ValueError(msg)
+        if self.sse_max_duration_s <= 0:
+            msg = f"REGISTRAR_SSE_MAX_DURATION_S must be positive, got {self.sse_max_duration_s}"
             raise ValueError(msg)
         if self.job_max_attempts < 1:
             msg = f"job_max_attempts must be at least 1, got {self.job_max_attempts}"

@@ -11,8 +11,10 @@ from functools import partial
 import anyio.to_thread
 from fastapi import FastAPI
 
+from service.api.events import JobStreams
 from service.api.job_results import VolumeCache
 from service.api.middleware import BodyLimit, SecurityHeaders
+from service.api.reads import ReadPool
 from service.api.routes import dicomweb, health, images, jobs, navigation, pacs, slices, ui
 from service.auth import KeyRing
 from service.broker import declare_queue, make_celery, send_callback, send_run
@@ -42,9 +44,17 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
         # Sync routes and dependencies run on anyio's thread pool: cap it, and give the engine at
         # least that many connections (see service.store.db.make_engine).
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.api_threads
-        engine = make_engine(settings.resolved_database_url, pool_size=settings.api_threads)
+        engine = make_engine(settings.resolved_database_url, pool_size=settings.api_threads + settings.read_threads)
         upgrade(engine)
         app.state.engine = engine
+        app.state.reads = ReadPool(engine, settings.read_threads)
+        app.state.streams = JobStreams(
+            app.state.reads,
+            interval_s=min(0.25, settings.heartbeat_interval_s),
+            max_per_tenant=settings.sse_max_streams_per_tenant,
+            max_duration_s=settings.sse_max_duration_s,
+        )
+        poller = asyncio.create_task(app.state.streams.run(), name="event-streams")
         app.state.sessionmaker = make_sessionmaker(engine)
         app.state.store = ArtifactStore(settings.data_dir)
         app.state.celery = celery
@@ -73,6 +83,8 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
                 await anyio.to_thread.run_sync(scp.stop)
             if reaper:
                 reaper.stopped.set()
+            poller.cancel()
+            app.state.reads.close()
             engine.dispose()
 
     # Swagger UI and ReDoc load their scripts from a CDN: offered in development mode only.

@@ -34,7 +34,9 @@ async def get_session(request: Request) -> AsyncIterator[Session]:
         yield session
 
 
-def current_tenant(request: Request) -> str:
+async def current_tenant(request: Request) -> str:
+    """The tenant of the request's API key (``401`` without one). Async on purpose: a digest and a dict
+    lookup run on the event loop, where a sync dependency cost every request a thread-pool hop."""
     header = request.headers.get("authorization", "")
     scheme, _, key = header.partition(" ")
     if scheme.lower() != "bearer" or not key.strip():

@@ -15,7 +15,7 @@ from typing import Any
 
 from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy import delete as sa_delete
-from sqlalchemy.orm import Session, selectinload
+from sqlalchemy.orm import Session
 
 from service.store.artifacts import StoredFile
 from service.store.models import ArtifactRow, Delivery, ExportRow, Image, Job, JobInput, StageTiming, utcnow
@@ -130,32 +130,27 @@ def decode_cursor(cursor: str) -> tuple[datetime, str]:
         raise ValueError(msg) from exc
 
 
-def list_page(
-    session: Session, tenant: str, *, status: str | None, pipeline: str | None, cursor: str | None, limit: int
-) -> tuple[list[Job], str | None]:
-    """Newest first; keyset pagination on (created_at, id)."""
-    query = select(Job).where(Job.tenant == tenant)
-    if status:
-        query = query.where(Job.status == status)
-    if pipeline:
-        query = query.where(Job.pipeline == pipeline)
-    query = query.options(selectinload(Job.deliveries))  # one query for every delivery on the page
-    return keyset_page(session, query, Job, cursor=cursor, limit=limit)
+def keyset(query: Any, model: Any, *, cursor: str | None, limit: int) -> Any:
+    """``query`` over ``model`` (a table with ``created_at`` and ``id``) after ``cursor``, newest first, ``limit + 1`` rows.
+
+    The extra row tells whether there is a next page. Raises ``ValueError`` on a cursor this service did not issue.
+    """
+    if cursor:
+        created, row_id = decode_cursor(cursor)
+        query = query.where(or_(model.created_at < created, and_(model.created_at == created, model.id < row_id)))
+    return query.order_by(model.created_at.desc(), model.id.desc()).limit(limit + 1)
 
 
 def keyset_page(
     session: Session, query: Any, model: Any, *, cursor: str | None, limit: int
 ) -> tuple[list[Any], str | None]:
-    """One page of ``query`` over ``model`` (a table with ``created_at`` and ``id``), newest first.
+    """One page of ``query`` over ``model`` (see :func:`keyset`) and the cursor of the next page."""
+    return split_page(list(session.scalars(keyset(query, model, cursor=cursor, limit=limit))), limit)
 
-    Raises ``ValueError`` on a cursor this service did not issue.
-    """
-    if cursor:
-        created, row_id = decode_cursor(cursor)
-        query = query.where(or_(model.created_at < created, and_(model.created_at == created, model.id < row_id)))
-    rows = list(session.scalars(query.order_by(model.created_at.desc(), model.id.desc()).limit(limit + 1)))
-    next_cursor = encode_cursor(rows[limit - 1]) if len(rows) > limit else None
-    return rows[:limit], next_cursor
+
+def split_page(rows: list[Any], limit: int) -> tuple[list[Any], str | None]:
+    """The ``limit + 1`` rows of :func:`keyset` -> the page's ``limit`` rows and the next page's cursor (or ``None``)."""
+    return rows[:limit], encode_cursor(rows[limit - 1]) if len(rows) > limit else None
 
 
 def request_cancel(session: Session, job: Job) -> Job:

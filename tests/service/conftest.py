@@ -4,17 +4,20 @@ from __future__ import annotations
 
 import uuid
 from collections.abc import Iterator
+from datetime import timedelta
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy import event
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.config import Settings
 from service.main import create_app
 from service.store.db import make_engine, make_sessionmaker, upgrade
-from service.store.models import Image
+from service.store.models import Image, Job, utcnow
 
+RESULT = {"transform": {"type": "rigid", "matrix": [[1.0, 0, 0, 2.5], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}}
 KEYS = {"alpha": "key-alpha-0123456789abcdefghijklmnop", "beta": "key-beta-9876543210abcdefghijklmnop"}
 
 
@@ -66,3 +69,40 @@ def add_image(
         )
         session.commit()
     return image_id
+
+
+def add_job(session, *, tenant: str = "alpha", status: str = "succeeded", age_s: float = 0.0, **values) -> str:
+    """A job row of ``tenant`` as a worker would leave it at ``status`` (``age_s`` seconds old); returns its id."""
+    job_id = str(uuid.uuid4())
+    now = utcnow() - timedelta(seconds=age_s)
+    session.add(
+        Job(
+            id=job_id,
+            tenant=tenant,
+            pipeline="pet-ct",
+            status=status,
+            inputs={"fixed": "f", "moving": "m"},
+            params={"method": "landmarks"},
+            request_hash="0" * 64,
+            max_attempts=3,
+            attempts=1,
+            result=RESULT,
+            error={"type": "urn:registrar:problem:x", "title": "x", "status": 422, "detail": "d"},
+            created_at=now,
+            started_at=now,
+            finished_at=now if status in ("succeeded", "failed") else None,
+            updated_at=now,
+            progress_stage=status,
+            progress_fraction=0.5,
+            **values,
+        )
+    )
+    session.flush()
+    return job_id
+
+
+def statements(engine) -> list[str]:
+    """The SQL of every statement ``engine`` executes from now on (appended as they run)."""
+    seen: list[str] = []
+    event.listen(engine, "before_cursor_execute", lambda *args: seen.append(args[2]))
+    return seen

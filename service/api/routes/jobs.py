@@ -2,20 +2,21 @@
 
 from __future__ import annotations
 
-import asyncio
 import hashlib
 import json
 import logging
 import uuid
+from functools import partial
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
 from sqlalchemy.exc import IntegrityError
-from starlette.concurrency import run_in_threadpool
 
 from service import callback_urls
 from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
+from service.api.events import JobStreams
+from service.api.reads import json_answer
 from service.broker import send_export
 from service.config import Settings
 from service.problems import ProblemError
@@ -34,6 +35,7 @@ from service.schemas import (
 )
 from service.store import exports as export_rows
 from service.store import images as image_rows
+from service.store import job_reads
 from service.store import jobs as job_rows
 from service.store.models import Job
 from worker.pipelines import PIPELINES
@@ -242,22 +244,22 @@ def export_job(
 
 
 @router.get("/jobs", response_model=JobsPublic, responses=PROBLEMS, operation_id="list_jobs")
-def list_jobs(
+async def list_jobs(
+    request: Request,
     tenant: TenantDep,
-    session: SessionDep,
     status: JobStatus | None = None,
     pipeline: str | None = None,
     cursor: str | None = None,
     limit: Annotated[int, Query(ge=1, le=100)] = 20,
-) -> JobsPublic:
+) -> Response:
     """The caller's jobs, newest first; pass ``next_cursor`` back as ``cursor`` for the next page."""
     try:
-        rows, next_cursor = job_rows.list_page(
-            session, tenant, status=status, pipeline=pipeline, cursor=cursor, limit=limit
+        records, next_cursor = await request.app.state.reads.run(
+            partial(job_reads.page, tenant=tenant, status=status, pipeline=pipeline, cursor=cursor, limit=limit)
         )
     except ValueError as exc:
         raise _invalid("cursor", str(exc)) from exc
-    return JobsPublic(data=[JobPublic.model_validate(job) for job in rows], next_cursor=next_cursor)
+    return json_answer(JobsPublic(data=[JobPublic.model_validate(r) for r in records], next_cursor=next_cursor))
 
 
 def _owned(session, tenant: str, job_id: str) -> Job:
@@ -267,10 +269,17 @@ def _owned(session, tenant: str, job_id: str) -> Job:
     return job
 
 
+async def _read_owned(request: Request, tenant: str, job_id: str) -> dict[str, Any]:
+    """The caller's job as a public-record dict, read on the read pool; ``404`` when it is not theirs."""
+    record = await request.app.state.reads.run(job_reads.one, tenant, job_id)
+    if record is None:
+        raise ProblemError(404, "not-found", f"no job {job_id}")
+    return record
+
+
 @router.get("/jobs/{job_id}", response_model=JobPublic, responses=PROBLEMS, operation_id="get_job")
-def get_job(job_id: str, tenant: TenantDep, session: SessionDep) -> JobPublic:
-    job = _owned(session, tenant, job_id)
-    return JobPublic.model_validate(job)
+async def get_job(job_id: str, request: Request, tenant: TenantDep) -> Response:
+    return json_answer(JobPublic.model_validate(await _read_owned(request, tenant, job_id)))
 
 
 @router.delete(
@@ -295,45 +304,43 @@ def cancel_job(job_id: str, tenant: TenantDep, session: SessionDep, store: Store
 
 @router.get(
     "/jobs/{job_id}/events",
-    responses={**PROBLEMS, 200: {"content": {"text/event-stream": {}}, "description": "status/progress events"}},
+    responses={
+        **PROBLEMS,
+        200: {"content": {"text/event-stream": {}}, "description": "status/progress events"},
+        204: {"description": "Last-Event-ID names the final event of this job: nothing more will come"},
+    },
     operation_id="job_events",
     response_class=StreamingResponse,
 )
-async def job_events(job_id: str, request: Request, tenant: TenantDep, session: SessionDep) -> StreamingResponse:
-    """Server-Sent Events: an ``update`` event per status/progress change, ending after a final status."""
-    _owned(session, tenant, job_id)
-    session.close()  # the stream polls with its own short sessions: hold no connection while it lasts
-    factory = request.app.state.sessionmaker
-    poll = request.app.state.settings.heartbeat_interval_s
+async def job_events(
+    job_id: str,
+    request: Request,
+    tenant: TenantDep,
+    last_event_id: Annotated[str | None, Header(max_length=255)] = None,
+) -> Response:
+    """Server-Sent Events: an ``update`` event per status/progress change, ending after a final status.
 
-    def snapshot() -> JobPublic | None:
-        with factory() as s:
-            job = job_rows.get(s, tenant, job_id)
-            return None if job is None else JobPublic.model_validate(job)
-
-    async def stream():
-        last = None
-        idle = 0.0
-        while True:
-            job = await run_in_threadpool(snapshot)
-            if job is None:
-                return
-            key = (job.status, job.progress.stage, round(job.progress.fraction, 4))
-            if key != last:
-                last = key
-                idle = 0.0
-                yield f"id: {job.status}-{job.progress.fraction:.4f}\nevent: update\ndata: {job.model_dump_json()}\n\n"
-                if job.status in job_rows.FINAL:
-                    return
-            elif idle >= 15.0:
-                idle = 0.0
-                yield ": keep-alive\n\n"
-            if await request.is_disconnected():
-                return
-            await asyncio.sleep(min(0.25, poll))
-            idle += min(0.25, poll)
-
-    return StreamingResponse(stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})
+    A stream lasts at most ``REGISTRAR_SSE_MAX_DURATION_S``; reconnect with ``Last-Event-ID`` to go on
+    from the last event seen. More than ``REGISTRAR_SSE_MAX_STREAMS_PER_TENANT`` open streams: ``429``.
+    """
+    await _read_owned(request, tenant, job_id)
+    streams: JobStreams = request.app.state.streams
+    streams.admit(tenant)
+    try:
+        watched = await streams.watch(job_id)
+    except BaseException:
+        streams.release(tenant, job_id)
+        raise
+    if watched.gone or (watched.final and watched.event_id == last_event_id):
+        streams.release(tenant, job_id)
+        if watched.gone:
+            raise ProblemError(404, "not-found", f"no job {job_id}")
+        return Response(status_code=204)
+    return StreamingResponse(
+        streams.stream(tenant, watched, job_id, last_event_id),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache"},
+    )
 
 
 @router.get(
