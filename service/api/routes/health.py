@@ -17,8 +17,8 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/healthz", operation_id="healthz")
-async def healthz() -> dict[str, str]:
-    """The process is up (async: answered on the event loop, without a thread-pool hop)."""
+async def healthz() -> dict[str, str]:  # async: answered on the event loop, no thread-pool hop
+    """The process is up."""
     return {"status": "ok"}
 
 
