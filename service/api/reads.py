@@ -9,6 +9,7 @@ reads of ``GET /v1/jobs``, ``GET /v1/jobs/{id}`` and the event streams' poller r
 from __future__ import annotations
 
 import asyncio
+import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from functools import partial
@@ -16,27 +17,43 @@ from typing import Any, TypeVar
 
 from fastapi import Response
 from pydantic import BaseModel
-from sqlalchemy import Engine
+from sqlalchemy import Connection, Engine
 
 T = TypeVar("T")
 
 
 class ReadPool:
-    """Runs ``read(connection, *args)`` on one of ``threads`` threads with a pooled connection of ``engine``."""
+    """Runs ``read(connection, *args)`` on one of ``threads`` threads, each keeping one connection of ``engine``.
+
+    A kept connection spares every read the pool's checkout, reset and (PostgreSQL) pre-ping; each
+    read ends its transaction, so no snapshot is held between reads. A connection that failed (say,
+    the database restarted) is dropped and the next read on that thread opens a new one.
+    """
 
     def __init__(self, engine: Engine, threads: int) -> None:
         self.engine = engine
+        self._local = threading.local()
         self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="registrar-read")
 
     def _connected(self, read: Callable[..., T], *args: Any) -> T:
-        with self.engine.connect() as conn:
-            return read(conn, *args)
+        conn: Connection | None = getattr(self._local, "conn", None)
+        if conn is None or conn.closed or conn.invalidated:
+            conn = self._local.conn = self.engine.connect()
+        try:
+            result = read(conn, *args)
+            conn.rollback()
+            return result
+        except BaseException:
+            self._local.conn = None
+            conn.close()
+            raise
 
     async def run(self, read: Callable[..., T], *args: Any) -> T:
         """``read(connection, *args)`` on the pool; its exceptions are raised here."""
         return await asyncio.get_running_loop().run_in_executor(self._pool, partial(self._connected, read, *args))
 
     def close(self) -> None:
+        """Stop the threads (their kept connections go with ``engine.dispose()``)."""
         self._pool.shutdown(wait=False, cancel_futures=True)
 
 
