@@ -31,7 +31,20 @@ def serve(args: argparse.Namespace) -> None:
         settings.ready_needs_worker = True  # /readyz waits for the worker's kernels (a cold first job otherwise)
         worker = subprocess.Popen([sys.executable, "-m", "worker"], env=os.environ.copy())
     try:
-        uvicorn.run(create_app(settings), host=host, port=port, log_level="info", access_log=False)
+        if settings.api_workers > 1:
+            # Each process builds its app from the environment (service.main.app_from_environment).
+            os.environ["REGISTRAR_READY_NEEDS_WORKER"] = str(settings.ready_needs_worker)
+            uvicorn.run(
+                "service.main:app_from_environment",
+                factory=True,
+                workers=settings.api_workers,
+                host=host,
+                port=port,
+                log_level="info",
+                access_log=False,
+            )
+        else:
+            uvicorn.run(create_app(settings), host=host, port=port, log_level="info", access_log=False)
     finally:
         if worker is not None:
             worker.send_signal(signal.SIGTERM)

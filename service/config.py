@@ -147,6 +147,7 @@ class Settings(BaseSettings):
     max_active_jobs_per_tenant: int = 100  # queued + running; more is a 429 with Retry-After
     retention_days: float | None = None  # images and finished jobs older than this are purged, files too
 
+    api_workers: int = 1  # API processes of `registrar serve` (one socket; the reaper and SCP run in one of them)
     api_threads: int = 32  # threads serving sync routes; the DB pool holds as many connections
     read_threads: int = 8  # threads of the job reads (GET /v1/jobs[/{id}], event streams); as many more connections
     sse_max_streams_per_tenant: int = 20  # open event streams per tenant and API process; more is a 429
@@ -234,7 +235,7 @@ class Settings(BaseSettings):
         if self.dicom_port is not None and not self.dicom_peer_tenants:
             msg = "REGISTRAR_DICOM_PORT is set but REGISTRAR_DICOM_PEERS lists no calling AE titles (AE:tenant,…)"
             raise ValueError(msg)
-        for name in ("api_threads", "read_threads", "sse_max_streams_per_tenant"):
+        for name in ("api_workers", "api_threads", "read_threads", "sse_max_streams_per_tenant"):
             if getattr(self, name) < 1:
                 msg = f"REGISTRAR_{name.upper()} must be at least 1, got {getattr(self, name)}"
                 raise ValueError(msg)

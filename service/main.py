@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import fcntl
 import logging
+import os
 import time
 from contextlib import asynccontextmanager
 from functools import partial
@@ -18,9 +20,10 @@ from service.api.reads import ReadPool
 from service.api.routes import dicomweb, health, images, jobs, navigation, pacs, slices, ui
 from service.auth import KeyRing
 from service.broker import declare_queue, make_celery, send_callback, send_run
-from service.config import Settings
+from service.config import Settings, load_settings
 from service.dicom.routing import route_received
 from service.dicom.scp import StorageSCP
+from service.logs import configure_logging
 from service.problems import install_handlers
 from service.reaper import Reaper
 from service.store.artifacts import ArtifactStore
@@ -112,3 +115,41 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
     app.include_router(navigation.router)
     app.include_router(ui.router)
     return app
+
+
+#: The lock file (in ``REGISTRAR_DATA_DIR``) that picks the one of several API processes of
+#: ``registrar serve`` that runs the reaper and the storage SCP.
+SINGLETON_LOCK = "api-singleton.lock"
+_held: list[int] = []  # the lock's descriptor, held for the life of the process that won it
+
+
+def take_singleton(settings: Settings) -> bool:
+    """Whether this process now holds the data folder's API lock (an exclusive ``flock``, never waited for).
+
+    The kernel releases it when the holder exits; uvicorn's supervisor starts a replacement process,
+    which takes it.
+    """
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(settings.data_dir / SINGLETON_LOCK, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return False
+    _held.append(fd)
+    return True
+
+
+def app_from_environment() -> FastAPI:
+    """One of ``REGISTRAR_API_WORKERS`` API processes (uvicorn's factory): settings from the environment.
+
+    Only the process holding :data:`SINGLETON_LOCK` runs the reaper and the storage SCP (one port, one
+    listener); the others serve HTTP only.
+    """
+    configure_logging()  # uvicorn starts these processes itself, not through service.cli.main
+    settings = load_settings()
+    singleton = take_singleton(settings)
+    if not singleton:
+        settings.dicom_port = None
+    log.info("API process %d: %s", os.getpid(), "reaper and SCP here" if singleton else "HTTP only")
+    return create_app(settings, run_reaper=singleton)
