@@ -1,40 +1,38 @@
-"""Service-level benchmark: a streamed 1 GiB NIfTI upload (throughput, API memory) and GET /v1/jobs/{id} under load.
+"""Service-level benchmark: GET /v1/jobs/{id} under external load (hey) beside /healthz, and a streamed 1 GiB upload.
 
-Usage (from the repo root): ``.venv/bin/python benchmarks/uploads.py [--size-mb 1024] [--clients 100]
-[--requests 5000] [--warmup 200]``
-(About 540 lines: the upload measurement and the read-load measurement share one service stack and
-its RSS sampling.)
+Usage (from the repo root): ``.venv/bin/python benchmarks/uploads.py [--size-mb 1024] [--connections 100]
+[--requests 5000] [--rounds 3] [--rate 200] [--paced-s 10] [--api-workers 1] [--json out.json]``
+(About 860 lines: the upload measurement and the read measurements share one service stack, its
+RSS and CPU sampling and the report.)
 
-It starts the real service as the integration tests do (``tests.integration.stack.Stack``: one API
-process ``registrar serve --no-worker`` plus one Celery worker, embedded broker, SQLite, a temporary
-data folder), all on 127.0.0.1, and measures:
+It starts the real service as the integration tests do (``tests.integration.stack.Stack``: the API
+``registrar serve --no-worker`` plus one Celery worker, embedded broker, SQLite, a temporary data
+folder), all on 127.0.0.1, runs a landmark pet-ct job on a small phantom to its end, and measures
+with Debian's ``hey`` (a Go load generator: the load does not come from a Python process competing
+for the API's GIL):
 
-1. Upload. A float32 NIfTI-1 volume of 512×512×``size-mb`` voxels (one slice = 1 MiB, 1 mm spacing,
-   uniform noise in [0, 1) from a fixed seed, so zlib cannot squeeze it) is written to disk in 16 MiB
-   slabs behind a hand-written 352-byte header, then sent as ``POST /v1/images`` with a generator body
-   that builds the multipart envelope around the file read in 1 MiB chunks, with an explicit
-   Content-Length. Neither the benchmark nor its HTTP client ever holds the file in memory.
-   "Last byte sent" is the moment httpx asks the generator for the chunk after the last one, i.e.
-   when ``sendall`` of the last chunk returned: up to a socket buffer (a few MiB on loopback) may
-   still be in flight to the server then. Throughputs are body bytes / seconds from the start of the
-   request, in MB/s (10^6 bytes per second). The API's VmRSS (/proc/<pid>/status) is sampled every
-   20 ms in a thread; the peak over the streaming phase (request start → last byte sent) and over the
-   whole request (→ 201 received: validation reads the volume into memory and writes the
-   zlib-compressed canonical .mha) are reported in MiB, absolute and above the RSS just before the
-   request, plus the RSS 5 s after the 201 (is the memory given back?). Page cache is not part of
-   RSS. VmHWM (the kernel's exact high-water mark since the API started) is printed beside them,
-   since 20 ms sampling can miss a short spike. The small job of step 2 runs first, so the API has
-   imported SimpleITK and numpy (about 150 MiB of RSS) before the big upload's base is taken.
-2. GET load. A landmark pet-ct job on the small ``tests.integration.data.pet_ct_pair`` phantom is run
-   to completion, then ``GET /v1/jobs/{id}`` is requested ``--requests`` times by ``--clients``
-   asyncio tasks sharing one ``httpx.AsyncClient`` limited to ``--clients`` connections, after
-   ``--warmup`` requests that are not counted. Latency is per request (send → response body read),
-   percentiles by linear interpolation (numpy's default); throughput is answers / wall time.
-   Any non-200 answer or transport error is counted and printed.
+1. Closed loop. ``--rounds`` alternating runs of ``--requests`` GETs of ``/healthz`` (the baseline:
+   the HTTP stack and middleware, no database) and of the job over ``--connections`` keep-alive
+   connections, after one warm-up run of each. Requests/s = answers / (first request start → last
+   answer); the median round is compared with the median ``/healthz`` round as a ratio.
+2. Paced, idle. ``--rate`` requests/s in total (hey's per-connection ``-q`` = rate / connections) for
+   ``--paced-s`` seconds, ``/healthz`` then the job: latency p50/p99 per request (hey's response
+   time: connect, write, wait and read), percentiles by linear interpolation (numpy's default).
+3. Upload, with the paced job reads beside it. A float32 NIfTI-1 volume of 512×512×``size-mb`` voxels
+   (one slice = 1 MiB, uniform noise from a fixed seed, so zlib cannot squeeze it) is written in
+   16 MiB slabs into the temporary folder, then sent as ``POST /v1/images`` with a generator body that
+   builds the multipart envelope around the file read in 1 MiB chunks (neither side holds the file in
+   memory). While that request runs, paced job reads go on in 2 s hey runs; the last may end up to 2 s
+   after the 201. Throughput = body bytes / seconds from the request start (MB/s = 10^6 bytes/s),
+   for the streaming phase (→ last byte sent) and the whole request (→ 201). The API's VmRSS is
+   sampled every 20 ms; growth = peak over the whole request − RSS just before it.
 
-The client runs on the same machine and competes for the same cores, so each phase prints the API's
-and the benchmark's CPU time beside how busy the whole machine was (/proc/stat, all processes), and
-the load average at start and end: on a shared machine the figures are only as good as these.
+Errors are requests hey sent without a 200 answer (transport errors and other statuses). Every figure
+is printed with the load average before and after it and the API's CPU per answer: on a shared
+machine the figures are only as good as those. ``--api-workers N`` runs N API processes
+(``REGISTRAR_API_WORKERS``); CPU is then summed over them and, since RSS would be the supervisor's,
+the upload is left out (give ``--size-mb 0``). Issue 13's targets are printed as met or MISSED;
+``--json`` writes every figure.
 
 Everything started is stopped and the temporary folder (the big file with it) deleted at the end,
 also on an error or Ctrl-C.
@@ -43,20 +41,22 @@ also on an error or Ctrl-C.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import collections
 import hashlib
+import json
 import os
 import platform
 import shutil
 import struct
+import subprocess
 import sys
 import tempfile
 import threading
 import time
 import uuid
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import httpx
@@ -67,7 +67,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tests.integration.data import pet_ct_pair, write_nifti
-from tests.integration.stack import KEYS, Stack, wait_final
+from tests.integration.stack import KEYS, Stack, descendants, wait_final
 
 SLICE_XY = 512  # a float32 slice of 512×512 voxels is exactly 1 MiB
 SLAB_SLICES = 16  # slices generated and written at a time (16 MiB)
@@ -76,6 +76,7 @@ NIFTI_VOX_OFFSET = 352  # 348-byte NIfTI-1 header + 4-byte (empty) extension fla
 SAMPLE_INTERVAL_S = 0.02
 RSS_SETTLE_S = 5.0
 MIB = 1 << 20
+NUMBA_CACHE = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "registrar" / "numba-bench"
 SEED = 20261213
 
 
@@ -95,6 +96,17 @@ def cpu_seconds(pid: int) -> float:
     """User + system CPU time of ``pid`` (all its threads) in seconds, from /proc/<pid>/stat."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def tree_cpu_seconds(pid: int) -> float:
+    """:func:`cpu_seconds` of ``pid`` and every live descendant (the API processes of ``--api-workers``)."""
+    total = 0.0
+    for each in (pid, *descendants(pid)):
+        try:
+            total += cpu_seconds(each)
+        except (FileNotFoundError, ProcessLookupError):
+            pass  # exited between the listing and the read
+    return total
 
 
 @dataclass(frozen=True)
@@ -361,67 +373,172 @@ def finished_landmark_job(*, stack: Stack, workdir: Path) -> dict:
             raise RuntimeError(msg) from exc
 
 
+# ---------------------------------------------------------------------------------------- hey load
+
+#: Debian's ``hey`` (HTTP load generator, Go): the load comes from outside the Python process measured.
+HEY = "hey"
+
+
 @dataclass
-class LoadPhase:
-    """One batch of GETs: per-request latencies (s), answers by status, transport errors by type."""
+class HeyRun:
+    """One ``hey`` run against one path: per-request latencies (ms), answers by status, lost requests.
 
-    latencies_s: list[float] = field(default_factory=list)
-    statuses: collections.Counter = field(default_factory=collections.Counter)
-    errors: collections.Counter = field(default_factory=collections.Counter)
-    wall_s: float = 0.0
+    ``hey -o csv`` writes one row per answered request (transport errors are left out, so ``sent -
+    answered`` are errors); latency is hey's ``response-time`` (connect + write + wait + read).
+    """
+
+    path: str
+    connections: int
+    rate_per_s: float | None  # None: closed loop (each connection sends its next request at once)
+    sent: int
+    latencies_ms: np.ndarray
+    offsets_s: np.ndarray  # request start, seconds after hey started
+    statuses: collections.Counter
+    wall_s: float
+    api_cpu_s: float
+    load_before: str
+    load_after: str
+
+    @property
+    def answered(self) -> int:
+        return len(self.latencies_ms)
+
+    @property
+    def errors(self) -> int:
+        """Transport errors and answers other than 200."""
+        return self.sent - self.statuses.get(200, 0)
+
+    @property
+    def requests_per_s(self) -> float:
+        return self.answered / self.wall_s if self.wall_s > 0 else 0.0
+
+    def percentile_ms(self, q: float) -> float:
+        return float(np.percentile(self.latencies_ms, q)) if self.answered else float("nan")
+
+    def summary(self) -> dict:
+        return {
+            "path": self.path,
+            "connections": self.connections,
+            "rate_per_s": self.rate_per_s,
+            "sent": self.sent,
+            "answered": self.answered,
+            "errors": self.errors,
+            "statuses": {str(code): n for code, n in sorted(self.statuses.items())},
+            "wall_s": round(self.wall_s, 3),
+            "requests_per_s": round(self.requests_per_s, 1),
+            "p50_ms": round(self.percentile_ms(50), 2),
+            "p99_ms": round(self.percentile_ms(99), 2),
+            "max_ms": round(self.percentile_ms(100), 2),
+            "api_cpu_ms_per_answer": round(1000 * self.api_cpu_s / self.answered, 3) if self.answered else None,
+            "load_average_before": self.load_before,
+            "load_average_after": self.load_after,
+        }
 
 
-async def _phase(client: httpx.AsyncClient, *, url: str, clients: int, total: int) -> LoadPhase:
-    """``total`` GETs of ``url`` spread over ``clients`` concurrent tasks."""
-    phase = LoadPhase()
-    remaining = total
+def hey(
+    *, base_url: str, path: str, api_pid: int, requests: int, connections: int, rate_per_s: float | None = None
+) -> HeyRun:
+    """Run ``hey`` for ``requests`` GETs of ``path`` over ``connections`` keep-alive connections.
 
-    async def one_client() -> None:
-        nonlocal remaining
-        while remaining > 0:
-            remaining -= 1  # no await between the test and the decrement: tasks never overdraw
-            start = time.perf_counter()
-            try:
-                response = await client.get(url)
-            except httpx.HTTPError as exc:
-                phase.errors[type(exc).__name__] += 1
-                continue
-            phase.latencies_s.append(time.perf_counter() - start)
-            phase.statuses[response.status_code] += 1
-
+    ``rate_per_s`` paces the whole run (hey's ``-q`` is per connection: rate / connections each);
+    without it the run is closed-loop. hey sends ``requests // connections`` per connection.
+    """
+    command = [HEY, "-n", str(requests), "-c", str(connections), "-t", "30", "-o", "csv"]
+    command += ["-H", f"Authorization: Bearer {KEYS['alpha']}"]
+    if rate_per_s is not None:
+        command += ["-q", f"{rate_per_s / connections:g}"]
+    load_before, cpu_before = loadavg(), tree_cpu_seconds(api_pid)
     start = time.perf_counter()
-    await asyncio.gather(*(one_client() for _ in range(clients)))
-    phase.wall_s = time.perf_counter() - start
-    return phase
-
-
-async def _load(
-    *, base_url: str, job_id: str, clients: int, requests: int, warmup: int, api_pid: int
-) -> tuple[LoadPhase, Interval]:
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    headers = {"Authorization": f"Bearer {KEYS['alpha']}"}
-    async with httpx.AsyncClient(base_url=base_url, headers=headers, limits=limits, timeout=60) as client:
-        url = f"/v1/jobs/{job_id}"
-        await _phase(client, url=url, clients=clients, total=warmup)
-        first = snapshot(api_pid)
-        measured = await _phase(client, url=url, clients=clients, total=requests)
-        return measured, Interval.between(first, snapshot(api_pid))
-
-
-def get_under_load(
-    *, stack: Stack, job_id: str, clients: int, requests: int, warmup: int
-) -> tuple[LoadPhase, Interval]:
-    """The measured phase of GET /v1/jobs/{id} under ``clients`` concurrent clients, and its CPU figures."""
-    return asyncio.run(
-        _load(
-            base_url=stack.base_url,
-            job_id=job_id,
-            clients=clients,
-            requests=requests,
-            warmup=warmup,
-            api_pid=stack.api.pid,
-        )
+    done = subprocess.run([*command, base_url + path], capture_output=True, text=True, check=True)
+    wall = time.perf_counter() - start
+    rows = [line.split(",") for line in done.stdout.splitlines()[1:] if line.strip()]
+    latencies = np.array([float(row[0]) * 1000 for row in rows])
+    offsets = np.array([float(row[7]) for row in rows])
+    if rows:  # hey's own span: first request start to last answer (its start-up is not load)
+        wall = float(np.max(offsets + latencies / 1000) - np.min(offsets))
+    return HeyRun(
+        path=path,
+        connections=connections,
+        rate_per_s=rate_per_s,
+        sent=(requests // connections) * connections,
+        latencies_ms=latencies,
+        offsets_s=offsets,
+        statuses=collections.Counter(int(row[6]) for row in rows),
+        wall_s=wall,
+        api_cpu_s=tree_cpu_seconds(api_pid) - cpu_before,
+        load_before=load_before,
+        load_after=loadavg(),
     )
+
+
+def merged(runs: list[HeyRun]) -> HeyRun:
+    """Several paced runs of one path as one (the chunks of the during-upload measurement)."""
+    first = runs[0]
+    return HeyRun(
+        path=first.path,
+        connections=first.connections,
+        rate_per_s=first.rate_per_s,
+        sent=sum(r.sent for r in runs),
+        latencies_ms=np.concatenate([r.latencies_ms for r in runs]),
+        offsets_s=np.concatenate([r.offsets_s for r in runs]),
+        statuses=sum((r.statuses for r in runs), collections.Counter()),
+        wall_s=sum(r.wall_s for r in runs),
+        api_cpu_s=sum(r.api_cpu_s for r in runs),
+        load_before=first.load_before,
+        load_after=runs[-1].load_after,
+    )
+
+
+@dataclass
+class ReadFigures:
+    """The read measurements: closed loop and paced, each beside ``/healthz`` measured the same way."""
+
+    closed_job: list[HeyRun]
+    closed_healthz: list[HeyRun]
+    paced_job: HeyRun
+    paced_healthz: HeyRun
+    paced_during_upload: HeyRun | None = None
+
+
+def measure_reads(
+    *, stack: Stack, job_id: str, connections: int, requests: int, rounds: int, rate: float, paced_s: float
+) -> ReadFigures:
+    """Closed-loop rounds (``/healthz`` then the job, alternating, after one warm-up each) and paced runs."""
+    pid = stack.api.pid
+    job_path = f"/v1/jobs/{job_id}"
+    run = partial(hey, base_url=stack.base_url, api_pid=pid, connections=connections)
+    for path in ("/healthz", job_path):
+        run(path=path, requests=max(connections, requests // 5))  # warm-up, not counted
+    closed_job, closed_healthz = [], []
+    for _ in range(rounds):
+        closed_healthz.append(run(path="/healthz", requests=requests))
+        closed_job.append(run(path=job_path, requests=requests))
+    paced_n = int(rate * paced_s)
+    paced_healthz = run(path="/healthz", requests=paced_n, rate_per_s=rate)
+    paced_job = run(path=job_path, requests=paced_n, rate_per_s=rate)
+    return ReadFigures(closed_job, closed_healthz, paced_job, paced_healthz)
+
+
+def paced_while(
+    *, stack: Stack, job_id: str, connections: int, rate: float, busy: threading.Thread, chunk_s: float
+) -> HeyRun:
+    """Paced GETs of the job in ``chunk_s`` runs for as long as ``busy`` (the upload) is alive."""
+    runs = []
+    while busy.is_alive():
+        runs.append(
+            hey(
+                base_url=stack.base_url,
+                path=f"/v1/jobs/{job_id}",
+                api_pid=stack.api.pid,
+                requests=int(rate * chunk_s),
+                connections=connections,
+                rate_per_s=rate,
+            )
+        )
+    if not runs:
+        msg = "the upload ended before the paced reads began; use a larger --size-mb"
+        raise RuntimeError(msg)
+    return merged(runs)
 
 
 # ------------------------------------------------------------------------------------------ report
@@ -489,28 +606,82 @@ def upload_rows(up: UploadFigures, *, file_bytes: int, write_s: float) -> list[t
     ]
 
 
-def load_rows(phase: LoadPhase, interval: Interval, *, clients: int, warmup: int) -> list[tuple[str, str, str]]:
-    answered = sum(phase.statuses.values())
-    bad = {code: n for code, n in phase.statuses.items() if code != 200}
+def median_run(runs: list[HeyRun]) -> HeyRun:
+    """The round with the median closed-loop rate (the rounds' spread is printed beside it)."""
+    return sorted(runs, key=lambda r: r.requests_per_s)[len(runs) // 2]
+
+
+def ratio(value: float, baseline: float) -> str:
+    return f"{value / baseline:.2f}x" if baseline else "n/a"
+
+
+def hey_row(label: str, run: HeyRun, baseline: HeyRun | None, *, closed: bool) -> tuple[str, str, str]:
+    """One table row: rate (closed loop) or p50/p99 (paced), errors, ratio to the baseline, load average."""
+    if closed:
+        value, unit = f"{run.requests_per_s:.0f}", "requests/s"
+        if baseline is not None:
+            unit += f" ({ratio(run.requests_per_s, baseline.requests_per_s)} of /healthz)"
+    else:
+        value, unit = f"{run.percentile_ms(50):.1f} / {run.percentile_ms(99):.1f}", "ms p50 / p99"
+        if baseline is not None:
+            unit += f" (p99 {ratio(run.percentile_ms(99), baseline.percentile_ms(99))} of the baseline's)"
+    cpu = f"{1000 * run.api_cpu_s / run.answered:.2f}" if run.answered else "n/a"
+    return (
+        label,
+        value,
+        f"{unit}; {run.errors} errors of {run.sent}; API CPU {cpu} ms/answer; load {run.load_before} -> {run.load_after}",
+    )
+
+
+def read_rows(reads: ReadFigures) -> list[tuple[str, str, str]]:
+    job, health = median_run(reads.closed_job), median_run(reads.closed_healthz)
+    spread = lambda runs: "/".join(f"{r.requests_per_s:.0f}" for r in runs)  # noqa: E731
     rows = [
-        ("concurrent clients / connection limit", f"{clients}", ""),
-        ("warm-up requests (not counted)", f"{warmup}", ""),
-        ("requests counted", f"{answered + sum(phase.errors.values())}", ""),
-        ("200 answers", f"{phase.statuses.get(200, 0)}", ""),
-        ("other answers", f"{dict(sorted(bad.items())) or 0}", "status: count"),
-        ("transport errors", f"{dict(phase.errors) or 0}", "type: count"),
-        ("wall time", f"{phase.wall_s:.2f}", "s"),
-        ("throughput (answers / wall time)", f"{answered / phase.wall_s:.0f}", "requests/s"),
+        hey_row("closed loop, GET /v1/jobs/{id}", job, health, closed=True),
+        hey_row("closed loop, GET /healthz (baseline)", health, None, closed=True),
+        (
+            "closed loop, every round (job / healthz)",
+            f"{spread(reads.closed_job)} / {spread(reads.closed_healthz)}",
+            "requests/s",
+        ),
+        hey_row("paced, idle, GET /v1/jobs/{id}", reads.paced_job, reads.paced_healthz, closed=False),
+        hey_row("paced, idle, GET /healthz (baseline)", reads.paced_healthz, None, closed=False),
     ]
-    if phase.latencies_s:
-        lat = np.asarray(phase.latencies_s) * 1000
-        rows += [
-            (f"latency {name}", f"{np.percentile(lat, q):.1f}", "ms")
-            for name, q in (("p50", 50), ("p90", 90), ("p99", 99), ("max", 100))
-        ]
-    if answered:
-        rows.append(("API CPU per answer", f"{1000 * interval.api_cpu_s / answered:.2f}", "ms"))
-    return rows + interval.cpu_rows("GET load") + [("API RSS at the end", f"{interval.end_rss_kib / 1024:.1f}", "MiB")]
+    if reads.paced_during_upload is not None:
+        rows.append(
+            hey_row(
+                "paced, during the upload, GET /v1/jobs/{id}", reads.paced_during_upload, reads.paced_job, closed=False
+            )
+        )
+    return rows
+
+
+#: Issue 13's targets: (name, measured value getter, comparison, target).
+def targets(reads: ReadFigures, up: UploadFigures | None) -> list[dict]:
+    job = median_run(reads.closed_job)
+    checks = [
+        ("closed loop, 100 connections (requests/s)", job.requests_per_s, ">=", 1000.0),
+        ("paced 200/s p99, idle (ms)", reads.paced_job.percentile_ms(99), "<=", 20.0),
+    ]
+    if reads.paced_during_upload is not None:
+        checks.append(
+            ("paced 200/s p99, during the upload (ms)", reads.paced_during_upload.percentile_ms(99), "<=", 80.0)
+        )
+    runs = [*reads.closed_job, reads.paced_job] + ([reads.paced_during_upload] if reads.paced_during_upload else [])
+    checks.append(("errors (all job reads)", float(sum(r.errors for r in runs)), "<=", 0.0))
+    if up is not None:
+        total_s = up.stream.seconds + up.after.seconds
+        checks.append(("upload, whole request (MB/s)", up.body_bytes / 1e6 / total_s, ">=", 200.0))
+        checks.append(("API RSS growth during the upload (MiB)", up.rss_peak_total_mib - up.rss_base_mib, "<=", 256.0))
+    return [
+        {
+            "target": name,
+            "measured": round(value, 2),
+            "goal": f"{op} {goal:g}",
+            "met": value >= goal if op == ">=" else value <= goal,
+        }
+        for name, value, op, goal in checks
+    ]
 
 
 def loadavg() -> str:
@@ -520,24 +691,52 @@ def loadavg() -> str:
 # -------------------------------------------------------------------------------------------- main
 
 
-def run_benchmark(*, size_mb: int, clients: int, requests: int, warmup: int) -> None:
-    """Start the stack in a temporary folder, run both measurements, print the tables, clean everything up."""
+def upload_summary(up: UploadFigures) -> dict:
+    total_s = up.stream.seconds + up.after.seconds
+    return {
+        "status": up.status,
+        "detail": up.detail,
+        "body_bytes": up.body_bytes,
+        "streaming_s": round(up.stream.seconds, 2),
+        "after_last_byte_s": round(up.after.seconds, 2),
+        "whole_request_s": round(total_s, 2),
+        "whole_request_mb_per_s": round(up.body_bytes / 1e6 / total_s, 1),
+        "streaming_mb_per_s": round(up.body_bytes / 1e6 / up.stream.seconds, 1),
+        "rss_base_mib": round(up.rss_base_mib, 1),
+        "rss_growth_mib": round(up.rss_peak_total_mib - up.rss_base_mib, 1),
+        "rss_5s_after_mib": round(up.rss_later_mib, 1),
+        "api_vmhwm_mib": round(up.api_hwm_mib, 1),
+    }
+
+
+def run_benchmark(args: argparse.Namespace) -> dict:
+    """Start the stack in a temporary folder, run every measurement, print the tables; returns the JSON summary.
+
+    Everything is stopped and the temporary folder (the big file with it) deleted at the end.
+    """
     load_at_start = loadavg()
     root = Path(tempfile.mkdtemp(prefix="registrar-bench-uploads-"))
     stack = None
+    up = None
     try:
         big = root / "noise.nii"
-        print(f"writing {size_mb} MiB of float32 noise to {big} ...", flush=True)
-        start = time.perf_counter()
-        sha = write_noise_nifti(path=big, slices=size_mb, seed=SEED)
-        write_s = time.perf_counter() - start
-        file_bytes = big.stat().st_size
+        file_bytes = 0
+        if args.size_mb:
+            print(f"writing {args.size_mb} MiB of float32 noise to {big} ...", flush=True)
+            start = time.perf_counter()
+            sha = write_noise_nifti(path=big, slices=args.size_mb, seed=SEED)
+            write_s = time.perf_counter() - start
+            file_bytes = big.stat().st_size
         stack = Stack(
             data_dir=root / "data",
             broker_url="embedded",
             extra_env={
                 "REGISTRAR_MAX_UPLOAD_BYTES": str(file_bytes + 16 * MIB),
-                "REGISTRAR_MAX_VOXELS": str(max(SLICE_XY * SLICE_XY * size_mb, 1024**3)),
+                "REGISTRAR_MAX_VOXELS": str(max(SLICE_XY * SLICE_XY * args.size_mb, 1024**3)),
+                "REGISTRAR_REAPER_INTERVAL_S": "10",  # the default (the test stack's reaper runs every second)
+                "REGISTRAR_API_WORKERS": str(args.api_workers),
+                # compiled kernels kept across runs (a cold cache costs the worker minutes of compiling)
+                "NUMBA_CACHE_DIR": str(NUMBA_CACHE),
             },
         )
         print("starting the API and one worker ...", flush=True)
@@ -546,31 +745,89 @@ def run_benchmark(*, size_mb: int, clients: int, requests: int, warmup: int) -> 
         # First, so the big upload meets a warm API (the first upload imports SimpleITK and numpy).
         print("running a landmark pet-ct job on a small phantom ...", flush=True)
         job = finished_landmark_job(stack=stack, workdir=root)
-        print(f"uploading {file_bytes} bytes to {stack.base_url}/v1/images ...", flush=True)
-        up = upload_streamed(stack=stack, path=big, expected_sha256=sha, expected_size=[SLICE_XY, SLICE_XY, size_mb])
-        big.unlink()
-        print(
-            f"GET /v1/jobs/{job['id']} ({job['status']}): {warmup} + {requests} requests, {clients} clients ...",
-            flush=True,
+        print(f"hey: GET /v1/jobs/{job['id']} ({job['status']}) and /healthz ...", flush=True)
+        reads = measure_reads(
+            stack=stack,
+            job_id=job["id"],
+            connections=args.connections,
+            requests=args.requests,
+            rounds=args.rounds,
+            rate=args.rate,
+            paced_s=args.paced_s,
         )
-        phase, interval = get_under_load(
-            stack=stack, job_id=job["id"], clients=clients, requests=requests, warmup=warmup
-        )
-        own_hwm = rss_kib(os.getpid(), field_name="VmHWM") / 1024
+        if args.size_mb:
+            print(f"uploading {file_bytes} bytes with paced reads beside it ...", flush=True)
+            box: list[UploadFigures] = []
+            uploader = threading.Thread(
+                target=lambda: box.append(
+                    upload_streamed(
+                        stack=stack, path=big, expected_sha256=sha, expected_size=[SLICE_XY, SLICE_XY, args.size_mb]
+                    )
+                ),
+                name="upload",
+            )
+            uploader.start()
+            reads.paced_during_upload = paced_while(
+                stack=stack, job_id=job["id"], connections=args.connections, rate=args.rate, busy=uploader, chunk_s=2.0
+            )
+            uploader.join()
+            big.unlink()
+            if not box:
+                msg = "the upload failed (see the traceback above)"
+                raise RuntimeError(msg)
+            up = box[0]
         print_table(
             "machine",
             [(name, value, "") for name, value in machine_facts()]
             + [("load average at start / end (1, 5, 15 min)", f"{load_at_start} / {loadavg()}", "")],
         )
         print_table(
-            f"upload of a {size_mb} MiB NIfTI (POST /v1/images, streamed multipart, one client)",
-            upload_rows(up, file_bytes=file_bytes, write_s=write_s)
-            + [("benchmark process VmHWM (whole run)", f"{own_hwm:.1f}", "MiB")],
+            f"reads with hey ({args.connections} connections; paced at {args.rate:g}/s in total)",
+            read_rows(reads),
         )
+        if up is not None:
+            print_table(
+                f"upload of a {args.size_mb} MiB NIfTI (POST /v1/images, streamed multipart, one client)",
+                upload_rows(up, file_bytes=file_bytes, write_s=write_s),
+            )
+        checks = targets(reads, up)
         print_table(
-            f"GET /v1/jobs/{{id}} under load (job {job['status']}, SQLite, embedded broker)",
-            load_rows(phase, interval, clients=clients, warmup=warmup),
+            "targets (issue 13)",
+            [(c["target"], f"{c['measured']:g}", f"{c['goal']}: {'met' if c['met'] else 'MISSED'}") for c in checks],
         )
+        runs = {
+            "closed_loop_job": [r.summary() for r in reads.closed_job],
+            "closed_loop_healthz": [r.summary() for r in reads.closed_healthz],
+            "paced_idle_job": reads.paced_job.summary(),
+            "paced_idle_healthz": reads.paced_healthz.summary(),
+        }
+        if reads.paced_during_upload is not None:
+            runs["paced_during_upload_job"] = reads.paced_during_upload.summary()
+        return {
+            "machine": dict(machine_facts()),
+            "load_average_start_end": [load_at_start, loadavg()],
+            "settings": {k: v for k, v in vars(args).items() if k != "json"},
+            "reads": runs,
+            "ratios": {
+                "closed_loop_job_over_healthz": round(
+                    median_run(reads.closed_job).requests_per_s / median_run(reads.closed_healthz).requests_per_s, 3
+                ),
+                "paced_idle_p99_job_over_healthz": round(
+                    reads.paced_job.percentile_ms(99) / reads.paced_healthz.percentile_ms(99), 3
+                ),
+                **(
+                    {
+                        "paced_p99_during_upload_over_idle": round(
+                            reads.paced_during_upload.percentile_ms(99) / reads.paced_job.percentile_ms(99), 3
+                        )
+                    }
+                    if reads.paced_during_upload is not None
+                    else {}
+                ),
+            },
+            "upload": upload_summary(up) if up is not None else None,
+            "targets": checks,
+        }
     finally:
         if stack is not None:
             stack.stop()
@@ -579,17 +836,30 @@ def run_benchmark(*, size_mb: int, clients: int, requests: int, warmup: int) -> 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--size-mb", type=int, default=1024, help="voxel data in MiB (512x512 float32 slices of 1 MiB)")
-    ap.add_argument("--clients", type=int, default=100, help="concurrent GET clients and connection limit")
-    ap.add_argument("--requests", type=int, default=5000, help="GET requests counted")
-    ap.add_argument("--warmup", type=int, default=200, help="GET requests sent first and not counted")
+    ap.add_argument(
+        "--size-mb", type=int, default=1024, help="upload size in MiB (512x512 float32 slices); 0: no upload"
+    )
+    ap.add_argument("--connections", type=int, default=100, help="hey connections (-c)")
+    ap.add_argument("--requests", type=int, default=5000, help="requests per closed-loop run (-n)")
+    ap.add_argument("--rounds", type=int, default=3, help="closed-loop rounds (job and /healthz alternating)")
+    ap.add_argument("--rate", type=float, default=200.0, help="paced runs: requests/s over all connections")
+    ap.add_argument("--paced-s", type=float, default=10.0, help="seconds of each idle paced run")
+    ap.add_argument("--api-workers", type=int, default=1, help="API processes (REGISTRAR_API_WORKERS)")
+    ap.add_argument("--json", type=Path, help="also write the figures as JSON to this file")
     args = ap.parse_args()
-    for name in ("size_mb", "clients", "requests"):
+    for name in ("connections", "requests", "rounds", "api_workers"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    if args.warmup < 0:
-        ap.error(f"--warmup must be at least 0, got {args.warmup}")
-    run_benchmark(size_mb=args.size_mb, clients=args.clients, requests=args.requests, warmup=args.warmup)
+    if args.size_mb < 0 or args.rate <= 0 or args.paced_s <= 0:
+        ap.error("--size-mb must be >= 0, --rate and --paced-s positive")
+    if args.api_workers > 1 and args.size_mb:
+        ap.error("--api-workers > 1 measures reads only: give --size-mb 0 (RSS would be the supervisor's)")
+    if shutil.which(HEY) is None:
+        ap.error("needs Debian's hey on PATH (apt-get install hey)")
+    figures = run_benchmark(args)
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=1) + "\n")
+        print(f"\nwrote {args.json}")
 
 
 if __name__ == "__main__":
