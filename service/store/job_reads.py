@@ -50,30 +50,21 @@ _RECORD = select(
 #: One job of one tenant (binds ``job_id``, ``tenant``).
 ONE_JOB = _RECORD.where(_jobs.c.id == bindparam("job_id"), _jobs.c.tenant == bindparam("tenant"))
 _MANY = _RECORD.where(_jobs.c.id.in_(bindparam("job_ids", expanding=True)))
-_EXPORTS = (
-    select(
-        _exports.c.job_id,
-        _exports.c.node,
-        _exports.c.status,
-        _exports.c.attempts,
-        _exports.c.sop_instance_uids,
-        _exports.c.error,
+
+
+def _children(table: Any, *columns: str, order_by: str) -> Any:
+    """The rows of a child table for the jobs bound as ``job_ids`` (expanding): ``job_id`` then ``columns``."""
+    return (
+        select(table.c.job_id, *(table.c[name] for name in columns))
+        .where(table.c.job_id.in_(bindparam("job_ids", expanding=True)))
+        .order_by(table.c.job_id, table.c[order_by])
     )
-    .where(_exports.c.job_id.in_(bindparam("job_ids", expanding=True)))
-    .order_by(_exports.c.job_id, _exports.c.node)
-)
-_DELIVERIES = (
-    select(
-        _deliveries.c.job_id,
-        _deliveries.c.status,
-        _deliveries.c.attempt,
-        _deliveries.c.response_status,
-        _deliveries.c.error,
-        _deliveries.c.delivered,
-        _deliveries.c.sent_at,
-    )
-    .where(_deliveries.c.job_id.in_(bindparam("job_ids", expanding=True)))
-    .order_by(_deliveries.c.job_id, _deliveries.c.id)
+
+
+#: Exports by node and deliveries by id: the order of the ORM relationships.
+_EXPORTS = _children(_exports, "node", "status", "attempts", "sop_instance_uids", "error", order_by="node")
+_DELIVERIES = _children(
+    _deliveries, "status", "attempt", "response_status", "error", "delivered", "sent_at", order_by="id"
 )
 
 
