@@ -61,23 +61,31 @@ export async function download(path, name) {
   setTimeout(() => URL.revokeObjectURL(url), 10_000);
 }
 
-/** Call `onEvent(data)` for every `update` event of a job's SSE stream until it ends or `signal` aborts. */
+/** Call `onEvent(data)` for every `update` event of a job's SSE stream until the job is final or `signal` aborts.
+ *
+ * A stream the server ends before that (it lasts at most REGISTRAR_SSE_MAX_DURATION_S) is resumed with
+ * `Last-Event-ID`; after the final event the server answers that with 204, which ends the loop. */
 export async function followJob(jobId, onEvent, signal) {
-  const response = await request(`/v1/jobs/${encodeURIComponent(jobId)}/events`, {
-    signal, headers: { Accept: "text/event-stream" },
-  });
-  const reader = response.body.pipeThrough(new TextDecoderStream()).getReader();
-  let buffer = "";
+  let lastId = null;
   for (;;) {
-    const { value, done } = await reader.read();
-    if (done) return;
-    buffer += value;
-    let end;
-    while ((end = buffer.indexOf("\n\n")) >= 0) {
-      const block = buffer.slice(0, end);
-      buffer = buffer.slice(end + 2);
-      const data = block.split("\n").filter((l) => l.startsWith("data:")).map((l) => l.slice(5).trim()).join("\n");
-      if (data) onEvent(JSON.parse(data));
+    const extra = lastId ? { Accept: "text/event-stream", "Last-Event-ID": lastId } : { Accept: "text/event-stream" };
+    const response = await request(`/v1/jobs/${encodeURIComponent(jobId)}/events`, { signal, headers: extra });
+    if (response.status === 204) return;
+    const reader = response.body.pipeThrough(new TextDecoderStream()).getReader();
+    let buffer = "";
+    for (;;) {
+      const { value, done } = await reader.read();
+      if (done) break;
+      buffer += value;
+      let end;
+      while ((end = buffer.indexOf("\n\n")) >= 0) {
+        const lines = buffer.slice(0, end).split("\n");
+        buffer = buffer.slice(end + 2);
+        const id = lines.find((l) => l.startsWith("id:"));
+        if (id) lastId = id.slice(3).trim();
+        const data = lines.filter((l) => l.startsWith("data:")).map((l) => l.slice(5).trim()).join("\n");
+        if (data) onEvent(JSON.parse(data));
+      }
     }
   }
 }
