@@ -17,7 +17,7 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/healthz", operation_id="healthz")
-def healthz() -> dict[str, str]:
+async def healthz() -> dict[str, str]:  # async: answered on the event loop, no thread-pool hop
     """The process is up."""
     return {"status": "ok"}
 
