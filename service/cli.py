@@ -164,7 +164,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("pipeline", choices=["pet-ct", "dsa-mra"])
     p.add_argument("--fixed", help="pet-ct: the CT (NIfTI, DICOM file, series folder or zip)")
     p.add_argument("--moving", help="pet-ct: the PET")
-    p.add_argument("--landmarks", help="pet-ct: JSON {fixed_mm: [[x,y,z],…], moving_mm: […]}")
+    p.add_argument(
+        "--landmarks", help="pet-ct: JSON {fixed_mm: [[x,y,z],…] or [[x,y],…] on the central slices, moving_mm: […]}"
+    )
     p.add_argument("--mra", help="dsa-mra: the MRA volume")
     p.add_argument("--dsa", action="append", help="dsa-mra: a DSA view (repeat for several)")
     p.add_argument("--params", help="JSON file of pipeline params")

@@ -48,6 +48,18 @@ def test_unknown_pipeline_names_the_pipeline_field(app_client):
         ({"scale": [1, 1]}, "params.scale"),
         ({"fusion": {"alpha_ct": 3}}, "params.fusion.alpha_ct"),
         ({"no_such": 1}, "params.no_such"),
+        (
+            {"method": "landmarks", "landmarks": {"fixed_mm": [[0, 0], [9, 1]], "moving_mm": [[0, 0], [9, 1]]}},
+            "params.landmarks",
+        ),
+        (
+            {"landmarks": {"fixed_mm": [[0, 0], [1, 1], [2, 2]], "moving_mm": [[0, 0], [9, 1], [3, 7]]}},
+            "params.landmarks",
+        ),
+        (
+            {"landmarks": {"fixed_mm": [[0, 0], [9, 1], [3, 7]], "moving_mm": [[0, 0, 0], [9, 1, 0], [3, 7, 0]]}},
+            "params.landmarks",
+        ),
     ],
 )
 def test_bad_params_name_the_field_as_written(app_client, params, field):

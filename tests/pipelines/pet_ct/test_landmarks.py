@@ -6,7 +6,7 @@ from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
 from worker.pipelines.errors import PipelineError
-from worker.pipelines.pet_ct.landmarks import fit_affine, fit_rigid, registration_errors
+from worker.pipelines.pet_ct.landmarks import fit_affine, fit_rigid, registration_errors, slice_affine
 from worker.pipelines.pet_ct.params import PetCtParams, degeneracy
 
 
@@ -184,7 +184,8 @@ def test_params_refuse_collinear_landmarks_for_rigid():
     ("landmarks", "loc"),
     [
         ({"fixed_mm": [[0, 0, 0]] * 4, "moving_mm": [[0, 0, 0]] * 5}, ("landmarks",)),
-        ({"fixed_mm": [[0, 0]] * 4, "moving_mm": [[0, 0, 0]] * 4}, ("landmarks", "fixed_mm", 0, 2)),
+        ({"fixed_mm": [[0, 0]] * 4, "moving_mm": [[0, 0, 0]] * 4}, ("landmarks",)),
+        ({"fixed_mm": [[0]] * 4, "moving_mm": [[0, 0, 0]] * 4}, ("landmarks", "fixed_mm", 0)),
         ({"fixed_mm": [[0, 0, 0, 0]] * 4, "moving_mm": [[0, 0, 0]] * 4}, ("landmarks", "fixed_mm", 0)),
         ({"fixed_mm": [[0, 0, float("nan")]] * 4, "moving_mm": [[0, 0, 0]] * 4}, ("landmarks", "fixed_mm", 0, 2)),
         ({"fixed_mm": [[0, 0, 0]] * 4}, ("landmarks", "moving_mm")),
@@ -201,3 +202,105 @@ def test_params_keep_valid_landmarks_as_arrays():
     fixed, moving = params.landmarks.arrays()
     assert fixed.shape == (5, 3)
     assert np.allclose(moving - fixed, 1.0)
+
+
+def _random_affine_2d(rng: np.random.Generator) -> np.ndarray:
+    """A 6-parameter in-plane affine (eq. 2.1) as a 3×3 homogeneous matrix of (x, y), mm."""
+    matrix = np.eye(3)
+    matrix[:2, :2] = np.eye(2) + rng.uniform(-0.3, 0.3, size=(2, 2))
+    matrix[:2, 2] = rng.uniform(-20.0, 20.0, size=2)
+    return matrix
+
+
+def _map_2d(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ matrix[:2, :2].T + matrix[:2, 2]
+
+
+@pytest.mark.parametrize(("seed", "n"), [(0, 3), (1, 5), (2, 8)])
+def test_fit_affine_recovers_a_known_slice_affine_exactly(seed, n):
+    rng = np.random.default_rng(seed)
+    truth = _random_affine_2d(rng)
+    fixed = _random_points(rng, n)[:, :2]
+    matrix = fit_affine(fixed_mm=fixed, moving_mm=_map_2d(truth, fixed))
+    assert matrix.shape == (3, 3)
+    assert np.max(np.abs(matrix - truth)) < 1e-9
+    assert np.max(registration_errors(matrix, fixed, _map_2d(truth, fixed))) < 1e-9
+
+
+def test_noisy_slice_landmarks_fit_within_the_picking_noise():
+    """0.2 mm of picking noise per coordinate on 8 pairs (the thesis' error set size): residuals and
+    the fitted transform's error at 200 unseen points both stay below 0.4 mm on average."""
+    rng = np.random.default_rng(12)
+    truth = _random_affine_2d(rng)
+    fixed = _random_points(rng, 8)[:, :2]
+    noisy_fixed = fixed + rng.normal(0.0, 0.2, size=fixed.shape)
+    noisy_moving = _map_2d(truth, fixed) + rng.normal(0.0, 0.2, size=fixed.shape)
+    matrix = fit_affine(fixed_mm=noisy_fixed, moving_mm=noisy_moving)
+    residuals = registration_errors(matrix, noisy_fixed, noisy_moving)
+    assert 0.0 < residuals.mean() < 0.4
+    unseen = _random_points(rng, 200)[:, :2]
+    assert np.mean(np.linalg.norm(_map_2d(matrix, unseen) - _map_2d(truth, unseen), axis=1)) < 0.4
+
+
+def test_slice_affine_maps_the_central_slices_onto_each_other():
+    matrix_2d = _random_affine_2d(np.random.default_rng(13))
+    matrix = slice_affine(matrix_2d, fixed_z_mm=0.25, moving_z_mm=1.0)
+    point = np.array([[3.0, -4.0, 0.25], [3.0, -4.0, 10.25]])
+    mapped = _map(matrix, point)
+    assert mapped[:, :2] == pytest.approx(_map_2d(matrix_2d, point[:, :2]))
+    assert mapped[:, 2] == pytest.approx([1.0, 11.0])
+
+
+def test_fit_affine_refuses_collinear_slice_points():
+    line = np.array([[0.0, 0.0], [10.0, 5.0], [20.0, 10.0], [30.0, 15.0]])
+    with pytest.raises(PipelineError, match="collinear") as caught:
+        fit_affine(fixed_mm=line, moving_mm=line + [[0.0, 0.0], [0.0, 1.0], [1.0, 0.0], [2.0, 2.0]])
+    assert caught.value.code == "degenerate-landmarks"
+    with pytest.raises(PipelineError, match="one dimension"):
+        fit_affine(fixed_mm=line, moving_mm=np.c_[line, np.zeros(4)])
+
+
+def _slice_points(n: int, seed: int = 14) -> list[list[float]]:
+    return _random_points(np.random.default_rng(seed), n)[:, :2].tolist()
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        ({"landmarks": {"fixed_mm": _slice_points(2), "moving_mm": _slice_points(2)}}, "at least 3 [x, y]"),
+        (
+            {"landmarks": {"fixed_mm": [[0, 0], [1, 1], [2, 2]], "moving_mm": _slice_points(3)}},
+            "fixed_mm: the points are collinear",
+        ),
+        (
+            {"landmarks": {"fixed_mm": _slice_points(3), "moving_mm": [[0, 1], [0, 2], [0, 3]]}},
+            "moving_mm: the points are collinear",
+        ),
+        (
+            {"landmarks": {"fixed_mm": [*_slice_points(3), [1.0, 2.0, 3.0]], "moving_mm": _slice_points(4)}},
+            "a mix of [2, 3]",
+        ),
+        (
+            {"landmarks": {"fixed_mm": _slice_points(4), "moving_mm": _random_points(np.random.default_rng(1), 4)}},
+            "a mix of [2, 3]",
+        ),
+        (
+            {"landmark_transform": "rigid", "landmarks": {"fixed_mm": _slice_points(4), "moving_mm": _slice_points(4)}},
+            "must be 'affine'",
+        ),
+    ],
+)
+@pytest.mark.parametrize("method", ["landmarks", "mi-3d"])
+def test_params_refuse_bad_slice_landmarks_whatever_the_method(extra, message, method):
+    (error,) = _error_of({"method": method, **extra})
+    assert error["loc"] == ("landmarks",)
+    assert message in error["msg"]
+
+
+def test_params_accept_three_slice_pairs_beside_any_method():
+    for method in ("landmarks", "mi-3d", "mi-slice"):
+        params = PetCtParams.model_validate(
+            {"method": method, "landmarks": {"fixed_mm": _slice_points(3), "moving_mm": _slice_points(3, seed=15)}}
+        )
+        assert params.landmarks.dimension == 2
+        assert params.landmarks.arrays()[0].shape == (3, 2)

@@ -328,3 +328,85 @@ def test_params_load_without_simpleitk_or_numba():
     code = "import sys, worker.pipelines.pet_ct.params; print(sorted({'SimpleITK', 'numba'} & set(sys.modules)))"
     loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert loaded.strip() == "[]"
+
+
+def _in_plane_truth() -> np.ndarray:
+    """A misalignment the thesis' slice affine can express: in-plane rotation and shift, and the z
+    offset between the phantom's central slices (PET 1.0 mm − CT 0.25 mm)."""
+    matrix = np.eye(4)
+    matrix[:3, :3] = Rotation.from_euler("z", 5.0, degrees=True).as_matrix()
+    matrix[:3, 3] = [1.5, -1.0, 0.75]
+    return matrix
+
+
+def _slice_params(truth: np.ndarray, method: str = "landmarks") -> PetCtParams:
+    """[x, y] landmarks on the central slices (CT z 0.25 mm), and validation points off that slice."""
+    on_ct_slice = np.c_[SPHERES_MM[:, :2], np.full(len(SPHERES_MM), 0.25)]
+    validation_ct = np.array([[0.0, 0.0, -8.0], [5.0, 5.0, 5.0], [-4.0, 3.0, 1.0]])
+    return PetCtParams.model_validate(
+        {
+            "method": method,
+            "landmarks": {
+                "fixed_mm": on_ct_slice[:, :2].tolist(),
+                "moving_mm": apply_matrix(truth, on_ct_slice)[:, :2].tolist(),
+            },
+            "validation_points": {
+                "fixed_mm": validation_ct.tolist(),
+                "moving_mm": apply_matrix(truth, validation_ct).tolist(),
+            },
+        }
+    )
+
+
+def test_slice_landmarks_give_the_thesis_affine_as_the_job_transform(tmp_path):
+    truth = _in_plane_truth()
+    result = run(_phantom(truth), _slice_params(truth), Progress(), tmp_path)
+    transform, report = result.summary["transform"], result.summary["report"]
+    assert transform["type"] == "affine"
+    assert np.max(np.abs(np.array(transform["matrix"]) - truth)) < 1e-9
+    assert report["registration"]["landmark_transform"] == "affine-2d"
+    assert report["registration"]["fre_mm"]["max"] < 1e-9
+    slice_fit = report["slice_landmarks"]
+    assert slice_fit["matrix"] == transform["matrix"]
+    assert slice_fit["central_slice_z_mm"] == pytest.approx({"fixed": 0.25, "moving": 1.0})
+    assert np.array(slice_fit["matrix_2d"]).shape == (3, 3)
+    for metrics in (report["validation"], slice_fit["validation"]):
+        assert max(metrics["MD_x"], metrics["MD_y"], metrics["MD_z"], metrics["MDE_xy"]) < 1e-9
+
+
+def test_slice_landmarks_are_reported_beside_another_methods_fit(tmp_path, monkeypatch):
+    """mi-3d (stubbed to a fit 1 mm off in x) is the job's transform; the slice affine and the error
+    metrics of both sit side by side in the report."""
+    truth = _in_plane_truth()
+    off = truth.copy()
+    off[0, 3] += 1.0
+
+    def register(*, fixed, moving, params, progress, workdir):
+        return Registration(matrix=off, transform_type="rigid", report={"metric": {"name": "mi", "value": -0.5}})
+
+    monkeypatch.setattr(mutual_information, "register", register)
+    result = run(_phantom(truth), _slice_params(truth, method="mi-3d"), Progress(), tmp_path)
+    report = result.summary["report"]
+    assert result.summary["transform"]["matrix"] == off.tolist()
+    assert report["validation"]["MDE_xy"] == pytest.approx(1.0)  # 1 mm in PET x, turned 5° back into the CT frame
+    assert report["validation"]["MD_z"] == pytest.approx(0.0, abs=1e-9)
+    assert np.max(np.abs(np.array(report["slice_landmarks"]["matrix"]) - truth)) < 1e-9
+    assert report["slice_landmarks"]["validation"]["MDE_xy"] < 1e-9
+
+
+def test_slice_landmarks_on_an_oblique_image_are_refused_as_not_axial(tmp_path):
+    truth = _in_plane_truth()
+    inputs = _phantom(truth)
+    ct = inputs["fixed"].image
+    ct.SetDirection(Rotation.from_euler("x", 10.0, degrees=True).as_matrix().ravel().tolist())
+    with pytest.raises(PipelineError) as caught:
+        run({"fixed": _input(ct, "CT"), "moving": inputs["moving"]}, _slice_params(truth), Progress(), tmp_path)
+    assert (caught.value.code, caught.value.field) == ("not-axial", "inputs.fixed")
+    assert "10.00°" in caught.value.detail
+
+
+def test_a_hand_built_landmark_params_without_landmarks_is_a_parameter_error(tmp_path):
+    params = PetCtParams.model_construct(method="landmarks", landmarks=None)  # skips the validator
+    with pytest.raises(PipelineError) as caught:
+        run(_phantom(_truth()), params, Progress(), tmp_path)
+    assert (caught.value.code, caught.value.field) == ("invalid-parameter", "params.landmarks")

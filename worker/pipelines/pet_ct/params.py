@@ -22,11 +22,15 @@ MIN_SCALE, MAX_SCALE = 0.05, 20.0
 
 Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE_MM, le=MAX_COORDINATE_MM, allow_inf_nan=False)]
 Point = tuple[Coordinate, Coordinate, Coordinate]
+#: A landmark: ``[x, y, z]`` LPS mm, or ``[x, y]`` LPS mm on the image's central axial slice.
+LandmarkPoint = Annotated[tuple[Coordinate, ...], Field(min_length=2, max_length=3)]
 Intensity = float | Literal["auto"]
 Factor = Annotated[float, Field(ge=MIN_SCALE, le=MAX_SCALE, allow_inf_nan=False)]
 
 #: Point pairs a landmark registration needs at least (the contract asks for 4 whatever the model).
 MIN_LANDMARKS = 4
+#: Point pairs the thesis' 2D slice affine needs at least (eq. 2.2 with its 6 parameters: 3 pairs).
+MIN_SLICE_LANDMARKS = 3
 #: Relative singular-value floor below which a centred point cloud counts as lying in a lower
 #: dimension: with points spread over 50 mm, less than 0.05 mm out of a plane (or a line) is
 #: inside picking error, and an affine fitted to it would amplify that error without bound.
@@ -34,19 +38,22 @@ DEGENERACY_TOLERANCE = 1e-3
 
 
 def degeneracy(points_mm: np.ndarray, *, transform: str) -> str | None:
-    """Why ``points_mm`` (n, 3) cannot determine a ``transform`` ("affine" or "rigid"), or None if it can.
+    """Why ``points_mm`` (n, 3) or (n, 2) cannot determine a ``transform`` ("affine" or "rigid"), or None if it can.
 
-    An affine fit needs points spanning 3D (not coplanar, at least 4); a rigid fit needs points
+    An affine fit needs points spanning their whole space: not coplanar and at least 4 in 3D, not
+    collinear and at least 3 in 2D (the thesis' slice affine). A rigid fit (3D only) needs points
     spanning at least a plane (not collinear, at least 3). Spread is measured by the singular
     values of the centred points relative to the largest (:data:`DEGENERACY_TOLERANCE`).
     """
-    needed = {"affine": 3, "rigid": 2}.get(transform)
-    if needed is None:
+    if transform not in ("affine", "rigid"):
         msg = f"transform must be 'affine' or 'rigid', got {transform!r}"
         raise ValueError(msg)
     points = np.asarray(points_mm, dtype=float)
-    if points.ndim != 2 or points.shape[1] != 3:
-        return f"points must be an (n, 3) array, got shape {points.shape}"
+    if points.ndim != 2 or points.shape[1] not in (2, 3) or (transform == "rigid" and points.shape[1] != 3):
+        return (
+            f"points must be an (n, 3) array{' or (n, 2)' if transform == 'affine' else ''}, got shape {points.shape}"
+        )
+    needed = points.shape[1] if transform == "affine" else 2
     if len(points) < needed + 1:
         return f"a {transform} fit needs at least {needed + 1} points, got {len(points)}"
     singular = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
@@ -86,6 +93,41 @@ class PointPairs(_Frozen):
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """``(fixed, moving)`` as float (n, 3) arrays, LPS mm."""
         return np.array(self.fixed_mm, dtype=float), np.array(self.moving_mm, dtype=float)
+
+
+class LandmarkPairs(PointPairs):
+    """Landmark pairs: all ``[x, y, z]`` LPS mm, or all ``[x, y]`` on the central axial slices (thesis §2.2.1).
+
+    A 2D point is LPS mm (x, y) on the central axial slice of its own image (CT for ``fixed_mm``,
+    PET for ``moving_mm``); the pipeline reads each slice's z from the image.
+    """
+
+    fixed_mm: tuple[LandmarkPoint, ...] = Field(  # type: ignore[assignment]
+        min_length=1,
+        max_length=MAX_POINTS,
+        description=f"CT points, all [x, y, z] LPS mm or all [x, y] on the central axial slice (1 to {MAX_POINTS})",
+    )
+    moving_mm: tuple[LandmarkPoint, ...] = Field(  # type: ignore[assignment]
+        min_length=1,
+        max_length=MAX_POINTS,
+        description="PET points, one per CT point and of the same dimension (on the PET's central slice if 2D)",
+    )
+
+    @model_validator(mode="after")
+    def _one_dimension(self) -> LandmarkPairs:
+        dimensions = {len(point) for point in (*self.fixed_mm, *self.moving_mm)}
+        if len(dimensions) > 1:
+            msg = (
+                "landmarks must be all [x, y, z] (3D) or all [x, y] (2D, on the central slices), "
+                f"got a mix of {sorted(dimensions)}-coordinate points"
+            )
+            raise ValueError(msg)
+        return self
+
+    @property
+    def dimension(self) -> int:
+        """2 for slice landmarks ``[x, y]``, 3 for ``[x, y, z]``."""
+        return len(self.fixed_mm[0])
 
 
 class Thresholds(_Frozen):
@@ -129,8 +171,10 @@ class PetCtParams(_Frozen):
       absorbs a wrong PET spacing, so applying either would silently change what the points mean.
     - ``thresholds`` ``{ct, pet}`` (each on 0–255 or ``"auto"``; the whole field may also be
       ``"auto"``), ``fill_holes``: binarisation of the MI methods.
-    - ``landmarks``: 4 to :data:`MAX_POINTS` point pairs; for ``landmark_transform: "affine"`` (default) neither
-      set may be coplanar, for ``"rigid"`` neither may be collinear.
+    - ``landmarks``: 4 to :data:`MAX_POINTS` ``[x, y, z]`` point pairs; for ``landmark_transform: "affine"``
+      (default) neither set may be coplanar, for ``"rigid"`` neither may be collinear. Or 3 to
+      :data:`MAX_POINTS` ``[x, y]`` pairs on the central axial slices, not collinear, affine only: the
+      thesis' slice affine (eqs. 2.1–2.2), fitted beside any method (``report.slice_landmarks``).
     - ``validation_points``: 1 to :data:`MAX_POINTS` pairs, for the error report (thesis eqs. 2.4–2.7).
     - ``fusion``: alpha-blending weights in [0, 1].
     """
@@ -152,8 +196,12 @@ class PetCtParams(_Frozen):
         description=f"known bed/FOV offset [dx, dy, dz], mm: CT point p sits near PET point p + offset "
         f"(|each| <= {MAX_COORDINATE_MM:g})",
     )
-    landmarks: PointPairs | None = Field(
-        default=None, validate_default=True, description=f"point pairs of method 'landmarks' (4 to {MAX_POINTS})"
+    landmarks: LandmarkPairs | None = Field(
+        default=None,
+        validate_default=True,
+        description=f"point pairs of method 'landmarks': 4 to {MAX_POINTS} [x, y, z] pairs, or "
+        f"{MIN_SLICE_LANDMARKS} to {MAX_POINTS} [x, y] pairs on the central axial slices (the thesis' "
+        "6-parameter slice affine, also reported as report.slice_landmarks beside any other method)",
     )
     validation_points: PointPairs | None = Field(
         default=None, description=f"point pairs for the error report (1 to {MAX_POINTS})"
@@ -202,16 +250,23 @@ class PetCtParams(_Frozen):
 
     @field_validator("landmarks")
     @classmethod
-    def _landmark_method(cls, value: PointPairs | None, info: ValidationInfo) -> PointPairs | None:
-        if info.data.get("method") != "landmarks":
+    def _landmark_method(cls, value: LandmarkPairs | None, info: ValidationInfo) -> LandmarkPairs | None:
+        slice_pairs = value is not None and value.dimension == 2
+        if info.data.get("method") != "landmarks" and not slice_pairs:
             return value
         if value is None:
             msg = "required when method is 'landmarks', got none"
             raise ValueError(msg)
-        if len(value.fixed_mm) < MIN_LANDMARKS:
-            msg = f"at least {MIN_LANDMARKS} point pairs are needed, got {len(value.fixed_mm)}"
-            raise ValueError(msg)
         transform = info.data.get("landmark_transform", "affine")
+        if slice_pairs and transform != "affine":
+            msg = f"[x, y] slice landmarks give the thesis' 6-parameter affine; landmark_transform must be 'affine', got {transform!r}"
+            raise ValueError(msg)
+        needed = MIN_SLICE_LANDMARKS if slice_pairs else MIN_LANDMARKS
+        if len(value.fixed_mm) < needed:
+            msg = (
+                f"at least {needed} {'[x, y] ' if slice_pairs else ''}point pairs are needed, got {len(value.fixed_mm)}"
+            )
+            raise ValueError(msg)
         for name, points in zip(("fixed_mm", "moving_mm"), value.arrays(), strict=True):
             reason = degeneracy(points, transform=transform)
             if reason is not None:

@@ -4,7 +4,8 @@ Stages, in order (``progress.stage``): ``register`` (method-specific), ``resampl
 ``report``. A method only supplies a :class:`~.registration.Registration` — the fixed→moving 4×4 matrix, its
 type, its own report and artifacts — and everything after it is shared:
 
-- ``"landmarks"``: the closed-form point-pair fit of :mod:`worker.pipelines.pet_ct.landmarks`;
+- ``"landmarks"``: the closed-form point-pair fit of :mod:`worker.pipelines.pet_ct.landmarks`
+  (3D points, or the thesis' ``[x, y]`` pairs on the central axial slices);
 - ``"mi-3d"`` / ``"mi-slice"``: :func:`worker.pipelines.pet_ct.mutual_information.register`
   (mutual information on the binarised volumes, then on the intensities).
 
@@ -35,9 +36,15 @@ from worker.imaging.transforms import write_itk_transform
 from worker.pipelines.base import Artifact, PipelineInput, PipelineResult, Progress
 from worker.pipelines.errors import PipelineError
 from worker.pipelines.pet_ct import mutual_information
-from worker.pipelines.pet_ct.landmarks import fit_affine, fit_rigid, registration_errors
+from worker.pipelines.pet_ct.landmarks import (
+    central_slice_z_mm,
+    fit_affine,
+    fit_rigid,
+    registration_errors,
+    slice_affine,
+)
 from worker.pipelines.pet_ct.metrics import point_errors
-from worker.pipelines.pet_ct.params import FusionParams, PetCtParams
+from worker.pipelines.pet_ct.params import FusionParams, LandmarkPairs, PetCtParams, PointPairs
 from worker.pipelines.pet_ct.registration import Registration
 from worker.pipelines.pet_ct.resample import resample_onto
 
@@ -80,7 +87,7 @@ def register(
 ) -> Registration:
     """Run the registration ``params.method`` names: the landmark fit or the MI methods."""
     if params.method == "landmarks":
-        return _register_landmarks(params)
+        return _register_landmarks(params, fixed=fixed.image, moving=moving.image)
     return mutual_information.register(fixed=fixed, moving=moving, params=params, progress=progress, workdir=workdir)
 
 
@@ -129,6 +136,9 @@ def write_outputs(
         if params.validation_points is not None:
             fixed_mm, moving_mm = params.validation_points.arrays()
             report["validation"] = point_errors(fixed_mm=fixed_mm, moving_mm=moving_mm, matrix=matrix)
+        if params.landmarks is not None and params.landmarks.dimension == 2:
+            slice_fit = _slice_landmarks(params.landmarks, params.validation_points, fixed=fixed, moving=moving)
+            report["slice_landmarks"] = slice_fit.report
     # Written after the stage closes so that its own time is in the file.
     report["stage_seconds"] = dict(progress.stage_seconds)
     artifacts = [*transform_files, resampled, *images, *dicom_outputs, _write_json(report, workdir / "report.json")]
@@ -181,20 +191,62 @@ def _write_dicom(
     ]
 
 
-def _register_landmarks(params: PetCtParams) -> Registration:
-    """Closed-form landmark fit (no iterations); the metric is the mean fiducial registration error, mm."""
-    fixed_mm, moving_mm = params.landmarks.arrays()
+def _register_landmarks(params: PetCtParams, *, fixed: sitk.Image, moving: sitk.Image) -> Registration:
+    """Closed-form landmark fit (no iterations); the metric is the mean fiducial registration error, mm.
+
+    ``[x, y]`` landmarks give the thesis' slice affine (:func:`_slice_landmarks`), ``[x, y, z]`` ones the 3D fit.
+    """
+    landmarks = params.landmarks
+    if landmarks is None:  # PetCtParams refuses method "landmarks" without them; a hand-built params may not
+        raise PipelineError("invalid-parameter", "method 'landmarks' needs params.landmarks", field="params.landmarks")
+    if landmarks.dimension == 2:
+        return _slice_landmarks(landmarks, params.validation_points, fixed=fixed, moving=moving)
+    fixed_mm, moving_mm = landmarks.arrays()
     fit = fit_affine if params.landmark_transform == "affine" else fit_rigid
     matrix = fit(fixed_mm=fixed_mm, moving_mm=moving_mm)
+    return Registration(
+        matrix=matrix,
+        transform_type=params.landmark_transform,
+        report={"landmark_transform": params.landmark_transform, **_fit_report(matrix, fixed_mm, moving_mm)},
+    )
+
+
+def _slice_landmarks(
+    landmarks: LandmarkPairs, validation_points: PointPairs | None, *, fixed: sitk.Image, moving: sitk.Image
+) -> Registration:
+    """The thesis' 6-parameter affine of ``[x, y]`` landmarks on the central axial slices (eqs. 2.1–2.2).
+
+    The report holds the 3×3 in-plane matrix (CT x, y → PET x, y, LPS mm), the slices' z, the
+    in-plane fit residuals (mm) and, with ``validation_points``, the thesis' error metrics of
+    the lifted 4×4 matrix. Raises ``not-axial`` for an oblique image, ``degenerate-landmarks``
+    for points that determine no affine.
+    """
+    fixed_xy, moving_xy = landmarks.arrays()
+    fixed_z, moving_z = central_slice_z_mm(fixed, role="fixed"), central_slice_z_mm(moving, role="moving")
+    matrix_2d = fit_affine(fixed_mm=fixed_xy, moving_mm=moving_xy)
+    matrix = slice_affine(matrix_2d, fixed_z_mm=fixed_z, moving_z_mm=moving_z)
+    report: dict[str, Any] = {
+        "landmark_transform": "affine-2d",
+        "matrix_2d": matrix_2d.tolist(),
+        "matrix": matrix.tolist(),
+        "central_slice_z_mm": {"fixed": fixed_z, "moving": moving_z},
+        **_fit_report(matrix_2d, fixed_xy, moving_xy),
+    }
+    if validation_points is not None:
+        fixed_mm, moving_mm = validation_points.arrays()
+        report["validation"] = point_errors(fixed_mm=fixed_mm, moving_mm=moving_mm, matrix=matrix)
+    return Registration(matrix=matrix, transform_type="affine", report=report)
+
+
+def _fit_report(matrix: np.ndarray, fixed_mm: np.ndarray, moving_mm: np.ndarray) -> dict[str, Any]:
+    """Metric (mean FRE), iterations (0), per-point fiducial registration errors (mm) and count of a landmark fit."""
     errors = registration_errors(matrix, fixed_mm, moving_mm)
-    report = {
-        "landmark_transform": params.landmark_transform,
+    return {
         "metric": {"name": "mean_fre_mm", "value": float(errors.mean())},
         "iterations": 0,
         "fre_mm": {"per_point": errors.tolist(), "mean": float(errors.mean()), "max": float(errors.max())},
         "n_points": len(fixed_mm),
     }
-    return Registration(matrix=matrix, transform_type=params.landmark_transform, report=report)
 
 
 def _fuse(
