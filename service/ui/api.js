@@ -49,6 +49,11 @@ export async function blobUrl(path, signal) {
   return URL.createObjectURL(await response.blob());
 }
 
+/** The bytes of the file at `path`, as an ArrayBuffer. */
+export async function getBytes(path, signal) {
+  return (await request(path, { signal })).arrayBuffer();
+}
+
 /** Save the file at `path` under `name` (a download the browser can show). */
 export async function download(path, name) {
   const url = await blobUrl(path);

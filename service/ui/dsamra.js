@@ -1,7 +1,9 @@
 // dsa-mra job page: every view's DSA with its virtual-DSA overlay and vessel contours (opacity control),
 // click or keyboard navigation between views (epipolar lines) and into the MRA (its point on the MIP),
-// the annealing and Table-1 plots, markers and their re-projection distances.
-import { postJson } from "./api.js";
+// the annealing and Table-1 plots, markers and their re-projection distances; for a multi-frame DSA the
+// cine overlay with a frame slider and Play/Pause, starting at the registered frame.
+import { getBytes, postJson } from "./api.js";
+import { apngFrames } from "./apng.js";
 import { announce, el, fmt, table } from "./dom.js";
 import { stageTable } from "./job.js";
 
@@ -113,6 +115,49 @@ class ViewPanel {
   }
 }
 
+/** The cine overlay of one view (`entry` of report.cine): its frames by slider, or played at their delay. */
+function cinePanel(entry, kit, signal) {
+  const v = entry.view;
+  const last = entry.frames - 1;
+  const image = el("img", { id: `cine-${v}-image`, alt: `cine overlay of view ${v}: the virtual DSA over every frame` });
+  const slider = el("input", { id: `cine-${v}-frame`, type: "range", min: "0", max: String(last), step: "1",
+    value: String(entry.registered_frame), "aria-label": `frame of view ${v}'s cine`, disabled: "" });
+  const play = el("button", { type: "button", id: `cine-${v}-play`, "aria-pressed": "false", disabled: "" }, "Play");
+  const label = el("output", { id: `cine-${v}-label`, for: `cine-${v}-frame` }, "loading…");
+  let urls = [];
+  let timer = null;
+  const show = (k) => {
+    image.src = urls[k].url;
+    image.dataset.frame = String(k);
+    slider.value = String(k);
+    label.textContent = `frame ${k} of 0–${last}${k === entry.registered_frame ? " (registered)" : ""}`;
+  };
+  const stop = () => { clearTimeout(timer); timer = null; play.textContent = "Play"; play.setAttribute("aria-pressed", "false"); };
+  const step = () => {
+    const next = (Number(slider.value) + 1) % urls.length;
+    show(next);
+    timer = setTimeout(step, urls[next].delayMs);
+  };
+  slider.addEventListener("input", () => show(Number(slider.value)));
+  play.addEventListener("click", () => {
+    if (timer) { stop(); return; }
+    play.textContent = "Pause";
+    play.setAttribute("aria-pressed", "true");
+    timer = setTimeout(step, urls[Number(slider.value)].delayMs);
+  });
+  signal?.addEventListener("abort", () => { stop(); for (const { url } of urls) URL.revokeObjectURL(url); });
+  getBytes(kit.url(entry.artifact), signal).then((buffer) => {
+    urls = apngFrames(buffer).map(({ blob, delayMs }) => ({ url: URL.createObjectURL(blob), delayMs }));
+    slider.removeAttribute("disabled");
+    play.removeAttribute("disabled");
+    show(entry.registered_frame);
+  }).catch((error) => { if (!signal?.aborted) label.textContent = `could not load the cine: ${error.message}`; });
+  return el("figure", { class: "cine", id: `cine-${v}` },
+    el("div", { class: "stack" }, image),
+    el("div", { class: "controls" }, play, slider, label),
+    el("figcaption", {}, `View ${v}: the virtual DSA (red) over each of its ${entry.frames} frames, ${entry.frame_ms} ms per frame.`));
+}
+
 function markersTable(markers) {
   if (!markers) return el("p", { class: "hint" }, "No markers were given to this job.");
   const distances = markers.distances_mm || [];
@@ -133,7 +178,7 @@ function evaluationTable(evaluation) {
     "Table 1 evaluation");
 }
 
-export async function showDsaMra(main, job, kit) {
+export async function showDsaMra(main, job, kit, signal) {
   const report = job.result.report || {};
   const nViews = job.result.views.length;
   const markersPx = job.params?.markers?.dsa_px || [];
@@ -200,6 +245,8 @@ export async function showDsaMra(main, job, kit) {
     el("div", { class: "views", id: "views" }, panels.map((p) => p.figure),
       el("figure", {}, el("div", { class: "stack" }, mipImage, mipCanvas), el("figcaption", {}, "MRA MIP with the selection (green); magenta: the MRA point."))),
     readout,
+    report.cine?.length ? el("section", { id: "cine" }, el("h2", {}, "Cine"),
+      el("div", { class: "views" }, report.cine.map((entry) => cinePanel(entry, kit, signal)))) : "",
     el("h2", {}, "Markers"), markersTable(report.markers),
     el("h2", {}, "Plots"),
     el("div", { class: "grid" }, kit.figure("annealing.png", "Hybrid Simulated Annealing: energy per evaluation", "plot"),

@@ -1,4 +1,5 @@
-"""Real jobs for the viewer's tests: one embedded stack, a pet-ct job, a two-view dsa-mra job and a failed job.
+"""Real jobs for the viewer's tests: one embedded stack, a pet-ct job, a two-view dsa-mra job (view 0 a 3-frame
+cine) and a failed job.
 
 Started once per test session however many test modules ask (the browser tests and the API tests
 share it); the stack stops at the end of the session.
@@ -14,6 +15,7 @@ import SimpleITK as sitk
 
 from tests.integration.data import write_nifti
 from tests.integration.stack import Stack, reset_dir, wait_final
+from tests.phantoms.dicom import write_xa
 from tests.phantoms.pet_ct import SIZES, PetCtCase, thesis_phantom
 from tests.phantoms.vessels import VesselCase, small_vessel_case
 from worker.imaging.carm import rigid_matrix
@@ -32,8 +34,8 @@ class ViewerJobs:
 _SHARED: dict[str, ViewerJobs] = {}
 
 
-def _upload(client, path: Path) -> str:
-    response = client.post("/v1/images", files=[("files", (path.name, path.read_bytes(), "application/gzip"))])
+def _upload(client, path: Path, media_type: str = "application/gzip") -> str:
+    response = client.post("/v1/images", files=[("files", (path.name, path.read_bytes(), media_type))])
     assert response.status_code == 201, response.text
     return response.json()["id"]
 
@@ -67,11 +69,31 @@ def _pet_ct_job(client, folder: Path) -> tuple[PetCtCase, dict]:
     return case, created.json()
 
 
+#: Frames of view 0's cine: (background, the phantom's DSA, half way back), scaled to 12-bit-like integers.
+CINE_SCALE = 4000.0
+CINE_REGISTERED_FRAME = 1
+
+
+def _cine(dsa: np.ndarray) -> np.ndarray:
+    """A 3-frame angiogram around ``dsa``: contrast arrives in frame 1 (the opacified one) and washes out."""
+    background = np.full_like(dsa, np.median(dsa))
+    return np.rint(CINE_SCALE * np.stack([background, dsa, 0.5 * (dsa + background)])).astype(np.uint16)
+
+
 def _dsa_inputs(client, case: VesselCase, folder: Path) -> tuple[dict, list]:
+    """The MRA and the views as NIfTI, except view 0: a 3-frame XA cine (DICOM), for the cine overlay."""
     mra = _upload(client, write_nifti(case.mra, folder / "mra.nii.gz"))
-    views = [
+    first = case.views[0]
+    xa = write_xa(
+        _cine(first.dsa),
+        path=folder / "dsa0.dcm",
+        source_detector_mm=first.geometry.source_detector_mm,
+        imager_pixel_spacing=tuple(first.geometry.pixel_spacing_mm[::-1]),
+    )
+    views = [_upload(client, xa, media_type="application/dicom")] + [
         _upload(client, write_nifti(sitk.GetImageFromArray(v.dsa.astype(np.float32)), folder / f"dsa{i}.nii.gz"))
         for i, v in enumerate(case.views)
+        if i > 0
     ]
     geometry = [
         {"source_detector_mm": v.geometry.source_detector_mm, "pixel_spacing_mm": list(v.geometry.pixel_spacing_mm)}

@@ -2,13 +2,15 @@
 
 Against the real stack with real jobs (tests/integration/viewer_jobs.py): the job list, a pet-ct
 page (images load, the slice browser changes the slice by keyboard and wheel), a two-view dsa-mra
-page (a click draws the epipolar line in the other view and the MRA point on the MIP), a failed
+page (a click draws the epipolar line in the other view and the MRA point on the MIP; the cine slider
+shows each frame of view 0's cine overlay), a failed
 job's problem. Every test also checks that the page logged no console error and that no request
 left 127.0.0.1. Screenshots go to ``$REGISTRAR_SCREENSHOTS`` (``docs/screenshots`` refreshes the README's; default a temporary folder).
 """
 
 from __future__ import annotations
 
+import base64
 import io
 import json
 import os
@@ -18,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from PIL import Image
+from PIL import Image, ImageSequence
 from playwright.sync_api import sync_playwright
 
 from tests.integration.stack import KEYS
-from tests.integration.viewer_jobs import stop_shared, viewer_jobs
+from tests.integration.viewer_jobs import CINE_REGISTERED_FRAME, stop_shared, viewer_jobs
 
 pytestmark = pytest.mark.integration
 
@@ -74,11 +76,16 @@ class Page:
         assert outside == []
         assert self.context.cookies() == []
 
-    def screenshot(self, name: str, height: int | None = None) -> None:
-        """The viewport, or the top ``height`` px of the whole page, palette-reduced to keep the committed PNG small."""
+    def screenshot(self, name: str, height: int | None = None, element: str | None = None) -> None:
+        """The viewport, the top ``height`` px of the whole page or the ``element`` (a selector),
+        palette-reduced to keep the committed PNG small."""
         SCREENSHOTS.mkdir(parents=True, exist_ok=True)
-        self.page.evaluate("window.scrollTo(0, 0)")
-        shot = Image.open(io.BytesIO(self.page.screenshot(full_page=height is not None))).convert("RGB")
+        if element is not None:
+            png = self.page.locator(element).screenshot()
+        else:
+            self.page.evaluate("window.scrollTo(0, 0)")
+            png = self.page.screenshot(full_page=height is not None)
+        shot = Image.open(io.BytesIO(png)).convert("RGB")
         if height is not None:
             shot = shot.crop((0, 0, shot.width, min(shot.height, height)))
         shot.quantize(colors=256).save(SCREENSHOTS / f"{name}.png", optimize=True)
@@ -217,6 +224,58 @@ def test_dsa_mra_click_draws_the_epipolar_line_and_the_mra_point(tab, jobs):
     page.wait_for_selector("#triangulated")
     assert "Triangulated with view 1" in page.inner_text("#triangulated")
     tab.screenshot("dsa-mra", height=1300)
+    tab.check_clean()
+
+
+def _shown_frame(page, selector: str) -> np.ndarray:
+    """The RGB pixels an <img> shows, as the browser decoded them (drawn on a canvas at natural size)."""
+    width, height, encoded = page.evaluate(
+        """(s) => { const img = document.querySelector(s); const c = document.createElement('canvas');
+           c.width = img.naturalWidth; c.height = img.naturalHeight; const ctx = c.getContext('2d');
+           ctx.drawImage(img, 0, 0); const b = ctx.getImageData(0, 0, c.width, c.height).data;
+           let t = ''; for (let i = 0; i < b.length; i += 0x8000) t += String.fromCharCode(...b.subarray(i, i + 0x8000));
+           return [c.width, c.height, btoa(t)]; }""",
+        selector,
+    )
+    return np.frombuffer(base64.b64decode(encoded), dtype=np.uint8).reshape(height, width, 4)[..., :3]
+
+
+def test_dsa_mra_cine_slider_shows_each_frame_from_the_registered_one(tab, jobs):
+    """View 0 is a 3-frame cine: the slider starts at the registered frame, each position shows that
+    frame of the stored APNG pixel for pixel, and Play advances the frames until Pause."""
+    (entry,) = jobs.dsa_job["result"]["report"]["cine"]
+    assert (entry["view"], entry["frames"], entry["registered_frame"]) == (0, 3, CINE_REGISTERED_FRAME)
+    with jobs.stack.client() as client:
+        stored = client.get(f"/v1/jobs/{jobs.dsa_job['id']}/artifacts/cine_overlay_0.png")
+    assert stored.status_code == 200
+    with Image.open(io.BytesIO(stored.content)) as cine:
+        frames = [np.asarray(frame.convert("RGB")) for frame in ImageSequence.Iterator(cine)]
+    assert len(frames) == 3
+    tab.login(f"#/jobs/{jobs.dsa_job['id']}")
+    page = tab.page
+    image = "#cine-0-image"
+    page.wait_for_selector(f"{image}[data-frame='{CINE_REGISTERED_FRAME}']")
+    assert page.input_value("#cine-0-frame") == str(CINE_REGISTERED_FRAME)
+    assert "(registered)" in page.inner_text("#cine-0-label")
+    assert np.array_equal(_shown_frame(page, image), frames[CINE_REGISTERED_FRAME])
+    page.focus("#cine-0-frame")
+    for key, frame in (("ArrowLeft", 0), ("End", 2), ("Home", 0)):
+        page.keyboard.press(key)
+        page.wait_for_selector(f"{image}[data-frame='{frame}']")
+        assert np.array_equal(_shown_frame(page, image), frames[frame]), key
+        assert page.input_value("#cine-0-frame") == str(frame)
+    page.click("#cine-0-play")
+    assert page.get_attribute("#cine-0-play", "aria-pressed") == "true"
+    page.wait_for_selector(f"{image}[data-frame='1']")
+    page.wait_for_selector(f"{image}[data-frame='2']")
+    page.click("#cine-0-play")
+    assert page.get_attribute("#cine-0-play", "aria-pressed") == "false"
+    assert page.inner_text("#cine-0-play") == "Play"
+    page.focus("#cine-0-frame")
+    page.keyboard.press("Home")
+    page.keyboard.press("ArrowRight")
+    page.wait_for_selector(f"{image}[data-frame='1']")
+    tab.screenshot("dsa-mra-cine", element="#cine")
     tab.check_clean()
 
 

@@ -6,7 +6,8 @@ import json
 import numpy as np
 import pytest
 import SimpleITK as sitk
-from PIL import Image
+from PIL import Image, ImageSequence
+from scipy import ndimage
 
 from tests.phantoms.dicom import write_xa
 from tests.phantoms.vessels import vessel_case
@@ -292,6 +293,38 @@ def test_one_view_from_a_dicom_cine_uses_its_tags_and_its_opacified_frame(three_
     )
     assert result.summary["report"]["markers"]["rms_mm"] < 1.0
     assert "reconstruction_3d.nii.gz" not in {a.name for a in result.artifacts}
+    _check_cine(result, workdir, view)
+
+
+def _check_cine(result, workdir, view) -> None:
+    """The cine of the 3-frame view: an APNG Pillow decodes frame by frame; the registered frame is
+    the still overlay; in every frame the red overlay lies on the true vessel shadow."""
+    assert result.summary["report"]["cine"] == [
+        {
+            "view": 0,
+            "artifact": "cine_overlay_0.png",
+            "frames": 3,
+            "registered_frame": 1,
+            "frame_ms": 250,
+            "grey_window": "the registered frame's 1-99.5 % percentile window, for every frame",
+        }
+    ]
+    assert "cine_overlay_0.png" in {a.name for a in result.artifacts}
+    with Image.open(workdir / "cine_overlay_0.png") as cine:
+        assert cine.is_animated and cine.n_frames == 3
+        frames = [np.asarray(frame.convert("RGB")).astype(int) for frame in ImageSequence.Iterator(cine)]
+    with Image.open(workdir / "virtual_dsa_overlay_0.png") as still:
+        np.testing.assert_array_equal(frames[1], np.asarray(still.convert("RGB")))
+    near_shadow = ndimage.binary_dilation(view.vessel_mask_true, iterations=3)
+    tints = []
+    for frame in frames:
+        tint = frame[..., 0] - frame[..., 1]  # 255 · opacity · w: zero on plain grey
+        strong = tint >= 0.5 * 0.6 * 255
+        assert strong.sum() > 100
+        assert near_shadow[strong].mean() > 0.9  # where the overlay is red, the true vessel is
+        tints.append(tint)
+    # one virtual DSA for the whole run: red − green is 255 · opacity · w whatever the grey below
+    assert max(np.abs(t - tints[1]).max() for t in tints) <= 1
 
 
 def test_every_optimizer_setting_reaches_the_annealing_settings():

@@ -5,7 +5,7 @@ Stages (``progress.stage``): ``geometry`` (DSA frames, intrinsics, initial poses
 ``extract`` (3D extraction, the paper's Fig. 2), ``fuzzy`` (fuzzy-connectedness reconstruction),
 ``register`` (HSA over the rigid pose, :func:`registration.register`), ``evaluate`` (the Table 1
 protocol, when ``params.evaluation``), ``render`` (virtual DSA, overlays, navigation, 3D
-reconstruction from ≥ 3 views, ``report.json``).
+reconstruction from ≥ 3 views, the cine overlay of a multi-frame DSA, ``report.json``).
 
 Modules: :mod:`views` (stage ``geometry``: frames, intrinsics, initial poses), :mod:`segmentation`
 (``mip`` … ``fuzzy``), :mod:`registration` (``register``), :mod:`evaluation` (``evaluate``),
@@ -226,6 +226,7 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
             mip_image=mip.image,
             mra_region=mra_region,
             passes=passes,
+            dsa=[item.image for item in inputs["dsa"]],
         )
         artifacts.extend(pictures)
         report.update(rendered)

@@ -1,6 +1,7 @@
 """Stage ``render`` of the dsa-mra job: the pictures, the 3D reconstruction from ≥ 3 views, navigation.
 
-Per view: the virtual DSA overlay (:mod:`virtual_dsa`), the contours of the DSA selection (green)
+Per view: the virtual DSA overlay (:mod:`virtual_dsa`) — for a multi-frame DSA also over every
+frame, the cine ``cine_overlay_{i}.png`` (:mod:`cine`) —, the contours of the DSA selection (green)
 and of the registered projection of the reconstructed MRA vessel (red), the DSA mask; the MIP
 selection; the annealing history; with ≥ 3 views the space-carved reconstruction
 (``reconstruction_3d.nii.gz`` on the MRA grid); with ``params.navigation`` the navigation
@@ -19,6 +20,7 @@ import SimpleITK as sitk
 from worker.imaging.carm import project_points, projection_matrix
 from worker.imaging.fusion import write_png
 from worker.pipelines.base import Artifact
+from worker.pipelines.dsa_mra.cine import write_cine
 from worker.pipelines.dsa_mra.mip import VoxelGrid
 from worker.pipelines.dsa_mra.navigation import (
     epipolar_line,
@@ -102,12 +104,24 @@ def render(
     mip_image: np.ndarray,
     mra_region: Region,
     passes: list[Registration],
+    dsa: list[sitk.Image] | None = None,
 ) -> tuple[list[Artifact], dict[str, Any]]:
     """Pictures of every view, the MIP selection, the annealing history and, with ≥ 3 views, the
-    space-carved 3D reconstruction; returns the artifacts and what the report says about them."""
+    space-carved 3D reconstruction; returns the artifacts and what the report says about them.
+
+    ``dsa``: the uploaded DSA images, one per view; a view with more than one frame gets its cine
+    overlay (``report.cine[]``)."""
     artifacts = []
+    cine = []
     for index, (view, transform, mask) in enumerate(zip(views, transforms, masks, strict=True)):
         virtual = virtual_dsa(mra=mra, geometry=view.geometry, transform=transform, step_mm=float(grid.spacing.min()))
+        frames = sitk.GetArrayViewFromImage(dsa[index]) if dsa is not None else None
+        if frames is not None and frames.ndim == 3 and len(frames) > 1:
+            path, entry = write_cine(
+                workdir=workdir, view=index, frames=frames, virtual=virtual, registered_frame=view.frame
+            )
+            artifacts.append(Artifact(name=path.name, path=path, media_type=PNG))
+            cine.append(entry)
         projected = binary_projection(vessel=vessel.model, geometry=view.geometry, transform=transform)
         artifacts.append(
             write_picture(
@@ -121,7 +135,7 @@ def render(
     artifacts.append(write_picture(workdir, "mip_selection.png", selection))
     annealing = annealing_plot(histories=[r.history for r in passes], path=workdir / "annealing.png")
     artifacts.append(Artifact(name="annealing.png", path=annealing, media_type=PNG))
-    report: dict[str, Any] = {}
+    report: dict[str, Any] = {"cine": cine} if cine else {}
     if len(views) >= 3:
         carved = space_carving(masks=masks, geometries=[v.geometry for v in views], transforms=transforms, grid=grid)
         image = sitk.GetImageFromArray(carved.astype(np.uint8))

@@ -46,23 +46,25 @@ def virtual_dsa(*, mra: sitk.Image, geometry: CArmGeometry, transform: np.ndarra
     return np.repeat(np.repeat(mip, VIRTUAL_STRIDE, axis=0), VIRTUAL_STRIDE, axis=1)[:rows, :cols]
 
 
-def grey(*, image: np.ndarray) -> np.ndarray:
-    """uint8 grey levels of a 2D image in its 1–99.5 % percentile window."""
+def grey(*, image: np.ndarray, window: tuple[float, float] | None = None) -> np.ndarray:
+    """uint8 grey levels of a 2D image in ``window`` (low, high), by default its 1–99.5 % percentile window."""
     values = np.asarray(image, dtype=np.float64)
-    return to_uint8(values, window=percentile_window(values, percentiles=DISPLAY_PERCENTILES))
+    return to_uint8(values, window=window or percentile_window(values, percentiles=DISPLAY_PERCENTILES))
 
 
-def transparency_overlay(*, dsa: np.ndarray, virtual: np.ndarray, opacity: float = 0.6) -> np.ndarray:
-    """RGB (H, W, 3) uint8: ``dsa`` in grey, ``virtual`` (same shape) in red with opacity
-    ``opacity · w``, where w in [0, 1] is the virtual DSA rescaled between its median (the MRA
-    background) and its 99.5th percentile."""
+def transparency_overlay(
+    *, dsa: np.ndarray, virtual: np.ndarray, opacity: float = 0.6, window: tuple[float, float] | None = None
+) -> np.ndarray:
+    """RGB (H, W, 3) uint8: ``dsa`` in grey (in ``window``, default its own, see :func:`grey`),
+    ``virtual`` (same shape) in red with opacity ``opacity · w``, where w in [0, 1] is the virtual
+    DSA rescaled between its median (the MRA background) and its 99.5th percentile."""
     if dsa.shape != virtual.shape:
         msg = f"dsa and virtual DSA must have the same shape, got {dsa.shape} and {virtual.shape}"
         raise ValueError(msg)
     if not 0.0 <= opacity <= 1.0:
         msg = f"opacity must be in [0, 1], got {opacity}"
         raise ValueError(msg)
-    base = np.repeat(grey(image=dsa)[..., None].astype(np.float64), 3, axis=2)
+    base = np.repeat(grey(image=dsa, window=window)[..., None].astype(np.float64), 3, axis=2)
     low, high = float(np.median(virtual)), float(np.percentile(virtual, 99.5))
     weight = np.clip((np.asarray(virtual, dtype=np.float64) - low) / max(high - low, 1e-12), 0.0, 1.0)[..., None]
     red = np.array([255.0, 0.0, 0.0])
