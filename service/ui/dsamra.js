@@ -1,8 +1,9 @@
 // dsa-mra job page: every view's DSA with its virtual-DSA overlay and vessel contours (opacity control),
 // click or keyboard navigation between views (epipolar lines) and into the MRA (its point on the MIP),
 // the annealing and Table-1 plots, markers and their re-projection distances; for a multi-frame DSA the
-// cine overlay with a frame slider and Play/Pause, starting at the registered frame.
-import { getBytes, postJson } from "./api.js";
+// cine overlay with a frame slider and Play/Pause, starting at the registered frame; with ≥ 3 views the
+// 3D reconstruction on MRA slices (the paper's Fig. 8) with plane and opacity controls.
+import { blobUrl, getBytes, postJson } from "./api.js";
 import { apngFrames } from "./apng.js";
 import { announce, el, fmt, table } from "./dom.js";
 import { stageTable } from "./job.js";
@@ -158,6 +159,52 @@ function cinePanel(entry, kit, signal) {
     el("figcaption", {}, `View ${v}: the virtual DSA (red) over each of its ${entry.frames} frames, ${entry.frame_ms} ms per frame.`));
 }
 
+const PLANES = ["axial", "coronal", "sagittal"];
+
+/** Fig. 8: the reconstruction painted on an MRA slice (fused) over the MRA-only slice, per plane; null without it. */
+function reconstructionLayer(report, kit, signal) {
+  if (!kit.names.has("reconstruction_fusion_axial.png")) return null;
+  const fusion = report.reconstruction_3d?.fusion || {};
+  const plane = el("select", { id: "fig8-plane" }, PLANES.map((p) => el("option", { value: p }, p)));
+  const opacity = el("input", { id: "fig8-opacity", type: "range", min: "0", max: "100", step: "5", value: "100" });
+  const base = el("img", { id: "fig8-mra", class: "pixelated", alt: "MRA slice" });
+  const over = el("img", { id: "fig8-fused", class: "over pixelated", alt: "the 3D reconstruction on the MRA slice" });
+  const caption = el("figcaption", { id: "fig8-caption" });
+  const cache = new Map();
+  const load = (name) => {
+    if (!cache.has(name)) cache.set(name, blobUrl(kit.url(name), signal));
+    return cache.get(name);
+  };
+  const show = async () => {
+    const p = plane.value;
+    delete over.dataset.plane;
+    try {
+      const [mra, fused] = await Promise.all([load(`reconstruction_mra_${p}.png`), load(`reconstruction_fusion_${p}.png`)]);
+      if (plane.value !== p) return;
+      await Promise.all([[base, mra], [over, fused]].map(([img, src]) => {
+        if (img.src === src && img.complete) return null;
+        img.src = src;
+        return img.decode();
+      }));
+      over.dataset.plane = p;
+      caption.textContent = `${p} MRA slice ${fusion.slices?.[p] ?? "?"} (radiological orientation) with the space-carved reconstruction in amber.`;
+    } catch (error) {
+      if (!signal?.aborted) caption.textContent = `could not load the ${p} slice: ${error.message}`;
+    }
+  };
+  const setOpacity = () => { over.style.opacity = String(Number(opacity.value) / 100); };
+  plane.addEventListener("change", show);
+  opacity.addEventListener("input", setOpacity);
+  setOpacity();
+  show();
+  return el("section", { id: "fig8" },
+    el("h2", {}, "3D reconstruction on the MRA (Fig. 8)"),
+    el("div", { class: "controls" },
+      el("label", { for: "fig8-plane" }, "Plane"), plane,
+      el("label", { for: "fig8-opacity" }, "Reconstruction opacity"), opacity),
+    el("figure", { class: "fig8" }, el("div", { class: "stack" }, base, over), caption));
+}
+
 function markersTable(markers) {
   if (!markers) return el("p", { class: "hint" }, "No markers were given to this job.");
   const distances = markers.distances_mm || [];
@@ -247,6 +294,7 @@ export async function showDsaMra(main, job, kit, signal) {
     readout,
     report.cine?.length ? el("section", { id: "cine" }, el("h2", {}, "Cine"),
       el("div", { class: "views" }, report.cine.map((entry) => cinePanel(entry, kit, signal)))) : "",
+    reconstructionLayer(report, kit, signal) || "",
     el("h2", {}, "Markers"), markersTable(report.markers),
     el("h2", {}, "Plots"),
     el("div", { class: "grid" }, kit.figure("annealing.png", "Hybrid Simulated Annealing: energy per evaluation", "plot"),

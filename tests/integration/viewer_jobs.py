@@ -1,5 +1,5 @@
 """Real jobs for the viewer's tests: one embedded stack, a pet-ct job, a two-view dsa-mra job (view 0 a 3-frame
-cine) and a failed job.
+cine), a failed job and a three-view dsa-mra job (its 3D reconstruction, Fig. 8).
 
 Started once per test session however many test modules ask (the browser tests and the API tests
 share it); the stack stops at the end of the session.
@@ -29,6 +29,8 @@ class ViewerJobs:
     dsa_case: VesselCase
     dsa_job: dict
     failed_job: dict
+    three_view_case: VesselCase
+    three_view_job: dict
 
 
 _SHARED: dict[str, ViewerJobs] = {}
@@ -129,6 +131,24 @@ def _dsa_mra_job(client, folder: Path) -> tuple[VesselCase, dict, dict]:
     return case, created.json(), failing.json()
 
 
+def _three_view_job(client, folder: Path) -> tuple[VesselCase, dict]:
+    """Three views started at their true poses: the reconstruction and its Fig. 8 slices."""
+    case = small_vessel_case(rng=np.random.default_rng(43), n_views=3)
+    views = folder / "three"
+    views.mkdir()
+    inputs, geometry = _dsa_inputs(client, case, views)
+    params = {
+        "geometry": geometry,
+        "initial_transform": [view.transform_true.tolist() for view in case.views],
+        "mra_seed": case.mra_seed_mm.tolist(),
+        "dsa_seed": [s.tolist() for s in case.dsa_seed_px],
+        "optimizer": {"sigmas_px": [3, 1.5]},
+    }
+    created = client.post("/v1/jobs", json={"pipeline": "dsa-mra", "inputs": inputs, "params": params})
+    assert created.status_code == 202, created.text
+    return case, created.json()
+
+
 def viewer_jobs(tmp_path_factory) -> ViewerJobs:
     """The session's :class:`ViewerJobs`, started on first use; :func:`stop_shared` stops it."""
     if "jobs" in _SHARED:
@@ -141,6 +161,7 @@ def viewer_jobs(tmp_path_factory) -> ViewerJobs:
         with stack.client() as client:
             pet_case, pet = _pet_ct_job(client, root)
             dsa_case, dsa, failing = _dsa_mra_job(client, root)
+            three_case, three = _three_view_job(client, root)
             jobs = ViewerJobs(
                 stack=stack,
                 pet_case=pet_case,
@@ -148,6 +169,8 @@ def viewer_jobs(tmp_path_factory) -> ViewerJobs:
                 dsa_case=dsa_case,
                 dsa_job=wait_final(client, dsa["id"], timeout_s=600),
                 failed_job=wait_final(client, failing["id"], timeout_s=600),
+                three_view_case=three_case,
+                three_view_job=wait_final(client, three["id"], timeout_s=600),
             )
     except BaseException:
         stack.stop()

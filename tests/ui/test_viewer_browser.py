@@ -3,7 +3,7 @@
 Against the real stack with real jobs (tests/integration/viewer_jobs.py): the job list, a pet-ct
 page (images load, the slice browser changes the slice by keyboard and wheel), a two-view dsa-mra
 page (a click draws the epipolar line in the other view and the MRA point on the MIP; the cine slider
-shows each frame of view 0's cine overlay), a failed
+shows each frame of view 0's cine overlay), a three-view page (Fig. 8's reconstruction layer), a failed
 job's problem. Every test also checks that the page logged no console error and that no request
 left 127.0.0.1. Screenshots go to ``$REGISTRAR_SCREENSHOTS`` (``docs/screenshots`` refreshes the README's; default a temporary folder).
 """
@@ -276,6 +276,37 @@ def test_dsa_mra_cine_slider_shows_each_frame_from_the_registered_one(tab, jobs)
     page.keyboard.press("ArrowRight")
     page.wait_for_selector(f"{image}[data-frame='1']")
     tab.screenshot("dsa-mra-cine", element="#cine")
+    tab.check_clean()
+
+
+def test_three_view_page_lays_the_reconstruction_onto_mra_slices(tab, jobs):
+    """Fig. 8's layer: each plane shows the stored fused slice over the MRA slice; the opacity fades it."""
+    job = jobs.three_view_job
+    assert job["status"] == "succeeded", job.get("error")
+    stored = {}
+    with jobs.stack.client() as client:
+        for plane in ("axial", "coronal", "sagittal"):
+            response = client.get(f"/v1/jobs/{job['id']}/artifacts/reconstruction_fusion_{plane}.png")
+            assert response.status_code == 200
+            stored[plane] = np.asarray(Image.open(io.BytesIO(response.content)).convert("RGB"))
+    tab.login(f"#/jobs/{job['id']}")
+    page = tab.page
+    page.wait_for_selector("#fig8-fused[data-plane='axial']")
+    assert np.array_equal(_shown_frame(page, "#fig8-fused"), stored["axial"])
+    for plane in ("sagittal", "coronal"):
+        page.select_option("#fig8-plane", plane)
+        page.wait_for_selector(f"#fig8-fused[data-plane='{plane}']")
+        assert np.array_equal(_shown_frame(page, "#fig8-fused"), stored[plane]), plane
+        slice_index = job["result"]["report"]["reconstruction_3d"]["fusion"]["slices"][plane]
+        assert f"{plane} MRA slice {slice_index}" in page.inner_text("#fig8-caption")
+    assert page.evaluate("getComputedStyle(document.querySelector('#fig8-fused')).opacity") == "1"
+    page.focus("#fig8-opacity")
+    page.keyboard.press("Home")
+    assert page.evaluate("getComputedStyle(document.querySelector('#fig8-fused')).opacity") == "0"
+    for _ in range(12):
+        page.keyboard.press("ArrowRight")  # 12 steps of 5 %
+    assert page.evaluate("getComputedStyle(document.querySelector('#fig8-fused')).opacity") == "0.6"
+    tab.screenshot("dsa-mra-fig8", element="#fig8")
     tab.check_clean()
 
 

@@ -12,6 +12,7 @@ from scipy import ndimage
 from tests.phantoms.dicom import write_xa
 from tests.phantoms.vessels import vessel_case
 from worker.imaging.carm import pose_from_positioner, project_points, projection_matrix, rigid_matrix
+from worker.imaging.fusion import PLANES
 from worker.imaging.ingest import ingest
 from worker.imaging.meta import CArmTags, ImageMeta
 from worker.pipelines import PIPELINES
@@ -140,6 +141,7 @@ def test_three_views_recover_a_moderate_perturbation_and_write_every_artifact(th
     names = {a.name for a in result.artifacts}
     expected = {"mip_selection.png", "annealing.png", "report.json", "reconstruction_3d.nii.gz", "evaluation_plot.png"}
     expected |= {f"{stem}_{i}.png" for stem in ("virtual_dsa_overlay", "vessel_contour", "dsa_mask") for i in range(3)}
+    expected |= {f"reconstruction_{kind}_{plane}.png" for kind in ("fusion", "mra") for plane in PLANES}
     assert names == expected
     for artifact in result.artifacts:
         assert artifact.path.parent == tmp_path and artifact.path.stat().st_size > 0
@@ -150,6 +152,19 @@ def test_three_views_recover_a_moderate_perturbation_and_write_every_artifact(th
     assert carved.GetSize() == case.mra.GetSize()
     truth = sitk.GetArrayFromImage(case.vessel_mask_true) > 0
     assert (sitk.GetArrayFromImage(carved) > 0)[truth].mean() > 0.5
+    # Fig. 8: the reconstruction is painted exactly where the stored volume has it, on the slices named
+    fusion = report["reconstruction_3d"]["fusion"]
+    i, j, k = fusion["centre_index_ijk"]
+    assert fusion["slices"] == {"axial": k, "coronal": j, "sagittal": i}
+    carved_zyx = sitk.GetArrayFromImage(carved) > 0
+    expected_paint = {"axial": carved_zyx[k], "coronal": carved_zyx[::-1, j, :], "sagittal": carved_zyx[::-1, :, i]}
+    for plane, painted in expected_paint.items():
+        with (
+            Image.open(tmp_path / f"reconstruction_fusion_{plane}.png") as fused,
+            Image.open(tmp_path / f"reconstruction_mra_{plane}.png") as grey,
+        ):
+            changed = np.any(np.asarray(fused).astype(int) != np.asarray(grey).astype(int), axis=2)
+        assert painted.sum() > 0 and np.array_equal(changed, painted), plane  # identity direction, isotropic MRA
     assert json.loads((tmp_path / "report.json").read_text()) == json.loads(json.dumps(result.summary))
 
 

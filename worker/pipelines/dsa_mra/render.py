@@ -4,7 +4,9 @@ Per view: the virtual DSA overlay (:mod:`virtual_dsa`) — for a multi-frame DSA
 frame, the cine ``cine_overlay_{i}.png`` (:mod:`cine`) —, the contours of the DSA selection (green)
 and of the registered projection of the reconstructed MRA vessel (red), the DSA mask; the MIP
 selection; the annealing history; with ≥ 3 views the space-carved reconstruction
-(``reconstruction_3d.nii.gz`` on the MRA grid); with ``params.navigation`` the navigation
+(``reconstruction_3d.nii.gz`` on the MRA grid) and the paper's Fig. 8, that reconstruction laid
+onto MRA slices (``reconstruction_fusion_{axial,coronal,sagittal}.png`` beside the MRA-only
+``reconstruction_mra_{plane}.png``, :mod:`reconstruction_fusion`); with ``params.navigation`` the navigation
 answers (:mod:`navigation`: ray maxima in the MRA, epipolar lines, triangulation; pixels ``[u, v]``,
 points LPS mm).
 """
@@ -32,6 +34,7 @@ from worker.pipelines.dsa_mra.navigation import (
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.projection import binary_projection
 from worker.pipelines.dsa_mra.reconstruction import Reconstruction
+from worker.pipelines.dsa_mra.reconstruction_fusion import reconstruction_fusion
 from worker.pipelines.dsa_mra.region_growing import Region
 from worker.pipelines.dsa_mra.registration import Registration
 from worker.pipelines.dsa_mra.views import DsaView
@@ -143,9 +146,14 @@ def render(
         path = workdir / "reconstruction_3d.nii.gz"
         sitk.WriteImage(image, str(path))
         artifacts.append(Artifact(name="reconstruction_3d.nii.gz", path=path, media_type="application/gzip"))
+        slices, fused = reconstruction_fusion(mra=mra, carved=carved)
+        for plane, (grey, painted) in slices.items():
+            artifacts.append(write_picture(workdir, f"reconstruction_mra_{plane}.png", grey))
+            artifacts.append(write_picture(workdir, f"reconstruction_fusion_{plane}.png", painted))
         report["reconstruction_3d"] = {
             "method": "space carving: MRA voxels projecting into every view's DSA vessel mask",
             "voxels": int(carved.sum()),
             "mra_vessel_fraction_inside": float((carved & vessel.mask).sum() / vessel.mask.sum()),
+            "fusion": fused,
         }
     return artifacts, report
