@@ -1,12 +1,13 @@
 """Viewer endpoints' latency: ``POST /v1/jobs/{id}/navigate`` and ``GET /v1/jobs/{id}/slices/{plane}/{index}``.
 
-Usage (from the repo root): ``.venv/bin/python benchmarks/viewer.py [--requests 300] [--warmup 20]``
+Usage (from the repo root): ``.venv/bin/python benchmarks/viewer.py [--requests 300] [--warmup 20] [--json out.json]``
+(``--json`` also writes the figures printed: load averages, cold times, percentiles and ratios to the baseline).
 
 It starts the real service as the tests do (one API process ``registrar serve --no-worker`` and one
 Celery worker, embedded broker, SQLite, a temporary data folder, all on 127.0.0.1) and runs the
 viewer tests' jobs (tests/integration/viewer_jobs.py): a pet-ct mi-3d job on the small thesis
 phantom (CT 96×96×64) and a two-view dsa-mra job on the small vessel phantom (MRA 64×64×48, DSA
-256×256). Then, one request at a time from one ``httpx.Client`` (keep-alive):
+256×256; the failed and three-view jobs of that module run too, unmeasured). Then, one request at a time from one ``httpx.Client`` (keep-alive):
 
 - the first navigate and the first slice request of each job (cold: the API loads the MRA, or the
   CT and the resampled PET, into its per-job volume cache);
@@ -25,12 +26,17 @@ Recorded runs on 2 cores shared with other developers' jobs, 300 requests after 
   baseline, slice ×1.26 / ×1.01);
 - load average 20.2 → 16.1 (after merging main's middleware): cold navigate 15 ms, cold slice 45 ms;
   navigate p50 4.6 / p95 38.0 ms, slice p50 7.6 / p95 31.7 ms, baseline p50 7.9 / p95 27.9 ms
-  (navigate ×0.57 / ×1.36, slice ×0.96 / ×1.14).
+  (navigate ×0.57 / ×1.36, slice ×0.96 / ×1.14);
+- load average 15.7 → 19.5 (with view 0 a 3-frame cine and the three-view job): cold navigate 134 ms,
+  cold slice 141 ms; navigate p50 40.5 / p95 72.0 ms, slice p50 48.3 / p95 69.9 ms, baseline p50 33.1 /
+  p95 46.7 ms (navigate ×1.22 / ×1.54, slice ×1.46 / ×1.50): on that machine even the baseline's p95
+  is near the 50 ms navigation target.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import tempfile
@@ -64,17 +70,27 @@ def _timed(call) -> float:
     return elapsed
 
 
-def _summary(name: str, values: list[float]) -> str:
+def _percentiles(values: list[float]) -> dict[str, float]:
     p50, p95, p99 = np.percentile(values, [50, 95, 99])
-    return f"{name:<24} n={len(values):>4}  p50 {p50:7.2f} ms  p95 {p95:7.2f} ms  p99 {p99:7.2f} ms  max {max(values):7.2f} ms"
+    return {"n": len(values), "p50_ms": float(p50), "p95_ms": float(p95), "p99_ms": float(p99), "max_ms": max(values)}
+
+
+def _summary(name: str, values: list[float]) -> str:
+    row = _percentiles(values)
+    return (
+        f"{name:<24} n={row['n']:>4}  p50 {row['p50_ms']:7.2f} ms  p95 {row['p95_ms']:7.2f} ms  "
+        f"p99 {row['p99_ms']:7.2f} ms  max {row['max_ms']:7.2f} ms"
+    )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--requests", type=int, default=300)
     parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures printed here")
     args = parser.parse_args()
-    print(f"load average at start: {os.getloadavg()}")
+    document: dict = {"requests": args.requests, "warmup": args.warmup, "load_average_start": os.getloadavg()}
+    print(f"load average at start: {document['load_average_start']}")
     with tempfile.TemporaryDirectory(prefix="registrar-viewer-bench-") as root:
         started = time.perf_counter()
         jobs = viewer_jobs(_Temp(Path(root)))
@@ -109,8 +125,9 @@ def main() -> None:
                     plane, index, layer = requests[order[i % len(requests)]]
                     return client.get(f"/v1/jobs/{pet}/slices/{plane}/{index}", params={"layer": layer})
 
-                print(f"cold navigate (loads the MRA): {_timed(lambda: navigate(0)):.1f} ms")
-                print(f"cold slice (loads CT + PET):   {_timed(lambda: one_slice(0)):.1f} ms")
+                document["cold_ms"] = {"navigate": _timed(lambda: navigate(0)), "slice": _timed(lambda: one_slice(0))}
+                print(f"cold navigate (loads the MRA): {document['cold_ms']['navigate']:.1f} ms")
+                print(f"cold slice (loads CT + PET):   {document['cold_ms']['slice']:.1f} ms")
 
                 def measure(call) -> list[float]:
                     for i in range(args.warmup):
@@ -124,13 +141,19 @@ def main() -> None:
                 }
                 for name, values in results.items():
                     print(_summary(name, values))
+                document["latency"] = {name: _percentiles(values) for name, values in results.items()}
                 base = np.percentile(results["baseline GET job"], [50, 95])
+                document["ratio_to_baseline"] = {}
                 for name in ("navigate", "slice"):
                     ratio = np.percentile(results[name], [50, 95]) / base
+                    document["ratio_to_baseline"][name] = {"p50": float(ratio[0]), "p95": float(ratio[1])}
                     print(f"{name} / baseline: p50 ×{ratio[0]:.2f}, p95 ×{ratio[1]:.2f}")
         finally:
             stop_shared()
-    print(f"load average at end: {os.getloadavg()}")
+    document["load_average_end"] = os.getloadavg()
+    print(f"load average at end: {document['load_average_end']}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(document, indent=1) + "\n")
 
 
 if __name__ == "__main__":
