@@ -6,11 +6,13 @@ import json
 import numpy as np
 import pytest
 import SimpleITK as sitk
-from PIL import Image
+from PIL import Image, ImageSequence
+from scipy import ndimage
 
 from tests.phantoms.dicom import write_xa
 from tests.phantoms.vessels import vessel_case
 from worker.imaging.carm import pose_from_positioner, project_points, projection_matrix, rigid_matrix
+from worker.imaging.fusion import PLANES
 from worker.imaging.ingest import ingest
 from worker.imaging.meta import CArmTags, ImageMeta
 from worker.pipelines import PIPELINES
@@ -139,6 +141,7 @@ def test_three_views_recover_a_moderate_perturbation_and_write_every_artifact(th
     names = {a.name for a in result.artifacts}
     expected = {"mip_selection.png", "annealing.png", "report.json", "reconstruction_3d.nii.gz", "evaluation_plot.png"}
     expected |= {f"{stem}_{i}.png" for stem in ("virtual_dsa_overlay", "vessel_contour", "dsa_mask") for i in range(3)}
+    expected |= {f"reconstruction_{kind}_{plane}.png" for kind in ("fusion", "mra") for plane in PLANES}
     assert names == expected
     for artifact in result.artifacts:
         assert artifact.path.parent == tmp_path and artifact.path.stat().st_size > 0
@@ -149,6 +152,19 @@ def test_three_views_recover_a_moderate_perturbation_and_write_every_artifact(th
     assert carved.GetSize() == case.mra.GetSize()
     truth = sitk.GetArrayFromImage(case.vessel_mask_true) > 0
     assert (sitk.GetArrayFromImage(carved) > 0)[truth].mean() > 0.5
+    # Fig. 8: the reconstruction is painted exactly where the stored volume has it, on the slices named
+    fusion = report["reconstruction_3d"]["fusion"]
+    i, j, k = fusion["centre_index_ijk"]
+    assert fusion["slices"] == {"axial": k, "coronal": j, "sagittal": i}
+    carved_zyx = sitk.GetArrayFromImage(carved) > 0
+    expected_paint = {"axial": carved_zyx[k], "coronal": carved_zyx[::-1, j, :], "sagittal": carved_zyx[::-1, :, i]}
+    for plane, painted in expected_paint.items():
+        with (
+            Image.open(tmp_path / f"reconstruction_fusion_{plane}.png") as fused,
+            Image.open(tmp_path / f"reconstruction_mra_{plane}.png") as grey,
+        ):
+            changed = np.any(np.asarray(fused).astype(int) != np.asarray(grey).astype(int), axis=2)
+        assert painted.sum() > 0 and np.array_equal(changed, painted), plane  # identity direction, isotropic MRA
     assert json.loads((tmp_path / "report.json").read_text()) == json.loads(json.dumps(result.summary))
 
 
@@ -292,6 +308,38 @@ def test_one_view_from_a_dicom_cine_uses_its_tags_and_its_opacified_frame(three_
     )
     assert result.summary["report"]["markers"]["rms_mm"] < 1.0
     assert "reconstruction_3d.nii.gz" not in {a.name for a in result.artifacts}
+    _check_cine(result, workdir, view)
+
+
+def _check_cine(result, workdir, view) -> None:
+    """The cine of the 3-frame view: an APNG Pillow decodes frame by frame; the registered frame is
+    the still overlay; in every frame the red overlay lies on the true vessel shadow."""
+    assert result.summary["report"]["cine"] == [
+        {
+            "view": 0,
+            "artifact": "cine_overlay_0.png",
+            "frames": 3,
+            "registered_frame": 1,
+            "frame_ms": 250,
+            "grey_window": "the registered frame's 1-99.5 % percentile window, for every frame",
+        }
+    ]
+    assert "cine_overlay_0.png" in {a.name for a in result.artifacts}
+    with Image.open(workdir / "cine_overlay_0.png") as cine:
+        assert cine.is_animated and cine.n_frames == 3
+        frames = [np.asarray(frame.convert("RGB")).astype(int) for frame in ImageSequence.Iterator(cine)]
+    with Image.open(workdir / "virtual_dsa_overlay_0.png") as still:
+        np.testing.assert_array_equal(frames[1], np.asarray(still.convert("RGB")))
+    near_shadow = ndimage.binary_dilation(view.vessel_mask_true, iterations=3)
+    tints = []
+    for frame in frames:
+        tint = frame[..., 0] - frame[..., 1]  # 255 · opacity · w: zero on plain grey
+        strong = tint >= 0.5 * 0.6 * 255
+        assert strong.sum() > 100
+        assert near_shadow[strong].mean() > 0.9  # where the overlay is red, the true vessel is
+        tints.append(tint)
+    # one virtual DSA for the whole run: red − green is 255 · opacity · w whatever the grey below
+    assert max(np.abs(t - tints[1]).max() for t in tints) <= 1
 
 
 def test_every_optimizer_setting_reaches_the_annealing_settings():
