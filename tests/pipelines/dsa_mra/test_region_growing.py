@@ -1,5 +1,7 @@
 """Seeded 2D region growing on hand-checkable toy images."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -139,3 +141,57 @@ def test_refinement_takes_the_faint_branch_the_projection_covers_and_nothing_far
     )
     assert refined[13:30, 20].all() and refined[10:13, 2:38].all()
     assert not refined[35].any()
+
+
+def _fading_vessel(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A DSA-like toy (1 mm pixels): a vessel along row 30 whose contrast falls from 5 at its end-on
+    trunk (column 2) to 1 along the rest of it, as a trunk running along the ray looks beside its
+    tree; and its true shadow."""
+    image = _noisy((60, 80), rng, amplitude=0.01)
+    truth = np.zeros(image.shape, dtype=bool)
+    truth[29:32, 2:78] = True
+    columns = np.arange(2, 78)
+    image[29:32, 2:78] += 1.0 + 4.0 * np.exp(-(columns - 2) / 4.0)
+    return image, truth
+
+
+LOCAL = GrowthSettings(
+    smoothing_px=0.0, background_window_mm=15, dsa_edge_margin_mm=0.0, dsa_link_gap_mm=0.0, max_fraction=0.5
+)
+
+
+def test_local_contrast_keeps_the_faint_tree_a_bright_trunk_hides_from_the_seed_threshold():
+    image, truth = _fading_vessel(np.random.default_rng(7))
+    contrast = contrast_image(image=image, pixel_mm=1.0, settings=LOCAL)
+    seed = np.array([[30, 2]])
+    local = grow_region(contrast=contrast, seeds_rc=seed, settings=LOCAL, field="f", projection=True)
+    global_ = grow_region(
+        contrast=contrast, seeds_rc=seed, settings=replace(LOCAL, dsa_local_window_mm=0.0), field="f", projection=True
+    )
+    # 0.35 × 5 cuts the vessel where 1 + 4·exp(-x/4) falls below 1.75 (x > 6.7 columns)
+    assert global_.mask.sum() == 3 * 7
+    np.testing.assert_array_equal(local.mask, truth)
+    assert local.thresholds[0] == global_.thresholds[0]  # the seed's own threshold is unchanged
+    mip = grow_region(contrast=contrast, seeds_rc=seed, settings=LOCAL, field="f")
+    np.testing.assert_array_equal(mip.mask, global_.mask)  # a MIP is grown with the seed's threshold
+
+
+def test_pieces_are_linked_across_small_gaps_and_specks_are_not():
+    """0.25 mm pixels: 2 mm² is 32 pixels, a 3 mm gap 12 pixels."""
+    rng = np.random.default_rng(8)
+    image = _noisy((80, 160), rng, amplitude=0.01)
+    image[40:44, 5:60] += 1.0  # the seed's piece
+    image[40:44, 68:120] += 1.0  # after an 8-pixel (2 mm) gap: linked
+    image[40:44, 140:158] += 1.0  # after a 20-pixel (5 mm) gap: not linked
+    image[50:52, 64:66] += 1.0  # a 4-pixel speck 1.5 mm from the first piece: too small to link
+    settings = GrowthSettings(smoothing_px=0.0, background_window_mm=10, dsa_edge_margin_mm=0.0, max_fraction=0.5)
+    contrast = contrast_image(image=image, pixel_mm=0.25, settings=settings)
+    region = grow_region(
+        contrast=contrast, seeds_rc=np.array([[42, 10]]), settings=settings, field="f", projection=True
+    )
+    expected = np.zeros(image.shape, dtype=bool)
+    expected[40:44, 5:60] = expected[40:44, 68:120] = True
+    np.testing.assert_array_equal(region.mask, expected)
+    unlinked = replace(settings, dsa_link_gap_mm=0.0)
+    alone = grow_region(contrast=contrast, seeds_rc=np.array([[42, 10]]), settings=unlinked, field="f", projection=True)
+    assert alone.mask.sum() == 4 * 55

@@ -21,9 +21,20 @@ region growing (§2.3) without saying which criterion. Chosen here, with every n
    this fixed per-seed threshold the grown region is exactly the 8-connected component of the
    thresholded contrast that holds the seed, so it does not depend on visiting order. A list of
    seeds (a vessel tree) grows each seed with its own threshold and unites the regions.
-   *Edge extension* (projections only: ``edge_margin_mm`` > 0, ``dsa_edge_margin_mm`` in the pipeline): a threshold relative to the vessel
+   *Local contrast* (projections only, ``projection=True``: a DSA): a line integral's contrast
+   grows with the chord through the vessel, so a trunk running nearly along the ray can be 4–7 ×
+   the rest of its tree (2876 against a median of 406 over the true shadow of realistic tree 102), and a fraction of
+   the seed's contrast set there loses most of the tree's shadow. The fraction is then taken of
+   the largest contrast in a square window of side ``dsa_local_window_mm`` (at the object)
+   centred on each pixel, never of more than the seed's: a window about the widest vessel's
+   diameter holds the centre of a pixel's own vessel, so a vessel is cut at a fraction of its own
+   contrast, not of the trunk's. Only beside the trunk (within half a window) is a faint branch
+   still cut at the trunk's: pieces of at least ``dsa_link_area_mm2`` (at the object) that the
+   threshold separates by gaps of at most ``dsa_link_gap_mm`` are linked to the seed's piece;
+   smaller pieces (noise) are not.
+   *Edge extension* (projections only: ``dsa_edge_margin_mm``): a threshold relative to the vessel
    centre cuts the wall of a line-integral image — a DSA vessel's chord length falls to half its
-   maximum at 0.87 of the radius — so the region then takes every pixel within ``edge_margin_mm``
+   maximum at 0.87 of the radius — so the region then takes every pixel within ``dsa_edge_margin_mm``
    (at the object) of it whose contrast is above the noise floor ``noise_floor · sigma``: the mask
    reaches the vessel's visible edge, whose width the projected MRA vessel must match (a width
    bias turns into a depth error of the pose). A MIP's vessel profile is flat-topped and its
@@ -69,6 +80,9 @@ class GrowthSettings:
     seed_min_snr: float = 6.0
     seed_search_px: int = 3
     dsa_edge_margin_mm: float = 1.0
+    dsa_local_window_mm: float = 6.0
+    dsa_link_area_mm2: float = 2.0
+    dsa_link_gap_mm: float = 3.0
     refine_selection: bool = True
     refine_fraction: float = 0.1
     refine_margin_mm: float = 2.0
@@ -144,25 +158,44 @@ def _snap(contrast: np.ndarray, seed: np.ndarray, radius: int) -> tuple[int, int
     return rows.start + int(r), cols.start + int(c)
 
 
+def _linked(candidate: np.ndarray, seed: tuple[int, int], min_pixels: float, gap_px: float) -> np.ndarray:
+    """The 8-connected piece of ``candidate`` (bool) holding ``seed`` (row, col) and every piece of at
+    least ``min_pixels`` pixels joined to it by a chain of such pieces with gaps of at most ``gap_px``."""
+    pieces, _ = ndimage.label(candidate, structure=_EIGHT)
+    own = pieces[seed]
+    large = np.bincount(pieces.ravel()) >= min_pixels
+    large[0], large[own] = False, True
+    kept = large[pieces]
+    # two pieces less than gap_px apart touch once each has grown by half the gap
+    grown, _ = ndimage.label(ndimage.distance_transform_edt(~kept) <= gap_px / 2.0, structure=_EIGHT)
+    return kept & (grown == grown[seed])
+
+
 def grow_region(
     *,
     contrast: Contrast,
     seeds_rc: np.ndarray,
     settings: GrowthSettings,
     field: str,
-    edge_margin_mm: float = 0.0,
+    projection: bool = False,
     seed_labels: list[str] | None = None,
 ) -> Region:
     """Grow the vessel region from ``seeds_rc`` ((n, 2) pixels, row/col) in ``contrast``.
 
     ``field`` names the parameter the seeds came from (e.g. ``"params.dsa_seed[0]"``) for the
-    ``seed-outside-vessel`` error; ``edge_margin_mm`` the edge extension (mm at the object; 0 for
-    a MIP, ``settings.dsa_edge_margin_mm`` for a DSA); ``seed_labels`` are the seeds as the user gave them (for the
-    error detail, default the pixel coordinates).
+    ``seed-outside-vessel`` error; ``projection`` is True for a DSA (a line-integral image: local
+    contrast, linking and edge extension from the ``dsa_*`` settings, see the module docstring) and
+    False for a MIP; ``seed_labels`` are the seeds as the user gave them (for the error detail,
+    default the pixel coordinates).
     """
     seeds = np.atleast_2d(np.asarray(seeds_rc, dtype=np.float64))
     labels = seed_labels or [f"pixel (row, col) {tuple(s)}" for s in seeds.tolist()]
     shape = contrast.image.shape
+    floor = settings.noise_floor * contrast.sigma
+    half = int(round(0.5 * settings.dsa_local_window_mm / contrast.pixel_mm)) if projection else 0
+    # the largest contrast in the window centred on each pixel (a square of 2·half + 1 pixels)
+    peak = ndimage.maximum_filter(contrast.image, size=2 * half + 1) if half > 0 else None
+    link = projection and settings.dsa_link_gap_mm > 0
     mask = np.zeros(shape, dtype=bool)
     snapped, levels, thresholds = [], [], []
     for seed, label in zip(seeds, labels, strict=True):
@@ -177,13 +210,25 @@ def grow_region(
                 f"{settings.seed_min_snr} × the noise level {contrast.sigma:.4g}"
             )
             raise PipelineError("seed-outside-vessel", detail, field=field)
-        threshold = max(settings.contrast_fraction * level, settings.noise_floor * contrast.sigma)
-        components, _ = ndimage.label(contrast.image >= threshold, structure=_EIGHT)
-        region = components == components[r, c]
-        margin = int(round(edge_margin_mm / contrast.pixel_mm))
+        threshold = max(settings.contrast_fraction * level, floor)
+        if peak is None:
+            candidate = contrast.image >= threshold
+        else:
+            candidate = contrast.image >= np.maximum(settings.contrast_fraction * np.minimum(peak, level), floor)
+        if link:
+            region = _linked(
+                candidate,
+                (r, c),
+                min_pixels=settings.dsa_link_area_mm2 / contrast.pixel_mm**2,
+                gap_px=settings.dsa_link_gap_mm / contrast.pixel_mm,
+            )
+        else:
+            components, _ = ndimage.label(candidate, structure=_EIGHT)
+            region = components == components[r, c]
+        margin = int(round(settings.dsa_edge_margin_mm / contrast.pixel_mm)) if projection else 0
         if margin > 0:
             near = ndimage.binary_dilation(region, structure=_EIGHT, iterations=margin)
-            region |= near & (contrast.image >= settings.noise_floor * contrast.sigma)
+            region |= near & (contrast.image >= floor)
         if region.mean() > settings.max_fraction:
             detail = (
                 f"region grown from seed {label} covers {100 * region.mean():.1f}% of the image "

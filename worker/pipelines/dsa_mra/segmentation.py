@@ -94,7 +94,7 @@ def segment_dsa(
         seeds_rc=seeds_uv[:, ::-1],
         settings=growth,
         field=f"params.dsa_seed[{index}]",
-        edge_margin_mm=growth.dsa_edge_margin_mm,
+        projection=True,
         seed_labels=labels,
     )
     return DsaSegment(region=region, contrast=contrast, seeds_uv=seeds_uv, auto=auto, pixel_mm=pixel_mm)
