@@ -222,6 +222,23 @@ def test_restarts_only_when_the_final_energy_is_high(case):
     assert len(always.history) == 2 * len(never.history)
 
 
+def test_restarts_stop_once_two_attempts_agree_on_the_energy(case):
+    """Above restart_energy every attempt is followed by another until one ends within
+    restart_agreement of the best earlier one: an agreement of 100 % stops after the first restart,
+    one of 1e-12 (no two annealing runs end at the same energy) uses every restart."""
+    kwargs = dict(
+        vessel=true_vessel_model(case),
+        views=_views(case, 1),
+        initial_transform=_perturbed(case, [0, 0, 5, 1, 1, 1]),
+        rng=np.random.default_rng(3),
+    )
+    quick = dict(sigmas_px=(6.0,), trajectories_per_level=2, refine_iterations=2, restart_energy=1e-9, restarts=3)
+    agreeing = register(settings=AnnealingSettings(restart_agreement=1.0, **quick), **kwargs)
+    strict = register(settings=AnnealingSettings(restart_agreement=1e-12, **quick), **kwargs)
+    assert agreeing.attempts == 2 and strict.attempts == 4
+    assert len(strict.history) == 2 * len(agreeing.history)
+
+
 def test_two_views_recover_the_depth_one_view_leaves_free():
     """On this phantom view 0 alone drifts ~50 mm in depth from a 10 mm start; the joint stage finds
     it back (the per-view refinement, off here, may then trade some depth for each view's fit)."""

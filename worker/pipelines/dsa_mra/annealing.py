@@ -39,11 +39,14 @@ class AnnealingSettings:
     ray through the object by up to ± this distance (mm) and the lowest joint energy at the first
     joint blur is kept (``registration.depth_scan``); 0 turns it off. One view leaves depth nearly
     free, and 150 mm covers Table 1's ±100 mm level with the view-0 stage's drift on top.
-    ``restart_energy``/``restarts``: when the final smooth energy exceeds ``restart_energy``, the
-    whole schedule is run again (continuing the rng) from the best pose so far, kicked by up to a
-    Table 1 level-1 amount, at most ``restarts`` times; the lowest energy wins. The default
-    threshold sits above the energy of good fits on clean phantoms and among the energies of the
-    realistic phantom's near-misses (which sat several mm off in depth).
+    ``restart_energy``/``restarts``/``restart_agreement``: an attempt that ends above
+    ``restart_energy`` may sit in a local minimum; the whole schedule then runs again (continuing
+    the rng), alternately from the start and from the best pose so far kicked by up to a Table 1
+    level-1 amount, at most ``restarts`` times, and stops once an attempt ends within the fraction
+    ``restart_agreement`` of the lowest energy of the earlier attempts (two searches that agree
+    have found the same basin); the lowest energy wins. On the clean phantoms good fits end below
+    the default threshold and run once; on the realistic ones a good fit ends at 0.017–0.13, so it
+    costs two attempts.
     ``view_sigmas_px``: with several views, the HSA levels of the per-view refinement after the
     joint stage (``view_refinement``; empty turns it off); ``view_prior``: the expected size of a
     per-view correction (tx, ty, tz mm, θ, φ, ψ deg, view-k C-arm frame) its regulariser is
@@ -67,7 +70,8 @@ class AnnealingSettings:
     refine_iterations: int = 60
     joint_sigmas_px: tuple[float, ...] = (12.0, 6.0, 3.0)
     restart_energy: float = 0.02
-    restarts: int = 1
+    restarts: int = 3
+    restart_agreement: float = 0.05
     depth_scan_mm: float = 150.0
     view_sigmas_px: tuple[float, ...] = (6.0, 3.0)
     view_prior: tuple[float, ...] = (20.0, 20.0, 5.0, 8.0, 8.0, 8.0)
@@ -90,6 +94,9 @@ class AnnealingSettings:
             raise ValueError(msg)
         if not self.restart_energy > 0 or int(self.restarts) < 0:
             msg = f"restart_energy must be positive and restarts >= 0, got {self.restart_energy} and {self.restarts}"
+            raise ValueError(msg)
+        if not self.restart_agreement > 0:
+            msg = f"restart_agreement must be positive, got {self.restart_agreement}"
             raise ValueError(msg)
         joint = tuple(float(s) for s in self.joint_sigmas_px)
         if min(joint, default=1.0) <= 0:

@@ -14,10 +14,13 @@ views this runs twice: view 0 alone (levels ``sigmas_px``, polish), then all vie
 the lowest joint energy; the joint stage starts from the initial pose instead when that has the
 lower joint energy. Then each view's pose is refined on its own selection, regularised towards
 the joint pose (:mod:`view_refinement`), because the views' mutual geometry taken from the
-initial transforms may be wrong. When the final smooth energy stays above
-``settings.restart_energy`` (a local minimum), the whole schedule runs again, up to
-``settings.restarts`` times, from the best pose so far kicked by up to ``RESTART_KICK``.
-*Guard*: every candidate — the initial pose and each
+initial transforms may be wrong. *Restarts*: the final energy of a good fit depends on the case
+(0.017–0.13 on the realistic phantoms), so no fixed threshold tells a local minimum; two searches
+that end at the same lowest energy do. When an attempt ends above ``settings.restart_energy``, the
+whole schedule runs again, alternately from the start and from the best pose so far kicked by up to
+``RESTART_KICK`` (a kick alone tends to fall back into the basin it left), up to
+``settings.restarts`` times, until an attempt ends within ``settings.restart_agreement`` of the best
+energy of the earlier attempts. *Guard*: every candidate — the initial pose and each
 attempt's result — is judged by the smooth energy of all views at the polish blur, and the
 lowest wins, so a registration started at the answer cannot leave it for a worse pose. The
 binary energy of eq. (1) is reported per view at the end, and the depth uncertainty along view
@@ -68,7 +71,7 @@ class Registration:
     per view. ``energies``: eq. (1) per view (pixels that differ). ``smooth_energy``: the final
     ``E_σ`` at the finest σ. ``params``: (tx, ty, tz mm, θ, φ, ψ deg) from the initial pose about
     ``center`` (view-0 C-arm mm). ``history``: (energy, temperature) per HSA trajectory, all levels
-    and attempts. ``attempts``: 1 + the restarts made (see ``AnnealingSettings.restart_energy``).
+    and attempts. ``attempts``: 1 + the restarts made (see ``AnnealingSettings.restart_agreement``).
     ``depth_interval_mm``: (behind, ahead) mm along view 0's ray within which the final energy
     rises by less than ``settings.depth_rise`` (:func:`depth_interval`): the depth uncertainty.
     With several views, ``view_corrections`` (per view, :class:`view_refinement.ViewCorrection`)
@@ -313,22 +316,24 @@ def register(
     judge = energy_of(views)
     set_level(judge, len(views), settings.refine_sigma_px)
     params, value = np.zeros(6), judge(np.zeros(6))[0]
-    attempts = 0
-    # a final energy above restart_energy marks a local minimum: anneal again from the best pose so
-    # far, kicked by a Table 1 level-1 amount (a restart from the same start tends to fall into the
-    # same basin)
-    while attempts == 0 or (value > settings.restart_energy and attempts <= settings.restarts):
-        if attempts == 0:
-            again = attempt(progress, np.zeros(6))[0]
-        else:
+    attempts, best_attempt = 0, float("inf")
+    while attempts <= settings.restarts:
+        if attempts == 0 or attempts % 2 == 1:  # the first attempt and restarts 1, 3: from the start
+            x0 = np.zeros(6)
+        else:  # restart 2: from the best pose so far, kicked
             kick = np.r_[
                 0.0, 0.0, rng.uniform(-1.0, 1.0) * RESTART_KICK[0], rng.uniform(-1.0, 1.0, 3) * RESTART_KICK[1]
             ]
-            again = attempt(None, params + kick)[0]
+            x0 = params + kick
+        again = attempt(progress if attempts == 0 else None, x0)[0]
         attempts += 1
         again_value = judge(again)[0]
+        agrees = abs(again_value - best_attempt) <= settings.restart_agreement * min(again_value, best_attempt)
+        best_attempt = min(best_attempt, again_value)
         if again_value < value:  # never a pose worse than the start or an earlier attempt
             params, value = again, again_value
+        if value <= settings.restart_energy or agrees:
+            break
     depth = depth_interval(
         energy=judge,
         params=params,
