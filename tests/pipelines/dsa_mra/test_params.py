@@ -19,6 +19,8 @@ OVER_BOUNDS = [
     {"optimizer": {"trajectories_per_level": 201}},
     {"optimizer": {"max_points": 100_001}},
     {"optimizer": {"restarts": 11}},
+    {"optimizer": {"restart_agreement": 0.0}},
+    {"optimizer": {"restart_agreement": 1.5}},
     {"optimizer": {"refine_iterations": 1001}},
     {"optimizer": {"leapfrog_steps": 51}},
     {"optimizer": {"sigmas_px": [24.0] * 9}},
@@ -40,6 +42,10 @@ OVER_BOUNDS = [
     {"navigation": {"points_px": [[1.0, 1.0]] * 257}},
     {"reconstruction": {"wall_voxels": 11}},
     {"segmentation": {"seed_search_px": 257}},
+    {"segmentation": {"dsa_local_window_mm": -1.0}},
+    {"segmentation": {"dsa_local_window_mm": 501.0}},
+    {"segmentation": {"dsa_link_area_mm2": 1e5}},
+    {"segmentation": {"dsa_link_gap_mm": 101.0}},
 ]
 
 

@@ -93,6 +93,7 @@ class OptimizerParams(_Frozen):
     joint_sigmas_px: list[Sigma] | None = Field(default=None, min_length=1, max_length=MAX_LEVELS)
     restart_energy: float | None = Field(default=None, gt=0, le=10, allow_inf_nan=False)
     restarts: int | None = Field(default=None, ge=0, le=10)
+    restart_agreement: float | None = Field(default=None, gt=0, le=1, allow_inf_nan=False)
     depth_scan_mm: float | None = Field(default=None, ge=0, le=1000, allow_inf_nan=False)
     view_sigmas_px: list[Sigma] | None = Field(default=None, max_length=MAX_LEVELS)
     view_prior: tuple[Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)], ...] | None = Field(
@@ -127,6 +128,9 @@ class SegmentationParams(_Frozen):
     max_fraction: float | None = Field(default=None, gt=0, le=1)
     auto_smoothing_mm: float | None = Field(default=None, gt=0, le=50, allow_inf_nan=False)
     dsa_edge_margin_mm: float | None = Field(default=None, ge=0, le=500, allow_inf_nan=False)
+    dsa_local_window_mm: float | None = Field(default=None, ge=0, le=500, allow_inf_nan=False)
+    dsa_link_area_mm2: float | None = Field(default=None, ge=0, le=10_000, allow_inf_nan=False)
+    dsa_link_gap_mm: float | None = Field(default=None, ge=0, le=100, allow_inf_nan=False)
     refine_selection: bool | None = None
     refine_fraction: float | None = Field(default=None, gt=0, lt=1)
     refine_margin_mm: float | None = Field(default=None, gt=0, le=100, allow_inf_nan=False)
