@@ -1,0 +1,97 @@
+"""Regressions on realistic trees (``tests.phantoms.vessels_realistic``, full 512² size) that failed before.
+
+Tree 102 (the benchmark's rng seed): its DSA seed sits on a trunk running almost along the ray, 7 ×
+the median contrast of the tree's true shadow, so a threshold of 0.35 × the seed's contrast kept a
+quarter of the shadow and the pose flew off along the ray (14.9 mm RMS from a 20 mm, 3° start).
+Slow: building one realistic tree takes about half a minute, a registration several seconds.
+"""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+
+from tests.phantoms.pet_ct import as_input
+from tests.phantoms.vessels_realistic import realistic_case
+from worker.pipelines.base import Progress
+from worker.pipelines.dsa_mra.evaluation import perturbed_start
+from worker.pipelines.dsa_mra.metrics import marker_report
+from worker.pipelines.dsa_mra.params import DsaMraParams
+from worker.pipelines.dsa_mra.pipeline import register_selections, segment
+
+pytestmark = pytest.mark.slow
+
+
+def _params(case, segmentation: dict | None = None) -> DsaMraParams:
+    view = case.views[0]
+    return DsaMraParams.model_validate(
+        {
+            "geometry": [
+                {
+                    "source_detector_mm": view.geometry.source_detector_mm,
+                    "pixel_spacing_mm": list(view.geometry.pixel_spacing_mm),
+                    "principal_point_px": list(view.geometry.principal_point_px),
+                }
+            ],
+            "initial_transform": [view.transform_true.tolist()],
+            "mra_seed": case.mra_seed_mm.tolist(),
+            "dsa_seed": [case.dsa_seed_px[0].tolist()],
+            "dsa_polarity": case.polarity,
+            "segmentation": segmentation or {},
+        }
+    )
+
+
+def _segmented(case, segmentation: dict | None = None):
+    params = _params(case, segmentation)
+    inputs = {
+        "mra": as_input(case.mra, modality="MR"),
+        "dsa": [
+            as_input(sitk.GetImageFromArray(case.views[0].dsa.astype(np.float32)), modality="XA", kind="projection")
+        ],
+    }
+    return segment(mra=inputs["mra"], dsa=inputs["dsa"], params=params, progress=Progress()), params
+
+
+@pytest.fixture(scope="module")
+def tree102():
+    case = realistic_case(rng=np.random.default_rng(102), n_views=1)
+    return case, *_segmented(case)
+
+
+def _rms_mm(case, transform: np.ndarray) -> float:
+    view = case.views[0]
+    return marker_report(
+        markers_mm=case.markers_mm, markers_px=[view.markers_px], geometries=[view.geometry], transforms=[transform]
+    )["rms_mm"]
+
+
+def test_local_contrast_keeps_the_shadow_a_bright_end_on_trunk_hid(tree102):
+    case, segmentation, _ = tree102
+    truth = case.views[0].vessel_mask_true
+    region = segmentation.segments[0].region
+    contrast = segmentation.segments[0].contrast.image
+    assert region.levels[0] > 5 * np.median(contrast[truth])  # the seed is on the end-on trunk
+    kept = (region.mask & truth).sum() / truth.sum()
+    false = (region.mask & ~truth).sum() / truth.sum()
+    assert kept > 0.97 and false < 0.05
+    seed_threshold, _ = _segmented(case, {"dsa_local_window_mm": 0.0, "dsa_link_gap_mm": 0.0})
+    assert (seed_threshold.segments[0].region.mask & truth).sum() / truth.sum() < 0.3
+
+
+def test_a_start_that_flew_off_along_the_ray_now_registers(tree102):
+    case, segmentation, params = tree102
+    start = perturbed_start(
+        gold_transform=case.views[0].transform_true,
+        center_mm=case.volume_centre_mm,
+        params=np.array([0.0, 0.0, 20.0, 3.0, -3.0, 3.0]),
+    )
+    passes, _, _ = register_selections(
+        vessel=segmentation.vessel,
+        views=[replace(segmentation.views[0], initial_transform=start)],
+        segments=segmentation.segments,
+        params=params,
+        progress=Progress(),
+    )
+    assert _rms_mm(case, passes[-1].transform) < 0.5
