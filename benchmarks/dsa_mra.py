@@ -3,8 +3,9 @@
 Usage: ``python benchmarks/dsa_mra.py [--set clean|realistic|both] [--trees 10] [--starts 20]
 [--baseline-starts 2] [--levels 1 2 3 4] [--seed 100] [--segmentation pipeline|true]
 [--two-view-cases 8] [--service-jobs 3] [--no-numba] [--json out.json] [--plot fig5.png]``; ``--report a.json
-b.json`` merges and prints saved runs (e.g. two processes over different ``--seed`` ranges).
-One file of about 580 lines on purpose: every protocol (Table 1, two views, service jobs) and its
+b.json [--json summary.json]`` merges and prints saved runs (e.g. two processes over different
+``--seed`` ranges) and writes their summaries (``benchmarks/results/dsa_mra.json``).
+One file of about 800 lines on purpose: every protocol (Table 1, two views, service jobs) and its
 report share the case loop, the baseline and the JSON that ``--report`` merges.
 
 Sets: ``clean`` is ``tests.phantoms.vessels.vessel_case`` (axis-aligned 0.8 mm MRA, fixed
@@ -196,6 +197,11 @@ def job_inputs(case, starts: list[np.ndarray], markers: bool = False) -> tuple[d
     return {"mra": as_input(case.mra, modality="MR"), "dsa": dsa}, job_params(case, starts, markers)
 
 
+def _search(passes) -> dict:
+    """Per registration pass: its attempts (1 + restarts) and final smooth energy."""
+    return {"attempts": [p.attempts for p in passes], "energy": [round(p.smooth_energy, 5) for p in passes]}
+
+
 class Segmented:
     """Registration after the job's own segmentation: ``pipeline.segment`` once (view 0, from its
     true pose), then per start ``pipeline.register_selections`` (both passes) as a job runs it."""
@@ -207,8 +213,9 @@ class Segmented:
         self.seconds = time.perf_counter() - begin
         self.points = len(self.segmentation.vessel.model.points_mm)
 
-    def __call__(self, start: np.ndarray) -> tuple[np.ndarray, float, int]:
-        """(registered transform, wall s, energy evaluations) from ``start``."""
+    def __call__(self, start: np.ndarray) -> tuple[np.ndarray, float, int, dict]:
+        """(registered transform, wall s, energy evaluations, the attempts and final smooth energy of
+        each pass) from ``start``."""
         begin = time.perf_counter()
         views = [replace(self.segmentation.views[0], initial_transform=start)]
         passes, _, _ = register_selections(
@@ -218,7 +225,7 @@ class Segmented:
             params=self.params,
             progress=Progress(),
         )
-        return passes[-1].transform, time.perf_counter() - begin, sum(p.n_evaluations for p in passes)
+        return passes[-1].transform, time.perf_counter() - begin, sum(p.n_evaluations for p in passes), _search(passes)
 
 
 class TrueSegmentation:
@@ -234,11 +241,11 @@ class TrueSegmentation:
         ]
         self.rng = np.random.default_rng(0)
 
-    def __call__(self, start: np.ndarray) -> tuple[np.ndarray, float, int]:
+    def __call__(self, start: np.ndarray) -> tuple[np.ndarray, float, int, dict]:
         result = register(
             vessel=self.vessel, views=self.views, initial_transform=start, settings=AnnealingSettings(), rng=self.rng
         )
-        return result.transform, result.seconds, result.n_evaluations
+        return result.transform, result.seconds, result.n_evaluations, _search([result])
 
 
 def rms_mm(case, transforms: list[np.ndarray]) -> float:
@@ -401,7 +408,7 @@ def table1(kind: str, args, result: dict, save) -> None:
                 if level in (1, 2) and start_index == 0:
                     jobs.append({"tree": tree, "level": level, **whole_job(case, [start])})
                 cpu = time.process_time()
-                transform, seconds, evaluations = method(start)
+                transform, seconds, evaluations, search = method(start)
                 ours[level].append(
                     {
                         "tree": tree,
@@ -410,6 +417,7 @@ def table1(kind: str, args, result: dict, save) -> None:
                         "seconds": seconds,
                         "cpu_seconds": time.process_time() - cpu,
                         "evaluations": evaluations,
+                        **search,
                     }
                 )
                 if start_index < args.baseline_starts:
@@ -475,12 +483,14 @@ def main() -> None:
     parser.add_argument(
         "--numba", action=argparse.BooleanOptionalAction, default=True, help="time the numba kernels' compile"
     )
-    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument(
+        "--json", type=Path, default=None, help="the run's rows (with --report: the merged summaries) as JSON"
+    )
     parser.add_argument("--plot", type=Path, default=None, help="Fig. 5 plot of the last set's Table 1")
     parser.add_argument("--report", type=Path, nargs="+", default=None, help="only merge and report saved --json files")
     args = parser.parse_args()
     if args.report is not None:
-        report_saved(args.report, args.plot)
+        report_saved(args.report, args.plot, args.json)
         return
 
     settings = AnnealingSettings()
@@ -503,11 +513,13 @@ def main() -> None:
         "settings": asdict(settings),
         "numba": kernels,
         "args": {k: str(v) for k, v in vars(args).items()},
+        "load_average": {"start": os.getloadavg()[0]},
         "sets": {},
     }
     kinds = SETS if args.set == "both" else (args.set,)
 
     def save() -> None:
+        saved["load_average"]["end"] = os.getloadavg()[0]
         if args.json is not None:  # after every stage, so a long run can be stopped and still reported
             args.json.write_text(json.dumps(saved, indent=1))
 
@@ -536,55 +548,114 @@ def fmt_rate(rows: list[dict]) -> str:
     return f"{100 * s['success_rate']:6.1f}%   {mean:>8}    {s['mean_seconds']:6.2f} ({s['mean_cpu_seconds']:5.2f})"
 
 
-def report(kind: str, result: dict, plot: Path | None) -> None:
-    """Print one set's tables: Table 1 with the baseline, whole jobs and depth coverage, two views, service."""
-    print(f"\n=== {kind} set")
+def one_view_summary(result: dict) -> dict:
+    """One set's one-view figures: Table 1 per level (ours, baseline, their time ratio), per tree the
+    successes per level, the failed registrations, and the whole jobs with their depth coverage."""
     ours, base = ({int(k): v for k, v in result[key].items()} for key in ("ours", "baseline"))
     levels = sorted(ours) if result["points"] else []
-    summary = {}
+    table = {}
+    for level in levels:
+        mine, theirs = summarise(ours[level]), summarise(base[level])
+        table[level] = {
+            "range": list(TABLE1_LEVELS[level]),
+            "ours": mine,
+            "baseline": theirs,
+            "time_ratio": theirs["mean_seconds"] / mine["mean_seconds"] if base[level] else None,
+            "cpu_ratio": theirs["mean_cpu_seconds"] / mine["mean_cpu_seconds"] if base[level] else None,
+        }
+    every = [{**r, "level": level} for level in levels for r in ours[level]]
+    trees = sorted({str(r["tree"]) for r in every})
+    summary = {
+        "table1": table,
+        "trees": len(result["points"]),
+        "per_tree": {
+            tree: {
+                level: [sum(r["rms"] < SUCCESS_RMS_MM for r in rows), len(rows)]
+                for level in levels
+                for rows in [[r for r in ours[level] if str(r["tree"]) == tree]]
+            }
+            for tree in trees
+        },
+        "failures": [
+            {k: r[k] for k in ("tree", "level", "rms", "initial_rms", "attempts", "energy") if k in r}
+            for r in every
+            if r["rms"] >= SUCCESS_RMS_MM
+        ],
+        "attempts_mean": float(np.mean([sum(r["attempts"]) for r in every]))
+        if every and "attempts" in every[0]
+        else None,
+        "vessel_voxels": [min(result["points"]), max(result["points"])] if result["points"] else [],
+        "segmentation_mean_s": float(np.mean(result["segmentation_seconds"])) if result["points"] else None,
+    }
+    jobs = [j for j in result["jobs"] if "error" not in j]
+    if result["jobs"]:
+        known = [j for j in jobs if j["depth_uncertainty_mm"] is not None]
+        summary["jobs"] = {
+            "n": len(result["jobs"]),
+            "ran": len(jobs),
+            "success": sum(j["rms"] < SUCCESS_RMS_MM for j in result["jobs"]),
+            "mean_rms_mm": float(np.mean([j["rms"] for j in jobs])) if jobs else None,
+            "mean_seconds": float(np.mean([j["seconds"] for j in jobs])) if jobs else None,
+            "max_seconds": float(np.max([j["seconds"] for j in jobs])) if jobs else None,
+            "stages_s": {k: float(np.mean([j["stages"].get(k, 0.0) for j in jobs])) for k in jobs[0]["stages"]}
+            if jobs
+            else {},
+            "depth_known": len(known),
+            "depth_covered": sum(abs(j["depth_error_mm"]) <= j["depth_uncertainty_mm"] for j in known),
+            "depth_error_mean_mm": float(np.mean([abs(j["depth_error_mm"]) for j in jobs])) if jobs else None,
+            "depth_uncertainty_mean_mm": float(np.mean([j["depth_uncertainty_mm"] for j in known])) if known else None,
+        }
+    return summary
+
+
+def report(kind: str, result: dict, plot: Path | None) -> dict:
+    """Print one set's tables: Table 1 with the baseline, whole jobs and depth coverage, two views,
+    service; returns :func:`one_view_summary` with the targets."""
+    print(f"\n=== {kind} set")
+    ours, base = ({int(k): v for k, v in result[key].items()} for key in ("ours", "baseline"))
+    summary = one_view_summary(result)
+    levels = sorted(summary["table1"])
     if levels:
         print(
-            f"{len(result['points'])} trees, one view; registrations per level: ours {len(ours[levels[0]])}, baseline {len(base[levels[0]])}"
+            f"{summary['trees']} trees, one view; registrations per level: ours {len(ours[levels[0]])}, baseline {len(base[levels[0]])}"
         )
         print(
             "level  range        | ours: success  RMS(succ) mm  s/reg        | baseline: success  RMS(succ) mm  s/reg          | time ratio"
         )
         for level in levels:
-            mine, theirs = summarise(ours[level]), summarise(base[level])
-            ratio = theirs["mean_seconds"] / mine["mean_seconds"] if base[level] else float("nan")
-            cpu_ratio = theirs["mean_cpu_seconds"] / mine["mean_cpu_seconds"] if base[level] else float("nan")
-            summary[level] = {"ours": mine, "baseline": theirs}
-            depth, angle = TABLE1_LEVELS[level]
+            row = summary["table1"][level]
+            depth, angle = row["range"]
+            ratios = "   n/a" if row["time_ratio"] is None else f"{row['time_ratio']:6.1f}× ({row['cpu_ratio']:.1f}×)"
             print(
-                f"  {level}    ±{depth:3.0f}mm ±{angle:2.0f}° | {fmt_rate(ours[level])}  | {fmt_rate(base[level])}  | {ratio:6.1f}× ({cpu_ratio:.1f}×)"
+                f"  {level}    ±{depth:3.0f}mm ±{angle:2.0f}° | {fmt_rate(ours[level])}  | {fmt_rate(base[level])}  | {ratios}"
             )
         every = [r for level in levels for r in ours[level]]
         print(
             f"ours worst RMS (mm): {[round(x, 2) for x in sorted(r['rms'] for r in every)[-5:]]}; "
-            f"vessel voxels per tree {min(result['points'])}–{max(result['points'])}; "
-            f"segmentation mean {np.mean(result['segmentation_seconds']):.2f} s"
+            f"vessel voxels per tree {summary['vessel_voxels'][0]}–{summary['vessel_voxels'][1]}; "
+            f"segmentation mean {summary['segmentation_mean_s']:.2f} s; attempts per registration (both passes) "
+            f"mean {summary['attempts_mean']}"
         )
-    jobs = [j for j in result["jobs"] if "error" not in j]
-    if result["jobs"]:
+        for failure in summary["failures"]:
+            print(f"   failed: {failure}")
+    jobs = summary.get("jobs")
+    if jobs and jobs["ran"]:
         print(
-            f"whole job, one view (pipeline.run, level 1 and 2 starts): {len(jobs)}/{len(result['jobs'])} ran, "
-            f"mean {np.mean([j['seconds'] for j in jobs]):.2f} s, max {np.max([j['seconds'] for j in jobs]):.2f} s, "
-            f"success {np.mean([j['rms'] < SUCCESS_RMS_MM for j in result['jobs']]) * 100:.0f} %, "
-            f"mean RMS {np.mean([j['rms'] for j in jobs]):.3f} mm; per stage "
-            + ", ".join(f"{k} {np.mean([j['stages'].get(k, 0.0) for j in jobs]):.2f}" for k in jobs[0]["stages"])
+            f"whole job, one view (pipeline.run, level 1 and 2 starts): {jobs['ran']}/{jobs['n']} ran, "
+            f"mean {jobs['mean_seconds']:.2f} s, max {jobs['max_seconds']:.2f} s, "
+            f"success {100 * jobs['success'] / jobs['n']:.0f} %, mean RMS {jobs['mean_rms_mm']:.3f} mm; per stage "
+            + ", ".join(f"{k} {v:.2f}" for k, v in jobs["stages_s"].items())
         )
-        known = [j for j in jobs if j["depth_uncertainty_mm"] is not None]
-        if known:
-            covered = np.mean([abs(j["depth_error_mm"]) <= j["depth_uncertainty_mm"] for j in known])
+        if jobs["depth_known"]:
             print(
-                f"depth uncertainty coverage (view 0 ray): {100 * covered:.0f} % of {len(known)} jobs; "
-                f"|depth error| mean {np.mean([abs(j['depth_error_mm']) for j in known]):.2f} mm, "
-                f"uncertainty mean {np.mean([j['depth_uncertainty_mm'] for j in known]):.2f} mm"
+                f"depth uncertainty coverage (view 0 ray): {100 * jobs['depth_covered'] / jobs['depth_known']:.0f} % "
+                f"of {jobs['depth_known']} jobs; |depth error| mean {jobs['depth_error_mean_mm']:.2f} mm, "
+                f"uncertainty mean {jobs['depth_uncertainty_mean_mm']:.2f} mm"
             )
         else:
             print(
                 "depth uncertainty coverage: n/a (the report has no depth_uncertainty_mm); "
-                f"|depth error| mean {np.mean([abs(j['depth_error_mm']) for j in jobs]):.2f} mm"
+                f"|depth error| mean {jobs['depth_error_mean_mm']:.2f} mm"
             )
     for label in ("truth", "level1_each", "positioner"):
         rows = [r for r in result.get("two_view", []) if r["start"] == label]
@@ -620,7 +691,8 @@ def report(kind: str, result: dict, plot: Path | None) -> None:
             )
         )
     if kind == "realistic":
-        for line in targets(result):
+        summary["targets"] = targets(result)
+        for line in summary["targets"]:
             print(line)
     if plot is not None and levels:
         evaluation_plot(
@@ -628,14 +700,15 @@ def report(kind: str, result: dict, plot: Path | None) -> None:
                 "levels": [
                     {
                         "level": lv,
-                        "success_rate": summary[lv]["ours"]["success_rate"],
-                        "mean_rms_success_mm": summary[lv]["ours"]["mean_rms_success_mm"],
+                        "success_rate": summary["table1"][lv]["ours"]["success_rate"],
+                        "mean_rms_success_mm": summary["table1"][lv]["ours"]["mean_rms_success_mm"],
                     }
                     for lv in levels
                 ]
             },
             path=plot,
         )
+    return summary
 
 
 def targets(result: dict) -> list[str]:
@@ -690,11 +763,15 @@ def targets(result: dict) -> list[str]:
     return [f"target {'met   ' if ok else 'MISSED'} {name}: {value}" for name, value, ok in checks]
 
 
-def report_saved(paths: list[Path], plot: Path | None) -> None:
-    """Merge the JSON files of several runs (different ``--seed`` ranges) and print their joint tables."""
+def report_saved(paths: list[Path], plot: Path | None, out: Path | None) -> None:
+    """Merge the JSON files of several runs (different ``--seed`` ranges), print their joint tables and,
+    with ``out``, write the summaries there (a few KB: ``benchmarks/results/dsa_mra.json``, what
+    ``readme_tables.py --dsa-mra`` renders)."""
     merged: dict[str, dict] = {}
-    for offset, path in enumerate(paths):
-        for kind, result in json.loads(path.read_text())["sets"].items():
+    runs = [json.loads(path.read_text()) for path in paths]
+    for saved_run in runs:
+        seed = int(saved_run["args"]["seed"])  # trees and cases are named by the rng seed of their phantom
+        for kind, result in saved_run["sets"].items():
             into = merged.setdefault(
                 kind,
                 {
@@ -709,14 +786,24 @@ def report_saved(paths: list[Path], plot: Path | None) -> None:
             )
             for key in ("ours", "baseline"):
                 for level, rows in result.get(key, {}).items():
-                    into[key].setdefault(int(level), []).extend({**r, "tree": (offset, r["tree"])} for r in rows)
-            for key in ("points", "jobs", "segmentation_seconds"):
+                    into[key].setdefault(int(level), []).extend({**r, "tree": seed + r["tree"]} for r in rows)
+            for key in ("points", "segmentation_seconds"):
                 into[key] += result.get(key, [])
-            into["two_view"] += [{**r, "case": (offset, r["case"])} for r in result.get("two_view", [])]
+            into["jobs"] += [{**r, "tree": seed + r["tree"]} for r in result.get("jobs", [])]
+            into["two_view"] += [
+                {**r, "case": seed + TWO_VIEW_SEED_OFFSET + r["case"]} for r in result.get("two_view", [])
+            ]
             for label, seconds in (result.get("service") or {}).items():
                 into["service"].setdefault(label, []).extend(seconds)
-    for kind, result in merged.items():
-        report(kind, result, plot)
+    summaries = {kind: report(kind, result, plot) for kind, result in merged.items()}
+    if out is not None:
+        saved = {
+            "merged_from": [{"args": r["args"], "load_average": r.get("load_average")} for r in runs],
+            "settings": runs[0]["settings"],
+            "sets": summaries,
+        }
+        out.write_text(json.dumps(saved, indent=1, default=float))
+        print(f"wrote {out}")
 
 
 if __name__ == "__main__":

@@ -1,10 +1,11 @@
 """Write the README's benchmark tables from the benchmarks' ``--json`` output — the one way figures get there.
 
-``python benchmarks/readme_tables.py --pet-ct benchmarks/results/pet_ct.json [--readme README.md]``
-replaces the text between ``<!-- bench:NAME -->`` and ``<!-- /bench:NAME -->`` in the README with tables
-rendered from that benchmark's JSON (``pet-ct``: ``benchmarks/pet_ct.py --json``, or several runs merged
-by its ``--report … --json``). Nothing is typed by hand: a rerun of the benchmark and of this script
-updates the README. (The dsa-mra benchmark's JSON has no renderer yet: its figures are quoted in prose.)
+``python benchmarks/readme_tables.py --pet-ct benchmarks/results/pet_ct.json --dsa-mra
+benchmarks/results/dsa_mra.json [--readme README.md]`` replaces the text between ``<!-- bench:NAME -->``
+and ``<!-- /bench:NAME -->`` in the README with tables rendered from that benchmark's JSON (``pet-ct``:
+``benchmarks/pet_ct.py --json``, or several runs merged by its ``--report … --json``; ``dsa-mra``: the
+summaries ``benchmarks/dsa_mra.py --report run.json … --json`` writes). Nothing is typed by hand: a
+rerun of the benchmark and of this script updates the README.
 """
 
 from __future__ import annotations
@@ -161,7 +162,93 @@ def pet_ct(run: dict[str, Any]) -> str:
     return "\n".join(parts)
 
 
-RENDERERS: dict[str, Callable[[dict[str, Any]], str]] = {"pet-ct": pet_ct}
+def _rate(summary: dict[str, Any]) -> str:
+    return f"{100 * summary['success_rate']:.1f} % of {summary['n']}" if summary["n"] else "—"
+
+
+def _mm(value: float | None) -> str:
+    return "—" if value is None else f"{value:.3f} mm"
+
+
+def dsa_mra(run: dict[str, Any]) -> str:
+    """Per set: Table 1 (one view) beside the DRR baseline, the failed registrations named, the whole
+    jobs' depth coverage and the targets (``benchmarks/dsa_mra.py --report … --json``)."""
+    parts: list[str] = []
+    for kind, s in run["sets"].items():
+        table = s.get("table1", {})
+        if table:
+            parts.append(f"{kind.capitalize()} set, one view, {s['trees']} trees (Table 1 starts per level):\n")
+            rows = []
+            for level, row in sorted(table.items(), key=lambda item: int(item[0])):
+                ours, base = row["ours"], row["baseline"]
+                ratio = "—" if row["time_ratio"] is None else f"{row['time_ratio']:.2f}×"
+                rows.append(
+                    [
+                        level,
+                        f"±{row['range'][0]:.0f} mm, ±{row['range'][1]:.0f}°",
+                        _rate(ours),
+                        _mm(ours["mean_rms_success_mm"]),
+                        f"{ours['mean_seconds']:.1f} s",
+                        _rate(base),
+                        _mm(base["mean_rms_success_mm"]),
+                        "—" if not base["n"] else f"{base['mean_seconds']:.1f} s",
+                        ratio,
+                    ]
+                )
+            parts.append(
+                _table(
+                    [
+                        "level",
+                        "start range",
+                        "success",
+                        "mean RMS of successes",
+                        "s / registration",
+                        "DRR baseline success",
+                        "baseline RMS",
+                        "baseline s",
+                        "baseline time / ours",
+                    ],
+                    rows,
+                )
+            )
+            failures = s.get("failures", [])
+            if failures:
+                named = "; ".join(
+                    f"tree {f['tree']} level {f['level']}: {f['rms']:.2f} mm from {f['initial_rms']:.1f} mm"
+                    + (f" (energy {f['energy'][-1]:.3f}, {sum(f['attempts'])} attempts)" if "energy" in f else "")
+                    for f in failures
+                )
+                parts.append(f"\nFailed (RMS ≥ 4 mm): {named}.")
+            else:
+                parts.append("\nNo registration failed (RMS ≥ 4 mm).")
+            if s.get("attempts_mean") is not None:
+                parts.append(f"Attempts per registration (both passes, 1 + restarts): mean {s['attempts_mean']:.2f}.")
+        jobs = s.get("jobs")
+        if jobs and jobs["ran"]:
+            coverage = (
+                f"{jobs['depth_covered']}/{jobs['depth_known']}"
+                if jobs["depth_known"]
+                else "n/a (no depth_uncertainty_mm in the report)"
+            )
+            parts.append(
+                f"\nWhole one-view jobs (`pipeline.run`, a level-1 and a level-2 start per tree): "
+                f"{jobs['success']}/{jobs['n']} succeeded, mean RMS {jobs['mean_rms_mm']:.3f} mm, "
+                f"mean {jobs['mean_seconds']:.1f} s; `depth_uncertainty_mm` covered the true depth error in "
+                f"{coverage} (mean |error| {jobs['depth_error_mean_mm']:.2f} mm, mean uncertainty "
+                + ("—" if jobs["depth_uncertainty_mean_mm"] is None else f"{jobs['depth_uncertainty_mean_mm']:.1f} mm")
+                + ")."
+            )
+        if s.get("targets"):
+            parts.append("\n" + "\n".join(f"- {line}" for line in s["targets"]))
+    loads = [m["load_average"] for m in run.get("merged_from", []) if m.get("load_average")]
+    if loads:
+        low = min(min(v for v in load.values()) for load in loads)
+        high = max(max(v for v in load.values()) for load in loads)
+        parts.append(f"\nLoad average {low:.1f}–{high:.1f} during the run (2 cores): compare ratios, not seconds.")
+    return "\n".join(parts)
+
+
+RENDERERS: dict[str, Callable[[dict[str, Any]], str]] = {"pet-ct": pet_ct, "dsa-mra": dsa_mra}
 
 
 def splice(readme: str, name: str, body: str) -> str:
