@@ -3,6 +3,9 @@
 Tree 102 (the benchmark's rng seed): its DSA seed sits on a trunk running almost along the ray, 7 ×
 the median contrast of the tree's true shadow, so a threshold of 0.35 × the seed's contrast kept a
 quarter of the shadow and the pose flew off along the ray (14.9 mm RMS from a 20 mm, 3° start).
+Tree 105: the same kind of seed; the first pass registered (0.15 mm RMS, 1.0 mm off in depth), but
+the selection re-grown around its projection at 0.1 × the seed's contrast lost the faint branches,
+and the refined pose ended 0.47 mm RMS and 20.8 mm off along the ray.
 Slow: building one realistic tree takes about half a minute, a registration several seconds.
 """
 
@@ -80,12 +83,12 @@ def test_local_contrast_keeps_the_shadow_a_bright_end_on_trunk_hid(tree102):
     assert (seed_threshold.segments[0].region.mask & truth).sum() / truth.sum() < 0.3
 
 
-def test_a_start_that_flew_off_along_the_ray_now_registers(tree102):
-    case, segmentation, params = tree102
+def _register(tree, delta: list[float]) -> np.ndarray:
+    """The job's registration (both passes) of ``tree`` from the true pose moved by the Table 1
+    parameters ``delta`` (0, 0, δZ mm, δθ, δφ, δψ deg) about the MRA volume centre."""
+    case, segmentation, params = tree
     start = perturbed_start(
-        gold_transform=case.views[0].transform_true,
-        center_mm=case.volume_centre_mm,
-        params=np.array([0.0, 0.0, 20.0, 3.0, -3.0, 3.0]),
+        gold_transform=case.views[0].transform_true, center_mm=case.volume_centre_mm, params=np.array(delta)
     )
     passes, _, _ = register_selections(
         vessel=segmentation.vessel,
@@ -94,4 +97,18 @@ def test_a_start_that_flew_off_along_the_ray_now_registers(tree102):
         params=params,
         progress=Progress(),
     )
-    assert _rms_mm(case, passes[-1].transform) < 0.5
+    return passes[-1].transform
+
+
+def test_a_start_that_flew_off_along_the_ray_now_registers(tree102):
+    transform = _register(tree102, [0.0, 0.0, 20.0, 3.0, -3.0, 3.0])
+    assert _rms_mm(tree102[0], transform) < 0.5
+
+
+def test_the_refined_selection_keeps_the_faint_branches_and_the_depth():
+    case = realistic_case(rng=np.random.default_rng(105), n_views=1)
+    transform = _register((case, *_segmented(case)), [0.0, 0.0, 10.0, 2.0, -2.0, 2.0])
+    centre = np.r_[case.volume_centre_mm, 1.0]
+    ray = (transform @ centre)[:3] / np.linalg.norm((transform @ centre)[:3])
+    depth_error = float(ray @ ((transform - case.views[0].transform_true) @ centre)[:3])
+    assert _rms_mm(case, transform) < 0.3 and abs(depth_error) < 8.0

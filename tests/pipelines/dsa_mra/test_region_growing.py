@@ -195,3 +195,25 @@ def test_pieces_are_linked_across_small_gaps_and_specks_are_not():
     unlinked = replace(settings, dsa_link_gap_mm=0.0)
     alone = grow_region(contrast=contrast, seeds_rc=np.array([[42, 10]]), settings=unlinked, field="f", projection=True)
     assert alone.mask.sum() == 4 * 55
+
+
+def test_refinement_cuts_a_faint_branch_at_its_own_contrast_not_at_the_bright_trunk_seeds():
+    rng = np.random.default_rng(9)
+    image = _noisy((30, 40), rng, amplitude=0.01)
+    image[10:13, 2:8] += 5.0  # an end-on trunk, the seed's
+    image[11, 8:38] += 0.3  # a faint branch below refine_fraction × the trunk's contrast
+    projection = np.zeros(image.shape, dtype=bool)
+    projection[10:13, 2:8] = projection[11, 8:38] = True
+    settings = GrowthSettings(smoothing_px=0.0, background_window_mm=9, refine_margin_mm=2.0, refine_fraction=0.1)
+    contrast = contrast_image(image=image, pixel_mm=1.0, settings=settings)
+    seed_level = float(contrast.image[11, 4])
+    local = refine_to_projection(contrast=contrast, projection=projection, seed_level=seed_level, settings=settings)
+    global_ = refine_to_projection(
+        contrast=contrast,
+        projection=projection,
+        seed_level=seed_level,
+        settings=replace(settings, dsa_local_window_mm=0.0),
+    )
+    assert local[11, 12:38].all() and local[10:13, 2:8].all()
+    assert not global_[11, 8:38].any()
+    assert not (local & ~projection).any()

@@ -158,6 +158,13 @@ def _snap(contrast: np.ndarray, seed: np.ndarray, radius: int) -> tuple[int, int
     return rows.start + int(r), cols.start + int(c)
 
 
+def _local_peak(contrast: Contrast, settings: GrowthSettings) -> np.ndarray | None:
+    """The largest contrast in the square window of side ``dsa_local_window_mm`` (at the object)
+    centred on each pixel, or None when the window is off (0)."""
+    half = int(round(0.5 * settings.dsa_local_window_mm / contrast.pixel_mm))
+    return ndimage.maximum_filter(contrast.image, size=2 * half + 1) if half > 0 else None
+
+
 def _linked(candidate: np.ndarray, seed: tuple[int, int], min_pixels: float, gap_px: float) -> np.ndarray:
     """The 8-connected piece of ``candidate`` (bool) holding ``seed`` (row, col) and every piece of at
     least ``min_pixels`` pixels joined to it by a chain of such pieces with gaps of at most ``gap_px``."""
@@ -192,9 +199,7 @@ def grow_region(
     labels = seed_labels or [f"pixel (row, col) {tuple(s)}" for s in seeds.tolist()]
     shape = contrast.image.shape
     floor = settings.noise_floor * contrast.sigma
-    half = int(round(0.5 * settings.dsa_local_window_mm / contrast.pixel_mm)) if projection else 0
-    # the largest contrast in the window centred on each pixel (a square of 2·half + 1 pixels)
-    peak = ndimage.maximum_filter(contrast.image, size=2 * half + 1) if half > 0 else None
+    peak = _local_peak(contrast, settings) if projection else None
     link = projection and settings.dsa_link_gap_mm > 0
     mask = np.zeros(shape, dtype=bool)
     snapped, levels, thresholds = [], [], []
@@ -252,9 +257,13 @@ def refine_to_projection(
 ) -> np.ndarray:
     """The DSA selection re-grown to match the registered projection of the MRA vessel (bool, image shape).
 
-    Pixels with contrast at least ``max(refine_fraction · seed_level, noise_floor · sigma)`` within
+    Pixels with contrast at least ``max(refine_fraction · reference, noise_floor · sigma)`` within
     ``refine_margin_mm`` (at the object) of ``projection`` (bool), in 8-connected components that
-    touch the projection. ``seed_level`` is the contrast at the (snapped) seed.
+    touch the projection. ``seed_level`` is the contrast at the (snapped) seed; the reference is the
+    largest contrast in the ``dsa_local_window_mm`` window of each pixel, at most ``seed_level``
+    (``seed_level`` itself with the window off), as in :func:`grow_region` on a DSA: with the
+    seed's level alone, a seed on a trunk running along the ray (realistic tree 105) cut the tree's
+    faint branches out of the re-grown selection, and the refined pose moved 21 mm along the ray.
     """
     inside = np.asarray(projection, dtype=bool)
     if inside.shape != contrast.image.shape:
@@ -262,7 +271,9 @@ def refine_to_projection(
         raise ValueError(msg)
     margin = max(1, int(round(settings.refine_margin_mm / contrast.pixel_mm)))
     near = ndimage.binary_dilation(inside, structure=_EIGHT, iterations=margin)
-    threshold = max(settings.refine_fraction * seed_level, settings.noise_floor * contrast.sigma)
+    peak = _local_peak(contrast, settings)
+    reference = seed_level if peak is None else np.minimum(peak, seed_level)
+    threshold = np.maximum(settings.refine_fraction * reference, settings.noise_floor * contrast.sigma)
     components, _ = ndimage.label(near & (contrast.image >= threshold), structure=_EIGHT)
     touched = np.unique(components[inside & (components > 0)])
     return np.isin(components, touched)
