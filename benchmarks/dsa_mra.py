@@ -77,6 +77,7 @@ from worker.pipelines.errors import PipelineError
 
 SETS = ("clean", "realistic")
 TWO_VIEW_SEED_OFFSET = 1000  # two-view cases use seeds seed + 1000 + i, apart from the Table 1 trees
+TARGET_MIN_RUNS = 50  # below this many registrations per level one failure is more than the 2 % the target allows
 BASELINE_STRIDE = 2
 BASELINE_STEP_MM = 0.8
 BASELINE_SCALES = np.array([1.0, 1.0, 10.0, 1.0, 1.0, 1.0])
@@ -556,12 +557,16 @@ def one_view_summary(result: dict) -> dict:
     table = {}
     for level in levels:
         mine, theirs = summarise(ours[level]), summarise(base[level])
+        # the time ratio pairs the baseline's rows with ours on the same trees of the same run (process)
+        baseline_trees = {(r.get("run"), r["tree"]) for r in base[level]}
+        paired = summarise([r for r in ours[level] if (r.get("run"), r["tree"]) in baseline_trees])
         table[level] = {
             "range": list(TABLE1_LEVELS[level]),
             "ours": mine,
             "baseline": theirs,
-            "time_ratio": theirs["mean_seconds"] / mine["mean_seconds"] if base[level] else None,
-            "cpu_ratio": theirs["mean_cpu_seconds"] / mine["mean_cpu_seconds"] if base[level] else None,
+            "ours_paired": paired,
+            "time_ratio": theirs["mean_seconds"] / paired["mean_seconds"] if base[level] else None,
+            "cpu_ratio": theirs["mean_cpu_seconds"] / paired["mean_cpu_seconds"] if base[level] else None,
         }
     every = [{**r, "level": level} for level in levels for r in ours[level]]
     trees = sorted({str(r["tree"]) for r in every})
@@ -720,8 +725,9 @@ def targets(result: dict) -> list[str]:
         checks.append(
             (
                 f"one view L{level}: success ≥ 98 %, mean RMS of successes ≤ 0.5 mm",
-                f"{100 * s['success_rate']:.1f} %, {mean if mean is None else round(mean, 3)} mm",
-                s["success_rate"] >= 0.98 and mean is not None and mean <= 0.5,
+                f"{100 * s['success_rate']:.1f} % of {s['n']}, {mean if mean is None else round(mean, 3)} mm"
+                + ("" if s["n"] >= TARGET_MIN_RUNS else f" (not shown: fewer than {TARGET_MIN_RUNS} runs)"),
+                s["success_rate"] >= 0.98 and mean is not None and mean <= 0.5 and s["n"] >= TARGET_MIN_RUNS,
             )
         )
     rows = [r for r in result.get("two_view", []) if r["start"] == "level1_each"]
@@ -769,7 +775,7 @@ def report_saved(paths: list[Path], plot: Path | None, out: Path | None) -> None
     ``readme_tables.py --dsa-mra`` renders)."""
     merged: dict[str, dict] = {}
     runs = [json.loads(path.read_text()) for path in paths]
-    for saved_run in runs:
+    for number, saved_run in enumerate(runs):
         seed = int(saved_run["args"]["seed"])  # trees and cases are named by the rng seed of their phantom
         for kind, result in saved_run["sets"].items():
             into = merged.setdefault(
@@ -786,7 +792,9 @@ def report_saved(paths: list[Path], plot: Path | None, out: Path | None) -> None
             )
             for key in ("ours", "baseline"):
                 for level, rows in result.get(key, {}).items():
-                    into[key].setdefault(int(level), []).extend({**r, "tree": seed + r["tree"]} for r in rows)
+                    into[key].setdefault(int(level), []).extend(
+                        {**r, "tree": seed + r["tree"], "run": number} for r in rows
+                    )
             for key in ("points", "segmentation_seconds"):
                 into[key] += result.get(key, [])
             into["jobs"] += [{**r, "tree": seed + r["tree"]} for r in result.get("jobs", [])]
