@@ -45,8 +45,9 @@ class AnnealingSettings:
     level-1 amount, at most ``restarts`` times, and stops once an attempt ends within the fraction
     ``restart_agreement`` of the lowest energy of the earlier attempts (two searches that agree
     have found the same basin); the lowest energy wins. On the clean phantoms good fits end below
-    the default threshold and run once; on the realistic ones a good fit ends at 0.017–0.13, so it
-    costs two attempts.
+    the default threshold and run once; on the realistic ones a good fit ends at 0.016 (tree 109)
+    to 0.064 (tree 105), so it often costs two attempts (a trapped attempt of tree 109 ended at
+    0.37, 8.9 mm off).
     ``view_sigmas_px``: with several views, the HSA levels of the per-view refinement after the
     joint stage (``view_refinement``; empty turns it off); ``view_prior``: the expected size of a
     per-view correction (tx, ty, tz mm, θ, φ, ψ deg, view-k C-arm frame) its regulariser is

@@ -15,10 +15,10 @@ the lowest joint energy; the joint stage starts from the initial pose instead wh
 lower joint energy. Then each view's pose is refined on its own selection, regularised towards
 the joint pose (:mod:`view_refinement`), because the views' mutual geometry taken from the
 initial transforms may be wrong. *Restarts*: the final energy of a good fit depends on the case
-(0.017–0.13 on the realistic phantoms), so no fixed threshold tells a local minimum; two searches
+(0.016–0.064 on the realistic phantoms), so no fixed threshold tells a local minimum; two searches
 that end at the same lowest energy do. When an attempt ends above ``settings.restart_energy``, the
 whole schedule runs again, alternately from the start and from the best pose so far kicked by up to
-``RESTART_KICK`` (a kick alone tends to fall back into the basin it left), up to
+``RESTART_KICK``, up to
 ``settings.restarts`` times, until an attempt ends within ``settings.restart_agreement`` of the best
 energy of the earlier attempts. *Guard*: every candidate — the initial pose and each
 attempt's result — is judged by the smooth energy of all views at the polish blur, and the
