@@ -572,7 +572,7 @@ def one_view_summary(result: dict) -> dict:
     trees = sorted({str(r["tree"]) for r in every})
     summary = {
         "table1": table,
-        "trees": len(result["points"]),
+        "trees": len(trees),
         "per_tree": {
             tree: {
                 level: [sum(r["rms"] < SUCCESS_RMS_MM for r in rows), len(rows)]
@@ -792,9 +792,14 @@ def report_saved(paths: list[Path], plot: Path | None, out: Path | None) -> None
             )
             for key in ("ours", "baseline"):
                 for level, rows in result.get(key, {}).items():
-                    into[key].setdefault(int(level), []).extend(
-                        {**r, "tree": seed + r["tree"], "run": number} for r in rows
-                    )
+                    kept = into[key].setdefault(int(level), [])
+                    # a start of a tree that an earlier file ran already (the same first draw) counts once
+                    seen = {(r["tree"], round(r["initial_rms"], 9)) for r in kept if "initial_rms" in r}
+                    kept += [
+                        {**r, "tree": seed + r["tree"], "run": number}
+                        for r in rows
+                        if (seed + r["tree"], round(r.get("initial_rms", float("nan")), 9)) not in seen
+                    ]
             for key in ("points", "segmentation_seconds"):
                 into[key] += result.get(key, [])
             into["jobs"] += [{**r, "tree": seed + r["tree"]} for r in result.get("jobs", [])]
