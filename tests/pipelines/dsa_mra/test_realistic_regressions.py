@@ -6,6 +6,7 @@ quarter of the shadow and the pose flew off along the ray (14.9 mm RMS from a 20
 Tree 105: the same kind of seed; the first pass registered (0.15 mm RMS, 1.0 mm off in depth), but
 the selection re-grown around its projection at 0.1 × the seed's contrast lost the faint branches,
 and the refined pose ended 0.47 mm RMS and 20.8 mm off along the ray.
+Tree 109: a level-4 start ends in a local minimum of the search, which a restart escapes (not all do).
 Slow: building one realistic tree takes about half a minute, a registration several seconds.
 """
 
@@ -18,7 +19,7 @@ import SimpleITK as sitk
 from tests.phantoms.pet_ct import as_input
 from tests.phantoms.vessels_realistic import realistic_case
 from worker.pipelines.base import Progress
-from worker.pipelines.dsa_mra.evaluation import perturbed_start
+from worker.pipelines.dsa_mra.evaluation import perturbation, perturbed_start
 from worker.pipelines.dsa_mra.metrics import marker_report
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.pipeline import register_selections, segment
@@ -83,10 +84,12 @@ def test_local_contrast_keeps_the_shadow_a_bright_end_on_trunk_hid(tree102):
     assert (seed_threshold.segments[0].region.mask & truth).sum() / truth.sum() < 0.3
 
 
-def _register(tree, delta: list[float]) -> np.ndarray:
-    """The job's registration (both passes) of ``tree`` from the true pose moved by the Table 1
-    parameters ``delta`` (0, 0, δZ mm, δθ, δφ, δψ deg) about the MRA volume centre."""
+def _register(tree, delta: list[float], optimizer: dict | None = None):
+    """The job's registration passes (the last one is the result) of ``tree`` from the true pose moved by
+    the Table 1 parameters ``delta`` (0, 0, δZ mm, δθ, δφ, δψ deg) about the MRA volume centre, with
+    the ``optimizer`` parameters given."""
     case, segmentation, params = tree
+    params = params.model_copy(update={"optimizer": params.optimizer.model_validate(optimizer or {})})
     start = perturbed_start(
         gold_transform=case.views[0].transform_true, center_mm=case.volume_centre_mm, params=np.array(delta)
     )
@@ -97,18 +100,36 @@ def _register(tree, delta: list[float]) -> np.ndarray:
         params=params,
         progress=Progress(),
     )
-    return passes[-1].transform
+    return passes
 
 
 def test_a_start_that_flew_off_along_the_ray_now_registers(tree102):
-    transform = _register(tree102, [0.0, 0.0, 20.0, 3.0, -3.0, 3.0])
+    transform = _register(tree102, [0.0, 0.0, 20.0, 3.0, -3.0, 3.0])[-1].transform
     assert _rms_mm(tree102[0], transform) < 0.5
 
 
 def test_the_refined_selection_keeps_the_faint_branches_and_the_depth():
     case = realistic_case(rng=np.random.default_rng(105), n_views=1)
-    transform = _register((case, *_segmented(case)), [0.0, 0.0, 10.0, 2.0, -2.0, 2.0])
+    transform = _register((case, *_segmented(case)), [0.0, 0.0, 10.0, 2.0, -2.0, 2.0])[-1].transform
     centre = np.r_[case.volume_centre_mm, 1.0]
     ray = (transform @ centre)[:3] / np.linalg.norm((transform @ centre)[:3])
     depth_error = float(ray @ ((transform - case.views[0].transform_true) @ centre)[:3])
     assert _rms_mm(case, transform) < 0.3 and abs(depth_error) < 8.0
+
+
+def test_a_start_that_ends_in_a_local_minimum_escapes_by_a_restart():
+    """Tree 109, a level-4 start (δZ −83.8 mm, 0.5°, 11.2°, 9.0°; the second draw of
+    ``perturbation(level=4)`` from rng 1109): one attempt ends 8.9 mm RMS off at a smooth energy of
+    0.37 (good fits of this tree end near 0.016); the restart from the start registers. Not every
+    trap is escaped: from the same start rounded to 0.01 mm / 0.01° both restarts, from the start
+    and from the kicked best pose, fall back to energy 0.35 and agree on it."""
+    case = realistic_case(rng=np.random.default_rng(109), n_views=1)
+    tree = (case, *_segmented(case))
+    rng = np.random.default_rng(1109)
+    perturbation(level=4, rng=rng)
+    delta = perturbation(level=4, rng=rng).tolist()
+    trapped = _register(tree, delta, {"restarts": 0})[-1]
+    assert _rms_mm(case, trapped.transform) > 4.0 and trapped.smooth_energy > 0.1
+    escaped = _register(tree, delta)
+    assert escaped[0].attempts >= 2  # the first pass' first attempt was trapped too
+    assert _rms_mm(case, escaped[-1].transform) < 0.5 and escaped[-1].smooth_energy < 0.05
