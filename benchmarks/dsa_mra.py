@@ -802,7 +802,12 @@ def report_saved(paths: list[Path], plot: Path | None, out: Path | None) -> None
                     ]
             for key in ("points", "segmentation_seconds"):
                 into[key] += result.get(key, [])
-            into["jobs"] += [{**r, "tree": seed + r["tree"]} for r in result.get("jobs", [])]
+            ran = {(r["tree"], round(r.get("initial_rms", float("nan")), 9)) for r in into["jobs"]}
+            into["jobs"] += [
+                {**r, "tree": seed + r["tree"]}
+                for r in result.get("jobs", [])
+                if (seed + r["tree"], round(r.get("initial_rms", float("nan")), 9)) not in ran
+            ]
             into["two_view"] += [
                 {**r, "case": seed + TWO_VIEW_SEED_OFFSET + r["case"]} for r in result.get("two_view", [])
             ]

@@ -206,7 +206,7 @@ def dsa_mra(run: dict[str, Any]) -> str:
                         "DRR baseline success",
                         "baseline RMS",
                         "baseline s",
-                        "baseline time / ours",
+                        "baseline time / ours (same tree and process)",
                     ],
                     rows,
                 )
