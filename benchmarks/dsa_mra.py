@@ -317,7 +317,25 @@ def whole_job(case, starts: list[np.ndarray]) -> dict:
             for i in range(len(case.markers_mm))
         ]
         row["marker_3d_error_mm"] = float(np.mean(np.linalg.norm(np.array(points) - case.markers_mm, axis=1)))
+        if report["registration"]["view_corrections"]:  # the per-view refinement ran
+            row["view_depth_errors_mm"], row["view_depth_covered"] = view_depth_coverage(
+                report["registration"]["view_corrections"], transforms, views
+            )
     return row
+
+
+def view_depth_coverage(corrections: list[dict], transforms: list[np.ndarray], views) -> tuple[list[float], list[bool]]:
+    """Per view: the true depth error (mm along the view's own ray through its refined vessel centre,
+    from the registered to the true position of that MRA point) and whether the view's own
+    ``depth_interval_mm`` of the report's ``view_corrections`` covers it."""
+    errors, covered = [], []
+    for correction, transform, view in zip(corrections, transforms, views, strict=True):
+        moved = np.asarray(correction["center_mm"]) + np.asarray(correction["params"][:3])
+        truth = (view.transform_true @ np.linalg.inv(transform) @ np.r_[moved, 1.0])[:3]
+        errors.append(float(moved @ (truth - moved) / np.linalg.norm(moved)))
+        behind, ahead = correction["depth_interval_mm"]
+        covered.append(bool(behind <= errors[-1] <= ahead))
+    return errors, covered
 
 
 def service_jobs(case, *, jobs: int, one_view_start: np.ndarray, two_view_starts: list[np.ndarray]) -> dict:
@@ -454,6 +472,12 @@ def fmt_job(row: dict) -> str:
     if "error" in row:
         return f"FAILED {row['error']}"
     extra = f", triangulation error {row['marker_3d_error_mm']:.2f} mm" if "marker_3d_error_mm" in row else ""
+    if "view_depth_errors_mm" in row:
+        extra += ", view depth errors " + " ".join(
+            f"{e:+.1f}{'' if c else ' (not covered)'}"
+            for e, c in zip(row["view_depth_errors_mm"], row["view_depth_covered"], strict=True)
+        )
+        extra += " mm"
     return f"RMS {row['initial_rms']:.2f} → {row['rms']:.3f} mm, marker TRE {row['pose_error_mm']:.2f} mm{extra}, {row['seconds']:.2f} s"
 
 
@@ -598,7 +622,9 @@ def report(kind: str, result: dict, plot: Path | None) -> None:
                 f", RMS mean {np.mean([r['rms'] for r in ran]):.3f} max {np.max([r['rms'] for r in ran]):.3f} mm, "
                 f"marker TRE mean {np.mean([r['pose_error_mm'] for r in ran]):.2f} max "
                 f"{np.max([r['pose_error_mm'] for r in ran]):.2f} mm, triangulation error mean "
-                f"{np.mean([r['marker_3d_error_mm'] for r in ran]):.2f} mm, {np.mean([r['seconds'] for r in ran]):.2f} s/job"
+                f"{np.mean([r['marker_3d_error_mm'] for r in ran]):.2f} mm, {np.mean([r['seconds'] for r in ran]):.2f} s/job, "
+                f"each view's own depth interval covers its depth error {sum(sum(r.get('view_depth_covered', [])) for r in ran)}/"
+                f"{sum(len(r.get('view_depth_covered', [])) for r in ran)}"
                 if ran
                 else ""
             )

@@ -123,6 +123,14 @@ def test_per_view_offsets_of_the_initial_transforms_are_recovered(case):
         assert rms < 1.0
     assert len(result.view_corrections) == 2 and len(result.inter_view) == 1
     assert result.inter_view[0]["rotation_deg"] > 1.0 and result.inter_view[0]["translation_norm_mm"] > 5.0
+    # Each view's depth error along its own ray is invisible to the other view (their mutual geometry
+    # is what is wrong): the view's own depth interval covers it.
+    for view, transform, correction in zip(case.views, result.view_transforms, result.view_corrections, strict=True):
+        moved = np.asarray(correction["center_mm"]) + np.asarray(correction["params"][:3])
+        ray = moved / np.linalg.norm(moved)
+        truth = (view.transform_true @ invert_rigid(transform) @ np.r_[moved, 1.0])[:3]
+        behind, ahead = correction["depth_interval_mm"]
+        assert behind <= float(ray @ (truth - moved)) <= ahead
 
 
 def test_same_rng_same_result(case):

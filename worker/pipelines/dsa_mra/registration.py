@@ -73,7 +73,8 @@ class Registration:
     rises by less than ``settings.depth_rise`` (:func:`depth_interval`): the depth uncertainty.
     With several views, ``view_corrections`` (per view, :class:`view_refinement.ViewCorrection`)
     and ``inter_view`` (per view k ≥ 1, :func:`view_refinement.inter_view_corrections`) say what
-    the per-view refinement changed; ``transform`` is then view 0's refined transform.
+    the per-view refinement changed (each correction with the view's own depth interval along its
+    ray); ``transform`` is then view 0's refined transform.
     """
 
     transform: np.ndarray
@@ -354,6 +355,13 @@ def register(
                 settings=settings,
                 rng=rng,
                 polish=polish,
+                interval=lambda energy, params, unit: depth_interval(
+                    energy=energy,
+                    params=params,
+                    step_mm=DEPTH_STEP * unit,
+                    rise=settings.depth_rise,
+                    max_steps=DEPTH_MAX_STEPS,
+                ),
             )
             view_transforms[index] = refined
             corrections.append(correction.to_dict())

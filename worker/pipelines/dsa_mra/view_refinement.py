@@ -20,7 +20,13 @@ initial transform of view k, which the joint stage inherits) still moves it. (Ho
 default was chosen: benchmarks/README.md, "dsa-mra method settings".) HSA over ``AnnealingSettings.view_sigmas_px`` and the
 BFGS polish minimise it (the polish keeps its start when it cannot lower the energy, so a
 correction is never worse than none on the regularised energy). The change of the views' mutual
-geometry it implies is reported (:func:`inter_view_corrections`).
+geometry it implies is reported (:func:`inter_view_corrections`), and so is each view's own depth
+interval: how far its pose may slide along its own ray before its own energy rises by
+``settings.depth_rise``. When the starts' mutual geometry is wrong in depth, nothing in the images
+says so: a view's depth error along its own ray leaves its projection unchanged but for the
+magnification, and the other views see that view's depth only through the mutual geometry that is
+wrong. The joint depth interval (``registration.depth_interval``, which assumes that geometry) is
+then far narrower than the true error; the view's own interval is what its image alone fixes.
 """
 
 from __future__ import annotations
@@ -49,6 +55,7 @@ class ViewCorrection:
     center_mm: np.ndarray
     energy_before: float
     energy_after: float
+    depth_interval_mm: tuple[float, float] = (0.0, 0.0)
 
     def to_dict(self) -> dict:
         """JSON-ready summary."""
@@ -57,6 +64,7 @@ class ViewCorrection:
             "center_mm": self.center_mm.tolist(),
             "smooth_energy_before": self.energy_before,
             "smooth_energy_after": self.energy_after,
+            "depth_interval_mm": list(self.depth_interval_mm),
         }
 
 
@@ -85,13 +93,17 @@ def refine_view(
     settings: AnnealingSettings,
     rng: np.random.Generator,
     polish: Callable[..., tuple[np.ndarray, float]],
+    interval: Callable[[SmoothEnergy, np.ndarray, float], tuple[float, float]],
 ) -> tuple[np.ndarray, ViewCorrection]:
     """Refine one view's ``transform`` (MRA LPS → this view's C-arm) on its own DSA selection.
 
     ``points_mm`` (n, 3) MRA LPS vessel points with ``weights``; ``level(σ)`` the view's blurred
     mask at σ detector pixels; ``sensitivity(points_carm, centre)`` the (6,) pixel sensitivity of
     the parameters in this view (``registration.pixel_sensitivity``); ``polish`` the BFGS polish
-    (``registration.polish``). Returns the refined transform and the correction found.
+    (``registration.polish``); ``interval(energy, params, depth_unit_mm)`` the depth interval
+    along the ray of ``energy``'s frame (``registration.depth_interval`` with the settings' rise;
+    ``depth_unit_mm`` the depth that moves the projection by the polish blur). Returns the refined
+    transform and the correction found.
     """
     matrix = np.asarray(transform, dtype=np.float64)
     carm = points_mm @ matrix[:3, :3].T + matrix[:3, 3]
@@ -110,12 +122,17 @@ def refine_view(
     energy.set_level([level(settings.refine_sigma_px)])
     before = energy(np.zeros(6))[0]
     params = np.zeros(6)
+    depth_unit = settings.refine_sigma_px / units[2]
     if before <= settings.restart_energy:
         # The joint pose already fits this view as well as a registered pose does: the views' mutual
         # geometry is right, and a refinement could only trade the views' consistency (their epipolar
         # geometry, the depth the other views fix) for noise in this view's own fit.
         return matrix, ViewCorrection(
-            params=params, center_mm=center, energy_before=float(before), energy_after=float(before)
+            params=params,
+            center_mm=center,
+            energy_before=float(before),
+            energy_after=float(before),
+            depth_interval_mm=interval(energy, params, depth_unit),
         )
     for sigma in settings.view_sigmas_px:
         energy.set_level([level(sigma)])
@@ -129,7 +146,11 @@ def refine_view(
     after = energy(params)[0]
     refined = rigid_matrix(params=params, center=center) @ matrix
     return refined, ViewCorrection(
-        params=params, center_mm=center, energy_before=float(before), energy_after=float(after)
+        params=params,
+        center_mm=center,
+        energy_before=float(before),
+        energy_after=float(after),
+        depth_interval_mm=interval(energy, params, depth_unit),
     )
 
 
