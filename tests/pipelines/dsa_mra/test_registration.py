@@ -123,6 +123,18 @@ def test_per_view_offsets_of_the_initial_transforms_are_recovered(case):
         assert rms < 1.0
     assert len(result.view_corrections) == 2 and len(result.inter_view) == 1
     assert result.inter_view[0]["rotation_deg"] > 1.0 and result.inter_view[0]["translation_norm_mm"] > 5.0
+
+    # The rotation of the views' mutual geometry shows in both views' projections: the refinement removes part of it.
+    def angle_deg(rigid):
+        return float(np.degrees(np.arccos(np.clip((np.trace(rigid[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+
+    def relative(transforms):
+        return transforms[1] @ invert_rigid(transforms[0])
+
+    true_relative = relative([v.transform_true for v in case.views])
+    before = angle_deg(true_relative @ invert_rigid(relative(starts)))
+    after = angle_deg(true_relative @ invert_rigid(relative(result.view_transforms)))
+    assert before > 3.0 and after < 0.75 * before  # measured: 6.1° → 3.4° (out of plane, each view sees it weakly)
     # Each view's depth error along its own ray is invisible to the other view (their mutual geometry
     # is what is wrong): the view's own depth interval covers it.
     for view, transform, correction in zip(case.views, result.view_transforms, result.view_corrections, strict=True):
