@@ -47,7 +47,8 @@ def reap_once(
 
 
 def purge_expired(factory: sessionmaker[Session], store: ArtifactStore, settings: Settings) -> int:
-    """Delete finished jobs and unused images older than ``retention_days``, rows and files; returns how many."""
+    """Delete finished jobs, unused images and failed received series older than ``retention_days``, rows and
+    files; returns how many jobs and images went."""
     if settings.retention_days is None:
         return 0
     cutoff = utcnow() - timedelta(days=settings.retention_days)
@@ -61,12 +62,18 @@ def purge_expired(factory: sessionmaker[Session], store: ArtifactStore, settings
         image_ids = [image.id for image in images]
         for image in images:
             image_rows.delete(session, image)
+        failed_series = image_rows.delete_failed_series_before(session, cutoff)
     for job_id in job_ids:  # files go once the rows are gone: a reader never finds a row without its files
         store.delete_job(job_id)
     for image_id in image_ids:
         store.delete_image(image_id)
-    if job_ids or image_ids:
-        log.info("retention: purged %d jobs and %d images", len(job_ids), len(image_ids))
+    if job_ids or image_ids or failed_series:
+        log.info(
+            "retention: purged %d jobs, %d images and %d failed received series",
+            len(job_ids),
+            len(image_ids),
+            failed_series,
+        )
     return len(job_ids) + len(image_ids)
 
 

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 
 from service.store.artifacts import ArtifactStore
 from service.store.jobs import keyset_page
-from service.store.models import Image, Job, JobInput
+from service.store.models import Image, Job, JobInput, ReceivedSeries
 
 
 def get(session: Session, tenant: str, image_id: str) -> Image | None:
@@ -83,9 +83,22 @@ def in_use(session: Session, image_id: str) -> bool:
 
 
 def delete(session: Session, image: Image) -> None:
-    """Remove the row; finished jobs keep their inputs' ids in ``jobs.inputs`` but lose the link."""
+    """Remove the row and the ``received_series`` rows that became it (they name the patient's study and
+    series UIDs); finished jobs keep their inputs' ids in ``jobs.inputs`` but lose the link."""
     session.execute(sql_delete(JobInput).where(JobInput.image_id == image.id))
+    session.execute(sql_delete(ReceivedSeries).where(ReceivedSeries.image_id == image.id))
     session.execute(sql_delete(Image).where(Image.id == image.id))
+
+
+def delete_failed_series_before(session: Session, cutoff: datetime) -> int:
+    """Remove the ``failed`` ``received_series`` rows last touched before ``cutoff`` (retention); returns how many.
+
+    A stored series' row goes with its image (:func:`delete`); a failed one has no image to go with.
+    """
+    query = sql_delete(ReceivedSeries).where(
+        ReceivedSeries.status == "failed", ReceivedSeries.last_received_at < cutoff
+    )
+    return session.execute(query).rowcount or 0
 
 
 def created_before(session: Session, cutoff: datetime) -> list[Image]:
