@@ -2,7 +2,9 @@
 
 Signature: ``X-Registrar-Signature: sha256=<hex HMAC-SHA256(tenant secret, f"{timestamp}." + body)>``
 with ``X-Registrar-Timestamp`` (Unix seconds). Redirects are not followed and the host must still be
-in ``REGISTRAR_CALLBACK_ALLOWED_HOSTS`` when the callback is sent (no open SSRF).
+in ``REGISTRAR_CALLBACK_ALLOWED_HOSTS`` when the callback is sent (no open SSRF); the connection goes to
+the very address that check resolved (:func:`service.callback_urls.pinned`), so DNS rebinding between the
+check and the connection cannot reach an internal address.
 """
 
 from __future__ import annotations
@@ -26,6 +28,18 @@ def sign(secret: str, timestamp: int, body: bytes) -> str:
     return f"sha256={mac.hexdigest()}"
 
 
+def post_pinned(url: str, address: str, body: bytes, headers: dict[str, str], *, timeout_s: float) -> httpx.Response:
+    """POST ``body`` to ``url`` over a connection to ``address`` (checked by the policy), redirects not followed."""
+    request = callback_urls.pinned(url, address)
+    with httpx.Client(timeout=timeout_s, follow_redirects=False) as client:
+        return client.post(
+            request.url,
+            content=body,
+            headers={**headers, "Host": request.host_header},
+            extensions={"sni_hostname": request.sni_hostname},
+        )
+
+
 def deliver(ctx: WorkerContext, job_id: str, *, attempt: int) -> str:
     """One delivery attempt: ``"done"``, ``"retry"`` (transient failure) or ``"skip"`` (nothing to send)."""
     with session_scope(ctx.sessionmaker) as session:
@@ -40,9 +54,9 @@ def deliver(ctx: WorkerContext, job_id: str, *, attempt: int) -> str:
     record = Delivery(job_id=job_id, status=status, attempt=attempt)
     outcome = "retry"
     start = time.perf_counter()
-    refused = callback_urls.refusal(url, ctx.settings.allowed_callback_hosts)
-    if refused is not None:
-        record.error = f"not sent: {refused}"
+    verdict = callback_urls.vet(url, ctx.settings.allowed_callback_hosts)
+    if verdict.refusal is not None or verdict.address is None:
+        record.error = f"not sent: {verdict.refusal}"
         outcome = "skip"
     else:
         timestamp = int(time.time())
@@ -55,9 +69,7 @@ def deliver(ctx: WorkerContext, job_id: str, *, attempt: int) -> str:
             "X-Registrar-Attempt": str(attempt),
         }
         try:
-            response = httpx.post(
-                url, content=body, headers=headers, timeout=ctx.settings.callback_timeout_s, follow_redirects=False
-            )
+            response = post_pinned(url, verdict.address, body, headers, timeout_s=ctx.settings.callback_timeout_s)
             record.response_status = response.status_code
             if 200 <= response.status_code < 300:
                 record.delivered, outcome = True, "done"
