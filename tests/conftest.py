@@ -1,6 +1,7 @@
 """Suite-wide markers: tests that start real processes are ``integration``; whole registrations are ``slow``.
 
-``make test-fast`` leaves both out; ``make test`` runs everything.
+``make test-fast`` leaves both out; ``make test`` runs everything. At the end of every session, the
+logs the test stacks wrote are checked for patient data (``tests/privacy.py``).
 """
 
 from __future__ import annotations
@@ -8,6 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+
+from tests.integration.stack import LOG_FILES
+from tests.privacy import check_logs
 
 #: Folders whose tests start the real API, workers, Orthanc or a browser.
 INTEGRATION_DIRS = ("integration", "pacs", "ui")
@@ -37,3 +41,10 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
             item.add_marker(pytest.mark.integration)
         elif relative.as_posix() in SLOW_MODULES:
             item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def no_patient_data_in_stack_logs():
+    """At the end of the session, after every stack stopped: no log a stack wrote names the patient."""
+    yield
+    check_logs(sorted(LOG_FILES))

@@ -14,6 +14,9 @@ from pathlib import Path
 
 import httpx
 
+#: Every log file a Stack of this test session wrote (checked for patient data at session end: tests/privacy.py).
+LOG_FILES: set[Path] = set()
+
 KEYS = {"alpha": "key-alpha-0123456789abcdefghijklmnopqrs", "beta": "key-beta-9876543210abcdefghijklmnopqrs"}
 
 
@@ -82,7 +85,9 @@ class Stack:
         return env
 
     def _log(self, name: str):
-        return open(self.data_dir.parent / f"{name}.log", "ab")
+        path = self.data_dir.parent / f"{name}.log"
+        LOG_FILES.add(path)
+        return open(path, "ab")
 
     def start_api(self) -> None:
         self.data_dir.mkdir(parents=True, exist_ok=True)

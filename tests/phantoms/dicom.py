@@ -38,6 +38,9 @@ _ENHANCED_SOP_CLASS = {
     "PT": UID("1.2.840.10008.5.1.4.1.1.130"),
 }
 _UNCOMPRESSED = (ExplicitVRLittleEndian, ImplicitVRLittleEndian)
+#: The patient every phantom series belongs to (no service log may ever name it: tests/privacy.py).
+PATIENT_NAME = "PHANTOM^TEST"
+PATIENT_ID = "PHANTOM"
 
 
 def _base_dataset(*, sop_class: UID, modality: str, study_uid: str, series_uid: str) -> Dataset:
@@ -49,8 +52,8 @@ def _base_dataset(*, sop_class: UID, modality: str, study_uid: str, series_uid: 
     ds.file_meta.ImplementationClassUID = PYDICOM_IMPLEMENTATION_UID
     ds.SOPClassUID = sop_class
     ds.SOPInstanceUID = ds.file_meta.MediaStorageSOPInstanceUID
-    ds.PatientName = "PHANTOM^TEST"
-    ds.PatientID = "PHANTOM"
+    ds.PatientName = PATIENT_NAME
+    ds.PatientID = PATIENT_ID
     ds.StudyInstanceUID = study_uid
     ds.SeriesInstanceUID = series_uid
     ds.Modality = modality
