@@ -16,6 +16,7 @@ from fastapi import FastAPI
 from service.api.events import JobStreams
 from service.api.job_results import VolumeCache
 from service.api.middleware import BodyLimit, SecurityHeaders
+from service.api.openapi_links import add_links
 from service.api.reads import ReadPool
 from service.api.routes import dicomweb, health, images, jobs, navigation, pacs, slices, ui
 from service.auth import KeyRing
@@ -114,6 +115,14 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
     app.include_router(slices.router)
     app.include_router(navigation.router)
     app.include_router(ui.router)
+    generate = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            app.openapi_schema = add_links(generate())
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app
 
 

@@ -10,6 +10,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 TYPE_PREFIX = "urn:registrar:problem:"
@@ -102,6 +103,26 @@ def _field(error: dict[str, Any]) -> str:
     return ".".join(loc).replace(".[", "[") or "body"
 
 
+def allowed_methods(request: Request) -> str:
+    """The ``Allow`` value for the request's path: the methods of every route on it.
+
+    Starlette answers a 405 with the methods of the first route that matched the path only, so a path
+    served by two routes (``GET`` and ``DELETE /v1/images/{id}``) named one of them.
+    """
+    methods: set[str] = set()
+    pending = list(request.app.router.routes)
+    while pending:
+        route = pending.pop()
+        included = getattr(route, "original_router", None)  # FastAPI keeps an included router as one route
+        if included is not None:
+            pending.extend(included.routes)
+            continue
+        match, _ = route.matches(request.scope)
+        if match is not Match.NONE:
+            methods |= set(getattr(route, "methods", None) or ())
+    return ", ".join(sorted(methods))
+
+
 def install_handlers(app: FastAPI) -> None:
     """Make every error a problem: ours, FastAPI's validation 422, Starlette's 404/405, and unexpected 500s."""
 
@@ -120,11 +141,18 @@ def install_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400 and isinstance(exc.__cause__, UnicodeDecodeError):
+            # FastAPI's answer to a JSON body that is not UTF-8: an undocumented 400; it is a bad body like
+            # any other JSON that does not parse (422)
+            reason = "the body is not UTF-8 encoded JSON"
+            errors = [{"field": "body", "reason": reason}]
+            return problem_response(422, problem(422, "invalid-request", f"body: {reason}", errors=errors), request)
         code = _HTTP_CODES.get(exc.status_code, f"http-{exc.status_code}")
         detail = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase
-        return problem_response(
-            exc.status_code, problem(exc.status_code, code, detail), request, getattr(exc, "headers", None)
-        )
+        headers = getattr(exc, "headers", None)
+        if exc.status_code == 405:
+            headers = {**(headers or {}), "Allow": allowed_methods(request)}
+        return problem_response(exc.status_code, problem(exc.status_code, code, detail), request, headers)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

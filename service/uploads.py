@@ -33,9 +33,9 @@ from worker.imaging.errors import ImageValidationError, UploadLimits, resource_e
 from worker.imaging.meta import ImageMeta, meta_to_json
 from worker.imaging.sandbox import ingest_isolated
 
-ACCEPTED_PART_TYPES = frozenset(
+#: The media types a ``files`` part may declare (documented in the OpenAPI encoding of the upload).
+UPLOAD_MEDIA_TYPES = frozenset(
     {
-        "",
         "application/octet-stream",
         "application/dicom",
         "application/gzip",
@@ -47,7 +47,19 @@ ACCEPTED_PART_TYPES = frozenset(
         "image/x-nifti",
     }
 )
+ACCEPTED_PART_TYPES = UPLOAD_MEDIA_TYPES | {""}  # a part without a Content-Type is taken as octet-stream
 _KEPT_SUFFIXES = (".nii.gz", ".nii", ".zip", ".dcm")  # what ingest reads from a name; the rest is dropped
+#: The suffix a part's declared media type implies when its file name has none of ``_KEPT_SUFFIXES``
+#: (a gzip upload can only be a .nii.gz; NIfTI media types name the uncompressed form).
+_SUFFIX_OF_TYPE = {
+    "application/gzip": ".nii.gz",
+    "application/x-gzip": ".nii.gz",
+    "application/zip": ".zip",
+    "application/x-zip-compressed": ".zip",
+    "application/x-nifti": ".nii",
+    "image/nifti": ".nii",
+    "image/x-nifti": ".nii",
+}
 _FEED_BYTES = 1 << 20  # body bytes handed to the parser (and its file writes) per worker-thread call
 INGEST_SLOTS = 2  # ingest child processes at a time, API-wide (each may need memory for a whole image)
 # An ingest child is killed after 30 s plus 1 s per 4 MiB uploaded (a 1 GiB volume took about a minute;
@@ -72,10 +84,11 @@ class StagedUpload:
         return hashlib.sha256("".join(sorted(self.digests)).encode()).hexdigest()
 
 
-def _staged_name(raw: str, index: int) -> str:
-    """``NNNNN`` plus the client name's suffix when ingest needs it (``.nii.gz``, ``.nii``, ``.zip``)."""
+def _staged_name(raw: str, index: int, content_type: str = "") -> str:
+    """``NNNNN`` plus the suffix ingest reads the format from (``.nii.gz``, ``.nii``, ``.zip``, ``.dcm``): the
+    client name's, else the one the part's media type implies (else none: DICOM)."""
     lower = raw.lower()
-    suffix = next((s for s in _KEPT_SUFFIXES if lower.endswith(s)), "")
+    suffix = next((s for s in _KEPT_SUFFIXES if lower.endswith(s)), _SUFFIX_OF_TYPE.get(content_type, ""))
     return f"{index:05d}{suffix}"
 
 
@@ -141,7 +154,9 @@ class _Receiver:
             )
         if len(self.staged.files) >= self.max_files:
             raise ProblemError(413, "too-many-files", f"at most {self.max_files} files per upload")
-        path = self.staged.folder / _staged_name(filename.decode("utf-8", "replace"), len(self.staged.files))
+        path = self.staged.folder / _staged_name(
+            filename.decode("utf-8", "replace"), len(self.staged.files), content_type
+        )
         self.staged.files.append(path)
         self._fh = path.open("wb")
         self._hash = hashlib.sha256()

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Any, cast
 
 from sqlalchemy import delete as sql_delete
-from sqlalchemy import select
+from sqlalchemy import CursorResult, select
 from sqlalchemy.orm import Session
 
 from service.store.artifacts import ArtifactStore
@@ -98,7 +98,8 @@ def delete_failed_series_before(session: Session, cutoff: datetime) -> int:
     query = sql_delete(ReceivedSeries).where(
         ReceivedSeries.status == "failed", ReceivedSeries.last_received_at < cutoff
     )
-    return session.execute(query).rowcount or 0
+    result = cast(CursorResult, session.execute(query))  # a DELETE's result is a cursor result: it has rowcount
+    return result.rowcount or 0
 
 
 def created_before(session: Session, cutoff: datetime) -> list[Image]:

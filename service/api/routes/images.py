@@ -13,7 +13,7 @@ from service.problems import ProblemError
 from service.schemas import ImagePublic, ImagesPublic, Problem
 from service.store import images as image_rows
 from service.store.models import Image
-from service.uploads import receive, record_image
+from service.uploads import UPLOAD_MEDIA_TYPES, receive, record_image
 
 router = APIRouter(prefix="/v1/images", tags=["images"])
 PROBLEMS = {
@@ -29,14 +29,17 @@ UPLOAD_BODY = {
                 "schema": {
                     "type": "object",
                     "required": ["files"],
+                    "additionalProperties": False,  # any other field is refused (422 unexpected-field)
                     "properties": {
                         "files": {
                             "type": "array",
-                            "items": {"type": "string", "format": "binary"},
+                            "minItems": 1,
+                            "items": {"type": "string", "format": "binary", "minLength": 1},
                             "description": "one NIfTI (.nii/.nii.gz), the DICOM files of one series, or one .zip of them",
                         }
                     },
-                }
+                },
+                "encoding": {"files": {"contentType": ", ".join(sorted(UPLOAD_MEDIA_TYPES))}},
             }
         },
     }

@@ -37,6 +37,7 @@ from service.store import exports as export_rows
 from service.store import images as image_rows
 from service.store import job_reads
 from service.store import jobs as job_rows
+from service.store.artifacts import MEDIA_TYPES
 from service.store.models import Job
 from worker.pipelines import PIPELINES
 
@@ -365,7 +366,13 @@ def list_artifacts(job_id: str, tenant: TenantDep, session: SessionDep) -> Artif
 
 @router.get(
     "/jobs/{job_id}/artifacts/{name}",
-    responses={**PROBLEMS, 200: {"content": {"application/octet-stream": {}}, "description": "the file"}},
+    responses={
+        **PROBLEMS,
+        200: {
+            "content": {media_type: {} for media_type in sorted(set(MEDIA_TYPES.values()))},
+            "description": "the file, in the media type its name implies",
+        },
+    },
     response_class=FileResponse,
     operation_id="get_artifact",
 )
