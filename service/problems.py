@@ -103,6 +103,13 @@ def _field(error: dict[str, Any]) -> str:
     return ".".join(loc).replace(".[", "[") or "body"
 
 
+#: Why FastAPI could not decode a JSON body, by the exception it caught (its answer is a bare 400).
+_UNPARSABLE_BODY = {
+    UnicodeDecodeError: "the body is not UTF-8 encoded JSON",
+    RecursionError: "the JSON is nested too deeply",
+}
+
+
 def allowed_methods(request: Request) -> str:
     """The ``Allow`` value for the request's path: the methods of every route on it.
 
@@ -141,10 +148,10 @@ def install_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        if exc.status_code == 400 and isinstance(exc.__cause__, UnicodeDecodeError):
-            # FastAPI's answer to a JSON body that is not UTF-8: an undocumented 400; it is a bad body like
-            # any other JSON that does not parse (422)
-            reason = "the body is not UTF-8 encoded JSON"
+        reason = _UNPARSABLE_BODY.get(type(exc.__cause__)) if exc.status_code == 400 else None
+        if reason is not None:
+            # FastAPI answers a JSON body it fails to decode other than by a JSON syntax error with an
+            # undocumented 400; it is a bad body like any other JSON that does not parse (422)
             errors = [{"field": "body", "reason": reason}]
             return problem_response(422, problem(422, "invalid-request", f"body: {reason}", errors=errors), request)
         code = _HTTP_CODES.get(exc.status_code, f"http-{exc.status_code}")

@@ -23,6 +23,15 @@ def test_a_body_that_is_not_utf8_is_a_422_naming_the_body(app_client):
     assert body["errors"] == [{"field": "body", "reason": "the body is not UTF-8 encoded JSON"}]
 
 
+def test_json_nested_too_deeply_is_a_422_naming_the_body(app_client):
+    depth = 100_000  # past the JSON decoder's recursion limit, well under the 1 MiB body limit
+    response = app_client.post(
+        "/v1/jobs", content=b"[" * depth + b"]" * depth, headers={"Content-Type": "application/json"}
+    )
+    assert response.status_code == 422
+    assert response.json()["errors"] == [{"field": "body", "reason": "the JSON is nested too deeply"}]
+
+
 def test_the_upload_form_declares_its_only_field_and_refuses_others(app_client):
     schema = app_client.get("/openapi.json").json()["paths"]["/v1/images"]["post"]["requestBody"]["content"]
     form = schema["multipart/form-data"]
