@@ -5,8 +5,8 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any, cast
 
-from sqlalchemy import delete as sql_delete
 from sqlalchemy import CursorResult, select
+from sqlalchemy import delete as sql_delete
 from sqlalchemy.orm import Session
 
 from service.store.artifacts import ArtifactStore
