@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import gzip
 import io
-import sqlite3
 import struct
 import tempfile
 import zipfile
@@ -15,6 +14,7 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 
+from tests.integration.hostile import state
 from tests.phantoms.dicom import write_dicom_series
 
 pytestmark = pytest.mark.integration
@@ -105,15 +105,6 @@ def _cases(dicom_parts):
     }
 
 
-def upload_state(stack) -> tuple[int, list[str], list[str]]:
-    """(image rows, staging folder entries, image folders) of an embedded-broker stack."""
-    with sqlite3.connect(stack.data_dir / "registrar.db") as db:
-        rows = db.execute("SELECT COUNT(*) FROM images").fetchone()[0]
-    staging = sorted(p.name for p in (stack.data_dir / "staging").iterdir())
-    images = sorted(p.name for p in (stack.data_dir / "images").iterdir())
-    return rows, staging, images
-
-
 CASE_NAMES = [
     "truncated-dicom",
     "header-only-dicom",
@@ -139,7 +130,7 @@ CASE_NAMES = [
 def test_bad_upload_refused_cleanly(embedded_stack, dicom_parts, case):
     files, status, code = _cases(dicom_parts)[case]
     client = embedded_stack.client()
-    before = upload_state(embedded_stack)
+    before = state(embedded_stack)
     response = client.post("/v1/images", files=[("files", f) for f in files])
     assert response.status_code == status, response.text
     assert response.headers["content-type"] == "application/problem+json"
@@ -148,7 +139,7 @@ def test_bad_upload_refused_cleanly(embedded_stack, dicom_parts, case):
     assert body["type"].startswith("urn:registrar:problem:")
     if code:
         assert body["type"] == f"urn:registrar:problem:{code}", body
-    assert upload_state(embedded_stack) == before
+    assert state(embedded_stack) == before
     assert before[1] == []
 
 
@@ -166,11 +157,11 @@ def test_unexpected_field_is_422(embedded_stack):
     )
     assert response.status_code == 422
     assert response.json()["type"] == "urn:registrar:problem:unexpected-field"
-    assert upload_state(embedded_stack)[1] == []
+    assert state(embedded_stack)[2] == []
 
 
 def test_oversized_upload_is_413_and_leaves_nothing(embedded_stack):
-    before = upload_state(embedded_stack)
+    before = state(embedded_stack)
     limit = 64 * 1024 * 1024
 
     def body():
@@ -195,7 +186,7 @@ def test_oversized_upload_is_413_and_leaves_nothing(embedded_stack):
         assert response.json()["type"] == "urn:registrar:problem:too-large"
     except httpx.HTTPError:
         pass  # the server may close the connection once it has answered 413
-    assert upload_state(embedded_stack) == before
+    assert state(embedded_stack) == before
 
 
 def test_missing_or_wrong_key_is_401(embedded_stack):

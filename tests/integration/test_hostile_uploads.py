@@ -30,21 +30,20 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pydicom
 import pytest
 import SimpleITK as sitk
 from pydicom import uid
 
+from tests.integration.hostile import PEAK_RSS_LIMIT, assert_refused, peak_rss_bytes, state
 from tests.integration.stack import descendants
-from tests.integration.test_bad_uploads import upload_state
 from tests.phantoms.dicom import write_dicom_series, write_encapsulated
+from tests.privacy import CLIENT_FILE_NAME
 
 pytestmark = pytest.mark.integration
 
-NAME = "DOE^JOHN_19700101"  # what a client's file names look like: the patient's name and birth date
-GIB = 1024**3
+NAME = CLIENT_FILE_NAME  # what a client's file names look like: the patient's name and birth date
 JUNK_J2K = b"\xff\x4f\xff\x51" + bytes(range(256)) * 4  # SOC + SIZ markers, then garbage: GDCM aborts
 JP2_BOX = b"\x00\x00\x00\x0cjP  \r\n\x87\n" + bytes(200)  # a JP2 signature box, then a box of length 0
 
@@ -661,28 +660,19 @@ def test_junk_j2k_really_aborts_a_process(base, tmp_path):
 @pytest.mark.parametrize("name", list(CASES))
 def test_hostile_upload_is_a_clean_4xx(embedded_stack, base, name):
     case = CASES[name]
-    client = embedded_stack.client()
-    before = upload_state(embedded_stack)
-    response = client.post("/v1/images", files=[("files", part) for part in case.build(base)], timeout=120)
-    assert response.status_code == case.status, response.text
-    assert response.headers["content-type"] == "application/problem+json"
-    body = response.json()
-    assert body["status"] == case.status and body["detail"]
-    if case.code:
-        assert body["type"] == f"urn:registrar:problem:{case.code}", body
-    assert "DOE" not in response.text and str(embedded_stack.data_dir) not in response.text
-    assert httpx.get(f"{embedded_stack.base_url}/healthz", timeout=10).status_code == 200
-    assert upload_state(embedded_stack) == before
-    assert before[1] == []
+    before = state(embedded_stack)
+    files = [("files", part) for part in case.build(base)]
+    response = embedded_stack.client().post("/v1/images", files=files, timeout=120)
+    assert_refused(embedded_stack, response, before, case.status, case.code)
 
 
 def test_api_survived_the_corpus_within_its_memory(embedded_stack):
     """Same API process, peak RSS under 1.5 GiB, no ingest child left, no client file name in the log."""
     api = embedded_stack.api
     assert api.poll() is None
-    status = Path(f"/proc/{api.pid}/status").read_text()
-    peak_kib = int(next(line for line in status.splitlines() if line.startswith("VmHWM:")).split()[1])
-    assert peak_kib * 1024 < 1.5 * GIB, f"API peak RSS {peak_kib / 1024:.0f} MiB"
+    peak = peak_rss_bytes(api.pid)
+    print(f"API peak RSS (VmHWM) after the upload corpus: {peak / 2**20:.0f} MiB")
+    assert peak < PEAK_RSS_LIMIT, f"API peak RSS {peak / 2**20:.0f} MiB"
     # what may remain: the forkserver (and multiprocessing's resource tracker), never an ingest child
     names = [Path(f"/proc/{pid}/cmdline").read_bytes() for pid in descendants(api.pid)]
     assert all(b"forkserver" in cmd or b"resource_tracker" in cmd for cmd in names), names
