@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 
-from tests.integration.hostile import state
+from tests.integration.hostile import assert_refused, state
 from tests.phantoms.dicom import write_dicom_series
 
 pytestmark = pytest.mark.integration
@@ -132,15 +132,8 @@ def test_bad_upload_refused_cleanly(embedded_stack, dicom_parts, case):
     client = embedded_stack.client()
     before = state(embedded_stack)
     response = client.post("/v1/images", files=[("files", f) for f in files])
-    assert response.status_code == status, response.text
-    assert response.headers["content-type"] == "application/problem+json"
-    body = response.json()
-    assert body["status"] == status and body["detail"]
-    assert body["type"].startswith("urn:registrar:problem:")
-    if code:
-        assert body["type"] == f"urn:registrar:problem:{code}", body
-    assert state(embedded_stack) == before
-    assert before[1] == []
+    assert_refused(embedded_stack, response, before, status, code)
+    assert response.json()["type"].startswith("urn:registrar:problem:")
 
 
 def test_not_multipart_is_415(embedded_stack):
