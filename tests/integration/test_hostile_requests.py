@@ -289,8 +289,9 @@ def _send(stack, method: str, path: str, headers: dict[str, str], content: bytes
         connection.close()
 
 
-def test_api_peak_rss_over_both_corpora(embedded_stack):
+def test_api_peak_rss_over_the_corpora(embedded_stack):
+    """VmHWM is the peak of the whole process: over this corpus and whatever ran on the stack before."""
     assert embedded_stack.api.poll() is None
     peak = peak_rss_bytes(embedded_stack.api.pid)
-    print(f"API peak RSS (VmHWM) after the upload and request corpora: {peak / 2**20:.0f} MiB")
+    print(f"API peak RSS (VmHWM) since the stack started: {peak / 2**20:.0f} MiB")
     assert peak < PEAK_RSS_LIMIT

@@ -671,7 +671,7 @@ def test_api_survived_the_corpus_within_its_memory(embedded_stack):
     api = embedded_stack.api
     assert api.poll() is None
     peak = peak_rss_bytes(api.pid)
-    print(f"API peak RSS (VmHWM) after the upload corpus: {peak / 2**20:.0f} MiB")
+    print(f"API peak RSS (VmHWM) since the stack started: {peak / 2**20:.0f} MiB")
     assert peak < PEAK_RSS_LIMIT, f"API peak RSS {peak / 2**20:.0f} MiB"
     # what may remain: the forkserver (and multiprocessing's resource tracker), never an ingest child
     names = [Path(f"/proc/{pid}/cmdline").read_bytes() for pid in descendants(api.pid)]
