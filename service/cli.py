@@ -31,7 +31,20 @@ def serve(args: argparse.Namespace) -> None:
         settings.ready_needs_worker = True  # /readyz waits for the worker's kernels (a cold first job otherwise)
         worker = subprocess.Popen([sys.executable, "-m", "worker"], env=os.environ.copy())
     try:
-        uvicorn.run(create_app(settings), host=host, port=port, log_level="info", access_log=False)
+        if settings.api_workers > 1:
+            # Each process builds its app from the environment (service.main.app_from_environment).
+            os.environ["REGISTRAR_READY_NEEDS_WORKER"] = str(settings.ready_needs_worker)
+            uvicorn.run(
+                "service.main:app_from_environment",
+                factory=True,
+                workers=settings.api_workers,
+                host=host,
+                port=port,
+                log_level="info",
+                access_log=False,
+            )
+        else:
+            uvicorn.run(create_app(settings), host=host, port=port, log_level="info", access_log=False)
     finally:
         if worker is not None:
             worker.send_signal(signal.SIGTERM)
@@ -100,7 +113,7 @@ def run(args: argparse.Namespace) -> None:
         out.mkdir(parents=True, exist_ok=True)
         for artifact in result.artifacts:
             shutil.copyfile(artifact.path, out / artifact.name)
-        summary = {**result.summary, "artifacts": [a.name for a in result.artifacts]}
+        summary = spec.result_document({**result.summary, "artifacts": [a.name for a in result.artifacts]})
         (out / "result.json").write_text(json.dumps(summary, indent=2))
     except ValidationError as exc:
         fields = "; ".join(f"params.{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
@@ -164,7 +177,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("pipeline", choices=["pet-ct", "dsa-mra"])
     p.add_argument("--fixed", help="pet-ct: the CT (NIfTI, DICOM file, series folder or zip)")
     p.add_argument("--moving", help="pet-ct: the PET")
-    p.add_argument("--landmarks", help="pet-ct: JSON {fixed_mm: [[x,y,z],…], moving_mm: […]}")
+    p.add_argument(
+        "--landmarks", help="pet-ct: JSON {fixed_mm: [[x,y,z],…] or [[x,y],…] on the central slices, moving_mm: […]}"
+    )
     p.add_argument("--mra", help="dsa-mra: the MRA volume")
     p.add_argument("--dsa", action="append", help="dsa-mra: a DSA view (repeat for several)")
     p.add_argument("--params", help="JSON file of pipeline params")

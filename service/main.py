@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import fcntl
 import logging
+import os
 import time
 from contextlib import asynccontextmanager
 from functools import partial
@@ -11,14 +13,18 @@ from functools import partial
 import anyio.to_thread
 from fastapi import FastAPI
 
+from service.api.events import JobStreams
 from service.api.job_results import VolumeCache
 from service.api.middleware import BodyLimit, SecurityHeaders
+from service.api.openapi_links import add_links
+from service.api.reads import ReadPool
 from service.api.routes import dicomweb, health, images, jobs, navigation, pacs, slices, ui
 from service.auth import KeyRing
 from service.broker import declare_queue, make_celery, send_callback, send_run
-from service.config import Settings
+from service.config import Settings, load_settings
 from service.dicom.routing import route_received
 from service.dicom.scp import StorageSCP
+from service.logs import configure_logging
 from service.problems import install_handlers
 from service.reaper import Reaper
 from service.store.artifacts import ArtifactStore
@@ -42,9 +48,17 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
         # Sync routes and dependencies run on anyio's thread pool: cap it, and give the engine at
         # least that many connections (see service.store.db.make_engine).
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.api_threads
-        engine = make_engine(settings.resolved_database_url, pool_size=settings.api_threads)
+        engine = make_engine(settings.resolved_database_url, pool_size=settings.api_threads + settings.read_threads)
         upgrade(engine)
         app.state.engine = engine
+        app.state.reads = ReadPool(engine, settings.read_threads)
+        app.state.streams = JobStreams(
+            app.state.reads,
+            interval_s=min(0.25, settings.heartbeat_interval_s),
+            max_per_tenant=settings.sse_max_streams_per_tenant,
+            max_duration_s=settings.sse_max_duration_s,
+        )
+        poller = asyncio.create_task(app.state.streams.run(), name="event-streams")
         app.state.sessionmaker = make_sessionmaker(engine)
         app.state.store = ArtifactStore(settings.data_dir)
         app.state.celery = celery
@@ -74,6 +88,8 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
                 await anyio.to_thread.run_sync(scp.stop)
             if reaper:
                 reaper.stopped.set()
+            poller.cancel()
+            app.state.reads.close()
             engine.dispose()
 
     # Swagger UI and ReDoc load their scripts from a CDN: offered in development mode only.
@@ -100,4 +116,50 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
     app.include_router(slices.router)
     app.include_router(navigation.router)
     app.include_router(ui.router)
+    generate = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            app.openapi_schema = add_links(generate())
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app
+
+
+#: The lock file (in ``REGISTRAR_DATA_DIR``) that picks the one of several API processes of
+#: ``registrar serve`` that runs the reaper and the storage SCP.
+SINGLETON_LOCK = "api-singleton.lock"
+_held: list[int] = []  # the lock's descriptor, held for the life of the process that won it
+
+
+def take_singleton(settings: Settings) -> bool:
+    """Whether this process now holds the data folder's API lock (an exclusive ``flock``, never waited for).
+
+    The kernel releases it when the holder exits; uvicorn's supervisor starts a replacement process,
+    which takes it.
+    """
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(settings.data_dir / SINGLETON_LOCK, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return False
+    _held.append(fd)
+    return True
+
+
+def app_from_environment() -> FastAPI:
+    """One of ``REGISTRAR_API_WORKERS`` API processes (uvicorn's factory): settings from the environment.
+
+    Only the process holding :data:`SINGLETON_LOCK` runs the reaper and the storage SCP (one port, one
+    listener); the others serve HTTP only.
+    """
+    configure_logging()  # uvicorn starts these processes itself, not through service.cli.main
+    settings = load_settings()
+    singleton = take_singleton(settings)
+    if not singleton:
+        settings.dicom_port = None
+    log.info("API process %d: %s", os.getpid(), "reaper and SCP here" if singleton else "HTTP only")
+    return create_app(settings, run_reaper=singleton)

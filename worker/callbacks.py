@@ -4,8 +4,10 @@ Signature: ``X-Registrar-Signature: sha256=<hex HMAC-SHA256(tenant secret, f"{ti
 with ``X-Registrar-Timestamp`` (Unix seconds). ``X-Registrar-Delivery`` is the delivery id (the same on every
 retry of one announcement: receivers drop repeats by it), signed with the body in
 ``X-Registrar-Delivery-Signature: sha256=<hex HMAC-SHA256(secret, f"{timestamp}.{delivery id}." + body)>``.
-Redirects are not followed and the host must still be
-in ``REGISTRAR_CALLBACK_ALLOWED_HOSTS`` when the callback is sent (no open SSRF).
+Redirects are not followed and the host must still be in ``REGISTRAR_CALLBACK_ALLOWED_HOSTS`` when the
+callback is sent (no open SSRF); the connection goes to the very address that check resolved
+(:func:`service.callback_urls.pinned`), so DNS rebinding between the check and the connection cannot reach
+an internal address.
 """
 
 from __future__ import annotations
@@ -31,6 +33,18 @@ def sign(secret: str, timestamp: int, body: bytes) -> str:
     return f"sha256={mac.hexdigest()}"
 
 
+def post_pinned(url: str, address: str, body: bytes, headers: dict[str, str], *, timeout_s: float) -> httpx.Response:
+    """POST ``body`` to ``url`` over a connection to ``address`` (checked by the policy), redirects not followed."""
+    request = callback_urls.pinned(url, address)
+    with httpx.Client(timeout=timeout_s, follow_redirects=False) as client:
+        return client.post(
+            request.url,
+            content=body,
+            headers={**headers, "Host": request.host_header},
+            extensions={"sni_hostname": request.sni_hostname},
+        )
+
+
 def sign_delivery(secret: str, timestamp: int, delivery_id: str, body: bytes) -> str:
     """``X-Registrar-Delivery-Signature``: the delivery id signed with the timestamp and the body."""
     return sign(secret, timestamp, f"{delivery_id}.".encode() + body)
@@ -53,9 +67,9 @@ def deliver(ctx: WorkerContext, delivery_id: str) -> float | None:
     record = Delivery(job_id=row.job_id, status=row.status)
     retry = True
     start = time.perf_counter()
-    refused = callback_urls.refusal(url, settings.allowed_callback_hosts)
-    if refused is not None:
-        record.error = f"not sent: {refused}"
+    verdict = callback_urls.vet(url, settings.allowed_callback_hosts)
+    if verdict.refusal is not None or verdict.address is None:
+        record.error = f"not sent: {verdict.refusal}"
         retry = False
     else:
         timestamp = int(time.time())
@@ -71,9 +85,7 @@ def deliver(ctx: WorkerContext, delivery_id: str) -> float | None:
             "X-Registrar-Attempt": str(attempt),
         }
         try:
-            response = httpx.post(
-                url, content=body, headers=headers, timeout=settings.callback_timeout_s, follow_redirects=False
-            )
+            response = post_pinned(url, verdict.address, body, headers, timeout_s=settings.callback_timeout_s)
             record.response_status = response.status_code
             if 200 <= response.status_code < 300:
                 record.delivered = True

@@ -139,10 +139,10 @@ def run_job(**payload: Any) -> None:
         out.mkdir()
         with contextlib.redirect_stdout(console):
             outcome = spec.load_run()(inputs, params, progress, out)
+        result = spec.result_document({**outcome.summary, "artifacts": [a.name for a in outcome.artifacts]})
         progress("storing", 0.99)
         files = [(a.name, a.path, a.media_type) for a in outcome.artifacts]
         stored = ctx.store.put_job_artifacts(job_id, attempt, files)
-        result = {**outcome.summary, "artifacts": [f.name for f in stored]}
         finished = _finish(
             ctx,
             job_id,

@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Any, cast
 
+from sqlalchemy import CursorResult, select, update
 from sqlalchemy import delete as sql_delete
-from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.store.artifacts import ArtifactStore
 from service.store.db import changed
 from service.store.jobs import FINAL, keyset_page
-from service.store.models import Image, Job, JobInput
+from service.store.models import Image, Job, JobInput, ReceivedSeries
 
 
 def get(session: Session, tenant: str, image_id: str) -> Image | None:
@@ -89,7 +89,8 @@ class ImageInUse(Exception):
 
 
 def delete(session: Session, image: Image) -> None:
-    """Remove the row; finished jobs keep their inputs' ids in ``jobs.inputs`` but lose the link.
+    """Remove the row and the ``received_series`` rows that became it (they name the patient's study and
+    series UIDs); finished jobs keep their inputs' ids in ``jobs.inputs`` but lose the link.
 
     Only finished jobs' links are removed: the link of a job created since the caller's :func:`in_use` check
     stays, and its foreign key makes the delete fail with :class:`ImageInUse` (the session is rolled back)
@@ -98,6 +99,7 @@ def delete(session: Session, image: Image) -> None:
     finished = select(Job.id).where(Job.status.in_(FINAL))
     try:
         session.execute(sql_delete(JobInput).where(JobInput.image_id == image.id, JobInput.job_id.in_(finished)))
+        session.execute(sql_delete(ReceivedSeries).where(ReceivedSeries.image_id == image.id))
         session.execute(sql_delete(Image).where(Image.id == image.id))
         session.flush()
     except IntegrityError as exc:
@@ -134,6 +136,18 @@ def settle(
         session.commit()
     if changed(res) != 1 and ready is not None:
         store.delete_image(image_id)
+
+
+def delete_failed_series_before(session: Session, cutoff: datetime) -> int:
+    """Remove the ``failed`` ``received_series`` rows last touched before ``cutoff`` (retention); returns how many.
+
+    A stored series' row goes with its image (:func:`delete`); a failed one has no image to go with.
+    """
+    query = sql_delete(ReceivedSeries).where(
+        ReceivedSeries.status == "failed", ReceivedSeries.last_received_at < cutoff
+    )
+    result = cast(CursorResult, session.execute(query))  # a DELETE's result is a cursor result: it has rowcount
+    return result.rowcount or 0
 
 
 def created_before(session: Session, cutoff: datetime) -> list[Image]:

@@ -1,7 +1,10 @@
 // dsa-mra job page: every view's DSA with its virtual-DSA overlay and vessel contours (opacity control),
 // click or keyboard navigation between views (epipolar lines) and into the MRA (its point on the MIP),
-// the annealing and Table-1 plots, markers and their re-projection distances.
-import { postJson } from "./api.js";
+// the annealing and Table-1 plots, markers and their re-projection distances; for a multi-frame DSA the
+// cine overlay with a frame slider and Play/Pause, starting at the registered frame; with ≥ 3 views the
+// 3D reconstruction on MRA slices (the paper's Fig. 8) with plane and opacity controls.
+import { blobUrl, getBytes, postJson } from "./api.js";
+import { apngFrames } from "./apng.js";
 import { announce, el, fmt, table } from "./dom.js";
 import { stageTable } from "./job.js";
 
@@ -113,6 +116,95 @@ class ViewPanel {
   }
 }
 
+/** The cine overlay of one view (`entry` of report.cine): its frames by slider, or played at their delay. */
+function cinePanel(entry, kit, signal) {
+  const v = entry.view;
+  const last = entry.frames - 1;
+  const image = el("img", { id: `cine-${v}-image`, alt: `cine overlay of view ${v}: the virtual DSA over every frame` });
+  const slider = el("input", { id: `cine-${v}-frame`, type: "range", min: "0", max: String(last), step: "1",
+    value: String(entry.registered_frame), "aria-label": `frame of view ${v}'s cine`, disabled: "" });
+  const play = el("button", { type: "button", id: `cine-${v}-play`, "aria-pressed": "false", disabled: "" }, "Play");
+  const label = el("output", { id: `cine-${v}-label`, for: `cine-${v}-frame` }, "loading…");
+  let urls = [];
+  let timer = null;
+  const show = (k) => {
+    image.src = urls[k].url;
+    image.dataset.frame = String(k);
+    slider.value = String(k);
+    label.textContent = `frame ${k} of 0–${last}${k === entry.registered_frame ? " (registered)" : ""}`;
+  };
+  const stop = () => { clearTimeout(timer); timer = null; play.textContent = "Play"; play.setAttribute("aria-pressed", "false"); };
+  const step = () => {
+    const next = (Number(slider.value) + 1) % urls.length;
+    show(next);
+    timer = setTimeout(step, urls[next].delayMs);
+  };
+  slider.addEventListener("input", () => show(Number(slider.value)));
+  play.addEventListener("click", () => {
+    if (timer) { stop(); return; }
+    play.textContent = "Pause";
+    play.setAttribute("aria-pressed", "true");
+    timer = setTimeout(step, urls[Number(slider.value)].delayMs);
+  });
+  signal?.addEventListener("abort", () => { stop(); for (const { url } of urls) URL.revokeObjectURL(url); });
+  getBytes(kit.url(entry.artifact), signal).then((buffer) => {
+    urls = apngFrames(buffer).map(({ blob, delayMs }) => ({ url: URL.createObjectURL(blob), delayMs }));
+    slider.removeAttribute("disabled");
+    play.removeAttribute("disabled");
+    show(entry.registered_frame);
+  }).catch((error) => { if (!signal?.aborted) label.textContent = `could not load the cine: ${error.message}`; });
+  return el("figure", { class: "cine", id: `cine-${v}` },
+    el("div", { class: "stack" }, image),
+    el("div", { class: "controls" }, play, slider, label),
+    el("figcaption", {}, `View ${v}: the virtual DSA (red) over each of its ${entry.frames} frames, ${entry.frame_ms} ms per frame.`));
+}
+
+const PLANES = ["axial", "coronal", "sagittal"];
+
+/** Fig. 8: the reconstruction painted on an MRA slice (fused) over the MRA-only slice, per plane; null without it. */
+function reconstructionLayer(report, kit, signal) {
+  if (!kit.names.has("reconstruction_fusion_axial.png")) return null;
+  const fusion = report.reconstruction_3d?.fusion || {};
+  const plane = el("select", { id: "fig8-plane" }, PLANES.map((p) => el("option", { value: p }, p)));
+  const opacity = el("input", { id: "fig8-opacity", type: "range", min: "0", max: "100", step: "5", value: "100" });
+  const base = el("img", { id: "fig8-mra", class: "pixelated", alt: "MRA slice" });
+  const over = el("img", { id: "fig8-fused", class: "over pixelated", alt: "the 3D reconstruction on the MRA slice" });
+  const caption = el("figcaption", { id: "fig8-caption" });
+  const cache = new Map();
+  const load = (name) => {
+    if (!cache.has(name)) cache.set(name, blobUrl(kit.url(name), signal));
+    return cache.get(name);
+  };
+  const show = async () => {
+    const p = plane.value;
+    delete over.dataset.plane;
+    try {
+      const [mra, fused] = await Promise.all([load(`reconstruction_mra_${p}.png`), load(`reconstruction_fusion_${p}.png`)]);
+      if (plane.value !== p) return;
+      await Promise.all([[base, mra], [over, fused]].map(([img, src]) => {
+        if (img.src === src && img.complete) return null;
+        img.src = src;
+        return img.decode();
+      }));
+      over.dataset.plane = p;
+      caption.textContent = `${p} MRA slice ${fusion.slices?.[p] ?? "?"} (radiological orientation) with the space-carved reconstruction in amber.`;
+    } catch (error) {
+      if (!signal?.aborted) caption.textContent = `could not load the ${p} slice: ${error.message}`;
+    }
+  };
+  const setOpacity = () => { over.style.opacity = String(Number(opacity.value) / 100); };
+  plane.addEventListener("change", show);
+  opacity.addEventListener("input", setOpacity);
+  setOpacity();
+  show();
+  return el("section", { id: "fig8" },
+    el("h2", {}, "3D reconstruction on the MRA (Fig. 8)"),
+    el("div", { class: "controls" },
+      el("label", { for: "fig8-plane" }, "Plane"), plane,
+      el("label", { for: "fig8-opacity" }, "Reconstruction opacity"), opacity),
+    el("figure", { class: "fig8" }, el("div", { class: "stack" }, base, over), caption));
+}
+
 function markersTable(markers) {
   if (!markers) return el("p", { class: "hint" }, "No markers were given to this job.");
   const distances = markers.distances_mm || [];
@@ -133,7 +225,7 @@ function evaluationTable(evaluation) {
     "Table 1 evaluation");
 }
 
-export async function showDsaMra(main, job, kit) {
+export async function showDsaMra(main, job, kit, signal) {
   const report = job.result.report || {};
   const nViews = job.result.views.length;
   const markersPx = job.params?.markers?.dsa_px || [];
@@ -200,6 +292,9 @@ export async function showDsaMra(main, job, kit) {
     el("div", { class: "views", id: "views" }, panels.map((p) => p.figure),
       el("figure", {}, el("div", { class: "stack" }, mipImage, mipCanvas), el("figcaption", {}, "MRA MIP with the selection (green); magenta: the MRA point."))),
     readout,
+    report.cine?.length ? el("section", { id: "cine" }, el("h2", {}, "Cine"),
+      el("div", { class: "views" }, report.cine.map((entry) => cinePanel(entry, kit, signal)))) : "",
+    reconstructionLayer(report, kit, signal) || "",
     el("h2", {}, "Markers"), markersTable(report.markers),
     el("h2", {}, "Plots"),
     el("div", { class: "grid" }, kit.figure("annealing.png", "Hybrid Simulated Annealing: energy per evaluation", "plot"),

@@ -14,6 +14,9 @@ from pathlib import Path
 
 import httpx
 
+#: Every log file a Stack of this test session wrote (checked for patient data at session end: tests/privacy.py).
+LOG_FILES: set[Path] = set()
+
 KEYS = {"alpha": "key-alpha-0123456789abcdefghijklmnopqrs", "beta": "key-beta-9876543210abcdefghijklmnopqrs"}
 
 
@@ -50,6 +53,9 @@ class Stack:
     broker_url: str
     database_url: str | None = None
     extra_env: dict[str, str] = field(default_factory=dict)
+    #: Compiled numba kernels, shared by every stack of every run (a fresh cache costs minutes of compiling
+    #: per stack); a test of the cold start passes an empty folder of its own.
+    numba_cache_dir: Path = field(default_factory=lambda: Path.home() / ".cache" / "registrar" / "numba-tests")
     port: int = field(default_factory=free_port)
     api: subprocess.Popen | None = None
     workers: list[subprocess.Popen] = field(default_factory=list)
@@ -71,7 +77,7 @@ class Stack:
             REGISTRAR_REQUEUE_AFTER_S="60",
             REGISTRAR_CALLBACK_BACKOFF_S="0.2",
             REGISTRAR_MAX_UPLOAD_BYTES=str(64 * 1024 * 1024),
-            NUMBA_CACHE_DIR=str(self.data_dir.parent / "numba-cache"),
+            NUMBA_CACHE_DIR=str(self.numba_cache_dir),
         )
         if self.database_url:
             env["REGISTRAR_DATABASE_URL"] = self.database_url
@@ -79,7 +85,9 @@ class Stack:
         return env
 
     def _log(self, name: str):
-        return open(self.data_dir.parent / f"{name}.log", "ab")
+        path = self.data_dir.parent / f"{name}.log"
+        LOG_FILES.add(path)
+        return open(path, "ab")
 
     def start_api(self) -> None:
         self.data_dir.mkdir(parents=True, exist_ok=True)

@@ -52,6 +52,9 @@ class _StandIn:
     def load_params_model(self) -> type[BaseModel]:
         return _NoParams
 
+    def result_document(self, document: dict[str, Any]) -> dict[str, Any]:
+        return document  # the stand-in promises no result fields
+
     def load_run(self) -> Callable[..., PipelineResult]:
         def run(inputs: Any, params: Any, progress: Any, out: Path) -> PipelineResult:
             return PipelineResult(summary={}, artifacts=self.body(out))

@@ -14,7 +14,7 @@ from service.problems import ProblemError
 from service.schemas import ImagePublic, ImagesPublic, Problem
 from service.store import images as image_rows
 from service.store.models import Image
-from service.uploads import pending_image, receive, record_image, settle_pending
+from service.uploads import UPLOAD_MEDIA_TYPES, pending_image, receive, record_image, settle_pending
 
 router = APIRouter(prefix="/v1/images", tags=["images"])
 PROBLEMS: dict[int | str, dict[str, Any]] = {
@@ -30,14 +30,17 @@ UPLOAD_BODY = {
                 "schema": {
                     "type": "object",
                     "required": ["files"],
+                    "additionalProperties": False,  # any other field is refused (422 unexpected-field)
                     "properties": {
                         "files": {
                             "type": "array",
-                            "items": {"type": "string", "format": "binary"},
+                            "minItems": 1,
+                            "items": {"type": "string", "format": "binary", "minLength": 1},
                             "description": "one NIfTI (.nii/.nii.gz), the DICOM files of one series, or one .zip of them",
                         }
                     },
-                }
+                },
+                "encoding": {"files": {"contentType": ", ".join(sorted(UPLOAD_MEDIA_TYPES))}},
             }
         },
     }

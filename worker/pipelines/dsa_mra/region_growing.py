@@ -21,9 +21,20 @@ region growing (§2.3) without saying which criterion. Chosen here, with every n
    this fixed per-seed threshold the grown region is exactly the 8-connected component of the
    thresholded contrast that holds the seed, so it does not depend on visiting order. A list of
    seeds (a vessel tree) grows each seed with its own threshold and unites the regions.
-   *Edge extension* (projections only: ``edge_margin_mm`` > 0, ``dsa_edge_margin_mm`` in the pipeline): a threshold relative to the vessel
+   *Local contrast* (projections only, ``projection=True``: a DSA): a line integral's contrast
+   grows with the chord through the vessel, so a trunk running nearly along the ray can be 4–7 ×
+   the rest of its tree (2876 against a median of 406 over the true shadow of realistic tree 102), and a fraction of
+   the seed's contrast set there loses most of the tree's shadow. The fraction is then taken of
+   the largest contrast in a square window of side ``dsa_local_window_mm`` (at the object)
+   centred on each pixel, never of more than the seed's: a window about the widest vessel's
+   diameter holds the centre of a pixel's own vessel, so a vessel is cut at a fraction of its own
+   contrast, not of the trunk's. Only beside the trunk (within half a window) is a faint branch
+   still cut at the trunk's: pieces of at least ``dsa_link_area_mm2`` (at the object) that the
+   threshold separates by gaps of at most ``dsa_link_gap_mm`` are linked to the seed's piece;
+   smaller pieces (noise) are not.
+   *Edge extension* (projections only: ``dsa_edge_margin_mm``): a threshold relative to the vessel
    centre cuts the wall of a line-integral image — a DSA vessel's chord length falls to half its
-   maximum at 0.87 of the radius — so the region then takes every pixel within ``edge_margin_mm``
+   maximum at 0.87 of the radius — so the region then takes every pixel within ``dsa_edge_margin_mm``
    (at the object) of it whose contrast is above the noise floor ``noise_floor · sigma``: the mask
    reaches the vessel's visible edge, whose width the projected MRA vessel must match (a width
    bias turns into a depth error of the pose). A MIP's vessel profile is flat-topped and its
@@ -69,6 +80,9 @@ class GrowthSettings:
     seed_min_snr: float = 6.0
     seed_search_px: int = 3
     dsa_edge_margin_mm: float = 1.0
+    dsa_local_window_mm: float = 6.0
+    dsa_link_area_mm2: float = 2.0
+    dsa_link_gap_mm: float = 3.0
     refine_selection: bool = True
     refine_fraction: float = 0.1
     refine_margin_mm: float = 2.0
@@ -144,25 +158,49 @@ def _snap(contrast: np.ndarray, seed: np.ndarray, radius: int) -> tuple[int, int
     return rows.start + int(r), cols.start + int(c)
 
 
+def _local_peak(contrast: Contrast, settings: GrowthSettings) -> np.ndarray | None:
+    """The largest contrast in the square window of side ``dsa_local_window_mm`` (at the object)
+    centred on each pixel, or None when the window is off (0)."""
+    half = int(round(0.5 * settings.dsa_local_window_mm / contrast.pixel_mm))
+    return ndimage.maximum_filter(contrast.image, size=2 * half + 1) if half > 0 else None
+
+
+def _linked(candidate: np.ndarray, seed: tuple[int, int], min_pixels: float, gap_px: float) -> np.ndarray:
+    """The 8-connected piece of ``candidate`` (bool) holding ``seed`` (row, col) and every piece of at
+    least ``min_pixels`` pixels joined to it by a chain of such pieces with gaps of at most ``gap_px``."""
+    pieces, _ = ndimage.label(candidate, structure=_EIGHT)
+    own = pieces[seed]
+    large = np.bincount(pieces.ravel()) >= min_pixels
+    large[0], large[own] = False, True
+    kept = large[pieces]
+    # two pieces less than gap_px apart touch once each has grown by half the gap
+    grown, _ = ndimage.label(ndimage.distance_transform_edt(~kept) <= gap_px / 2.0, structure=_EIGHT)
+    return kept & (grown == grown[seed])
+
+
 def grow_region(
     *,
     contrast: Contrast,
     seeds_rc: np.ndarray,
     settings: GrowthSettings,
     field: str,
-    edge_margin_mm: float = 0.0,
+    projection: bool = False,
     seed_labels: list[str] | None = None,
 ) -> Region:
     """Grow the vessel region from ``seeds_rc`` ((n, 2) pixels, row/col) in ``contrast``.
 
     ``field`` names the parameter the seeds came from (e.g. ``"params.dsa_seed[0]"``) for the
-    ``seed-outside-vessel`` error; ``edge_margin_mm`` the edge extension (mm at the object; 0 for
-    a MIP, ``settings.dsa_edge_margin_mm`` for a DSA); ``seed_labels`` are the seeds as the user gave them (for the
-    error detail, default the pixel coordinates).
+    ``seed-outside-vessel`` error; ``projection`` is True for a DSA (a line-integral image: local
+    contrast, linking and edge extension from the ``dsa_*`` settings, see the module docstring) and
+    False for a MIP; ``seed_labels`` are the seeds as the user gave them (for the error detail,
+    default the pixel coordinates).
     """
     seeds = np.atleast_2d(np.asarray(seeds_rc, dtype=np.float64))
     labels = seed_labels or [f"pixel (row, col) {tuple(s)}" for s in seeds.tolist()]
     shape = contrast.image.shape
+    floor = settings.noise_floor * contrast.sigma
+    peak = _local_peak(contrast, settings) if projection else None
+    link = projection and settings.dsa_link_gap_mm > 0
     mask = np.zeros(shape, dtype=bool)
     snapped, levels, thresholds = [], [], []
     for seed, label in zip(seeds, labels, strict=True):
@@ -177,13 +215,25 @@ def grow_region(
                 f"{settings.seed_min_snr} × the noise level {contrast.sigma:.4g}"
             )
             raise PipelineError("seed-outside-vessel", detail, field=field)
-        threshold = max(settings.contrast_fraction * level, settings.noise_floor * contrast.sigma)
-        components, _ = ndimage.label(contrast.image >= threshold, structure=_EIGHT)
-        region = components == components[r, c]
-        margin = int(round(edge_margin_mm / contrast.pixel_mm))
+        threshold = max(settings.contrast_fraction * level, floor)
+        if peak is None:
+            candidate = contrast.image >= threshold
+        else:
+            candidate = contrast.image >= np.maximum(settings.contrast_fraction * np.minimum(peak, level), floor)
+        if link:
+            region = _linked(
+                candidate,
+                (r, c),
+                min_pixels=settings.dsa_link_area_mm2 / contrast.pixel_mm**2,
+                gap_px=settings.dsa_link_gap_mm / contrast.pixel_mm,
+            )
+        else:
+            components, _ = ndimage.label(candidate, structure=_EIGHT)
+            region = components == components[r, c]
+        margin = int(round(settings.dsa_edge_margin_mm / contrast.pixel_mm)) if projection else 0
         if margin > 0:
             near = ndimage.binary_dilation(region, structure=_EIGHT, iterations=margin)
-            region |= near & (contrast.image >= settings.noise_floor * contrast.sigma)
+            region |= near & (contrast.image >= floor)
         if region.mean() > settings.max_fraction:
             detail = (
                 f"region grown from seed {label} covers {100 * region.mean():.1f}% of the image "
@@ -207,9 +257,13 @@ def refine_to_projection(
 ) -> np.ndarray:
     """The DSA selection re-grown to match the registered projection of the MRA vessel (bool, image shape).
 
-    Pixels with contrast at least ``max(refine_fraction · seed_level, noise_floor · sigma)`` within
+    Pixels with contrast at least ``max(refine_fraction · reference, noise_floor · sigma)`` within
     ``refine_margin_mm`` (at the object) of ``projection`` (bool), in 8-connected components that
-    touch the projection. ``seed_level`` is the contrast at the (snapped) seed.
+    touch the projection. ``seed_level`` is the contrast at the (snapped) seed; the reference is the
+    largest contrast in the ``dsa_local_window_mm`` window of each pixel, at most ``seed_level``
+    (``seed_level`` itself with the window off), as in :func:`grow_region` on a DSA: with the
+    seed's level alone, a seed on a trunk running along the ray (realistic tree 105) cut the tree's
+    faint branches out of the re-grown selection, and the refined pose moved 21 mm along the ray.
     """
     inside = np.asarray(projection, dtype=bool)
     if inside.shape != contrast.image.shape:
@@ -217,7 +271,9 @@ def refine_to_projection(
         raise ValueError(msg)
     margin = max(1, int(round(settings.refine_margin_mm / contrast.pixel_mm)))
     near = ndimage.binary_dilation(inside, structure=_EIGHT, iterations=margin)
-    threshold = max(settings.refine_fraction * seed_level, settings.noise_floor * contrast.sigma)
+    peak = _local_peak(contrast, settings)
+    reference = seed_level if peak is None else np.minimum(peak, seed_level)
+    threshold = np.maximum(settings.refine_fraction * reference, settings.noise_floor * contrast.sigma)
     components, _ = ndimage.label(near & (contrast.image >= threshold), structure=_EIGHT)
     touched = np.unique(components[inside & (components > 0)])
     return np.isin(components, touched)

@@ -1,9 +1,12 @@
 """Stage ``render`` of the dsa-mra job: the pictures, the 3D reconstruction from ≥ 3 views, navigation.
 
-Per view: the virtual DSA overlay (:mod:`virtual_dsa`), the contours of the DSA selection (green)
+Per view: the virtual DSA overlay (:mod:`virtual_dsa`) — for a multi-frame DSA also over every
+frame, the cine ``cine_overlay_{i}.png`` (:mod:`cine`) —, the contours of the DSA selection (green)
 and of the registered projection of the reconstructed MRA vessel (red), the DSA mask; the MIP
 selection; the annealing history; with ≥ 3 views the space-carved reconstruction
-(``reconstruction_3d.nii.gz`` on the MRA grid); with ``params.navigation`` the navigation
+(``reconstruction_3d.nii.gz`` on the MRA grid) and the paper's Fig. 8, that reconstruction laid
+onto MRA slices (``reconstruction_fusion_{axial,coronal,sagittal}.png`` beside the MRA-only
+``reconstruction_mra_{plane}.png``, :mod:`reconstruction_fusion`); with ``params.navigation`` the navigation
 answers (:mod:`navigation`: ray maxima in the MRA, epipolar lines, triangulation; pixels ``[u, v]``,
 points LPS mm).
 """
@@ -19,6 +22,7 @@ import SimpleITK as sitk
 from worker.imaging.carm import project_points, projection_matrix
 from worker.imaging.fusion import write_png
 from worker.pipelines.base import Artifact
+from worker.pipelines.dsa_mra.cine import write_cine
 from worker.pipelines.dsa_mra.mip import VoxelGrid
 from worker.pipelines.dsa_mra.navigation import (
     epipolar_line,
@@ -30,6 +34,7 @@ from worker.pipelines.dsa_mra.navigation import (
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.projection import binary_projection
 from worker.pipelines.dsa_mra.reconstruction import Reconstruction
+from worker.pipelines.dsa_mra.reconstruction_fusion import reconstruction_fusion
 from worker.pipelines.dsa_mra.region_growing import Region
 from worker.pipelines.dsa_mra.registration import Registration
 from worker.pipelines.dsa_mra.views import DsaView
@@ -102,12 +107,24 @@ def render(
     mip_image: np.ndarray,
     mra_region: Region,
     passes: list[Registration],
+    dsa: list[sitk.Image] | None = None,
 ) -> tuple[list[Artifact], dict[str, Any]]:
     """Pictures of every view, the MIP selection, the annealing history and, with ≥ 3 views, the
-    space-carved 3D reconstruction; returns the artifacts and what the report says about them."""
+    space-carved 3D reconstruction; returns the artifacts and what the report says about them.
+
+    ``dsa``: the uploaded DSA images, one per view; a view with more than one frame gets its cine
+    overlay (``report.cine[]``)."""
     artifacts = []
+    cine = []
     for index, (view, transform, mask) in enumerate(zip(views, transforms, masks, strict=True)):
         virtual = virtual_dsa(mra=mra, geometry=view.geometry, transform=transform, step_mm=float(grid.spacing.min()))
+        frames = sitk.GetArrayViewFromImage(dsa[index]) if dsa is not None else None
+        if frames is not None and frames.ndim == 3 and len(frames) > 1:
+            path, entry = write_cine(
+                workdir=workdir, view=index, frames=frames, virtual=virtual, registered_frame=view.frame
+            )
+            artifacts.append(Artifact(name=path.name, path=path, media_type=PNG))
+            cine.append(entry)
         projected = binary_projection(vessel=vessel.model, geometry=view.geometry, transform=transform)
         artifacts.append(
             write_picture(
@@ -121,7 +138,7 @@ def render(
     artifacts.append(write_picture(workdir, "mip_selection.png", selection))
     annealing = annealing_plot(histories=[r.history for r in passes], path=workdir / "annealing.png")
     artifacts.append(Artifact(name="annealing.png", path=annealing, media_type=PNG))
-    report: dict[str, Any] = {}
+    report: dict[str, Any] = {"cine": cine} if cine else {}
     if len(views) >= 3:
         carved = space_carving(masks=masks, geometries=[v.geometry for v in views], transforms=transforms, grid=grid)
         image = sitk.GetImageFromArray(carved.astype(np.uint8))
@@ -129,9 +146,14 @@ def render(
         path = workdir / "reconstruction_3d.nii.gz"
         sitk.WriteImage(image, str(path))
         artifacts.append(Artifact(name="reconstruction_3d.nii.gz", path=path, media_type="application/gzip"))
+        slices, fused = reconstruction_fusion(mra=mra, carved=carved)
+        for plane, (grey, painted) in slices.items():
+            artifacts.append(write_picture(workdir, f"reconstruction_mra_{plane}.png", grey))
+            artifacts.append(write_picture(workdir, f"reconstruction_fusion_{plane}.png", painted))
         report["reconstruction_3d"] = {
             "method": "space carving: MRA voxels projecting into every view's DSA vessel mask",
             "voxels": int(carved.sum()),
             "mra_vessel_fraction_inside": float((carved & vessel.mask).sum() / vessel.mask.sum()),
+            "fusion": fused,
         }
     return artifacts, report
