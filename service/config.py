@@ -13,6 +13,8 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, SecretStr, TypeAdapter, ValidationError, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from worker.imaging.errors import UploadLimits
+
 EMBEDDED_BROKER = "embedded"
 
 
@@ -153,6 +155,16 @@ class Settings(BaseSettings):
     max_zip_ratio: float = 200.0
     max_voxels: int = 1024**3
 
+    @property
+    def upload_limits(self) -> UploadLimits:
+        """The bounds every image input is held to: an upload, a received series, a series retrieved from a PACS."""
+        return UploadLimits(
+            max_files=self.max_upload_files,
+            max_total_bytes=self.max_upload_bytes,
+            max_zip_ratio=self.max_zip_ratio,
+            max_voxels=self.max_voxels,
+        )
+
     job_time_limit_s: int = 1800
     job_max_attempts: int = 3
     heartbeat_interval_s: float = 5.0
@@ -189,6 +201,7 @@ class Settings(BaseSettings):
         return peers
 
     pacs_timeout_s: float = 120.0  # one STOW-RS request or C-STORE association to a PACS node
+    pacs_query_timeout_s: float = 10.0  # one QIDO-RS / C-FIND query made while a job is created (else 504)
     pacs_nodes: str = (
         ""  # inline JSON or a path to a JSON file: [{name, tenants, dicomweb_url?, ae_title?, host?, port?}]
     )

@@ -78,6 +78,7 @@ def image_problem_status(code: str) -> int:
 
 
 _PIPELINE_TAGS = frozenset({"pet-ct", "dsa-mra"})
+INPUT_UNION_TAGS = frozenset({"image-id", "pacs-series", "by-role", "by-study"})  # service.schemas' input unions
 
 _HTTP_CODES = {
     404: "not-found",
@@ -92,11 +93,12 @@ def _field(error: dict[str, Any]) -> str:
     """The field a validation error names, as clients wrote it: ``params.method``, ``inputs.dsa[0]``, ``query.limit``.
 
     The JSON body's ``body`` prefix and the discriminated union's tag (the ``pipeline`` value) are
-    dropped; a missing or unknown tag names ``pipeline`` itself.
+    dropped, and so are the tags of the input unions (image id or PACS series, roles or a study); a
+    missing or unknown pipeline names ``pipeline`` itself.
     """
     if error.get("type") in ("union_tag_invalid", "union_tag_not_found"):
         return "pipeline"
-    loc = [str(p) if not isinstance(p, int) else f"[{p}]" for p in error.get("loc", ())]
+    loc = [str(p) if not isinstance(p, int) else f"[{p}]" for p in error.get("loc", ()) if p not in INPUT_UNION_TAGS]
     if loc and loc[0] == "body":
         loc = loc[2:] if len(loc) > 1 and loc[1] in _PIPELINE_TAGS else loc[1:]
     return ".".join(loc).replace(".[", "[") or "body"

@@ -5,7 +5,17 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, field_serializer, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    TypeAdapter,
+    field_serializer,
+    field_validator,
+    model_validator,
+)
 
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.pet_ct.params import PetCtParams
@@ -120,25 +130,76 @@ class ExportRequest(BaseModel):
     nodes: list[str] | None = None
 
 
+DicomUid = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[0-9]+(\.[0-9]+)*$")]
+PacsName = Annotated[str, Field(min_length=1, max_length=64, description="a PACS node (GET /v1/pacs)")]
+
+
+class PacsSeries(BaseModel):
+    """A series on a PACS node, by reference: checked on the node when the job is created, retrieved by the worker
+    (WADO-RS, or C-MOVE to the service's SCP for a DIMSE-only node) and validated like an upload before it runs."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    pacs: PacsName
+    series_instance_uid: DicomUid
+
+
+class PacsStudy(BaseModel):
+    """A study on a PACS node whose series fill the roles by modality."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    pacs: PacsName
+    study_instance_uid: DicomUid
+
+
+def _image_input_tag(value: Any) -> str:
+    return "pacs-series" if isinstance(value, dict | PacsSeries) else "image-id"
+
+
+#: Anywhere a job takes an image: an image id, or a series on a PACS node. (The union's tags, like those of
+#: the inputs unions below, are dropped from validation errors' field names: ``service.problems.INPUT_UNION_TAGS``.)
+ImageInput = Annotated[
+    Annotated[ImageId, Tag("image-id")] | Annotated[PacsSeries, Tag("pacs-series")],
+    Discriminator(_image_input_tag),
+]
+
+
+class StudyInputs(BaseModel):
+    """Every role from one study on a PACS node, by modality: pet-ct CT → fixed, PT → moving; dsa-mra MR → mra,
+    every XA/RF → dsa in acquisition order. A study that does not give one series per role is a 422
+    ``ambiguous-study`` listing the candidates."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    study: PacsStudy
+
+
+def _inputs_tag(value: Any) -> str:
+    return "by-study" if isinstance(value, StudyInputs) or (isinstance(value, dict) and "study" in value) else "by-role"
+
+
 class PetCtInputs(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    fixed: ImageId = Field(description="the CT volume")
-    moving: ImageId = Field(description="the PET volume")
+    fixed: ImageInput = Field(description="the CT volume")
+    moving: ImageInput = Field(description="the PET volume")
 
 
 class DsaMraInputs(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    mra: ImageId = Field(description="the MR angiography volume")
-    dsa: list[ImageId] = Field(min_length=1, max_length=MAX_VIEWS, description="the DSA projections, one per view")
+    mra: ImageInput = Field(description="the MR angiography volume")
+    dsa: list[ImageInput] = Field(min_length=1, max_length=MAX_VIEWS, description="the DSA projections, one per view")
 
 
 class PetCtJobCreate(_JobCreateBase):
     """A ``pet-ct`` job: register the PET (``moving``) onto the CT (``fixed``)."""
 
     pipeline: Literal["pet-ct"]
-    inputs: PetCtInputs
+    inputs: Annotated[
+        Annotated[PetCtInputs, Tag("by-role")] | Annotated[StudyInputs, Tag("by-study")], Discriminator(_inputs_tag)
+    ]
     params: PetCtParams = Field(default_factory=PetCtParams)
 
 
@@ -146,7 +207,9 @@ class DsaMraJobCreate(_JobCreateBase):
     """A ``dsa-mra`` job: register the MRA to each DSA view's C-arm frame."""
 
     pipeline: Literal["dsa-mra"]
-    inputs: DsaMraInputs
+    inputs: Annotated[
+        Annotated[DsaMraInputs, Tag("by-role")] | Annotated[StudyInputs, Tag("by-study")], Discriminator(_inputs_tag)
+    ]
     params: DsaMraParams = Field(default_factory=DsaMraParams)
 
 
@@ -201,7 +264,9 @@ class JobPublic(BaseModel):
     export: list[str] | None = None
     exports: list[ExportRecord] = Field(default_factory=list, validation_alias="export_rows")
     route: str | None = Field(default=None, description="the routing rule that created the job")
-    study_instance_uid: str | None = Field(default=None, description="the study a routed job ran on")
+    study_instance_uid: str | None = Field(
+        default=None, description="the study a routed job, or a job given a study input, ran on"
+    )
 
     @field_serializer("created_at", "started_at", "finished_at")
     def _ts(self, value: datetime | None) -> str | None:

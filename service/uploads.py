@@ -27,11 +27,11 @@ from starlette.concurrency import run_in_threadpool
 from service.config import Settings
 from service.problems import ProblemError, image_problem_status
 from service.store import images as image_rows
-from service.store.artifacts import ArtifactStore
+from service.store.artifacts import ArtifactStore, image_sha256
 from service.store.models import Image
-from worker.imaging.errors import ImageValidationError, UploadLimits, resource_error
+from worker.imaging.errors import ImageValidationError, resource_error
 from worker.imaging.meta import ImageMeta, meta_to_json
-from worker.imaging.sandbox import ingest_isolated
+from worker.imaging.sandbox import ingest_isolated, ingest_timeout_s
 
 ACCEPTED_PART_TYPES = frozenset(
     {
@@ -50,10 +50,6 @@ ACCEPTED_PART_TYPES = frozenset(
 _KEPT_SUFFIXES = (".nii.gz", ".nii", ".zip", ".dcm")  # what ingest reads from a name; the rest is dropped
 _FEED_BYTES = 1 << 20  # body bytes handed to the parser (and its file writes) per worker-thread call
 INGEST_SLOTS = 2  # ingest child processes at a time, API-wide (each may need memory for a whole image)
-# An ingest child is killed after 30 s plus 1 s per 4 MiB uploaded (a 1 GiB volume took about a minute;
-# a junk JPEG 2000 box makes a decoder spin forever, holding a slot until then).
-INGEST_BASE_TIMEOUT_S = 30.0
-INGEST_BYTES_PER_S = 4 * 1024**2
 _slots = anyio.Semaphore(INGEST_SLOTS)
 
 
@@ -67,9 +63,7 @@ class StagedUpload:
     @property
     def sha256(self) -> str:
         """One file: its SHA-256. Several parts: SHA-256 over their sorted hex digests (order-free)."""
-        if len(self.digests) == 1:
-            return self.digests[0]
-        return hashlib.sha256("".join(sorted(self.digests)).encode()).hexdigest()
+        return image_sha256(self.digests)
 
 
 def _staged_name(raw: str, index: int) -> str:
@@ -237,15 +231,10 @@ async def ingest_upload(staged: StagedUpload, *, settings: Settings, store: Arti
     (``ingest-timeout``) becomes a problem response with the status
     :func:`service.problems.image_problem_status` gives its code.
     """
-    limits = UploadLimits(
-        max_files=settings.max_upload_files,
-        max_total_bytes=settings.max_upload_bytes,
-        max_zip_ratio=settings.max_zip_ratio,
-        max_voxels=settings.max_voxels,
-    )
+    limits = settings.upload_limits
     image_id = str(uuid.uuid4())
     prepared = staged.folder / "prepared"
-    timeout_s = INGEST_BASE_TIMEOUT_S + staged.total_bytes / INGEST_BYTES_PER_S
+    timeout_s = ingest_timeout_s(staged.total_bytes)
     try:
         async with _slots:
             meta = await run_in_threadpool(

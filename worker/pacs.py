@@ -30,6 +30,7 @@ from pynetdicom import AE
 
 from service.config import PacsNode
 from service.store import exports as export_rows
+from service.store import jobs as job_rows
 from service.store.db import session_scope
 from service.store.models import Job
 from worker.context import WorkerContext, context
@@ -55,7 +56,9 @@ def dicom_outputs(ctx: WorkerContext, job: Job, folder: Path) -> list[Path]:
                             out.write(chunk)
                     files.append(target)
         return files
-    mra_files = ctx.store.image_dicom_files(job.inputs["mra"])
+    with session_scope(ctx.sessionmaker) as session:
+        mra = job_rows.input_images(session, job.id).get("mra")  # job.inputs may name a PACS series
+    mra_files = ctx.store.image_dicom_files(mra[0]) if mra else ()
     if not mra_files:
         return []
     files = []

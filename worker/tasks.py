@@ -21,13 +21,14 @@ from celery import current_app, shared_task
 from celery.signals import worker_process_init
 
 from service.broker import send_callback, send_export
-from service.problems import image_problem_status, problem
+from service.problems import ProblemError, image_problem_status, problem
 from service.schemas import RunJob
 from service.store import jobs as job_rows
 from service.store.db import session_scope
 from service.store.models import utcnow
 from worker.context import WorkerContext, context
 from worker.imaging.errors import resource_error
+from worker.retrieve import retrieve_inputs
 
 log = logging.getLogger("registrar.worker")
 
@@ -144,6 +145,7 @@ def run_job(**payload: Any) -> None:
     try:
         spec = PIPELINES[pipeline]
         params = spec.load_params_model().model_validate(params_json)
+        retrieve_inputs(ctx, job_id, progress)  # inputs named by PACS reference (stage "retrieving")
         progress("loading", 0.0)
         inputs = _load_inputs(ctx, job_id, inputs_json)
         os.chdir(workdir)  # anything that writes into the working directory (elastix) writes into scratch
@@ -168,6 +170,8 @@ def run_job(**payload: Any) -> None:
             send_export(current_app, job_id, None)
     except Cancelled:
         finished = _finish(ctx, job_id, status="cancelled", log=console.getvalue()[-200_000:])
+    except ProblemError as exc:  # a PACS input could not be retrieved (worker.retrieve)
+        finished = _finish(ctx, job_id, status="failed", log=console.getvalue()[-200_000:], error=exc.body)
     except PipelineError as exc:
         errors = [{"field": exc.field, "reason": exc.detail}] if exc.field else []
         finished = _finish(

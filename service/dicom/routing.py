@@ -4,8 +4,9 @@ When a study received over DIMSE or STOW-RS is stable, :func:`route_study` creat
 matching rule: the rule's tenant is the receiving tenant, the study holds every modality of
 ``match.modalities``, ``match.calling_ae`` (if set) is the AE that sent it over DIMSE (a STOW-RS
 study has none), and ``match.study_description_regex`` (if set) is found in its StudyDescription.
-Roles come from :func:`assign_roles`. The job's Idempotency-Key is ``route:<rule>:<study UID>``, so
-a study routes once per rule whatever happens later (a late series does not make a second job).
+Roles come from :func:`service.dicom.roles.assign_roles` (dsa views in the order they were stored).
+The job's Idempotency-Key is ``route:<rule>:<study UID>``, so a study routes once per rule whatever
+happens later (a late series does not make a second job).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from sqlalchemy.orm import Session
 
 from service.api.routes.jobs import submit
 from service.config import RouteRule, Settings
+from service.dicom.roles import AmbiguousStudy, Candidate, assign_roles
 from service.problems import ProblemError
 from service.schemas import JOB_CREATE
 from service.store.artifacts import ArtifactStore
@@ -29,50 +31,11 @@ from service.store.models import Image
 
 log = logging.getLogger("registrar.routing")
 
-#: pipeline → role → (modalities, image kind, many)
-ROLE_MODALITIES: dict[str, dict[str, tuple[frozenset[str], str, bool]]] = {
-    "pet-ct": {"fixed": (frozenset({"CT"}), "volume", False), "moving": (frozenset({"PT"}), "volume", False)},
-    "dsa-mra": {"mra": (frozenset({"MR"}), "volume", False), "dsa": (frozenset({"XA", "RF"}), "projection", True)},
-}
 
-
-class AmbiguousStudy(Exception):
-    """The study does not give one image per role: ``candidates`` lists, per role, the images that could fill it."""
-
-    def __init__(self, detail: str, candidates: list[dict[str, Any]]) -> None:
-        super().__init__(detail)
-        self.detail = detail
-        self.candidates = candidates
-
-
-def _candidate(role: str, image: Image) -> dict[str, Any]:
-    return {
-        "role": role,
-        "image_id": image.id,
-        "modality": image.modality,
-        "series_instance_uid": image.series_instance_uid,
-    }
-
-
-def assign_roles(pipeline: str, images: list[Image]) -> dict[str, str | list[str]]:
-    """Inputs for ``pipeline`` from a study's images by modality: pet-ct CT → fixed, PT → moving; dsa-mra MR →
-    mra, every XA/RF → dsa in acquisition order (the order the series were stored). Raises :class:`AmbiguousStudy`."""
-    inputs: dict[str, str | list[str]] = {}
-    problems, candidates = [], []
-    for role, (modalities, kind, many) in ROLE_MODALITIES[pipeline].items():
-        found = sorted((i for i in images if i.modality in modalities and i.kind == kind), key=lambda i: i.created_at)
-        candidates += [_candidate(role, i) for i in found]
-        if not found:
-            problems.append(f"no {'/'.join(sorted(modalities))} {kind} for {role}")
-        elif many:
-            inputs[role] = [i.id for i in found]
-        elif len(found) > 1:
-            problems.append(f"{len(found)} {'/'.join(sorted(modalities))} series could be {role}")
-        else:
-            inputs[role] = found[0].id
-    if problems:
-        raise AmbiguousStudy("; ".join(problems), candidates)
-    return inputs
+def image_candidate(image: Image) -> Candidate:
+    """A stored image as a role candidate, in the order images were stored."""
+    info = {"image_id": image.id, "modality": image.modality, "series_instance_uid": image.series_instance_uid}
+    return Candidate(ref=image.id, modality=image.modality, kind=image.kind, order=(image.created_at,), info=info)
 
 
 def _study_description(store: ArtifactStore, images: list[Image]) -> str:
@@ -120,7 +83,7 @@ def route_study(
             body = JOB_CREATE.validate_python(
                 {
                     "pipeline": rule.pipeline,
-                    "inputs": assign_roles(rule.pipeline, images),
+                    "inputs": assign_roles(rule.pipeline, [image_candidate(i) for i in images]),
                     "params": rule.params,
                     "callback_url": rule.callback_url,
                     "export": rule.export,

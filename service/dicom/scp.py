@@ -2,8 +2,10 @@
 
 Off unless ``REGISTRAR_DICOM_PORT`` is set; binds ``REGISTRAR_DICOM_HOST`` (default 127.0.0.1) as AE
 ``REGISTRAR_DICOM_AE``. Only calling AE titles listed in ``REGISTRAR_DICOM_PEERS`` (``AE:tenant``)
-may associate, and only to that called AE title; any other association is rejected before anything
-is received.
+or as a PACS node's ``ae_title`` may associate, and only to that called AE title; any other
+association is rejected before anything is received. An instance of a series a worker's C-MOVE
+waits for from that node goes, checked alike, into the retrieval's landing folder
+(``worker.retrieve``), never into a received series; a node that is not a peer may send nothing else.
 
 Each instance is streamed by pynetdicom into a temporary file (``STORE_RECV_CHUNKED_DATASET``: no
 data set is held in memory), checked on its own (:func:`service.dicom.series.check_instance`) and
@@ -18,6 +20,7 @@ the series-level validation is marked ``failed`` with the reason and leaves noth
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import os
 import shutil
@@ -28,17 +31,19 @@ from collections.abc import Callable
 from datetime import timedelta
 from pathlib import Path
 
+import pydicom
 from pydicom import uid as uids
 from pydicom.dataset import Dataset
+from pydicom.errors import InvalidDicomError
 from pynetdicom import AE, _config, evt
 from pynetdicom import sop_class as sop
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.config import Settings
-from service.dicom.series import Instance, InstanceRejected, check_instance, store_series
-from service.problems import ProblemError
-from service.store.artifacts import ArtifactStore
+from service.dicom.series import UID_PATTERN, Instance, InstanceRejected, check_instance, store_series
+from service.problems import ProblemError, image_problem_status
+from service.store.artifacts import RETRIEVAL_REFUSAL, ArtifactStore
 from service.store.models import ReceivedSeries, utcnow
 
 log = logging.getLogger("registrar.dicom")
@@ -100,6 +105,19 @@ def _move(source: Path, target: Path) -> None:
         shutil.copyfile(source, target)
 
 
+def _series_uid(path: Path) -> str:
+    """The file's SeriesInstanceUID if it is a UID (else ``""``), read without its pixel data."""
+    try:
+        value = str(
+            pydicom.dcmread(path, stop_before_pixels=True, specific_tags=["SeriesInstanceUID"]).get(
+                "SeriesInstanceUID", ""
+            )
+        )
+    except (InvalidDicomError, OSError, ValueError, EOFError):
+        return ""
+    return value if UID_PATTERN.fullmatch(value) else ""
+
+
 class StorageSCP:
     """The SCP and its sweeper thread; :meth:`start` binds, :meth:`stop` shuts both down."""
 
@@ -122,6 +140,7 @@ class StorageSCP:
         self.sessions = sessions
         self.store = store
         self.peers = settings.dicom_peer_tenants
+        self.nodes = {str(n.ae_title) for n in settings.pacs_node_list if n.ae_title}  # they answer C-MOVEs
         self.root = store.root / "staging" / "dicom"
         self._lock = threading.Lock()  # one receiving row per (tenant, series); the sweeper claims under it too
         self._stopped = threading.Event()
@@ -139,7 +158,7 @@ class StorageSCP:
             session.execute(update(ReceivedSeries).where(ReceivedSeries.status == "storing").values(status="receiving"))
             session.commit()
         ae = AE(ae_title=self.settings.dicom_ae)
-        ae.require_calling_aet = sorted(self.peers)
+        ae.require_calling_aet = sorted(set(self.peers) | self.nodes)
         ae.require_called_aet = True  # an association addressed to another AE title is refused too
         ae.add_supported_context(sop.Verification)
         for sop_class in STORAGE_CLASSES:
@@ -172,7 +191,11 @@ class StorageSCP:
         calling = event.assoc.requestor.ae_title.strip()
         tenant = self.peers.get(calling)
         path = Path(event.dataset_path)
-        if tenant is None:  # require_calling_aet already refused the association; kept as a guard
+        if calling in self.nodes:  # a PACS node: perhaps answering a worker's C-MOVE
+            landed = self._on_retrieved(path, calling, str(event.request.AffectedSOPClassUID))
+            if landed is not None:
+                return landed
+        if tenant is None:  # not a peer: only a node answering a worker's C-MOVE may send
             return _failure(STATUS_CANNOT_UNDERSTAND, f"calling AE {calling} is not a peer")
         scratch = self.root / f"check-{uuid.uuid4().hex}"
         try:
@@ -186,6 +209,40 @@ class StorageSCP:
             return _failure(status, exc.detail)
         except OSError as exc:
             log.exception("could not keep an instance from %s", calling)
+            return _failure(STATUS_OUT_OF_RESOURCES, f"could not store the instance: {exc.strerror}")
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+        return 0x0000
+
+    def _on_retrieved(self, path: Path, calling: str, sop_class_uid: str) -> int | Dataset | None:
+        """An instance of a series a worker's C-MOVE waits for from this node: checked like any other, then put
+        into the retrieval's landing folder (never a received series, never routed) within the upload limits;
+        a refusal's reason is left there for the worker. ``None`` when no retrieval waits for its series.
+
+        The Move Originator is not what tells (pynetdicom's C-MOVE SCP puts its own AE title there, Orthanc
+        the requester's): the waiting landing folder of (node, series) does."""
+        series = _series_uid(path)
+        landing = self.store.retrieval_landing(calling, series)
+        if not series or not landing.is_dir():
+            return None
+        scratch = self.root / f"check-{uuid.uuid4().hex}"
+        limits = self.settings.upload_limits
+        try:
+            instance = check_instance(path, settings=self.settings, workdir=scratch, sop_class_uid=sop_class_uid)
+            held = [f for f in landing.iterdir() if f.suffix == ".dcm"]
+            if len(held) >= limits.max_files:
+                raise InstanceRejected("too-many-files", f"the series holds more than {limits.max_files} files")
+            if sum(f.stat().st_size for f in held) + instance.size > limits.max_total_bytes:
+                raise InstanceRejected("too-large", f"the series exceeds the limit of {limits.max_total_bytes} bytes")
+            _move(instance.path, landing / f"{instance.sop_instance_uid}.dcm")
+        except InstanceRejected as exc:
+            log.info("refused a retrieved instance from %s: %s (%s)", calling, exc.detail, exc.code)
+            reason = {"status": image_problem_status(exc.code), "code": exc.code, "detail": exc.detail}
+            (landing / RETRIEVAL_REFUSAL).write_text(json.dumps(reason))
+            status = STATUS_MISMATCH if exc.code == "sop-class-mismatch" else STATUS_CANNOT_UNDERSTAND
+            return _failure(status, exc.detail)
+        except OSError as exc:
+            log.exception("could not keep a retrieved instance from %s", calling)
             return _failure(STATUS_OUT_OF_RESOURCES, f"could not store the instance: {exc.strerror}")
         finally:
             shutil.rmtree(scratch, ignore_errors=True)

@@ -30,12 +30,12 @@ from sqlalchemy.orm import Session
 from service.config import Settings
 from service.store.artifacts import ArtifactStore, sha256_file
 from service.store.models import Image
-from service.uploads import INGEST_BASE_TIMEOUT_S, INGEST_BYTES_PER_S, StagedUpload, record_image
-from worker.imaging.errors import ImageValidationError, UploadLimits
-from worker.imaging.sandbox import ingest_isolated
+from service.uploads import StagedUpload, record_image
+from worker.imaging.errors import ImageValidationError
+from worker.imaging.sandbox import ingest_isolated, ingest_timeout_s
 
 _DEFER_BYTES = 64 * 1024  # elements larger than this (Pixel Data) are not read when checking an instance
-_UID = re.compile(r"[0-9]+(\.[0-9]+)*")
+UID_PATTERN = re.compile(r"[0-9]+(\.[0-9]+)*")
 
 
 class InstanceRejected(Exception):
@@ -67,15 +67,11 @@ def validate(paths: list[Path], *, workdir: Path, settings: Settings) -> Path:
     The files are moved into ``workdir/prepared/dicom/NNNNN.dcm`` (slice order) beside the canonical
     ``image.mha``; returns ``workdir/prepared``.
     """
-    limits = UploadLimits(
-        max_files=settings.max_upload_files,
-        max_total_bytes=settings.max_upload_bytes,
-        max_zip_ratio=settings.max_zip_ratio,
-        max_voxels=settings.max_voxels,
-    )
-    timeout_s = INGEST_BASE_TIMEOUT_S + sum(p.stat().st_size for p in paths) / INGEST_BYTES_PER_S
+    timeout_s = ingest_timeout_s(sum(p.stat().st_size for p in paths))
     prepared = workdir / "prepared"
-    ingest_isolated(paths, dest=prepared, workdir=workdir / "extracted", limits=limits, timeout_s=timeout_s)
+    ingest_isolated(
+        paths, dest=prepared, workdir=workdir / "extracted", limits=settings.upload_limits, timeout_s=timeout_s
+    )
     return prepared
 
 
@@ -94,7 +90,7 @@ def check_instance(path: Path, *, settings: Settings, workdir: Path, sop_class_u
         value = str(header.get(keyword, "") or "").strip().rstrip("\0")
         if not value:
             raise InstanceRejected("missing-uid", f"the instance has no {keyword}")
-        if len(value) > 64 or not _UID.fullmatch(value):
+        if len(value) > 64 or not UID_PATTERN.fullmatch(value):
             raise InstanceRejected("bad-uid", f"{keyword} {value[:64]!r} is not a DICOM UID")
         uids[keyword] = value
     if sop_class_uid is not None and uids["SOPClassUID"] != sop_class_uid:

@@ -42,6 +42,17 @@ def sha256_file(path: Path) -> str:
     return digest.hexdigest()
 
 
+def image_sha256(digests: list[str]) -> str:
+    """An image's ``sha256``: one file's SHA-256, or SHA-256 over several files' sorted hex digests (order-free)."""
+    if len(digests) == 1:
+        return digests[0]
+    return hashlib.sha256("".join(sorted(digests)).encode()).hexdigest()
+
+
+#: In a retrieval landing folder: the SCP's reason (JSON ``{status, code, detail}``) for refusing an instance.
+RETRIEVAL_REFUSAL = "refused.json"
+
+
 @dataclass(frozen=True)
 class StoredFile:
     name: str
@@ -69,6 +80,12 @@ class ArtifactStore:
         path = self.root / "staging" / uuid.uuid4().hex
         path.mkdir(parents=True)
         return path
+
+    def retrieval_landing(self, ae_title: str, series_instance_uid: str) -> Path:
+        """Where the storage SCP puts the instances of ``series_instance_uid`` that PACS ``ae_title`` sends on a
+        worker's C-MOVE; the folder exists only while that retrieval waits (the AE title is hex-encoded: it
+        may hold any character but a backslash)."""
+        return self.root / "staging" / "retrieve" / ae_title.encode().hex() / series_instance_uid
 
     def commit_image_dir(self, image_id: str, prepared: Path) -> Path:
         """Move a fully written image folder into place (same filesystem: atomic rename)."""

@@ -47,6 +47,21 @@ def commit_new(session: Session, row: Image, store: ArtifactStore) -> None:
         raise
 
 
+def commit_with_links(session: Session, job_id: str, rows: dict[str, Image], store: ArtifactStore) -> None:
+    """Insert the image ``rows`` and link each to the job as its role (``{role: row}``), in one transaction; on
+    failure roll back and delete their stored image folders."""
+    try:
+        session.add_all(rows.values())
+        session.flush()
+        session.add_all(JobInput(job_id=job_id, role=role, image_id=row.id) for role, row in rows.items())
+        session.commit()
+    except BaseException:
+        session.rollback()
+        for row in rows.values():
+            store.delete_image(row.id)
+        raise
+
+
 def list_page(
     session: Session,
     tenant: str,

@@ -10,7 +10,8 @@ import pydicom
 import pytest
 from fastapi.testclient import TestClient
 
-from service.dicom.routing import AmbiguousStudy, assign_roles
+from service.dicom.roles import AmbiguousStudy, assign_roles
+from service.dicom.routing import image_candidate
 from service.main import create_app
 from service.store.models import Image
 from tests.pacs import dimse, stow
@@ -115,6 +116,6 @@ def test_an_ambiguous_study_routes_nowhere_and_roles_list_candidates(api: TestCl
     with api.app.state.sessionmaker() as session:
         images = session.query(Image).filter(Image.study_instance_uid == study).all()
     with pytest.raises(AmbiguousStudy) as caught:
-        assign_roles("pet-ct", images)
+        assign_roles("pet-ct", [image_candidate(i) for i in images])
     assert "2 CT series could be fixed" in caught.value.detail
     assert sorted(c["role"] for c in caught.value.candidates) == ["fixed", "fixed", "moving"]

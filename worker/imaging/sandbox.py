@@ -20,6 +20,15 @@ from worker.imaging.errors import ImageValidationError, UploadLimits, resource_e
 from worker.imaging.meta import ImageMeta
 
 _context = None
+# An ingest child is killed after 30 s plus 1 s per 4 MiB of input (a 1 GiB volume took about a minute;
+# a junk JPEG 2000 box makes a decoder spin forever, holding a slot until then).
+INGEST_BASE_TIMEOUT_S = 30.0
+INGEST_BYTES_PER_S = 4 * 1024**2
+
+
+def ingest_timeout_s(total_bytes: int) -> float:
+    """Seconds an ingest of ``total_bytes`` of input may take before its child is killed."""
+    return INGEST_BASE_TIMEOUT_S + total_bytes / INGEST_BYTES_PER_S
 
 
 def _forkserver():

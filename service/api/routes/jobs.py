@@ -18,6 +18,7 @@ from service import callback_urls
 from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
 from service.broker import send_export
 from service.config import Settings
+from service.dicom.inputs import resolve_pacs_inputs
 from service.problems import ProblemError
 from service.schemas import (
     PER_VIEW_PARAMS,
@@ -31,6 +32,7 @@ from service.schemas import (
     JobsPublic,
     JobStatus,
     Problem,
+    StudyInputs,
 )
 from service.store import exports as export_rows
 from service.store import images as image_rows
@@ -42,7 +44,7 @@ router = APIRouter(prefix="/v1", tags=["jobs"])
 log = logging.getLogger("registrar.jobs")
 PROBLEMS: dict[int | str, dict[str, Any]] = {
     code: {"model": Problem, "content": {"application/problem+json": {}}}
-    for code in (400, 401, 404, 409, 413, 422, 429)
+    for code in (400, 401, 404, 409, 413, 422, 429, 502, 504)
 }
 #: Seconds a client told ``429 too-many-jobs`` waits before trying again.
 RETRY_AFTER_S = 30
@@ -76,14 +78,17 @@ def _check_active_jobs(session, tenant: str, settings: Settings) -> None:
         )
 
 
-def _resolve_inputs(body: JobCreate, session, tenant: str) -> dict[str, str]:
-    """Check ownership and image kinds of every input; returns role (``"dsa[0]"`` for views) -> image id."""
-    spec = PIPELINES[body.pipeline]
+def _resolve_inputs(pipeline: str, inputs: dict[str, Any], session, tenant: str) -> dict[str, str]:
+    """Check ownership and image kinds of every image id among ``inputs`` (PACS references were checked on their
+    node); returns role (``"dsa[0]"`` for views) -> image id."""
+    spec = PIPELINES[pipeline]
     links: dict[str, str] = {}
     for role in spec.roles:
-        value = getattr(body.inputs, role.name)
+        value = inputs[role.name]
         ids = value if role.many else [value]
         for index, image_id in enumerate(ids):
+            if not isinstance(image_id, str):
+                continue  # a PACS series: the worker retrieves it and links its image
             field = f"inputs.{role.name}[{index}]" if role.many else f"inputs.{role.name}"
             row = image_rows.get(session, tenant, image_id)
             if row is None:
@@ -94,9 +99,10 @@ def _resolve_inputs(body: JobCreate, session, tenant: str) -> dict[str, str]:
     return links
 
 
-def _check_views(body: DsaMraJobCreate, session, tenant: str) -> None:
-    """Per-view parameters have one entry per view, and each view has its geometry (DICOM tags or params)."""
-    views = len(body.inputs.dsa)
+def _check_views(body: DsaMraJobCreate, dsa: list[Any], session, tenant: str) -> None:
+    """Per-view parameters have one entry per view (``dsa``, the job's views), and each stored view has its
+    geometry (DICOM tags or params; a view still on a PACS is checked by the pipeline once retrieved)."""
+    views = len(dsa)
     for name in PER_VIEW_PARAMS:
         value = getattr(body.params, name)
         if isinstance(value, list) and len(value) != views:
@@ -106,7 +112,9 @@ def _check_views(body: DsaMraJobCreate, session, tenant: str) -> None:
         raise _invalid("params.markers.dsa_px", f"needs one list per DSA view ({views}), got {len(markers.dsa_px)}")
     if body.params.geometry:
         return
-    for index, image_id in enumerate(body.inputs.dsa):
+    for index, image_id in enumerate(dsa):
+        if not isinstance(image_id, str):
+            continue
         carm = (image_rows.get(session, tenant, image_id).meta or {}).get("carm") or {}
         missing = [
             tag
@@ -141,23 +149,27 @@ def submit(
     route: str | None = None,
     study_instance_uid: str | None = None,
 ) -> Job:
-    """Check ``body`` against the store and queue the job (a ``POST /v1/jobs``, or a routing rule's job).
+    """Check ``body`` against the store (and its PACS references against their nodes: this blocks, so callers
+    run it off the event loop) and queue the job (a ``POST /v1/jobs``, or a routing rule's job).
 
     The same ``idempotency_key`` with the same body returns the first job; ``enqueue(job_id)`` sends it.
     """
-    links = _resolve_inputs(body, session, tenant)
+    inputs = resolve_pacs_inputs(body.pipeline, body.inputs, settings=settings, tenant=tenant)
+    links = _resolve_inputs(body.pipeline, inputs, session, tenant)
     if isinstance(body, DsaMraJobCreate):
-        _check_views(body, session, tenant)
+        _check_views(body, inputs["dsa"], session, tenant)
     if body.callback_url is not None:
         _check_callback(body.callback_url, settings)
     _check_export(body.export, settings, tenant)
+    if isinstance(body.inputs, StudyInputs):
+        study_instance_uid = study_instance_uid or body.inputs.study.study_instance_uid
     if idempotency_key is None or job_rows.by_idempotency_key(session, tenant, idempotency_key) is None:
         _check_active_jobs(session, tenant, settings)
     canonical = json.dumps(body.model_dump(mode="json", exclude_unset=True), sort_keys=True, separators=(",", ":"))
     new = job_rows.NewJob(
         tenant=tenant,
         pipeline=body.pipeline,
-        inputs=body.inputs.model_dump(mode="json"),
+        inputs=inputs,
         params=body.params.model_dump(mode="json", exclude_unset=True),
         input_images=links,
         callback_url=body.callback_url,
