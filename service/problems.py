@@ -61,12 +61,14 @@ def problem_response(status: int, body: dict[str, Any], request: Request | None 
 
 
 # HTTP status of each ImageValidationError code (worker.imaging.errors names codes, never statuses):
-# 400 malformed or unreadable files, 413 over a limit, 422 readable files that cannot be used.
+# 400 malformed or unreadable files, 413 over a limit, 415 a part that is not DICOM, 422 readable files that cannot
+# be used.
 IMAGE_PROBLEM_STATUS = {
     **dict.fromkeys(
         ("not-dicom", "truncated-dicom", "not-an-image", "corrupt-zip", "zip-slip", "bad-member-name"), 400
     ),
     **dict.fromkeys(("zip-bomb", "decompression-bomb", "too-many-files", "too-large"), 413),
+    "unsupported-media-type": 415,
     "storage-full": 507,
     "server-busy": 503,
 }

@@ -26,7 +26,7 @@ import logging
 import os
 import shutil
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,7 +34,7 @@ from typing import Any
 import httpx
 from pydicom.dataset import Dataset
 from pynetdicom import AE
-from pynetdicom.sop_class import StudyRootQueryRetrieveInformationModelMove
+from pynetdicom.sop_class import StudyRootQueryRetrieveInformationModelMove  # type: ignore[attr-defined]  # made at import
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 from service.config import PacsNode, Settings
@@ -46,15 +46,15 @@ from service.store.artifacts import RETRIEVAL_REFUSAL, ArtifactStore, image_sha2
 from service.store.db import session_scope
 from service.store.models import Job
 from worker.context import WorkerContext
-from worker.imaging.errors import ImageValidationError, UploadLimits
+from worker.imaging.errors import ImageValidationError
 from worker.imaging.meta import ImageMeta, meta_to_json
+from worker.imaging.multipart import DICOM, DicomParts
 from worker.imaging.sandbox import ingest_isolated, ingest_timeout_s
 from worker.pipelines import PIPELINES
 from worker.pipelines.base import Progress
 
 log = logging.getLogger("registrar.retrieve")
 _CHUNK = 1 << 20
-_DICOM = "application/dicom"
 
 
 def references(pipeline: str, inputs: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -69,68 +69,14 @@ def references(pipeline: str, inputs: dict[str, Any]) -> dict[str, dict[str, Any
 
 
 # -- WADO-RS ----------------------------------------------------------------------------------------------------------
-class _Parts:
-    """python-multipart callbacks writing each ``application/dicom`` part of a WADO-RS answer to its own file,
-    refusing an answer over the upload limits the moment it crosses them."""
-
-    def __init__(self, folder: Path, limits: UploadLimits) -> None:
-        self.folder, self.limits = folder, limits
-        self.files: list[Path] = []
-        self.total_bytes = 0
-        self._headers: dict[str, str] = {}
-        self._field = self._value = b""
-        self._fh: Any = None
-
-    def callbacks(self) -> dict[str, Callable[..., None]]:
-        return {
-            "on_part_begin": lambda: setattr(self, "_headers", {}),
-            "on_header_field": lambda d, s, e: setattr(self, "_field", self._field + d[s:e]),
-            "on_header_value": lambda d, s, e: setattr(self, "_value", self._value + d[s:e]),
-            "on_header_end": self._header_end,
-            "on_headers_finished": self._headers_finished,
-            "on_part_data": self._part_data,
-            "on_part_end": self._part_end,
-        }
-
-    def _header_end(self) -> None:
-        self._headers[self._field.decode("latin-1").lower()] = self._value.decode("latin-1")
-        self._field = self._value = b""
-
-    def _headers_finished(self) -> None:
-        media_type = parse_options_header(self._headers.get("content-type", _DICOM))[0].decode("latin-1").lower()
-        if media_type != _DICOM:
-            raise ImageValidationError("not-dicom", f"part {len(self.files) + 1} of the answer is {media_type[:100]}")
-        if len(self.files) >= self.limits.max_files:
-            raise ImageValidationError("too-many-files", f"the series holds more than {self.limits.max_files} files")
-        path = self.folder / f"{len(self.files):05d}.dcm"
-        self.files.append(path)
-        self._fh = path.open("wb")
-
-    def _part_data(self, data: bytes, start: int, end: int) -> None:
-        self.total_bytes += end - start
-        if self.total_bytes > self.limits.max_total_bytes:
-            raise ImageValidationError(
-                "too-large", f"the series exceeds the limit of {self.limits.max_total_bytes} bytes"
-            )
-        self._fh.write(data[start:end])
-
-    def _part_end(self) -> None:
-        self._fh.close()
-        self._fh = None
-
-    def close(self) -> None:
-        if self._fh is not None:
-            self._fh.close()
-
-
 def wado_rs_series(node: PacsNode, ref: dict[str, Any], folder: Path, *, settings: Settings) -> list[Path]:
     """The series' instances from ``{dicomweb_url}/studies/{study}/series/{series}`` (WADO-RS, PS3.18 10.4), streamed
     into ``folder``, in any transfer syntax the node stores (``transfer-syntax=*``)."""
     url = (
         f"{str(node.dicomweb_url).rstrip('/')}/studies/{ref['study_instance_uid']}/series/{ref['series_instance_uid']}"
     )
-    accept = f'multipart/related; type="{_DICOM}"; transfer-syntax=*'
-    parts = _Parts(folder, settings.upload_limits)
+    accept = f'multipart/related; type="{DICOM}"; transfer-syntax=*'
+    parts = DicomParts(folder, settings.upload_limits)
     timeout_s = settings.pacs_timeout_s
     try:
         with httpx.stream("GET", url, headers={"Accept": accept}, timeout=timeout_s) as response:
@@ -147,8 +93,14 @@ def wado_rs_series(node: PacsNode, ref: dict[str, Any], folder: Path, *, setting
             for chunk in response.iter_bytes(_CHUNK):
                 parser.write(chunk)
             parser.finalize()
+            if not parts.complete:
+                raise unreachable(node, "WADO-RS", "the answer ended before its closing boundary")
     except httpx.HTTPError as exc:
         raise http_problem(node, "WADO-RS", exc, timeout_s) from None
+    except ImageValidationError as exc:
+        if exc.code == "unsupported-media-type":  # the node's fault, not the series'
+            raise unreachable(node, "WADO-RS", exc.detail) from None
+        raise
     finally:
         parts.close()
     return parts.files
@@ -158,7 +110,7 @@ def wado_rs_series(node: PacsNode, ref: dict[str, Any], folder: Path, *, setting
 def c_move_series(
     node: PacsNode, ref: dict[str, Any], folder: Path, *, settings: Settings, store: ArtifactStore
 ) -> list[Path]:
-    """C-MOVE the series (Study Root, SERIES level) from the node to the service's AE ``REGISTRAR_DICOM_AE``; the
+    """C-MOVE the series (Study Root, SERIES level) from the node to the service's AE ``REGISTRARDICOM_AE``; the
     storage SCP lands its instances in the retrieval's landing folder, moved into ``folder`` once the move ends.
 
     One C-MOVE per node waits at a time (an exclusive lock on the node's landing folder, across worker

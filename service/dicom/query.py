@@ -16,7 +16,7 @@ from typing import Any
 import httpx
 from pydicom.dataset import Dataset
 from pynetdicom import AE
-from pynetdicom.sop_class import StudyRootQueryRetrieveInformationModelFind
+from pynetdicom.sop_class import StudyRootQueryRetrieveInformationModelFind  # type: ignore[attr-defined]  # made at import
 
 from service.config import PacsNode
 from service.pacs_errors import association_problem, http_problem, timed_out, unreachable
@@ -86,7 +86,7 @@ def qido_series(
     node: PacsNode, *, study_instance_uid: str | None, series_instance_uid: str | None, timeout_s: float
 ) -> list[RemoteSeries]:
     """``GET {dicomweb_url}/series`` matching the UIDs given (QIDO-RS, PS3.18 10.6)."""
-    params: list[tuple[str, str]] = [("includefield", tag) for _, tag in _FIELDS]
+    params: list[tuple[str, str | int | float | bool | None]] = [("includefield", tag) for _, tag in _FIELDS]
     if study_instance_uid:
         params.append(("StudyInstanceUID", study_instance_uid))
     if series_instance_uid:

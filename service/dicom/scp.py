@@ -191,20 +191,36 @@ class StorageSCP:
         calling = event.assoc.requestor.ae_title.strip()
         tenant = self.peers.get(calling)
         path = Path(event.dataset_path)
-        if calling in self.nodes:  # a PACS node: perhaps answering a worker's C-MOVE
-            landed = self._on_retrieved(path, calling, str(event.request.AffectedSOPClassUID))
-            if landed is not None:
-                return landed
+        sop_class_uid = str(event.request.AffectedSOPClassUID)
+        landing = self._waiting_landing(path, calling) if calling in self.nodes else None
+        if landing is not None:  # a PACS node answering a worker's C-MOVE
+            return self._check_and_keep(
+                path, calling, sop_class_uid, lambda i: self._land(i, landing), refused=landing / RETRIEVAL_REFUSAL
+            )
         if tenant is None:  # not a peer: only a node answering a worker's C-MOVE may send
             return _failure(STATUS_CANNOT_UNDERSTAND, f"calling AE {calling} is not a peer")
+        return self._check_and_keep(
+            path, calling, sop_class_uid, lambda i: self._keep(i, tenant=tenant, calling=calling)
+        )
+
+    def _check_and_keep(
+        self,
+        path: Path,
+        calling: str,
+        sop_class_uid: str,
+        keep: Callable[[Instance], None],
+        refused: Path | None = None,
+    ) -> int | Dataset:
+        """:func:`check_instance`, then ``keep`` it; a refusal is a failure status (its reason also written to
+        ``refused`` when given), and nothing of the instance stays."""
         scratch = self.root / f"check-{uuid.uuid4().hex}"
         try:
-            instance = check_instance(
-                path, settings=self.settings, workdir=scratch, sop_class_uid=str(event.request.AffectedSOPClassUID)
-            )
-            self._keep(instance, tenant=tenant, calling=calling)
+            keep(check_instance(path, settings=self.settings, workdir=scratch, sop_class_uid=sop_class_uid))
         except InstanceRejected as exc:
             log.info("refused an instance from %s: %s (%s)", calling, exc.detail, exc.code)
+            if refused is not None:
+                reason = {"status": image_problem_status(exc.code), "code": exc.code, "detail": exc.detail}
+                refused.write_text(json.dumps(reason))
             status = STATUS_MISMATCH if exc.code == "sop-class-mismatch" else STATUS_CANNOT_UNDERSTAND
             return _failure(status, exc.detail)
         except OSError as exc:
@@ -214,39 +230,25 @@ class StorageSCP:
             shutil.rmtree(scratch, ignore_errors=True)
         return 0x0000
 
-    def _on_retrieved(self, path: Path, calling: str, sop_class_uid: str) -> int | Dataset | None:
-        """An instance of a series a worker's C-MOVE waits for from this node: checked like any other, then put
-        into the retrieval's landing folder (never a received series, never routed) within the upload limits;
-        a refusal's reason is left there for the worker. ``None`` when no retrieval waits for its series.
+    def _waiting_landing(self, path: Path, calling: str) -> Path | None:
+        """The landing folder of a worker's C-MOVE waiting for this instance's series from ``calling``, if any.
 
         The Move Originator is not what tells (pynetdicom's C-MOVE SCP puts its own AE title there, Orthanc
         the requester's): the waiting landing folder of (node, series) does."""
         series = _series_uid(path)
         landing = self.store.retrieval_landing(calling, series)
-        if not series or not landing.is_dir():
-            return None
-        scratch = self.root / f"check-{uuid.uuid4().hex}"
+        return landing if series and landing.is_dir() else None
+
+    def _land(self, instance: Instance, landing: Path) -> None:
+        """Put a retrieved instance into its landing folder (never a received series, never routed), within the
+        upload limits for the series."""
         limits = self.settings.upload_limits
-        try:
-            instance = check_instance(path, settings=self.settings, workdir=scratch, sop_class_uid=sop_class_uid)
-            held = [f for f in landing.iterdir() if f.suffix == ".dcm"]
-            if len(held) >= limits.max_files:
-                raise InstanceRejected("too-many-files", f"the series holds more than {limits.max_files} files")
-            if sum(f.stat().st_size for f in held) + instance.size > limits.max_total_bytes:
-                raise InstanceRejected("too-large", f"the series exceeds the limit of {limits.max_total_bytes} bytes")
-            _move(instance.path, landing / f"{instance.sop_instance_uid}.dcm")
-        except InstanceRejected as exc:
-            log.info("refused a retrieved instance from %s: %s (%s)", calling, exc.detail, exc.code)
-            reason = {"status": image_problem_status(exc.code), "code": exc.code, "detail": exc.detail}
-            (landing / RETRIEVAL_REFUSAL).write_text(json.dumps(reason))
-            status = STATUS_MISMATCH if exc.code == "sop-class-mismatch" else STATUS_CANNOT_UNDERSTAND
-            return _failure(status, exc.detail)
-        except OSError as exc:
-            log.exception("could not keep a retrieved instance from %s", calling)
-            return _failure(STATUS_OUT_OF_RESOURCES, f"could not store the instance: {exc.strerror}")
-        finally:
-            shutil.rmtree(scratch, ignore_errors=True)
-        return 0x0000
+        held = [f for f in landing.iterdir() if f.suffix == ".dcm"]
+        if len(held) >= limits.max_files:
+            raise InstanceRejected("too-many-files", f"the series holds more than {limits.max_files} files")
+        if sum(f.stat().st_size for f in held) + instance.size > limits.max_total_bytes:
+            raise InstanceRejected("too-large", f"the series exceeds the limit of {limits.max_total_bytes} bytes")
+        _move(instance.path, landing / f"{instance.sop_instance_uid}.dcm")
 
     def _keep(self, instance: Instance, *, tenant: str, calling: str) -> None:
         """Move the instance into its series' receiving folder and count it (a re-sent instance replaces itself)."""

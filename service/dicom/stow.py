@@ -25,9 +25,11 @@ from starlette.concurrency import run_in_threadpool
 
 from service.config import Settings
 from service.dicom.series import InstanceRejected, check_instance, store_series
-from service.problems import ProblemError
+from service.problems import ProblemError, image_problem_status
 from service.store.artifacts import ArtifactStore
 from service.uploads import feed_multipart
+from worker.imaging.errors import ImageValidationError
+from worker.imaging.multipart import DicomParts
 
 DICOM_JSON = "application/dicom+json"
 #: FailureReason values (PS3.4 / PS3.18): processing failure, cannot understand, SOP class/study mismatch.
@@ -52,66 +54,6 @@ class Outcome:
     studies: set[str] = field(default_factory=set)
 
 
-class _Parts:
-    """python-multipart callbacks writing each part of a multipart/related body to its own file."""
-
-    def __init__(self, folder: Path, *, max_bytes: int, max_files: int) -> None:
-        self.folder = folder
-        self.max_bytes = max_bytes
-        self.max_files = max_files
-        self.files: list[Path] = []
-        self.total = 0
-        self._field = b""
-        self._value = b""
-        self._headers: dict[str, str] = {}
-        self._fh = None
-        self.complete = False  # the closing boundary was seen
-
-    def callbacks(self) -> dict:
-        return {
-            "on_part_begin": lambda: setattr(self, "_headers", {}),
-            "on_header_field": lambda d, s, e: setattr(self, "_field", self._field + d[s:e]),
-            "on_header_value": lambda d, s, e: setattr(self, "_value", self._value + d[s:e]),
-            "on_header_end": self._header_end,
-            "on_headers_finished": self._headers_finished,
-            "on_part_data": self._part_data,
-            "on_part_end": self._part_end,
-            "on_end": lambda: setattr(self, "complete", True),
-        }
-
-    def _header_end(self) -> None:
-        self._headers[self._field.decode("latin-1").lower()] = self._value.decode("latin-1")
-        self._field = self._value = b""
-
-    def _headers_finished(self) -> None:
-        media = parse_options_header(self._headers.get("content-type", "application/dicom"))[0].decode("latin-1")
-        if media.lower() != "application/dicom":
-            raise ProblemError(
-                415,
-                "unsupported-media-type",
-                f"part {len(self.files) + 1} is {media!r}; STOW-RS here takes application/dicom parts",
-            )
-        if len(self.files) >= self.max_files:
-            raise ProblemError(413, "too-many-files", f"at most {self.max_files} instances per request")
-        path = self.folder / f"{len(self.files):05d}.dcm"
-        self.files.append(path)
-        self._fh = path.open("wb")
-
-    def _part_data(self, data: bytes, start: int, end: int) -> None:
-        self.total += end - start
-        if self.total > self.max_bytes:
-            raise ProblemError(413, "too-large", f"the request exceeds the limit of {self.max_bytes} bytes")
-        self._fh.write(data[start:end])
-
-    def _part_end(self) -> None:
-        self._fh.close()
-        self._fh = None
-
-    def close(self) -> None:
-        if self._fh is not None:
-            self._fh.close()
-
-
 async def receive_instances(request: Request, *, settings: Settings, folder: Path) -> list[Path]:
     """Stream the body's parts into ``folder`` (the caller removes it); returns the part files in order."""
     content_type, options = parse_options_header(request.headers.get("content-type", ""))
@@ -122,12 +64,12 @@ async def receive_instances(request: Request, *, settings: Settings, folder: Pat
             "unsupported-media-type",
             'send instances as multipart/related; type="application/dicom" with a boundary',
         )
-    parts = _Parts(folder, max_bytes=settings.max_upload_bytes, max_files=settings.max_upload_files)
+    parts = DicomParts(folder, settings.upload_limits)
     try:
         await feed_multipart(request, MultipartParser(options[b"boundary"], parts.callbacks()))
-    except ProblemError:
+    except ImageValidationError as exc:  # over a limit, or a part that is not DICOM
         parts.close()
-        raise
+        raise ProblemError(image_problem_status(exc.code), exc.code, exc.detail) from None
     except Exception as exc:
         parts.close()
         raise ProblemError(400, "malformed-multipart", "the multipart/related body could not be parsed") from exc

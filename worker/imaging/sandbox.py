@@ -12,7 +12,8 @@ when the child exits, so the caller's footprint does not grow with the upload.
 from __future__ import annotations
 
 import multiprocessing
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from multiprocessing.connection import Connection
 from pathlib import Path
 
@@ -62,6 +63,26 @@ def _child(sender: Connection, paths: list[Path], dest: Path, workdir: Path, lim
     sender.close()
 
 
+@contextmanager
+def _children_allowed() -> Iterator[None]:
+    """Let a daemonic process (a Celery prefork child retrieving a PACS series) start the ingest child.
+
+    multiprocessing refuses any daemonic process children, lest they be orphaned when it exits. The
+    ingest child is forked by the forkserver, not by this process, and :func:`ingest_isolated` joins
+    or kills it before returning, so nothing can outlive the caller; the flag is restored at once.
+    """
+    config = multiprocessing.current_process()._config  # type: ignore[attr-defined]  # private, no setter
+    daemon = config.get("daemon")
+    config["daemon"] = False
+    try:
+        yield
+    finally:
+        if daemon is None:
+            config.pop("daemon", None)
+        else:
+            config["daemon"] = daemon
+
+
 def ingest_isolated(
     paths: Sequence[Path], *, dest: Path, workdir: Path, limits: UploadLimits, timeout_s: float
 ) -> ImageMeta:
@@ -78,7 +99,8 @@ def ingest_isolated(
     process = context.Process(
         target=_child, args=(sender, list(paths), dest, workdir, limits), name="registrar-ingest", daemon=True
     )
-    process.start()
+    with _children_allowed():
+        process.start()
     sender.close()
     outcome = None
     try:
