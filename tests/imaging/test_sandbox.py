@@ -81,24 +81,20 @@ def test_a_jp2_box_pydicom_would_loop_on_is_refused(tmp_path):
     assert caught.value.code == "unsupported-transfer-syntax" and "JP2" in caught.value.detail
 
 
-def _ingest_in_daemon(paths, tmp_path, answers) -> None:
+def _ingest_in_pool_child(paths, tmp_path):
     try:
-        answers.put(("ok", _isolated(paths, tmp_path).size))
+        return "ok", _isolated(paths, tmp_path).size
     except BaseException as exc:  # noqa: BLE001  (sent back to the test, which fails on it)
-        answers.put(("raised", repr(exc)))
+        return "raised", repr(exc)
 
 
-def test_a_daemonic_process_such_as_a_celery_pool_child_may_run_the_ingest(tmp_path):
-    """A Celery prefork child is daemonic to multiprocessing, which refuses such a process children. (Spawned, so
-    that it starts its own forkserver as a pool child does, not this process's.)"""
-    import multiprocessing
+def test_a_celery_pool_child_may_run_the_ingest(tmp_path):
+    """A Celery prefork (billiard) pool child is daemonic to multiprocessing, which refuses such a process
+    children, and its authkey refuses to be pickled for the forkserver."""
+    from billiard import get_context
 
     volume = np.arange(2 * 8 * 8, dtype=np.int16).reshape(2, 8, 8)
     series = write_dicom_series(volume, directory=tmp_path / "series")
-    context = multiprocessing.get_context("spawn")
-    answers = context.Queue()
-    child = context.Process(target=_ingest_in_daemon, args=(series, tmp_path, answers), daemon=True)
-    child.start()
-    child.join(120)
-    answer = answers.get(timeout=5)
+    with get_context("spawn").Pool(1) as pool:  # spawned: it starts its own forkserver, as a pool child does
+        answer = pool.apply(_ingest_in_pool_child, (series, tmp_path))
     assert answer == ("ok", (8, 8, 2)), answer

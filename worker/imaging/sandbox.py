@@ -15,6 +15,7 @@ import multiprocessing
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from multiprocessing.connection import Connection
+from multiprocessing.process import AuthenticationString  # type: ignore[attr-defined]  # not in typeshed
 from pathlib import Path
 
 from worker.imaging.errors import ImageValidationError, UploadLimits, resource_error
@@ -64,23 +65,24 @@ def _child(sender: Connection, paths: list[Path], dest: Path, workdir: Path, lim
 
 
 @contextmanager
-def _children_allowed() -> Iterator[None]:
-    """Let a daemonic process (a Celery prefork child retrieving a PACS series) start the ingest child.
+def _as_multiprocessing_parent() -> Iterator[None]:
+    """Let a Celery prefork (billiard) pool child, retrieving a PACS series, start the ingest child.
 
-    multiprocessing refuses any daemonic process children, lest they be orphaned when it exits. The
-    ingest child is forked by the forkserver, not by this process, and :func:`ingest_isolated` joins
-    or kills it before returning, so nothing can outlive the caller; the flag is restored at once.
+    To ``multiprocessing`` such a child is daemonic, and daemonic processes may not have children lest
+    they be orphaned; and its authkey is billiard's, which refuses to be pickled for the forkserver.
+    For the one ``Process`` made and started inside, the current process is a plain parent with the
+    same key as multiprocessing's own type. The ingest child comes from the forkserver and
+    :func:`ingest_isolated` joins or kills it before returning, so nothing outlives the caller.
     """
     config = multiprocessing.current_process()._config  # type: ignore[attr-defined]  # private, no setter
-    daemon = config.get("daemon")
+    saved = dict(config)
     config["daemon"] = False
+    config["authkey"] = AuthenticationString(bytes(config["authkey"]))
     try:
         yield
     finally:
-        if daemon is None:
-            config.pop("daemon", None)
-        else:
-            config["daemon"] = daemon
+        config.clear()
+        config.update(saved)
 
 
 def ingest_isolated(
@@ -96,10 +98,10 @@ def ingest_isolated(
     """
     context = _forkserver()
     receiver, sender = context.Pipe(duplex=False)
-    process = context.Process(
-        target=_child, args=(sender, list(paths), dest, workdir, limits), name="registrar-ingest", daemon=True
-    )
-    with _children_allowed():
+    with _as_multiprocessing_parent():
+        process = context.Process(
+            target=_child, args=(sender, list(paths), dest, workdir, limits), name="registrar-ingest", daemon=True
+        )
         process.start()
     sender.close()
     outcome = None
