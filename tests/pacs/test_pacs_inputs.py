@@ -259,3 +259,11 @@ def test_a_node_down_at_retrieval_fails_with_502_and_leaves_nothing(api, web, tm
         retrieve_inputs(_context(api), job["id"], Progress())
     assert (caught.value.status, caught.value.body["type"]) == (502, "urn:registrar:problem:pacs-unreachable")
     assert _counts(api) == (0, 0) and _leftovers(api) == []
+
+
+def test_a_dimse_only_node_needs_the_scp_to_retrieve_into(tmp_path, pacs) -> None:
+    settings = make_settings(tmp_path / "data", pacs_nodes=json.dumps([pacs.node("dimse", ["alpha"])]))
+    with TestClient(create_app(settings, run_reaper=False)) as client:
+        created = _create(client, {"study": {"pacs": "dimse", "study_instance_uid": "1.2.3"}})
+        body = _problem(created, 422, "pacs-retrieve-unavailable")
+        assert body["errors"][0]["field"] == "inputs.study.pacs"
