@@ -18,6 +18,7 @@ import httpx
 import numpy as np
 import pydicom
 import pytest
+import SimpleITK as sitk
 from pydicom.uid import generate_uid
 
 from tests.integration.stack import free_port, wait_final
@@ -59,7 +60,7 @@ def _case(directory: Path, seed: int) -> dict:
 @pytest.fixture(scope="module")
 def cases(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("studies")
-    return {"stow": _case(root / "stow", 1), "routed": _case(root / "routed", 2)}
+    return {"stow": _case(root / "stow", 1), "routed": _case(root / "routed", 2), "by_ref": _case(root / "by_ref", 3)}
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +75,14 @@ def world(tmp_path_factory, cases):
             "ae_title": orthanc.ae_title,
             "host": "127.0.0.1",
             "port": orthanc.dicom_port,
-        }
+        },
+        {  # the same Orthanc as a DIMSE-only node: C-FIND at creation, C-MOVE into the SCP to retrieve
+            "name": "orthanc-dimse",
+            "tenants": ["alpha"],
+            "ae_title": orthanc.ae_title,
+            "host": "127.0.0.1",
+            "port": orthanc.dicom_port,
+        },
     ]
     routes = [
         {
@@ -86,8 +94,9 @@ def world(tmp_path_factory, cases):
             "params": cases["routed"]["params"],
         }
     ]
+    data_dir = tmp_path_factory.mktemp("registrar") / "data"
     stack = pacs_stack(
-        tmp_path_factory.mktemp("registrar") / "data",
+        data_dir,
         scp_port=scp_port,
         peers=f"{orthanc.ae_title}:alpha",
         nodes=nodes,
@@ -96,7 +105,7 @@ def world(tmp_path_factory, cases):
     try:
         stack.start_api()
         stack.start_worker()
-        yield {"orthanc": orthanc, "stack": stack, "scp_port": scp_port}
+        yield {"orthanc": orthanc, "stack": stack, "scp_port": scp_port, "data_dir": data_dir}
     finally:
         stack.stop()
         orthanc.stop()
@@ -139,12 +148,17 @@ def test_pacs_node_status_and_tenants(world) -> None:
     stack = world["stack"]
     with stack.client("alpha") as alpha, stack.client("beta") as beta:
         nodes = alpha.get("/v1/pacs").json()["data"]
-        assert [(n["name"], n["status"]) for n in nodes] == [("orthanc", "online")], nodes
+        assert [(n["name"], n["status"]) for n in nodes] == [("orthanc", "online"), ("orthanc-dimse", "online")], nodes
         assert beta.get("/v1/pacs").json()["data"] == []
         refused = beta.post(
             "/v1/jobs", json={"pipeline": "pet-ct", "inputs": {"fixed": "x", "moving": "y"}, "export": ["orthanc"]}
         )
         assert refused.status_code == 422
+        foreign = beta.post(
+            "/v1/jobs",
+            json={"pipeline": "pet-ct", "inputs": {"study": {"pacs": "orthanc", "study_instance_uid": generate_uid()}}},
+        )
+        assert foreign.status_code == 422 and foreign.json()["type"].endswith(":unknown-pacs-node"), foreign.text
     assert dimse.echo(world["scp_port"], calling="STRANGER") is None
     assert dimse.echo(world["scp_port"], calling=world["orthanc"].ae_title) == 0
 
@@ -212,3 +226,60 @@ def test_orthanc_c_store_routes_exactly_one_job_and_results_come_back(world, cas
         time.sleep(4)
         again = [j for j in client.get("/v1/jobs").json()["data"] if j["study_instance_uid"] == case["study"]]
         assert [j["id"] for j in again] == [job["id"]]
+
+
+def _by_study(client, node: str, case: dict, **extra):
+    return client.post(
+        "/v1/jobs",
+        json={
+            "pipeline": "pet-ct",
+            "params": case["params"],
+            "inputs": {"study": {"pacs": node, "study_instance_uid": case["study"]}},
+            **extra,
+        },
+    )
+
+
+def _canonical(data_dir: Path, image_id: str) -> tuple[np.ndarray, tuple, tuple, tuple]:
+    image = sitk.ReadImage(str(data_dir / "images" / image_id / "image.mha"))
+    return sitk.GetArrayFromImage(image), image.GetSpacing(), image.GetOrigin(), image.GetDirection()
+
+
+@inside
+def test_a_study_by_uid_is_retrieved_registered_and_exported_and_c_move_gives_what_wado_rs_gives(world, cases) -> None:
+    orthanc, stack, case = world["orthanc"], world["stack"], cases["by_ref"]
+    assert _stow(orthanc.dicomweb_url, case["files"]["CT"] + case["files"]["PT"]) == 200
+    with stack.client("alpha") as client:
+        wado = _by_study(client, "orthanc", case, export=["orthanc"])
+        moved = _by_study(client, "orthanc-dimse", case)
+        assert wado.status_code == 202 and moved.status_code == 202, (wado.text, moved.text)
+        wado_job, moved_job = (wait_final(client, r.json()["id"]) for r in (wado, moved))
+        for job in (wado_job, moved_job):
+            assert job["status"] == "succeeded", f"{job.get('error')}\n{stack.log('worker')[-5000:]}"
+        assert wado_job["study_instance_uid"] == moved_job["study_instance_uid"] == case["study"]
+        wado_job = _exported(client, wado_job["id"])
+        assert wado_job["exports"][0]["status"] == "sent", wado_job["exports"]
+        _check_results_in_orthanc(orthanc, case, wado_job)
+        np.testing.assert_allclose(
+            moved_job["result"]["transform"]["matrix"], wado_job["result"]["transform"]["matrix"], atol=1e-12
+        )
+        # each way retrieved its own image of each series, voxel for voxel and mm for mm the same
+        images = client.get("/v1/images", params={"study_instance_uid": case["study"]}).json()["data"]
+        by_series: dict[str, list[str]] = {}
+        for image in images:
+            by_series.setdefault(image["series_instance_uid"], []).append(image["id"])
+        inputs = {pydicom.dcmread(files[0]).SeriesInstanceUID for files in case["files"].values()}
+        assert set(by_series) == inputs and all(len(ids) == 2 for ids in by_series.values()), by_series
+        for first, second in by_series.values():
+            a, b = _canonical(world["data_dir"], first), _canonical(world["data_dir"], second)
+            np.testing.assert_array_equal(a[0], b[0])
+            assert a[1:] == b[1:]
+        # the C-MOVEd instances landed for the job: Orthanc's AE is a routing peer, yet no routed job appeared
+        jobs = [j["id"] for j in client.get("/v1/jobs").json()["data"] if j["study_instance_uid"] == case["study"]]
+        assert sorted(jobs) == sorted([wado_job["id"], moved_job["id"]])
+        # the exported PET series is a second PT in the study: a job by its Study UID is now ambiguous
+        again = _by_study(client, "orthanc", case)
+        assert again.status_code == 422 and again.json()["type"].endswith(":ambiguous-study"), again.text
+        candidates = again.json()["errors"]
+        assert sorted(c["role"] for c in candidates) == ["fixed", "moving", "moving"], candidates
+        assert all(c["instances"] >= 1 and c["modality"] in ("CT", "PT") for c in candidates), candidates
