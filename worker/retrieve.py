@@ -26,7 +26,6 @@ import logging
 import os
 import shutil
 import uuid
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -110,7 +109,7 @@ def wado_rs_series(node: PacsNode, ref: dict[str, Any], folder: Path, *, setting
 def c_move_series(
     node: PacsNode, ref: dict[str, Any], folder: Path, *, settings: Settings, store: ArtifactStore
 ) -> list[Path]:
-    """C-MOVE the series (Study Root, SERIES level) from the node to the service's AE ``REGISTRARDICOM_AE``; the
+    """C-MOVE the series (Study Root, SERIES level) from the node to the service's AE ``REGISTRAR_DICOM_AE``; the
     storage SCP lands its instances in the retrieval's landing folder, moved into ``folder`` once the move ends.
 
     One C-MOVE per node waits at a time (an exclusive lock on the node's landing folder, across worker
@@ -212,11 +211,6 @@ def _prepare(ctx: WorkerContext, role: str, kind: str, ref: dict[str, Any], node
     return _Prepared(role, str(uuid.uuid4()), scratch / "prepared", meta, image_sha256(digests), total, len(files))
 
 
-def _roles(pipeline: str) -> Iterator[tuple[str, str]]:
-    for role in PIPELINES[pipeline].roles:
-        yield role.name, role.kind
-
-
 def retrieve_inputs(ctx: WorkerContext, job_id: str, progress: Progress) -> int:
     """Retrieve every input of the job that is a PACS reference without an image yet; returns how many.
 
@@ -237,7 +231,7 @@ def retrieve_inputs(ctx: WorkerContext, job_id: str, progress: Progress) -> int:
 
 
 def _retrieve(ctx: WorkerContext, job_id: str, tenant: str, pipeline: str, pending: dict[str, dict[str, Any]]) -> int:
-    kinds = dict(_roles(pipeline))
+    kinds = {role.name: role.kind for role in PIPELINES[pipeline].roles}
     staging = ctx.store.new_staging_dir()
     prepared: list[_Prepared] = []
     committed = False
