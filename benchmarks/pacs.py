@@ -22,6 +22,9 @@ per slice, explicit VR little endian), and measures, each against a baseline run
    PET/CT phantom study into Orthanc and has Orthanc C-STORE it to Registrar, whose routing rule
    runs a landmark pet-ct job with ``export``; reported: seconds from Orthanc's last C-STORE
    response to the REG, PT and SC series all present in Orthanc's copy of the study.
+   Before that, inputs by reference: the CT series stored in Orthanc is retrieved by WADO-RS
+   (baseline) and by C-MOVE into the service's SCP (``worker.retrieve``): seconds, MB/s, the ratio,
+   the upload ingest's seconds on each result, and whether both gave the same pixel data.
 
 The client runs on the same machine and competes for the same cores: the load average is printed
 at start and end.
@@ -30,7 +33,10 @@ Recorded run (2 cores shared by six developers, load average 19-23): 300 slices 
 (157.6 MB): C-STORE 5.53 s = 54.2 instances/s, 28.5 MB/s (bare pynetdicom SCP 4.26 s: ratio 1.30),
 image record 18.2 s after the association started; STOW-RS 13.94 s = 11.3 MB/s (POST /v1/images
 9.06 s: ratio 1.54); a routed 99-instance PET/CT phantom study (landmarks) from Orthanc's last
-C-STORE to REG, PT and SC in Orthanc: 27.2 s (the job's resample stage 13.9 s of it). Before native
+C-STORE to REG, PT and SC in Orthanc: 27.2 s (the job's resample stage 13.9 s of it). Inputs by reference
+(same machine, load average 13-19, ``--orthanc``, the same 300 slices of 512², 157.6 MB, from Orthanc):
+WADO-RS 2.75 s = 57.3 MB/s, C-MOVE into the SCP 14.22 s = 11.1 MB/s (ratio 5.17), the same pixel data
+in all 300 instances; the upload ingest then took 4.04 s and 2.36 s. Before native
 instances were checked in process (a sandboxed ingest per instance): 40 slices of 256², 4.4
 instances/s, ratio 10.1 to the bare SCP.
 """
@@ -38,6 +44,7 @@ instances/s, ratio 10.1 to the bare SCP.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import socket
@@ -219,6 +226,88 @@ def routed_to_orthanc() -> dict:
             orthanc.stop()
 
 
+def retrieval_from_orthanc(slices: int, size: int) -> dict:
+    """Inside the namespace: the same CT series retrieved from Orthanc by WADO-RS (baseline) and by C-MOVE into the
+    service's SCP, with the worker's own functions (``worker.retrieve``); seconds from request to every file on
+    disk, then the series through the upload's ingest. Accuracy: both ways give the same pixel data, instance
+    for instance."""
+    from pydicom import dcmread
+
+    from service.config import PacsNode, Settings
+    from service.store.artifacts import ArtifactStore
+    from tests.pacs.orthanc import Orthanc
+    from worker.imaging.sandbox import ingest_isolated, ingest_timeout_s
+    from worker.retrieve import c_move_series, wado_rs_series
+
+    with tempfile.TemporaryDirectory(prefix="registrar-bench-") as tmp:
+        root = Path(tmp)
+        files = _series(root / "ct", slices, size)
+        header = dcmread(files[0], stop_before_pixels=True)
+        ref = {"study_instance_uid": str(header.StudyInstanceUID), "series_instance_uid": str(header.SeriesInstanceUID)}
+        scp_port = free_port()
+        orthanc = Orthanc(modalities={"registrar": ["REGISTRAR", "127.0.0.1", scp_port]})
+        web = PacsNode(name="web", tenants=["alpha"], dicomweb_url=orthanc.dicomweb_url)
+        dimse = PacsNode(name="dimse", tenants=["alpha"], ae_title="ORTHANC", host="127.0.0.1", port=orthanc.dicom_port)
+        big = str(4 * 1024**3)
+        stack = pacs_stack(
+            root / "data",
+            scp_port=scp_port,
+            peers="ORTHANC:alpha",
+            nodes=[dimse.model_dump()],
+            REGISTRAR_MAX_UPLOAD_BYTES=big,
+        )
+        settings = Settings(data_dir=root / "data", dev=True, max_upload_bytes=int(big), pacs_timeout_s=600)
+        try:
+            stack.start_api()
+            for path in files:  # one at a time: Orthanc holds a whole STOW-RS body in memory
+                assert orthanc.http.post("/instances", content=path.read_bytes()).status_code == 200
+            out: dict = {
+                "slices": slices,
+                "size": size,
+                "series_mb": round(sum(f.stat().st_size for f in files) / 1e6, 1),
+            }
+            pixels = {}
+            for name, fetch in (
+                ("wado_rs", lambda folder: wado_rs_series(web, ref, folder, settings=settings)),
+                (
+                    "c_move",
+                    lambda folder: c_move_series(
+                        dimse, ref, folder, settings=settings, store=ArtifactStore(root / "data")
+                    ),
+                ),
+            ):
+                folder = root / name
+                folder.mkdir()
+                start = time.perf_counter()
+                got = fetch(folder)
+                seconds = time.perf_counter() - start
+                total = sum(f.stat().st_size for f in got)
+                pixels[name] = {
+                    str(d.SOPInstanceUID): hashlib.sha256(d.PixelData).hexdigest() for d in map(dcmread, got)
+                }
+                start = time.perf_counter()
+                ingest_isolated(
+                    got,
+                    dest=root / f"{name}-prepared",
+                    workdir=root / f"{name}-work",
+                    limits=settings.upload_limits,
+                    timeout_s=ingest_timeout_s(total),
+                )
+                validated = time.perf_counter() - start
+                out[name] = {
+                    "seconds": round(seconds, 2),
+                    "instances": len(got),
+                    "mb_per_s": round(total / 1e6 / seconds, 1),
+                    "ingest_seconds": round(validated, 2),
+                }
+            out["same_pixels"] = pixels["wado_rs"] == pixels["c_move"] and len(pixels["c_move"]) == slices
+            out["c_move_ratio_to_wado_rs"] = round(out["c_move"]["seconds"] / out["wado_rs"]["seconds"], 2)
+            return out
+        finally:
+            stack.stop()
+            orthanc.stop()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--slices", type=int, default=300)
@@ -226,7 +315,7 @@ def main() -> None:
     parser.add_argument("--orthanc", action="store_true", help="also the routed-study benchmark with a real Orthanc")
     args = parser.parse_args()
     if os.environ.get(INNER):
-        print(json.dumps(routed_to_orthanc()))
+        print(json.dumps({"retrieval": retrieval_from_orthanc(args.slices, args.size), "routed": routed_to_orthanc()}))
         return
     print(json.dumps(receive_and_stow(args.slices, args.size), indent=2), flush=True)
     if args.orthanc:
@@ -240,7 +329,7 @@ def main() -> None:
         try:
             subprocess.run(["ip", "netns", "exec", name, "ip", "link", "set", "lo", "up"], check=True)
             run = subprocess.run(
-                ["ip", "netns", "exec", name, sys.executable, __file__],
+                ["ip", "netns", "exec", name, sys.executable, __file__, *sys.argv[1:]],
                 env={**os.environ, INNER: "1"},
                 capture_output=True,
                 text=True,
