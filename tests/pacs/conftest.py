@@ -11,6 +11,7 @@ from fastapi.testclient import TestClient
 from service.config import Settings
 from service.main import create_app
 from tests.integration.stack import KEYS
+from tests.pacs.fake_pacs import FakePacs
 
 
 def auth(tenant: str) -> dict[str, str]:
@@ -32,3 +33,11 @@ def api(tmp_path: Path) -> Iterator[TestClient]:
     app = create_app(make_settings(tmp_path / "data"), run_reaper=False)
     with TestClient(app) as client:
         yield client
+
+
+@pytest.fixture
+def pacs() -> Iterator[FakePacs]:
+    """A stand-in PACS (storage, C-FIND and C-MOVE SCP) on an ephemeral port."""
+    server = FakePacs()
+    yield server
+    server.stop()

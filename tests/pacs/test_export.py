@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import update
 
 from service.main import create_app
-from service.store.models import ArtifactRow, Job
+from service.store.models import ArtifactRow, Job, JobInput
 from tests.integration.stack import free_port
 from tests.pacs import stow
 from tests.pacs.conftest import auth, make_settings
@@ -23,13 +23,6 @@ from tests.pacs.series import study_files
 from worker.context import WorkerContext
 from worker.imaging import dicom_out
 from worker.pacs import dicom_outputs, export_job
-
-
-@pytest.fixture
-def pacs():
-    server = FakePacs()
-    yield server
-    server.stop()
 
 
 @pytest.fixture
@@ -176,6 +169,8 @@ def test_dsa_mra_overlays_become_secondary_captures_in_the_mra_study(api, tmp_pa
                 result={"artifacts": ["virtual_dsa_overlay_0.png", "vessel_contour_0.png", "annealing.png"]},
             )
         )
+        session.flush()
+        session.add(JobInput(job_id="dsa-job", role="mra", image_id=mra))  # as every job links its inputs
         session.commit()
     pngs = []
     for name in ("virtual_dsa_overlay_0.png", "vessel_contour_0.png", "annealing.png"):

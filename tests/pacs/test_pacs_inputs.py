@@ -45,13 +45,6 @@ def slow():
 
 
 @pytest.fixture
-def pacs():
-    server = FakePacs()
-    yield server
-    server.stop()
-
-
-@pytest.fixture
 def api(tmp_path: Path, web: FakeDicomWeb, slow: FakeDicomWeb, pacs: FakePacs):
     nodes = [
         web.node("web", ["alpha"]),
