@@ -67,12 +67,14 @@ def problem_response(status: int, body: dict[str, Any], request: Request | None 
 
 
 # HTTP status of each ImageValidationError code (worker.imaging.errors names codes, never statuses):
-# 400 malformed or unreadable files, 413 over a limit, 422 readable files that cannot be used.
+# 400 malformed or unreadable files, 413 over a limit, 415 a part that is not DICOM, 422 readable files that cannot
+# be used.
 IMAGE_PROBLEM_STATUS = {
     **dict.fromkeys(
         ("not-dicom", "truncated-dicom", "not-an-image", "corrupt-zip", "zip-slip", "bad-member-name"), 400
     ),
     **dict.fromkeys(("zip-bomb", "decompression-bomb", "too-many-files", "too-large"), 413),
+    "unsupported-media-type": 415,
     "storage-full": 507,
     "server-busy": 503,
 }
@@ -84,6 +86,7 @@ def image_problem_status(code: str) -> int:
 
 
 _PIPELINE_TAGS = frozenset({"pet-ct", "dsa-mra"})
+INPUT_UNION_TAGS = frozenset({"image-id", "pacs-series", "by-role", "by-study"})  # service.schemas' input unions
 
 _HTTP_CODES = {
     404: "not-found",
@@ -98,11 +101,12 @@ def _field(error: dict[str, Any]) -> str:
     """The field a validation error names, as clients wrote it: ``params.method``, ``inputs.dsa[0]``, ``query.limit``.
 
     The JSON body's ``body`` prefix and the discriminated union's tag (the ``pipeline`` value) are
-    dropped; a missing or unknown tag names ``pipeline`` itself.
+    dropped, and so are the tags of the input unions (image id or PACS series, roles or a study); a
+    missing or unknown pipeline names ``pipeline`` itself.
     """
     if error.get("type") in ("union_tag_invalid", "union_tag_not_found"):
         return "pipeline"
-    loc = [str(p) if not isinstance(p, int) else f"[{p}]" for p in error.get("loc", ())]
+    loc = [str(p) if not isinstance(p, int) else f"[{p}]" for p in error.get("loc", ()) if p not in INPUT_UNION_TAGS]
     if loc and loc[0] == "body":
         loc = loc[2:] if len(loc) > 1 and loc[1] in _PIPELINE_TAGS else loc[1:]
     return ".".join(loc).replace(".[", "[") or "body"

@@ -12,14 +12,25 @@ when the child exits, so the caller's footprint does not grow with the upload.
 from __future__ import annotations
 
 import multiprocessing
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from multiprocessing.connection import Connection
+from multiprocessing.process import AuthenticationString  # type: ignore[attr-defined]  # not in typeshed
 from pathlib import Path
 
 from worker.imaging.errors import ImageValidationError, UploadLimits, resource_error
 from worker.imaging.meta import ImageMeta
 
 _context = None
+# An ingest child is killed after 30 s plus 1 s per 4 MiB of input (a 1 GiB volume took about a minute;
+# a junk JPEG 2000 box makes a decoder spin forever, holding a slot until then).
+INGEST_BASE_TIMEOUT_S = 30.0
+INGEST_BYTES_PER_S = 4 * 1024**2
+
+
+def ingest_timeout_s(total_bytes: int) -> float:
+    """Seconds an ingest of ``total_bytes`` of input may take before its child is killed."""
+    return INGEST_BASE_TIMEOUT_S + total_bytes / INGEST_BYTES_PER_S
 
 
 def _forkserver():
@@ -53,6 +64,27 @@ def _child(sender: Connection, paths: list[Path], dest: Path, workdir: Path, lim
     sender.close()
 
 
+@contextmanager
+def _as_multiprocessing_parent() -> Iterator[None]:
+    """Let a Celery prefork (billiard) pool child, retrieving a PACS series, start the ingest child.
+
+    To ``multiprocessing`` such a child is daemonic, and daemonic processes may not have children lest
+    they be orphaned; and its authkey is billiard's, which refuses to be pickled for the forkserver.
+    For the one ``Process`` made and started inside, the current process is a plain parent with the
+    same key as multiprocessing's own type. The ingest child comes from the forkserver and
+    :func:`ingest_isolated` joins or kills it before returning, so nothing outlives the caller.
+    """
+    config = multiprocessing.current_process()._config  # type: ignore[attr-defined]  # private, no setter
+    saved = dict(config)
+    config["daemon"] = False
+    config["authkey"] = AuthenticationString(bytes(config["authkey"]))
+    try:
+        yield
+    finally:
+        config.clear()
+        config.update(saved)
+
+
 def ingest_isolated(
     paths: Sequence[Path], *, dest: Path, workdir: Path, limits: UploadLimits, timeout_s: float
 ) -> ImageMeta:
@@ -66,10 +98,11 @@ def ingest_isolated(
     """
     context = _forkserver()
     receiver, sender = context.Pipe(duplex=False)
-    process = context.Process(
-        target=_child, args=(sender, list(paths), dest, workdir, limits), name="registrar-ingest", daemon=True
-    )
-    process.start()
+    with _as_multiprocessing_parent():
+        process = context.Process(
+            target=_child, args=(sender, list(paths), dest, workdir, limits), name="registrar-ingest", daemon=True
+        )
+        process.start()
     sender.close()
     outcome = None
     try:
