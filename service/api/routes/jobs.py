@@ -194,7 +194,7 @@ def submit(
         # An input image deleted since it was checked (its foreign key failed): 422 naming it.
         # Or a concurrent request with the same Idempotency-Key inserted first: replay its job (or 409).
         session.rollback()
-        _resolve_inputs(body, session, tenant)
+        _resolve_inputs(body.pipeline, inputs, session, tenant)
         if idempotency_key is None:
             raise
         first = job_rows.by_idempotency_key(session, tenant, idempotency_key)
