@@ -4,7 +4,8 @@
 benchmarks/results/dsa_mra.json [--readme README.md]`` replaces the text between ``<!-- bench:NAME -->``
 and ``<!-- /bench:NAME -->`` in the README with tables rendered from that benchmark's JSON (``pet-ct``:
 ``benchmarks/pet_ct.py --json``, or several runs merged by its ``--report … --json``; ``dsa-mra``: the
-summaries ``benchmarks/dsa_mra.py --report run.json … --json`` writes). Nothing is typed by hand: a
+summaries ``benchmarks/dsa_mra.py --report run.json … --json`` writes; ``uploads``: ``benchmarks/uploads.py
+--json``, with ``--uploads``). Nothing is typed by hand: a
 rerun of the benchmark and of this script updates the README.
 """
 
@@ -248,7 +249,36 @@ def dsa_mra(run: dict[str, Any]) -> str:
     return "\n".join(parts)
 
 
-RENDERERS: dict[str, Callable[[dict[str, Any]], str]] = {"pet-ct": pet_ct, "dsa-mra": dsa_mra}
+def _median_round(rounds: list[dict[str, Any]]) -> dict[str, Any]:
+    """The round of a closed-loop measurement with the median requests/s (what the benchmark's target reads)."""
+    return sorted(rounds, key=lambda r: r["requests_per_s"])[len(rounds) // 2]
+
+
+def uploads(run: dict[str, Any]) -> str:
+    """The service-path targets of ``benchmarks/uploads.py``: reads under load beside ``/healthz``, the 1 GiB upload."""
+    reads, upload = run["reads"], run["upload"]
+    job, health = (_median_round(reads[key]) for key in ("closed_loop_job", "closed_loop_healthz"))
+    rows = [[t["target"], f"{t['measured']:g}", t["goal"], _mark(t["met"])] for t in run["targets"]]
+    ratios = run["ratios"]
+    start, end = run["load_average_start_end"]
+    return "\n".join(
+        [
+            _table(["target", "measured", "goal", "verdict"], rows),
+            "",
+            f"Beside them in the same run: `/healthz` (no database work) closed loop "
+            f"{health['requests_per_s']:g} requests/s, so a job read ran at "
+            f"{ratios['closed_loop_job_over_healthz']:.2f}× the HTTP stack's own rate; paced idle p99 of a job read "
+            f"{ratios['paced_idle_p99_job_over_healthz']:.2f}× `/healthz`'s; during the upload "
+            f"{ratios['paced_p99_during_upload_over_idle']:.2f}× idle. Job read p50 {job['p50_ms']:g} ms closed loop. "
+            f"Upload: streaming {upload['streaming_mb_per_s']:g} MB/s, then {upload['after_last_byte_s']:g} s of "
+            f"validation after the last byte; API peak RSS {upload['api_vmhwm_mib']:g} MiB.",
+            "",
+            f"Load average at start / end: {start} / {end} (2 cores, {run['settings']['api_workers']} API process(es)).",
+        ]
+    )
+
+
+RENDERERS: dict[str, Callable[[dict[str, Any]], str]] = {"pet-ct": pet_ct, "dsa-mra": dsa_mra, "uploads": uploads}
 
 
 def splice(readme: str, name: str, body: str) -> str:
