@@ -56,14 +56,14 @@ log = logging.getLogger("registrar.retrieve")
 _CHUNK = 1 << 20
 
 
-def references(pipeline: str, inputs: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """Link role (``"fixed"``, ``"dsa[1]"``) → PACS reference, for every input given by reference."""
+def references(inputs: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Link role (``"fixed"``, ``"dsa[1]"``, named as the job's input links are) → PACS reference, for every
+    input of the job given by reference (the others are image ids)."""
     refs = {}
-    for role in PIPELINES[pipeline].roles:
-        value = inputs[role.name]
-        for index, item in enumerate(value if role.many else [value]):
+    for name, value in inputs.items():
+        for index, item in enumerate(value if isinstance(value, list) else [value]):
             if isinstance(item, dict):
-                refs[f"{role.name}[{index}]" if role.many else role.name] = item
+                refs[f"{name}[{index}]" if isinstance(value, list) else name] = item
     return refs
 
 
@@ -223,7 +223,7 @@ def retrieve_inputs(ctx: WorkerContext, job_id: str, progress: Progress) -> int:
             return 0
         tenant, pipeline = job.tenant, job.pipeline
         linked = job_rows.input_images(session, job_id)
-        pending = {role: ref for role, ref in references(pipeline, job.inputs).items() if role not in linked}
+        pending = {role: ref for role, ref in references(job.inputs).items() if role not in linked}
     if not pending:
         return 0
     with progress.stage("retrieving", 0.0):

@@ -25,6 +25,7 @@ from tests.pacs.fake_dicomweb import FakeDicomWeb
 from tests.pacs.fake_pacs import FakePacs
 from tests.pacs.series import study_files
 from worker.context import WorkerContext
+from worker.heartbeat import HeartbeatProcess
 from worker.pipelines.base import Progress
 from worker.retrieve import retrieve_inputs
 
@@ -68,11 +69,14 @@ def api(tmp_path: Path, web: FakeDicomWeb, slow: FakeDicomWeb, pacs: FakePacs):
 
 def _context(api: TestClient, **settings) -> WorkerContext:
     state = api.app.state
+    worker_settings = state.settings.model_copy(update=settings)
     return WorkerContext(
-        settings=state.settings.model_copy(update=settings),
+        settings=worker_settings,
         sessionmaker=state.sessionmaker,
         store=state.store,
         worker_id="test",
+        # Started only when a job is run: retrieval alone never beats.
+        heartbeat=HeartbeatProcess(worker_settings.resolved_database_url, worker_settings.heartbeat_interval_s),
     )
 
 
