@@ -5,7 +5,8 @@ benchmarks/results/dsa_mra.json [--readme README.md]`` replaces the text between
 and ``<!-- /bench:NAME -->`` in the README with tables rendered from that benchmark's JSON (``pet-ct``:
 ``benchmarks/pet_ct.py --json``, or several runs merged by its ``--report … --json``; ``dsa-mra``: the
 summaries ``benchmarks/dsa_mra.py --report run.json … --json`` writes; ``uploads``: ``benchmarks/uploads.py
---json``, with ``--uploads``). Nothing is typed by hand: a
+--json``, with ``--uploads``; ``viewer``: ``benchmarks/viewer.py --json``; ``faults``: ``benchmarks/faults.py
+--json``). Nothing is typed by hand: a
 rerun of the benchmark and of this script updates the README.
 """
 
@@ -278,7 +279,55 @@ def uploads(run: dict[str, Any]) -> str:
     )
 
 
-RENDERERS: dict[str, Callable[[dict[str, Any]], str]] = {"pet-ct": pet_ct, "dsa-mra": dsa_mra, "uploads": uploads}
+def viewer(run: dict[str, Any]) -> str:
+    """``benchmarks/viewer.py``: navigation and slice latencies beside a plain job read in the same run."""
+    rows = [
+        [
+            name,
+            f"{figures['p50_ms']:.1f} ms",
+            f"{figures['p95_ms']:.1f} ms",
+            f"{run['ratio_to_baseline'][name]['p95']:.2f}×" if name in run["ratio_to_baseline"] else "1.00×",
+            f"{run['cold_ms'][name]:.0f} ms" if name in run["cold_ms"] else "",
+        ]
+        for name, figures in run["latency"].items()
+    ]
+    start, end = (" ".join(f"{v:.1f}" for v in run[k]) for k in ("load_average_start", "load_average_end"))
+    return "\n".join(
+        [
+            _table(["request", "p50", "p95", "p95 / baseline", "first request"], rows),
+            "",
+            f"{run['requests']} requests each after {run['warmup']} warm-up requests; load average {start} → {end}.",
+        ]
+    )
+
+
+def faults(run: dict[str, Any]) -> str:
+    """``benchmarks/faults.py``: jobs lost, duplicated and re-run under each fault, beside the no-fault row."""
+    base = next(r["time_s"] for r in run["rows"] if r["fault"] == "none")
+    rows = [
+        [
+            r["fault"],
+            r["jobs"],
+            r["lost"],
+            r["duplicated"],
+            r["callbacks_lost"],
+            r["max_attempts"],
+            "–" if r["recovery_s"] is None else f"{r['recovery_s']:.1f} s",
+            f"{r['time_s']:.1f} s ({r['time_s'] / base:.2f}×)",
+        ]
+        for r in run["rows"]
+    ]
+    header = ["fault", "jobs", "lost", "duplicated", "callbacks lost", "max attempts", "recovery", "time (vs none)"]
+    return "\n".join([_table(header, rows), "", f"Load average at the start: {run['load']}."])
+
+
+RENDERERS: dict[str, Callable[[dict[str, Any]], str]] = {
+    "pet-ct": pet_ct,
+    "dsa-mra": dsa_mra,
+    "uploads": uploads,
+    "viewer": viewer,
+    "faults": faults,
+}
 
 
 def splice(readme: str, name: str, body: str) -> str:
