@@ -10,7 +10,11 @@ import redis
 
 from tests.integration.stack import Stack, reset_dir
 
+#: The session stacks' broker. A stack that lives beside them takes a Redis database of its own: two stacks
+#: on one database consume each other's task messages (the other stack's worker claims nothing and drops them).
 REDIS_URL = "redis://127.0.0.1:6379/7"
+REDIS_SCALE_OUT_URL = "redis://127.0.0.1:6379/8"
+REDIS_FAULT_URL = "redis://127.0.0.1:6379/9"
 PG_ADMIN = "host=127.0.0.1 port=5432 user=postgres dbname=postgres"
 
 

@@ -11,7 +11,7 @@ import pytest
 import redis
 from PIL import Image as PILImage
 
-from tests.integration.conftest import REDIS_URL
+from tests.integration.conftest import REDIS_FAULT_URL
 from tests.integration.data import pet_ct_pair, write_nifti
 from tests.integration.stack import Stack, reset_dir, wait_final
 
@@ -66,7 +66,7 @@ def _kill_while_running(stack, job_id) -> None:
     assert client.get(f"/v1/jobs/{job_id}").json()["status"] == "running"
 
 
-@pytest.mark.parametrize("broker", ["embedded", REDIS_URL], ids=["embedded", "redis"])
+@pytest.mark.parametrize("broker", ["embedded", REDIS_FAULT_URL], ids=["embedded", "redis"])
 def test_job_survives_sigkill_of_worker(tmp_path, big_pair, broker):
     stack = _start(tmp_path, broker)
     try:

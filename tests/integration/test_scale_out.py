@@ -15,7 +15,7 @@ import psycopg
 import pytest
 import redis
 
-from tests.integration.conftest import PG_ADMIN, REDIS_URL, _drop_postgres, _fresh_postgres
+from tests.integration.conftest import PG_ADMIN, REDIS_SCALE_OUT_URL, _drop_postgres, _fresh_postgres
 from tests.integration.data import pet_ct_pair, write_nifti
 from tests.integration.stack import Stack, reset_dir, wait_final
 from tests.integration.test_landmarks_job import landmark_params, upload
@@ -38,12 +38,12 @@ def _wait_warm(folder: Path, *, count: int, timeout_s: float = 900) -> None:
 @pytest.fixture(scope="module")
 def replicas(tmp_path_factory):
     root = reset_dir(tmp_path_factory.mktemp("scale-out"))
-    redis.Redis.from_url(REDIS_URL).flushdb()
+    redis.Redis.from_url(REDIS_SCALE_OUT_URL).flushdb()
     database = _fresh_postgres()
     url = f"postgresql+psycopg://postgres@127.0.0.1:5432/{database}"
     # Same data folder, database and broker; each API its own port and log file.
-    first = Stack(data_dir=root / "data", broker_url=REDIS_URL, database_url=url)
-    second = Stack(data_dir=root / "data", broker_url=REDIS_URL, database_url=url)
+    first = Stack(data_dir=root / "data", broker_url=REDIS_SCALE_OUT_URL, database_url=url)
+    second = Stack(data_dir=root / "data", broker_url=REDIS_SCALE_OUT_URL, database_url=url)
     try:
         first.start_api()
         second.start_api()
