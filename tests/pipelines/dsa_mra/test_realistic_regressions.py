@@ -7,6 +7,11 @@ Tree 105: the same kind of seed; the first pass registered (0.15 mm RMS, 1.0 mm 
 the selection re-grown around its projection at 0.1 × the seed's contrast lost the faint branches,
 and the refined pose ended 0.47 mm RMS and 20.8 mm off along the ray.
 Tree 109: a level-4 start ends in a local minimum of the search, which a restart escapes (not all do).
+Two-view cases 1105 and 1107 (the benchmark's two-view rng seeds), started at the poses the C-arm
+positioner readouts give: the seed-threshold selections (no local contrast window, no link gap)
+hold 2423 of view 1's 15926 true-shadow pixels (1105) and 3656 of view 0's 14895 (1107), and the
+registration from them ends 62.9 and 326.9 mm RMS off; on 1105 the depth scan slid the pose 45 mm
+along view 0's ray.
 Slow: building one realistic tree takes about half a minute, a registration several seconds.
 """
 
@@ -28,7 +33,7 @@ pytestmark = pytest.mark.slow
 
 
 def _params(case, segmentation: dict | None = None) -> DsaMraParams:
-    view = case.views[0]
+    """Params of a job on all of ``case``'s views, started at their true poses."""
     return DsaMraParams.model_validate(
         {
             "geometry": [
@@ -37,10 +42,11 @@ def _params(case, segmentation: dict | None = None) -> DsaMraParams:
                     "pixel_spacing_mm": list(view.geometry.pixel_spacing_mm),
                     "principal_point_px": list(view.geometry.principal_point_px),
                 }
+                for view in case.views
             ],
-            "initial_transform": [view.transform_true.tolist()],
+            "initial_transform": [view.transform_true.tolist() for view in case.views],
             "mra_seed": case.mra_seed_mm.tolist(),
-            "dsa_seed": [case.dsa_seed_px[0].tolist()],
+            "dsa_seed": [seed.tolist() for seed in case.dsa_seed_px[: len(case.views)]],
             "dsa_polarity": case.polarity,
             "segmentation": segmentation or {},
         }
@@ -52,7 +58,8 @@ def _segmented(case, segmentation: dict | None = None):
     inputs = {
         "mra": as_input(case.mra, modality="MR"),
         "dsa": [
-            as_input(sitk.GetImageFromArray(case.views[0].dsa.astype(np.float32)), modality="XA", kind="projection")
+            as_input(sitk.GetImageFromArray(view.dsa.astype(np.float32)), modality="XA", kind="projection")
+            for view in case.views
         ],
     }
     return segment(mra=inputs["mra"], dsa=inputs["dsa"], params=params, progress=Progress()), params
@@ -64,10 +71,14 @@ def tree102():
     return case, *_segmented(case)
 
 
-def _rms_mm(case, transform: np.ndarray) -> float:
-    view = case.views[0]
+def _rms_mm(case, *transforms: np.ndarray) -> float:
+    """RMS marker re-projection distance (mm) over the first ``len(transforms)`` views."""
+    views = case.views[: len(transforms)]
     return marker_report(
-        markers_mm=case.markers_mm, markers_px=[view.markers_px], geometries=[view.geometry], transforms=[transform]
+        markers_mm=case.markers_mm,
+        markers_px=[view.markers_px for view in views],
+        geometries=[view.geometry for view in views],
+        transforms=list(transforms),
     )["rms_mm"]
 
 
@@ -133,3 +144,36 @@ def test_a_start_that_ends_in_a_local_minimum_escapes_by_a_restart():
     escaped = _register(tree, delta)
     assert escaped[0].attempts >= 2  # the first pass' first attempt was trapped too
     assert _rms_mm(case, escaped[-1].transform) < 0.5 and escaped[-1].smooth_energy < 0.05
+
+
+@pytest.mark.parametrize(("seed", "partial_view"), [(1105, 1), (1107, 0)])
+def test_two_views_from_the_positioner_readouts_register(seed, partial_view):
+    """Both views started at the positioner-readout poses (isocentre at the MRA centre, patient
+    rotation unknown: 8.2 and 8.8 mm RMS off): every selection keeps at least 90 % of its view's
+    true shadow (the seed threshold kept under 30 % of ``partial_view``'s) and the job registers
+    both views to ≤ 0.5 mm RMS and a marker TRE ≤ 1.5 mm (the benchmark's two-view criteria)."""
+    case = realistic_case(rng=np.random.default_rng(seed), n_views=2)
+    segmentation, params = _segmented(case)
+    for view, dsa_segment in zip(case.views, segmentation.segments, strict=True):
+        truth = view.vessel_mask_true
+        assert (dsa_segment.region.mask & truth).sum() > 0.9 * truth.sum()
+        assert (dsa_segment.region.mask & ~truth).sum() < 0.05 * truth.sum()
+    seed_threshold, _ = _segmented(case, {"dsa_local_window_mm": 0.0, "dsa_link_gap_mm": 0.0})
+    truth = case.views[partial_view].vessel_mask_true
+    assert (seed_threshold.segments[partial_view].region.mask & truth).sum() < 0.3 * truth.sum()
+    starts = [view.start_transform for view in case.views]
+    assert _rms_mm(case, *starts) > 5.0
+    passes, _, _ = register_selections(
+        vessel=segmentation.vessel,
+        views=[replace(v, initial_transform=s) for v, s in zip(segmentation.views, starts, strict=True)],
+        segments=segmentation.segments,
+        params=params,
+        progress=Progress(),
+    )
+    transforms = passes[-1].view_transforms
+    markers = np.c_[case.markers_mm, np.ones(len(case.markers_mm))]
+    tre = [
+        np.linalg.norm((markers @ (t - view.transform_true).T)[:, :3], axis=1).mean()
+        for t, view in zip(transforms, case.views, strict=True)
+    ]
+    assert _rms_mm(case, *transforms) < 0.5 and np.mean(tre) < 1.5
