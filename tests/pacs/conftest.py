@@ -12,10 +12,26 @@ from service.config import Settings
 from service.main import create_app
 from tests.integration.stack import KEYS
 from tests.pacs.fake_pacs import FakePacs
+from worker.context import WorkerContext
+from worker.heartbeat import HeartbeatProcess
 
 
 def auth(tenant: str) -> dict[str, str]:
     return {"Authorization": f"Bearer {KEYS[tenant]}"}
+
+
+def worker_context(api: TestClient, **settings) -> WorkerContext:
+    """A worker's context on the API's database and store, with ``settings`` overridden (``worker.context.context``
+    is cached per process). Its heartbeat process starts only when a job is run: retrieval and export never beat."""
+    state = api.app.state
+    worker_settings = state.settings.model_copy(update=settings)
+    return WorkerContext(
+        settings=worker_settings,
+        sessionmaker=state.sessionmaker,
+        store=state.store,
+        worker_id="test",
+        heartbeat=HeartbeatProcess(worker_settings.resolved_database_url, worker_settings.heartbeat_interval_s),
+    )
 
 
 def make_settings(data_dir: Path, **overrides) -> Settings:

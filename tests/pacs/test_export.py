@@ -17,10 +17,9 @@ from service.main import create_app
 from service.store.models import ArtifactRow, Job, JobInput
 from tests.integration.stack import free_port
 from tests.pacs import stow
-from tests.pacs.conftest import auth, make_settings
+from tests.pacs.conftest import auth, make_settings, worker_context
 from tests.pacs.fake_pacs import FakePacs
 from tests.pacs.series import study_files
-from worker.context import WorkerContext
 from worker.imaging import dicom_out
 from worker.pacs import dicom_outputs, export_job
 
@@ -89,12 +88,6 @@ def _succeed(api: TestClient, job_id: str, ids: dict[str, str], tmp_path: Path) 
         session.commit()
 
 
-def _context(api: TestClient) -> WorkerContext:
-    """A worker's context on the API's database and store (``worker.context.context`` is cached per process)."""
-    state = api.app.state
-    return WorkerContext(settings=state.settings, sessionmaker=state.sessionmaker, store=state.store, worker_id="test")
-
-
 def _job(api: TestClient, job_id: str) -> dict:
     return api.get(f"/v1/jobs/{job_id}", headers=auth("alpha")).json()
 
@@ -107,7 +100,7 @@ def test_outputs_reach_the_node_in_the_inputs_study_and_failures_are_retried(api
     job_id = created.json()["id"]
     assert {e["node"]: e["status"] for e in created.json()["exports"]} == {"archive": "pending", "dead": "pending"}
     _succeed(api, job_id, ids, tmp_path)
-    ctx = _context(api)
+    ctx = worker_context(api)
 
     assert export_job(ctx, job_id) == ["dead"]  # the dead node is retried
     exports = {e["node"]: e for e in _job(api, job_id)["exports"]}
@@ -182,7 +175,7 @@ def test_dsa_mra_overlays_become_secondary_captures_in_the_mra_study(api, tmp_pa
         job = session.get(Job, "dsa-job")
         out = tmp_path / "sc"
         out.mkdir()
-        files = dicom_outputs(_context(api), job, out)
+        files = dicom_outputs(worker_context(api), job, out)
     assert sorted(f.name for f in files) == ["vessel_contour_0.dcm", "virtual_dsa_overlay_0.dcm"]  # overlays only
     for path in files:
         ds = pydicom.dcmread(path)

@@ -20,12 +20,10 @@ from service.problems import ProblemError
 from service.store.models import Image, JobInput, ReceivedSeries
 from tests.integration.stack import free_port
 from tests.pacs import dimse
-from tests.pacs.conftest import auth, make_settings
+from tests.pacs.conftest import auth, make_settings, worker_context
 from tests.pacs.fake_dicomweb import FakeDicomWeb
 from tests.pacs.fake_pacs import FakePacs
 from tests.pacs.series import study_files
-from worker.context import WorkerContext
-from worker.heartbeat import HeartbeatProcess
 from worker.pipelines.base import Progress
 from worker.retrieve import retrieve_inputs
 
@@ -65,19 +63,6 @@ def api(tmp_path: Path, web: FakeDicomWeb, slow: FakeDicomWeb, pacs: FakePacs):
     with TestClient(create_app(settings, run_reaper=False)) as client:
         pacs.move_destinations["REGISTRAR"] = ("127.0.0.1", client.app.state.dicom_scp.port)
         yield client
-
-
-def _context(api: TestClient, **settings) -> WorkerContext:
-    state = api.app.state
-    worker_settings = state.settings.model_copy(update=settings)
-    return WorkerContext(
-        settings=worker_settings,
-        sessionmaker=state.sessionmaker,
-        store=state.store,
-        worker_id="test",
-        # Started only when a job is run: retrieval alone never beats.
-        heartbeat=HeartbeatProcess(worker_settings.resolved_database_url, worker_settings.heartbeat_interval_s),
-    )
 
 
 def _uid(files: list[Path]) -> str:
@@ -130,9 +115,9 @@ def test_a_study_by_uid_fills_the_roles_and_the_worker_retrieves_them_like_an_up
     assert _counts(api) == (0, 0)  # nothing retrieved yet: the worker does that
 
     progress = Progress()
-    assert retrieve_inputs(_context(api), job["id"], progress) == 2
+    assert retrieve_inputs(worker_context(api), job["id"], progress) == 2
     assert "retrieving" in progress.stage_seconds
-    assert retrieve_inputs(_context(api), job["id"], Progress()) == 0  # a redelivered job retrieves nothing again
+    assert retrieve_inputs(worker_context(api), job["id"], Progress()) == 0  # a redelivered job retrieves nothing again
     with api.app.state.sessionmaker() as session:
         links = {link.role: session.get(Image, link.image_id) for link in session.scalars(select(JobInput))}
     assert {role: image.series_instance_uid for role, image in links.items()} == {"fixed": ct, "moving": pt}
@@ -216,7 +201,7 @@ def test_a_dimse_only_node_is_queried_by_c_find_and_retrieved_by_c_move_into_the
     assert created.status_code == 202, created.text
     job = created.json()
     assert (job["inputs"]["fixed"]["series_instance_uid"], job["inputs"]["moving"]["series_instance_uid"]) == (ct, pt)
-    assert retrieve_inputs(_context(api), job["id"], Progress()) == 2
+    assert retrieve_inputs(worker_context(api), job["id"], Progress()) == 2
     with api.app.state.sessionmaker() as session:
         images = {i.series_instance_uid: i for i in session.scalars(select(Image))}
         assert session.scalar(select(func.count(ReceivedSeries.id))) == 0  # landed for the job, not received
@@ -240,7 +225,7 @@ def test_a_retrieval_over_the_upload_limit_fails_with_413_and_leaves_nothing(api
     limit = sum(f.stat().st_size for f in series["CT"]) - 1
     api.app.state.dicom_scp.settings = api.app.state.settings.model_copy(update={"max_upload_bytes": limit})
     with pytest.raises(ProblemError) as caught:
-        retrieve_inputs(_context(api, max_upload_bytes=limit), job["id"], Progress())
+        retrieve_inputs(worker_context(api, max_upload_bytes=limit), job["id"], Progress())
     assert (caught.value.status, caught.value.body["type"]) == (413, "urn:registrar:problem:too-large")
     assert _counts(api) == (0, 0)
     assert _leftovers(api) == []
@@ -253,7 +238,7 @@ def test_a_node_down_at_retrieval_fails_with_502_and_leaves_nothing(api, web, tm
     job = _create(api, {"study": {"pacs": "web", "study_instance_uid": study}}).json()
     web.stop()
     with pytest.raises(ProblemError) as caught:
-        retrieve_inputs(_context(api), job["id"], Progress())
+        retrieve_inputs(worker_context(api), job["id"], Progress())
     assert (caught.value.status, caught.value.body["type"]) == (502, "urn:registrar:problem:pacs-unreachable")
     assert _counts(api) == (0, 0) and _leftovers(api) == []
 
