@@ -8,6 +8,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+import pytest
 import SimpleITK
 
 from service.cli import openapi_document
@@ -51,6 +52,7 @@ def test_committed_openapi_matches_the_app():
     assert json.loads(committed) == json.loads(openapi_document()), "run `make openapi` and commit openapi/openapi.json"
 
 
+@pytest.mark.slow  # seconds: a subprocess, a compile or a timed wait; make test runs it
 def test_the_api_validates_every_pipelines_params_without_loading_numba():
     """The API process imports parameter models only: numba (compiled kernels, threads) stays in the workers."""
     script = (

@@ -88,6 +88,7 @@ def _ingest_in_pool_child(paths, tmp_path):
         return "raised", repr(exc)
 
 
+@pytest.mark.slow  # seconds: a subprocess, a compile or a timed wait; make test runs it
 def test_a_celery_pool_child_may_run_the_ingest(tmp_path):
     """A Celery prefork (billiard) pool child is daemonic to multiprocessing, which refuses such a process
     children, and its authkey refuses to be pickled for the forkserver."""

@@ -59,6 +59,7 @@ def test_no_plaintext_key_is_kept():
     assert KeyRing(settings.key_digests).tenant_for(K1) == "alpha"
 
 
+@pytest.mark.slow  # seconds: a subprocess, a compile or a timed wait; make test runs it
 def test_serve_refuses_to_start_without_keys(tmp_path):
     env = {"PATH": "/usr/bin:/bin", "REGISTRAR_DATA_DIR": str(tmp_path), "HOME": str(tmp_path)}
     proc = subprocess.run(

@@ -6,6 +6,7 @@ import asyncio
 import threading
 import time
 
+import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import update
 
@@ -89,6 +90,7 @@ def _events(body: str) -> list[str]:
     return [line[4:] for line in body.splitlines() if line.startswith("id: ")]
 
 
+@pytest.mark.slow  # seconds: a subprocess, a compile or a timed wait; make test runs it
 def test_streams_are_capped_per_tenant_and_in_duration(tmp_path):
     settings = make_settings(tmp_path / "data", sse_max_streams_per_tenant=2, sse_max_duration_s=1.0)
     app = create_app(settings, run_reaper=False)

@@ -232,6 +232,7 @@ def _holds_the_gil(n: int) -> float:
     return x
 
 
+@pytest.mark.slow  # seconds: a subprocess, a compile or a timed wait; make test runs it
 def test_the_heartbeat_keeps_beating_while_a_kernel_holds_the_gil(worker, monkeypatch):
     """Every heartbeat write is logged by a trigger; none may be missing for the length of the kernel call."""
     ctx = worker[0]

@@ -148,6 +148,7 @@ def test_secondary_capture_opens_as_rgb(series: dict, tmp_path: Path) -> None:
         )
 
 
+@pytest.mark.slow  # seconds: a subprocess, a compile or a timed wait; make test runs it
 def test_mi_pipeline_on_dicom_inputs_writes_the_dicom_outputs(tmp_path: Path) -> None:
     from tests.phantoms.pet_ct import SIZES, thesis_phantom
     from worker.imaging.meta import ImageMeta
