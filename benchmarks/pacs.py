@@ -1,7 +1,8 @@
 """PACS benchmark: C-STORE receive rate, STOW-RS throughput, routed study → results in Orthanc.
 
 Usage (from the repo root): ``.venv/bin/python benchmarks/pacs.py [--slices 300] [--size 512]
-[--orthanc]``
+[--orthanc] [--json out.json]`` (``--json``: the receive figures and, with ``--orthanc``, the retrieval and
+routed-study figures, as ``benchmarks/readme_tables.py --pacs`` reads them)
 
 It starts the real API as the integration tests do (``tests.integration.stack.Stack``: ``registrar
 serve --no-worker`` with the storage SCP on, embedded broker, SQLite, a temporary data folder) and
@@ -313,11 +314,13 @@ def main() -> None:
     parser.add_argument("--slices", type=int, default=300)
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--orthanc", action="store_true", help="also the routed-study benchmark with a real Orthanc")
+    parser.add_argument("--json", type=Path, default=None, help="also write every figure printed here to this file")
     args = parser.parse_args()
     if os.environ.get(INNER):
         print(json.dumps({"retrieval": retrieval_from_orthanc(args.slices, args.size), "routed": routed_to_orthanc()}))
         return
-    print(json.dumps(receive_and_stow(args.slices, args.size), indent=2), flush=True)
+    figures: dict = {"receive": receive_and_stow(args.slices, args.size)}
+    print(json.dumps(figures["receive"], indent=2), flush=True)
     if args.orthanc:
         from tests.pacs.orthanc import available
 
@@ -336,8 +339,12 @@ def main() -> None:
                 check=False,
             )
             print(run.stdout.strip() or run.stderr[-3000:])
+            if run.returncode == 0:
+                figures["orthanc"] = json.loads(run.stdout.strip().splitlines()[-1])
         finally:
             subprocess.run(["ip", "netns", "delete", name], check=False)
+    if args.json is not None:
+        args.json.write_text(json.dumps(figures, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ and ``<!-- /bench:NAME -->`` in the README with tables rendered from that benchm
 ``benchmarks/pet_ct.py --json``, or several runs merged by its ``--report … --json``; ``dsa-mra``: the
 summaries ``benchmarks/dsa_mra.py --report run.json … --json`` writes; ``uploads``: ``benchmarks/uploads.py
 --json``, with ``--uploads``; ``viewer``: ``benchmarks/viewer.py --json``; ``faults``: ``benchmarks/faults.py
---json``). Nothing is typed by hand: a
+--json``; ``pacs``: ``benchmarks/pacs.py --orthanc --json``). Nothing is typed by hand: a
 rerun of the benchmark and of this script updates the README.
 """
 
@@ -321,7 +321,59 @@ def faults(run: dict[str, Any]) -> str:
     return "\n".join([_table(header, rows), "", f"Load average at the start: {run['load']}."])
 
 
+def pacs(run: dict[str, Any]) -> str:
+    """``benchmarks/pacs.py --orthanc``: receiving a series by C-STORE and STOW-RS, retrieving it, a routed study."""
+    receive = run["receive"]
+    store, stow = receive["c_store"], receive["stow_rs"]
+    rows = [
+        [
+            "C-STORE into the service's SCP",
+            f"{store['seconds']:.2f} s ({store['instances_per_s']:g} instances/s, {store['mb_per_s']:g} MB/s)",
+            f"a bare pynetdicom SCP {store['baseline_bare_scp_seconds']:.2f} s",
+            f"{store['ratio_to_baseline']:.2f}×",
+        ],
+        [
+            "STOW-RS into the service",
+            f"{stow['seconds']:.2f} s ({stow['mb_per_s']:g} MB/s)",
+            f"`POST /v1/images` {stow['baseline_upload_seconds']:.2f} s",
+            f"{stow['ratio_to_baseline']:.2f}×",
+        ],
+    ]
+    orthanc = run.get("orthanc")
+    if orthanc:
+        got = orthanc["retrieval"]
+        for name, label in (("wado_rs", "retrieval by WADO-RS (the baseline)"), ("c_move", "retrieval by C-MOVE")):
+            rows.append(
+                [
+                    label,
+                    f"{got[name]['seconds']:.2f} s ({got[name]['mb_per_s']:g} MB/s; ingest {got[name]['ingest_seconds']:.2f} s)",
+                    "" if name == "wado_rs" else f"WADO-RS {got['wado_rs']['seconds']:.2f} s",
+                    "1.00×" if name == "wado_rs" else f"{got['c_move_ratio_to_wado_rs']:.2f}×",
+                ]
+            )
+        routed = orthanc["routed"]
+        rows.append(
+            [
+                f"routed PET/CT study ({routed['instances']} instances) to its results in Orthanc",
+                f"{routed['routed_study_to_results_in_orthanc_s']:.1f} s (job {routed['job_status']})",
+                "",
+                "",
+            ]
+        )
+    lines = [
+        f"A CT series of {receive['slices']} slices of {receive['size']}² ({receive['series_mb']:g} MB):",
+        "",
+        _table(["path", "time", "baseline in the same run", "ratio"], rows),
+    ]
+    if orthanc:
+        same = "identical" if orthanc["retrieval"]["same_pixels"] else "NOT identical"
+        lines += ["", f"WADO-RS and C-MOVE gave {same} pixel data."]
+    lines += ["", f"Load average {receive['load_start']} → {receive['load_end']} (2 cores)."]
+    return "\n".join(lines)
+
+
 RENDERERS: dict[str, Callable[[dict[str, Any]], str]] = {
+    "pacs": pacs,
     "pet-ct": pet_ct,
     "dsa-mra": dsa_mra,
     "uploads": uploads,
