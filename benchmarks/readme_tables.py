@@ -6,7 +6,8 @@ and ``<!-- /bench:NAME -->`` in the README with tables rendered from that benchm
 ``benchmarks/pet_ct.py --json``, or several runs merged by its ``--report … --json``; ``dsa-mra``: the
 summaries ``benchmarks/dsa_mra.py --report run.json … --json`` writes; ``uploads``: ``benchmarks/uploads.py
 --json``, with ``--uploads``; ``viewer``: ``benchmarks/viewer.py --json``; ``faults``: ``benchmarks/faults.py
---json``; ``pacs``: ``benchmarks/pacs.py --orthanc --json``). Nothing is typed by hand: a
+--json``; ``pacs``: ``benchmarks/pacs.py --orthanc --json``; ``dsa-mra-two-view``: a ``benchmarks/dsa_mra.py --json`` run
+with two-view cases). Nothing is typed by hand: a
 rerun of the benchmark and of this script updates the README.
 """
 
@@ -18,6 +19,8 @@ import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -372,7 +375,57 @@ def pacs(run: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def dsa_mra_two_view(run: dict[str, Any]) -> str:
+    """Two-view whole jobs of a ``benchmarks/dsa_mra.py --json`` run per start: re-projection RMS, marker TRE and
+    whether each view's own depth interval covers its depth error."""
+    labels = {
+        "truth": "the true poses",
+        "positioner": "the positioner readouts",
+        "level1_each": "each view off by its own level-1 amount",
+    }
+    parts = []
+    for set_name, block in run["sets"].items():
+        rows = block.get("two_view", [])
+        if not rows:
+            continue
+        table = []
+        for start, label in labels.items():
+            chosen = [r for r in rows if r["start"] == start]
+            if not chosen:
+                continue
+            rms = np.array([r["rms"] for r in chosen])
+            tre = np.array([r.get("pose_error_mm", np.inf) for r in chosen])
+            covered = [c for r in chosen for c in r.get("view_depth_covered", [])]
+            table.append(
+                [
+                    label,
+                    f"{int((rms <= 0.5).sum())}/{len(chosen)}",
+                    f"{rms.mean():.3f} / {rms.max():.3f} mm",
+                    f"{tre.mean():.2f} / {tre.max():.2f} mm",
+                    f"{sum(covered)}/{len(covered)}",
+                ]
+            )
+        cases = sorted({r["case"] for r in rows})
+        parts.append(
+            f"{set_name.capitalize()} set, two views, {len(cases)} cases (whole jobs, `pipeline.run`):\n\n"
+            + _table(
+                [
+                    "start",
+                    "RPD RMS ≤ 0.5 mm",
+                    "RPD RMS mean / max",
+                    "marker TRE mean / max",
+                    "own depth interval covers",
+                ],
+                table,
+            )
+        )
+    load = run["load_average"]
+    parts.append(f"Load average {load['start']:.1f} → {load['end']:.1f} (2 cores).")
+    return "\n\n".join(parts)
+
+
 RENDERERS: dict[str, Callable[[dict[str, Any]], str]] = {
+    "dsa-mra-two-view": dsa_mra_two_view,
     "pacs": pacs,
     "pet-ct": pet_ct,
     "dsa-mra": dsa_mra,
