@@ -32,6 +32,7 @@ from service.store.artifacts import ArtifactStore, image_sha256
 from service.store.models import Image
 from worker.imaging.errors import ImageValidationError, resource_error
 from worker.imaging.meta import ImageMeta, meta_to_json
+from worker.imaging.multipart import PartHeaders
 from worker.imaging.sandbox import ingest_isolated, ingest_timeout_s
 
 log = logging.getLogger("registrar.uploads")
@@ -89,37 +90,24 @@ def _staged_name(raw: str, index: int, content_type: str = "") -> str:
     return f"{index:05d}{suffix}"
 
 
-class _Receiver:
+class _Receiver(PartHeaders):
     """python-multipart callbacks writing each ``files`` part to its own staged file."""
 
     def __init__(self, staged: StagedUpload, *, max_bytes: int, max_files: int) -> None:
+        super().__init__()
         self.staged = staged
         self.max_bytes = max_bytes
         self.max_files = max_files
-        self._headers: dict[str, str] = {}
-        self._field = b""
-        self._value = b""
         self._fh = None
         self._hash = None
 
     def callbacks(self) -> dict:
         return {
-            "on_part_begin": self._part_begin,
-            "on_header_field": lambda d, s, e: setattr(self, "_field", self._field + d[s:e]),
-            "on_header_value": lambda d, s, e: setattr(self, "_value", self._value + d[s:e]),
-            "on_header_end": self._header_end,
+            **self.header_callbacks(),
             "on_headers_finished": self._headers_finished,
             "on_part_data": self._part_data,
             "on_part_end": self._part_end,
         }
-
-    def _part_begin(self) -> None:
-        self._headers = {}
-
-    def _header_end(self) -> None:
-        self._headers[self._field.decode("latin-1").lower()] = self._value.decode("latin-1")
-        self._field = b""
-        self._value = b""
 
     def _headers_finished(self) -> None:
         _, options = parse_options_header(self._headers.get("content-disposition", ""))

@@ -22,34 +22,47 @@ if TYPE_CHECKING:
 DICOM = "application/dicom"
 
 
-class DicomParts:
-    """Callbacks (:meth:`callbacks`) writing each part into ``folder``; ``files`` in order, ``total_bytes`` so far,
-    ``complete`` once the closing boundary was seen. :meth:`close` after a failure."""
+class PartHeaders:
+    """The header half of python-multipart's callbacks, shared by every part receiver: each part's headers are
+    collected into ``_headers`` (lower-cased names, latin-1 values) before its ``on_headers_finished``."""
 
-    def __init__(self, folder: Path, limits: UploadLimits) -> None:
-        self.folder, self.limits = folder, limits
-        self.files: list[Path] = []
-        self.total_bytes = 0
-        self.complete = False
+    def __init__(self) -> None:
         self._headers: dict[str, str] = {}
         self._field = self._value = b""
-        self._fh: IO[bytes] | None = None
 
-    def callbacks(self) -> MultipartCallbacks:
+    def header_callbacks(self) -> MultipartCallbacks:
         return {
             "on_part_begin": lambda: setattr(self, "_headers", {}),
             "on_header_field": lambda d, s, e: setattr(self, "_field", self._field + d[s:e]),
             "on_header_value": lambda d, s, e: setattr(self, "_value", self._value + d[s:e]),
             "on_header_end": self._header_end,
-            "on_headers_finished": self._headers_finished,
-            "on_part_data": self._part_data,
-            "on_part_end": self._part_end,
-            "on_end": lambda: setattr(self, "complete", True),
         }
 
     def _header_end(self) -> None:
         self._headers[self._field.decode("latin-1").lower()] = self._value.decode("latin-1")
         self._field = self._value = b""
+
+
+class DicomParts(PartHeaders):
+    """Callbacks (:meth:`callbacks`) writing each part into ``folder``; ``files`` in order, ``total_bytes`` so far,
+    ``complete`` once the closing boundary was seen. :meth:`close` after a failure."""
+
+    def __init__(self, folder: Path, limits: UploadLimits) -> None:
+        super().__init__()
+        self.folder, self.limits = folder, limits
+        self.files: list[Path] = []
+        self.total_bytes = 0
+        self.complete = False
+        self._fh: IO[bytes] | None = None
+
+    def callbacks(self) -> MultipartCallbacks:
+        return {
+            **self.header_callbacks(),
+            "on_headers_finished": self._headers_finished,
+            "on_part_data": self._part_data,
+            "on_part_end": self._part_end,
+            "on_end": lambda: setattr(self, "complete", True),
+        }
 
     def _headers_finished(self) -> None:
         media = parse_options_header(self._headers.get("content-type", DICOM))[0].decode("latin-1").lower()
