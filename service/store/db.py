@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -73,14 +74,56 @@ def _alembic_config(engine: Engine) -> Config:
     return cfg
 
 
+def head_revision() -> str | None:
+    """The newest Alembic revision of the migrations shipped with this code."""
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    return ScriptDirectory.from_config(cfg).get_current_head()
+
+
 def upgrade(engine: Engine) -> None:
-    """Bring the schema to the newest Alembic revision."""
-    command.upgrade(_alembic_config(engine), "head")
+    """Bring the schema to the newest Alembic revision, one process at a time.
+
+    Every API process migrates at start, and several start together (``REGISTRAR_API_WORKERS``,
+    replicas of a deployment). Unserialised, two of them created ``alembic_version`` on an empty
+    PostgreSQL database at once and one failed its start (``UniqueViolation`` on ``pg_type``), which
+    stopped ``registrar serve`` altogether. The others wait for the lock and then find the schema
+    at head.
+    """
+    with _migration_lock(engine):
+        command.upgrade(_alembic_config(engine), "head")
+
+
+#: PostgreSQL advisory lock key held while one process migrates (any constant; "regi" in ASCII).
+_MIGRATION_LOCK_KEY = 0x72656769
+
+
+@contextmanager
+def _migration_lock(engine: Engine) -> Iterator[None]:
+    """Hold the database's migration lock: a session advisory lock (PostgreSQL) or an flock beside the file (SQLite)."""
+    if engine.dialect.name == "postgresql":
+        with engine.connect().execution_options(isolation_level="AUTOCOMMIT") as conn:
+            conn.execute(text("SELECT pg_advisory_lock(:key)"), {"key": _MIGRATION_LOCK_KEY})
+            try:
+                yield
+            finally:
+                conn.execute(text("SELECT pg_advisory_unlock(:key)"), {"key": _MIGRATION_LOCK_KEY})
+        return
+    database = engine.url.database
+    if engine.dialect.name != "sqlite" or not database or database == ":memory:":
+        yield  # an in-memory database is one process's own
+        return
+    with open(f"{database}.migrate-lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def wait_for_schema(engine: Engine, *, timeout_s: float = 60.0) -> None:
     """Block until the database is at the newest revision (workers wait for the API to migrate)."""
-    head = ScriptDirectory.from_config(_alembic_config(engine)).get_current_head()
+    head = head_revision()
     deadline = time.monotonic() + timeout_s
     while True:
         try:
