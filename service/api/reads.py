@@ -25,9 +25,13 @@ T = TypeVar("T")
 class ReadPool:
     """Runs ``read(connection, *args)`` on one of ``threads`` threads, each keeping one connection of ``engine``.
 
-    A kept connection spares every read the pool's checkout, reset and (PostgreSQL) pre-ping; each
-    read ends its transaction, so no snapshot is held between reads. A connection that failed (say,
-    the database restarted) is dropped and the next read on that thread opens a new one.
+    A kept connection spares every read the pool's checkout, reset and (PostgreSQL) pre-ping. The
+    connections are in autocommit: each statement reads its own snapshot and no transaction is held
+    between reads, so a read costs one round trip to PostgreSQL where ``BEGIN``, the statement and
+    ``ROLLBACK`` cost three (py-spy under ``hey -c 100``: the ``BEGIN`` and ``ROLLBACK`` took half the
+    read threads' time). A read of several statements therefore sees each at a moment no earlier than
+    the one before (see :mod:`service.store.job_reads`). A connection that failed (say, the database
+    restarted) is dropped and the next read on that thread opens a new one.
     """
 
     def __init__(self, engine: Engine, threads: int) -> None:
@@ -38,11 +42,9 @@ class ReadPool:
     def _connected(self, read: Callable[..., T], *args: Any) -> T:
         conn: Connection | None = getattr(self._local, "conn", None)
         if conn is None or conn.closed or conn.invalidated:
-            conn = self._local.conn = self.engine.connect()
+            conn = self._local.conn = self.engine.connect().execution_options(isolation_level="AUTOCOMMIT")
         try:
-            result = read(conn, *args)
-            conn.rollback()
-            return result
+            return read(conn, *args)
         except BaseException:
             self._local.conn = None
             conn.close()

@@ -6,6 +6,11 @@ Here one statement reads the job's columns together with whether it has any expo
 only a job that has them costs a second statement per child table. The result is a plain ``dict``
 in the shape ``JobPublic.model_validate`` takes (``progress`` nested, ``export_rows`` as the exports
 alias), so the JSON is the same as the ORM path's (``tests/service/test_job_reads.py``).
+
+The read pool runs these in autocommit (:class:`service.api.reads.ReadPool`): a job's exports and
+deliveries are read just after its row, so they are never older than it — an export may already
+show ``sent`` where the row read a moment before would not yet have changed; nothing in a record
+depends on the two being the same instant.
 """
 
 from __future__ import annotations
