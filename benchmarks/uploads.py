@@ -1,13 +1,15 @@
 """Service-level benchmark: GET /v1/jobs/{id} under external load (hey) beside /healthz, and a streamed 1 GiB upload.
 
 Usage (from the repo root): ``.venv/bin/python benchmarks/uploads.py [--size-mb 1024] [--connections 100]
-[--requests 5000] [--rounds 3] [--rate 200] [--paced-s 10] [--api-workers 1] [--json out.json]``
+[--requests 5000] [--rounds 3] [--rate 200] [--paced-s 10] [--phases 10] [--api-workers 1]
+[--postgres [ADMIN_DSN]] [--json out.json]``
 (About 860 lines: the upload measurement and the read measurements share one service stack, its
 RSS and CPU sampling and the report.)
 
 It starts the real service as the integration tests do (``tests.integration.stack.Stack``: the API
-``registrar serve --no-worker`` plus one Celery worker, embedded broker, SQLite, a temporary data
-folder), all on 127.0.0.1, runs a landmark pet-ct job on a small phantom to its end, and measures
+``registrar serve --no-worker`` plus one Celery worker, embedded broker, SQLite — or, with
+``--postgres``, a temporary database on that PostgreSQL server, dropped at the end — and a temporary
+data folder), all on 127.0.0.1, runs a landmark pet-ct job on a small phantom to its end, and measures
 with Debian's ``hey`` (a Go load generator: the load does not come from a Python process competing
 for the API's GIL):
 
@@ -18,11 +20,16 @@ for the API's GIL):
 2. Paced, idle. ``--rate`` requests/s in total (hey's per-connection ``-q`` = rate / connections) for
    ``--paced-s`` seconds, ``/healthz`` then the job: latency p50/p99 per request (hey's response
    time: connect, write, wait and read), percentiles by linear interpolation (numpy's default).
+   Twice: once by one hey, whose connections all tick at the same instant (every 0.5 s the 100
+   requests arrive together: pollers all in phase, the worst case), and once by ``--phases`` hey
+   processes of connections / phases connections each, started a period / phases apart (pollers in
+   spread phases, as independent clients polling a job are). Issue 13's p99 targets are checked
+   against both.
 3. Upload, with the paced job reads beside it. A float32 NIfTI-1 volume of 512×512×``size-mb`` voxels
    (one slice = 1 MiB, uniform noise from a fixed seed, so zlib cannot squeeze it) is written in
    16 MiB slabs into the temporary folder, then sent as ``POST /v1/images`` with a generator body that
    builds the multipart envelope around the file read in 1 MiB chunks (neither side holds the file in
-   memory). While that request runs, paced job reads go on in 2 s hey runs; the last may end up to 2 s
+   memory). While that request runs, paced job reads (in spread phases) go on in 2 s hey runs; the last may end up to 2 s
    after the 201. Throughput = body bytes / seconds from the request start (MB/s = 10^6 bytes/s),
    for the streaming phase (→ last byte sent) and the whole request (→ 201). The API's VmRSS is
    sampled every 20 ms; growth = peak over the whole request − RSS just before it.
@@ -61,6 +68,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import psycopg
 import uvicorn
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,6 +86,7 @@ RSS_SETTLE_S = 5.0
 MIB = 1 << 20
 NUMBA_CACHE = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "registrar" / "numba-bench"
 SEED = 20261213
+PG_ADMIN = "host=127.0.0.1 port=5432 user=postgres dbname=postgres"
 
 
 # ------------------------------------------------------------------------------------------- /proc
@@ -390,6 +399,7 @@ class HeyRun:
     path: str
     connections: int
     rate_per_s: float | None  # None: closed loop (each connection sends its next request at once)
+    phases: int  # paced: the connections' tickers in this many evenly spread phases (1: all together)
     sent: int
     latencies_ms: np.ndarray
     offsets_s: np.ndarray  # request start, seconds after hey started
@@ -420,6 +430,7 @@ class HeyRun:
             "path": self.path,
             "connections": self.connections,
             "rate_per_s": self.rate_per_s,
+            "phases": self.phases,
             "sent": self.sent,
             "answered": self.answered,
             "errors": self.errors,
@@ -436,34 +447,68 @@ class HeyRun:
 
 
 def hey(
-    *, base_url: str, path: str, api_pid: int, requests: int, connections: int, rate_per_s: float | None = None
+    *,
+    base_url: str,
+    path: str,
+    api_pid: int,
+    requests: int,
+    connections: int,
+    rate_per_s: float | None = None,
+    phases: int = 1,
 ) -> HeyRun:
     """Run ``hey`` for ``requests`` GETs of ``path`` over ``connections`` keep-alive connections.
 
     ``rate_per_s`` paces the whole run (hey's ``-q`` is per connection: rate / connections each);
     without it the run is closed-loop. hey sends ``requests // connections`` per connection.
+
+    One paced hey starts every connection's ticker at the same instant, so its ``connections``
+    requests arrive together, once per period (connections / rate seconds): pollers all in phase,
+    the worst case. ``phases`` > 1 splits the connections over that many hey processes started
+    ``period / phases`` apart — pollers in ``phases`` evenly spread phases, as independent clients
+    polling a job are — and merges their rows (offsets measured from the first one's start).
     """
-    command = [HEY, "-n", str(requests), "-c", str(connections), "-t", "30", "-o", "csv"]
+    if connections % phases or requests % phases:
+        msg = f"{connections} connections and {requests} requests do not split into {phases} phases"
+        raise ValueError(msg)
+    command = [HEY, "-n", str(requests // phases), "-c", str(connections // phases), "-t", "30", "-o", "csv"]
     command += ["-H", f"Authorization: Bearer {KEYS['alpha']}"]
     if rate_per_s is not None:
         command += ["-q", f"{rate_per_s / connections:g}"]
+    period_s = connections / rate_per_s if rate_per_s else 0.0
     load_before, cpu_before = loadavg(), tree_cpu_seconds(api_pid)
     start = time.perf_counter()
-    done = subprocess.run([*command, base_url + path], capture_output=True, text=True, check=True)
+    launched = []
+    for phase in range(phases):
+        time.sleep(max(0.0, start + phase * period_s / phases - time.perf_counter()))
+        launched.append(
+            (
+                time.perf_counter() - start,
+                subprocess.Popen([*command, base_url + path], stdout=subprocess.PIPE, text=True),
+            )
+        )
+    rows = []
+    for offset_s, proc in launched:
+        out, _ = proc.communicate()
+        if proc.returncode:
+            raise subprocess.CalledProcessError(proc.returncode, command)
+        for line in out.splitlines()[1:]:
+            if line.strip():
+                row = line.split(",")
+                rows.append((float(row[0]) * 1000, float(row[7]) + offset_s, int(row[6])))
     wall = time.perf_counter() - start
-    rows = [line.split(",") for line in done.stdout.splitlines()[1:] if line.strip()]
-    latencies = np.array([float(row[0]) * 1000 for row in rows])
-    offsets = np.array([float(row[7]) for row in rows])
+    latencies = np.array([row[0] for row in rows])
+    offsets = np.array([row[1] for row in rows])
     if rows:  # hey's own span: first request start to last answer (its start-up is not load)
         wall = float(np.max(offsets + latencies / 1000) - np.min(offsets))
     return HeyRun(
         path=path,
         connections=connections,
         rate_per_s=rate_per_s,
+        phases=phases,
         sent=(requests // connections) * connections,
         latencies_ms=latencies,
         offsets_s=offsets,
-        statuses=collections.Counter(int(row[6]) for row in rows),
+        statuses=collections.Counter(row[2] for row in rows),
         wall_s=wall,
         api_cpu_s=tree_cpu_seconds(api_pid) - cpu_before,
         load_before=load_before,
@@ -478,6 +523,7 @@ def merged(runs: list[HeyRun]) -> HeyRun:
         path=first.path,
         connections=first.connections,
         rate_per_s=first.rate_per_s,
+        phases=first.phases,
         sent=sum(r.sent for r in runs),
         latencies_ms=np.concatenate([r.latencies_ms for r in runs]),
         offsets_s=np.concatenate([r.offsets_s for r in runs]),
@@ -495,15 +541,26 @@ class ReadFigures:
 
     closed_job: list[HeyRun]
     closed_healthz: list[HeyRun]
-    paced_job: HeyRun
+    paced_job: HeyRun  # one hey: the pollers all in phase
     paced_healthz: HeyRun
-    paced_during_upload: HeyRun | None = None
+    paced_job_phased: HeyRun  # ``phases`` hey processes: the pollers in spread phases
+    paced_healthz_phased: HeyRun
+    paced_during_upload: HeyRun | None = None  # in spread phases
 
 
 def measure_reads(
-    *, stack: Stack, job_id: str, connections: int, requests: int, rounds: int, rate: float, paced_s: float
+    *,
+    stack: Stack,
+    job_id: str,
+    connections: int,
+    requests: int,
+    rounds: int,
+    rate: float,
+    paced_s: float,
+    phases: int,
 ) -> ReadFigures:
-    """Closed-loop rounds (``/healthz`` then the job, alternating, after one warm-up each) and paced runs."""
+    """Closed-loop rounds (``/healthz`` then the job, alternating, after one warm-up each) and paced runs,
+    the pollers all in phase and in ``phases`` spread phases."""
     pid = stack.api.pid
     job_path = f"/v1/jobs/{job_id}"
     run = partial(hey, base_url=stack.base_url, api_pid=pid, connections=connections)
@@ -516,13 +573,15 @@ def measure_reads(
     paced_n = int(rate * paced_s)
     paced_healthz = run(path="/healthz", requests=paced_n, rate_per_s=rate)
     paced_job = run(path=job_path, requests=paced_n, rate_per_s=rate)
-    return ReadFigures(closed_job, closed_healthz, paced_job, paced_healthz)
+    paced_healthz_phased = run(path="/healthz", requests=paced_n, rate_per_s=rate, phases=phases)
+    paced_job_phased = run(path=job_path, requests=paced_n, rate_per_s=rate, phases=phases)
+    return ReadFigures(closed_job, closed_healthz, paced_job, paced_healthz, paced_job_phased, paced_healthz_phased)
 
 
 def paced_while(
-    *, stack: Stack, job_id: str, connections: int, rate: float, busy: threading.Thread, chunk_s: float
+    *, stack: Stack, job_id: str, connections: int, rate: float, phases: int, busy: threading.Thread, chunk_s: float
 ) -> HeyRun:
-    """Paced GETs of the job in ``chunk_s`` runs for as long as ``busy`` (the upload) is alive."""
+    """Paced GETs of the job (pollers in ``phases`` phases) in ``chunk_s`` runs for as long as ``busy`` is alive."""
     runs = []
     while busy.is_alive():
         runs.append(
@@ -533,6 +592,7 @@ def paced_while(
                 requests=int(rate * chunk_s),
                 connections=connections,
                 rate_per_s=rate,
+                phases=phases,
             )
         )
     if not runs:
@@ -634,6 +694,7 @@ def hey_row(label: str, run: HeyRun, baseline: HeyRun | None, *, closed: bool) -
 
 
 def read_rows(reads: ReadFigures) -> list[tuple[str, str, str]]:
+    phases = reads.paced_job_phased.phases
     job, health = median_run(reads.closed_job), median_run(reads.closed_healthz)
     spread = lambda runs: "/".join(f"{r.requests_per_s:.0f}" for r in runs)  # noqa: E731
     rows = [
@@ -644,13 +705,25 @@ def read_rows(reads: ReadFigures) -> list[tuple[str, str, str]]:
             f"{spread(reads.closed_job)} / {spread(reads.closed_healthz)}",
             "requests/s",
         ),
-        hey_row("paced, idle, GET /v1/jobs/{id}", reads.paced_job, reads.paced_healthz, closed=False),
-        hey_row("paced, idle, GET /healthz (baseline)", reads.paced_healthz, None, closed=False),
+        hey_row(
+            f"paced, idle, pollers in {phases} phases, GET /v1/jobs/{{id}}",
+            reads.paced_job_phased,
+            reads.paced_healthz_phased,
+            closed=False,
+        ),
+        hey_row(
+            f"paced, idle, in {phases} phases, GET /healthz (baseline)", reads.paced_healthz_phased, None, closed=False
+        ),
+        hey_row("paced, idle, all in phase, GET /v1/jobs/{id}", reads.paced_job, reads.paced_healthz, closed=False),
+        hey_row("paced, idle, all in phase, GET /healthz (baseline)", reads.paced_healthz, None, closed=False),
     ]
     if reads.paced_during_upload is not None:
         rows.append(
             hey_row(
-                "paced, during the upload, GET /v1/jobs/{id}", reads.paced_during_upload, reads.paced_job, closed=False
+                f"paced, during the upload, in {phases} phases, GET /v1/jobs/{{id}}",
+                reads.paced_during_upload,
+                reads.paced_job_phased,
+                closed=False,
             )
         )
     return rows
@@ -661,13 +734,20 @@ def targets(reads: ReadFigures, up: UploadFigures | None) -> list[dict]:
     job = median_run(reads.closed_job)
     checks = [
         ("closed loop, 100 connections (requests/s)", job.requests_per_s, ">=", 1000.0),
-        ("paced 200/s p99, idle (ms)", reads.paced_job.percentile_ms(99), "<=", 20.0),
+        ("paced 200/s p99, idle, pollers in spread phases (ms)", reads.paced_job_phased.percentile_ms(99), "<=", 20.0),
+        ("paced 200/s p99, idle, pollers all in phase (ms)", reads.paced_job.percentile_ms(99), "<=", 20.0),
     ]
     if reads.paced_during_upload is not None:
         checks.append(
-            ("paced 200/s p99, during the upload (ms)", reads.paced_during_upload.percentile_ms(99), "<=", 80.0)
+            (
+                "paced 200/s p99, during the upload, spread phases (ms)",
+                reads.paced_during_upload.percentile_ms(99),
+                "<=",
+                80.0,
+            )
         )
-    runs = [*reads.closed_job, reads.paced_job] + ([reads.paced_during_upload] if reads.paced_during_upload else [])
+    runs = [*reads.closed_job, reads.paced_job, reads.paced_job_phased]
+    runs += [reads.paced_during_upload] if reads.paced_during_upload else []
     checks.append(("errors (all job reads)", float(sum(r.errors for r in runs)), "<=", 0.0))
     if up is not None:
         total_s = up.stream.seconds + up.after.seconds
@@ -682,6 +762,14 @@ def targets(reads: ReadFigures, up: UploadFigures | None) -> list[dict]:
         }
         for name, value, op, goal in checks
     ]
+
+
+def postgres_url(admin_dsn: str, database: str) -> str:
+    """The SQLAlchemy URL of ``database`` on the server of the libpq DSN ``admin_dsn``."""
+    info = psycopg.conninfo.conninfo_to_dict(admin_dsn)
+    user = info.get("user", "postgres")
+    password = f":{info['password']}" if info.get("password") else ""
+    return f"postgresql+psycopg://{user}{password}@{info.get('host', '127.0.0.1')}:{info.get('port', 5432)}/{database}"
 
 
 def loadavg() -> str:
@@ -718,6 +806,7 @@ def run_benchmark(args: argparse.Namespace) -> dict:
     root = Path(tempfile.mkdtemp(prefix="registrar-bench-uploads-"))
     stack = None
     up = None
+    database = f"registrar_bench_{uuid.uuid4().hex[:8]}" if args.postgres else None
     try:
         big = root / "noise.nii"
         file_bytes = 0
@@ -727,9 +816,15 @@ def run_benchmark(args: argparse.Namespace) -> dict:
             sha = write_noise_nifti(path=big, slices=args.size_mb, seed=SEED)
             write_s = time.perf_counter() - start
             file_bytes = big.stat().st_size
+        database_url = None
+        if database:
+            with psycopg.connect(args.postgres, autocommit=True) as conn:
+                conn.execute(f'CREATE DATABASE "{database}"')
+            database_url = postgres_url(args.postgres, database)
         stack = Stack(
             data_dir=root / "data",
             broker_url="embedded",
+            database_url=database_url,
             extra_env={
                 "REGISTRAR_MAX_UPLOAD_BYTES": str(file_bytes + 16 * MIB),
                 "REGISTRAR_MAX_VOXELS": str(max(SLICE_XY * SLICE_XY * args.size_mb, 1024**3)),
@@ -754,6 +849,7 @@ def run_benchmark(args: argparse.Namespace) -> dict:
             rounds=args.rounds,
             rate=args.rate,
             paced_s=args.paced_s,
+            phases=args.phases,
         )
         if args.size_mb:
             print(f"uploading {file_bytes} bytes with paced reads beside it ...", flush=True)
@@ -768,7 +864,13 @@ def run_benchmark(args: argparse.Namespace) -> dict:
             )
             uploader.start()
             reads.paced_during_upload = paced_while(
-                stack=stack, job_id=job["id"], connections=args.connections, rate=args.rate, busy=uploader, chunk_s=2.0
+                stack=stack,
+                job_id=job["id"],
+                connections=args.connections,
+                rate=args.rate,
+                phases=args.phases,
+                busy=uploader,
+                chunk_s=2.0,
             )
             uploader.join()
             big.unlink()
@@ -800,6 +902,8 @@ def run_benchmark(args: argparse.Namespace) -> dict:
             "closed_loop_healthz": [r.summary() for r in reads.closed_healthz],
             "paced_idle_job": reads.paced_job.summary(),
             "paced_idle_healthz": reads.paced_healthz.summary(),
+            "paced_idle_job_phased": reads.paced_job_phased.summary(),
+            "paced_idle_healthz_phased": reads.paced_healthz_phased.summary(),
         }
         if reads.paced_during_upload is not None:
             runs["paced_during_upload_job"] = reads.paced_during_upload.summary()
@@ -815,10 +919,13 @@ def run_benchmark(args: argparse.Namespace) -> dict:
                 "paced_idle_p99_job_over_healthz": round(
                     reads.paced_job.percentile_ms(99) / reads.paced_healthz.percentile_ms(99), 3
                 ),
+                "paced_idle_phased_p99_job_over_healthz": round(
+                    reads.paced_job_phased.percentile_ms(99) / reads.paced_healthz_phased.percentile_ms(99), 3
+                ),
                 **(
                     {
                         "paced_p99_during_upload_over_idle": round(
-                            reads.paced_during_upload.percentile_ms(99) / reads.paced_job.percentile_ms(99), 3
+                            reads.paced_during_upload.percentile_ms(99) / reads.paced_job_phased.percentile_ms(99), 3
                         )
                     }
                     if reads.paced_during_upload is not None
@@ -831,6 +938,9 @@ def run_benchmark(args: argparse.Namespace) -> dict:
     finally:
         if stack is not None:
             stack.stop()
+        if database:
+            with psycopg.connect(args.postgres, autocommit=True) as conn:
+                conn.execute(f'DROP DATABASE IF EXISTS "{database}" WITH (FORCE)')
         shutil.rmtree(root, ignore_errors=True)
 
 
@@ -844,16 +954,32 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3, help="closed-loop rounds (job and /healthz alternating)")
     ap.add_argument("--rate", type=float, default=200.0, help="paced runs: requests/s over all connections")
     ap.add_argument("--paced-s", type=float, default=10.0, help="seconds of each idle paced run")
+    ap.add_argument(
+        "--phases", type=int, default=10, help="paced runs: hey processes the connections are spread over in phase"
+    )
     ap.add_argument("--api-workers", type=int, default=1, help="API processes (REGISTRAR_API_WORKERS)")
+    ap.add_argument(
+        "--postgres",
+        metavar="ADMIN_DSN",
+        nargs="?",
+        const=PG_ADMIN,
+        help=f"PostgreSQL instead of SQLite: a temporary database on this server, dropped at the end (default {PG_ADMIN})",
+    )
     ap.add_argument("--json", type=Path, help="also write the figures as JSON to this file")
     args = ap.parse_args()
-    for name in ("connections", "requests", "rounds", "api_workers"):
+    for name in ("connections", "requests", "rounds", "api_workers", "phases"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
     if args.size_mb < 0 or args.rate <= 0 or args.paced_s <= 0:
         ap.error("--size-mb must be >= 0, --rate and --paced-s positive")
     if args.api_workers > 1 and args.size_mb:
         ap.error("--api-workers > 1 measures reads only: give --size-mb 0 (RSS would be the supervisor's)")
+    if (
+        args.connections % args.phases
+        or int(args.rate * args.paced_s) % args.phases
+        or int(args.rate * 2) % args.phases
+    ):
+        ap.error("--phases must divide --connections and the paced runs' request counts (rate x seconds)")
     if shutil.which(HEY) is None:
         ap.error("needs Debian's hey on PATH (apt-get install hey)")
     figures = run_benchmark(args)
