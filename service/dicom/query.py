@@ -19,6 +19,7 @@ from pynetdicom import AE
 from pynetdicom.sop_class import StudyRootQueryRetrieveInformationModelFind  # type: ignore[attr-defined]  # made at import
 
 from service.config import PacsNode
+from service.dicom.roles import acquisition_order
 from service.pacs_errors import association_problem, http_problem, timed_out, unreachable
 
 #: Attributes asked for each series: (keyword, tag as QIDO-RS spells it).
@@ -72,8 +73,10 @@ class RemoteSeries:
 
     @property
     def acquisition_order(self) -> tuple[str, str, int, str]:
-        """Sort key: series date and time, then number, then UID (a node that gives no time still sorts stably)."""
-        return (self.date, self.time, self.number if self.number is not None else 0, self.series_instance_uid)
+        """Sort key: :func:`service.dicom.roles.acquisition_order` of what the node said."""
+        return acquisition_order(
+            date=self.date, time=self.time, number=self.number, series_instance_uid=self.series_instance_uid
+        )
 
 
 def _qido_value(item: dict[str, Any], tag: str) -> Any:

@@ -19,6 +19,14 @@ ROLE_MODALITIES: dict[str, dict[str, tuple[frozenset[str], str, bool]]] = {
 PROJECTION_MODALITIES = frozenset({"XA", "RF"})
 
 
+def acquisition_order(
+    *, date: str, time: str, number: int | None, series_instance_uid: str
+) -> tuple[str, str, int, str]:
+    """The sort key of a series in its study: SeriesDate (YYYYMMDD) and SeriesTime (HHMMSS.FFFFFF) as text, then
+    SeriesNumber, then the UID (a series that gives no date or time still sorts stably; absent values are "" / 0)."""
+    return (date, time, number if number is not None else 0, series_instance_uid)
+
+
 def kind_of_modality(modality: str) -> str:
     """``projection`` for XA/RF, else ``volume``: the image kind a series of ``modality`` becomes when ingested."""
     return "projection" if modality in PROJECTION_MODALITIES else "volume"

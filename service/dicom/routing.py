@@ -4,7 +4,8 @@ When a study received over DIMSE or STOW-RS is stable, :func:`route_study` creat
 matching rule: the rule's tenant is the receiving tenant, the study holds every modality of
 ``match.modalities``, ``match.calling_ae`` (if set) is the AE that sent it over DIMSE (a STOW-RS
 study has none), and ``match.study_description_regex`` (if set) is found in its StudyDescription.
-Roles come from :func:`service.dicom.roles.assign_roles` (dsa views in the order they were stored).
+Roles come from :func:`service.dicom.roles.assign_roles`: dsa views in acquisition order (SeriesDate,
+SeriesTime, SeriesNumber), as for a study input from a PACS, whatever order the sender stored them in.
 The job's Idempotency-Key is ``route:<rule>:<study UID>``, so a study routes once per rule whatever
 happens later (a late series does not make a second job).
 """
@@ -23,7 +24,7 @@ from sqlalchemy.orm import Session
 
 from service.api.routes.jobs import submit
 from service.config import RouteRule, Settings
-from service.dicom.roles import AmbiguousStudy, Candidate, assign_roles
+from service.dicom.roles import AmbiguousStudy, Candidate, acquisition_order, assign_roles
 from service.problems import ProblemError
 from service.schemas import JOB_CREATE
 from service.store.artifacts import ArtifactStore
@@ -32,18 +33,30 @@ from service.store.models import Image
 log = logging.getLogger("registrar.routing")
 
 
-def image_candidate(image: Image) -> Candidate:
-    """A stored image as a role candidate, in the order images were stored."""
+def stored_header(store: ArtifactStore, image: Image) -> pydicom.Dataset | None:
+    """The header (no pixels) of the image's first stored DICOM file; ``None`` for an image not from DICOM."""
+    files = store.image_dicom_files(image.id)
+    return pydicom.dcmread(files[0], stop_before_pixels=True) if files else None
+
+
+def image_candidate(image: Image, header: pydicom.Dataset | None) -> Candidate:
+    """A stored image as a role candidate, sorted by acquisition as a study from a PACS is (SeriesDate,
+    SeriesTime, SeriesNumber of its stored DICOM ``header``), then in the order images were stored."""
     info = {"image_id": image.id, "modality": image.modality, "series_instance_uid": image.series_instance_uid}
-    return Candidate(ref=image.id, modality=image.modality, kind=image.kind, order=(image.created_at,), info=info)
-
-
-def _study_description(store: ArtifactStore, images: list[Image]) -> str:
-    for image in images:
-        files = store.image_dicom_files(image.id)
-        if files:
-            return str(pydicom.dcmread(files[0], stop_before_pixels=True).get("StudyDescription", "") or "")
-    return ""
+    values = header if header is not None else pydicom.Dataset()
+    try:
+        number: int | None = int(float(str(values.get("SeriesNumber", ""))))
+    except ValueError:  # absent or not a number
+        number = None
+    order = acquisition_order(
+        date=str(values.get("SeriesDate", "") or "").strip(),
+        time=str(values.get("SeriesTime", "") or "").strip(),
+        number=number,
+        series_instance_uid=image.series_instance_uid or "",
+    )
+    return Candidate(
+        ref=image.id, modality=image.modality, kind=image.kind, order=(*order, image.created_at), info=info
+    )
 
 
 def matches(rule: RouteRule, *, tenant: str, calling_ae: str | None, modalities: set[str], description: str) -> bool:
@@ -74,7 +87,8 @@ def route_study(
         session.scalars(select(Image).where(Image.tenant == tenant, Image.study_instance_uid == study_instance_uid))
     )
     modalities = {i.modality for i in images}
-    description = _study_description(store, images)
+    headers = [stored_header(store, i) for i in images]
+    description = next((str(h.get("StudyDescription", "") or "") for h in headers if h is not None), "")
     jobs = []
     for rule in rules:
         if not matches(rule, tenant=tenant, calling_ae=calling_ae, modalities=modalities, description=description):
@@ -83,7 +97,9 @@ def route_study(
             body = JOB_CREATE.validate_python(
                 {
                     "pipeline": rule.pipeline,
-                    "inputs": assign_roles(rule.pipeline, [image_candidate(i) for i in images]),
+                    "inputs": assign_roles(
+                        rule.pipeline, [image_candidate(i, h) for i, h in zip(images, headers, strict=True)]
+                    ),
                     "params": rule.params,
                     "callback_url": rule.callback_url,
                     "export": rule.export,

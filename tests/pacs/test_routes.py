@@ -6,17 +6,19 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 import pydicom
 import pytest
 from fastapi.testclient import TestClient
 
 from service.dicom.roles import AmbiguousStudy, assign_roles
-from service.dicom.routing import image_candidate
+from service.dicom.routing import image_candidate, stored_header
 from service.main import create_app
 from service.store.models import Image
 from tests.pacs import dimse, stow
 from tests.pacs.conftest import auth, make_settings
 from tests.pacs.series import study_files
+from tests.phantoms.dicom import write_xa
 
 ROUTES = [
     {
@@ -33,6 +35,7 @@ ROUTES = [
         "pipeline": "pet-ct",
     },
     {"name": "beta-petct", "tenant": "beta", "match": {"modalities": ["CT", "PT"]}, "pipeline": "pet-ct"},
+    {"name": "dsa-mra", "tenant": "alpha", "match": {"modalities": ["MR", "XA"]}, "pipeline": "dsa-mra"},
 ]
 
 
@@ -116,6 +119,31 @@ def test_an_ambiguous_study_routes_nowhere_and_roles_list_candidates(api: TestCl
     with api.app.state.sessionmaker() as session:
         images = session.query(Image).filter(Image.study_instance_uid == study).all()
     with pytest.raises(AmbiguousStudy) as caught:
-        assign_roles("pet-ct", [image_candidate(i) for i in images])
+        assign_roles("pet-ct", [image_candidate(i, stored_header(api.app.state.store, i)) for i in images])
     assert "2 CT series could be fixed" in caught.value.detail
     assert sorted(c["role"] for c in caught.value.candidates) == ["fixed", "fixed", "moving"]
+
+
+def test_dsa_views_route_in_acquisition_order_whatever_order_they_arrive(api: TestClient, tmp_path: Path) -> None:
+    """A dsa-mra rule's per-view params follow the views' SeriesDate/SeriesTime order, as for a study input
+    from a PACS: the sender here stores the three views last first (and numbers them against their times)."""
+    study, series = study_files(tmp_path, modalities=("MR",))
+    views = [
+        write_xa(
+            np.full((16, 16), 100 * (index + 1), np.uint16),
+            path=tmp_path / f"xa{index}.dcm",
+            study_uid=study,
+            series_number=3 - index,
+            series_date="20260101",
+            series_time=f"10{index:02d}00",
+        )
+        for index in range(3)
+    ]
+    port = api.app.state.dicom_scp.port
+    assert dimse.store(port, series["MR"] + views[::-1], calling="SCANNER") == [0] * 7
+    jobs = _jobs(api)
+    assert [j["route"] for j in jobs] == ["dsa-mra"]
+    images = api.get("/v1/images", params={"study_instance_uid": study}, headers=auth("alpha")).json()["data"]
+    by_series = {i["series_instance_uid"]: i["id"] for i in images}
+    acquired = [by_series[pydicom.dcmread(path).SeriesInstanceUID] for path in views]
+    assert jobs[0]["inputs"] == {"mra": _ids(api, study)["MR"], "dsa": acquired}

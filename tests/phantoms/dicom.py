@@ -230,11 +230,19 @@ def write_xa(
     primary_angle_deg: float = 0.0,
     secondary_angle_deg: float = 0.0,
     modality: str = "XA",
+    study_uid: str | None = None,
+    series_uid: str | None = None,
+    series_number: int = 1,
+    series_date: str | None = None,
+    series_time: str | None = None,
 ) -> Path:
     """Write an X-ray angiogram: ``image`` (rows, cols) single frame or (frames, rows, cols) cine.
 
     ``imager_pixel_spacing`` is (dv, du) mm, row spacing first as DICOM (0018,1164) stores it;
     distances in mm, positioner angles in degrees. ``modality`` is ``"XA"`` or ``"RF"`` (XRF).
+    The file is a series of its own in a study of its own unless ``study_uid``/``series_uid`` are
+    given; ``series_date`` (YYYYMMDD) and ``series_time`` (HHMMSS) are written only when given, so a
+    study of several views can say their acquisition order.
     """
     if image.ndim not in (2, 3):
         msg = f"image must be (rows, cols) or (frames, rows, cols), got shape {image.shape}"
@@ -243,8 +251,16 @@ def write_xa(
         msg = f"modality must be XA or RF, got {modality!r}"
         raise ValueError(msg)
     ds = _base_dataset(
-        sop_class=_SOP_CLASS[modality], modality=modality, study_uid=generate_uid(), series_uid=generate_uid()
+        sop_class=_SOP_CLASS[modality],
+        modality=modality,
+        study_uid=study_uid or generate_uid(),
+        series_uid=series_uid or generate_uid(),
     )
+    ds.SeriesNumber = series_number
+    if series_date is not None:
+        ds.SeriesDate = series_date
+    if series_time is not None:
+        ds.SeriesTime = series_time
     ds.InstanceNumber = 1
     ds.DistanceSourceToDetector = f"{source_detector_mm:g}"
     ds.DistanceSourceToPatient = f"{source_patient_mm:g}"
