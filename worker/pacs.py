@@ -3,9 +3,9 @@
 What is sent (:func:`dicom_outputs`): pet-ct — the Spatial Registration (``registration.dcm``), the
 resampled PET series (``pet_on_ct_dicom.zip``, unpacked) and the fused Secondary Capture
 (``fusion_montage_sc.dcm``); dsa-mra — each view's overlay images (``virtual_dsa_overlay_<i>.png``,
-``vessel_contour_<i>.png``) as RGB Secondary Captures in the MRA's study (written here, from the
-MRA's stored DICOM header). How (:func:`send`): STOW-RS to ``dicomweb_url`` when the node has one,
-else C-STORE to ``ae_title@host:port``. A failed attempt is retried with exponential backoff like
+``vessel_contour_<i>.png``) as RGB Secondary Captures of one series in the MRA's study (written here,
+from the MRA's stored DICOM header; UIDs derived from the job, so a repeated export sends the same
+instances). How (:func:`send`): STOW-RS to ``dicomweb_url`` when the node has one, else C-STORE to ``ae_title@host:port``. A failed attempt is retried with exponential backoff like
 callbacks (``REGISTRAR_CALLBACK_BACKOFF_S`` × 2^(attempt−1), at most ``REGISTRAR_CALLBACK_MAX_ATTEMPTS``);
 every attempt updates the job's ``exports`` row for that node.
 """
@@ -26,6 +26,7 @@ import numpy as np
 import pydicom
 from celery import current_app, shared_task
 from PIL import Image
+from pydicom.uid import generate_uid
 from pynetdicom import AE
 
 from service.config import PacsNode
@@ -62,19 +63,31 @@ def dicom_outputs(ctx: WorkerContext, job: Job, folder: Path) -> list[Path]:
     mra_files = ctx.store.image_dicom_files(mra[0]) if mra else ()
     if not mra_files:
         return []
+    # One series of the job's overlays, its UIDs derived from the job and its attempt: a retried or
+    # repeated export sends the same instances again, which a PACS stores once (not a copy per export).
+    entropy = [job.id, str(job.artifact_attempt)]
+    series_uid = generate_uid(entropy_srcs=[*entropy, "dsa-mra overlays"])
+    overlays = [
+        (name, path)
+        for name, path in sorted(artifacts.items())
+        if path is not None and name.endswith(".png") and name.startswith(_DSA_OVERLAYS)
+    ]
     files = []
-    for name, path in sorted(artifacts.items()):
-        if path is not None and name.endswith(".png") and name.startswith(_DSA_OVERLAYS):
-            with Image.open(path) as png:
-                rgb = np.asarray(png.convert("RGB"))
-            files.append(
-                write_secondary_capture(
-                    rgb=rgb,
-                    fixed_files=mra_files,
-                    path=folder / f"{Path(name).stem}.dcm",
-                    description=f"Registrar dsa-mra {Path(name).stem}",
-                )
+    for number, (name, path) in enumerate(overlays, start=1):
+        with Image.open(path) as png:
+            rgb = np.asarray(png.convert("RGB"))
+        files.append(
+            write_secondary_capture(
+                rgb=rgb,
+                fixed_files=mra_files,
+                path=folder / f"{Path(name).stem}.dcm",
+                description="Registrar dsa-mra overlays",
+                series_uid=series_uid,
+                sop_instance_uid=generate_uid(entropy_srcs=[*entropy, name]),
+                instance_number=number,
+                comment=Path(name).stem,
             )
+        )
     return files
 
 

@@ -177,8 +177,21 @@ def test_dsa_mra_overlays_become_secondary_captures_in_the_mra_study(api, tmp_pa
         out.mkdir()
         files = dicom_outputs(worker_context(api), job, out)
     assert sorted(f.name for f in files) == ["vessel_contour_0.dcm", "virtual_dsa_overlay_0.dcm"]  # overlays only
-    for path in files:
-        ds = pydicom.dcmread(path)
+    written = [pydicom.dcmread(path) for path in files]
+    assert len({ds.SeriesInstanceUID for ds in written}) == 1  # one series of the job's overlays
+    assert sorted(ds.InstanceNumber for ds in written) == [1, 2]
+    assert sorted(ds.ImageComments for ds in written) == ["vessel_contour_0", "virtual_dsa_overlay_0"]
+    with api.app.state.sessionmaker() as session:  # a second export (a retry) sends the same instances again
+        again = tmp_path / "again"
+        again.mkdir()
+        repeated = [
+            pydicom.dcmread(path) for path in dicom_outputs(worker_context(api), session.get(Job, "dsa-job"), again)
+        ]
+    assert [(ds.SeriesInstanceUID, ds.SOPInstanceUID) for ds in repeated] == [
+        (ds.SeriesInstanceUID, ds.SOPInstanceUID) for ds in written
+    ]
+    for path, ds in zip(files, written, strict=True):
         assert ds.StudyInstanceUID == study and ds.PhotometricInterpretation == "RGB"
+        assert ds.SeriesInstanceUID not in {pydicom.dcmread(f).SeriesInstanceUID for f in series["MR"][:1]}
         if shutil.which("dciodvfy"):
             assert dciodvfy_errors(path) <= dciodvfy_errors(series["MR"][0]) | {LATERALITY_QUIRK}

@@ -370,28 +370,29 @@ def _check_dsa_job(case: dict, job: dict) -> None:
 
 
 def _check_overlays_in_orthanc(orthanc: Orthanc, client, case: dict, job: dict, scratch: Path) -> None:
-    """Each view's two overlays are Secondary Captures in the MRA's study, new series, the MR's patient and study
+    """Each view's two overlays are Secondary Captures of one new series in the MRA's study, the MR's patient and study
     modules, what ``exports`` records, pixel for pixel the job's PNG artifacts, no dciodvfy error the MR lacks."""
     export = job["exports"][0]
     assert export["status"] == "sent" and export["node"] == "orthanc", export
     inputs = {_series_uid(path) for path in (case["files"]["MR"][0], *case["files"]["XA"])}
     new = [s for s in orthanc.series(case["study"]) if s["series_instance_uid"] not in inputs]
-    assert [s["modality"] for s in new] == ["OT"] * 4 and all(len(s["instances"]) == 1 for s in new), new
+    assert [(s["modality"], len(s["instances"])) for s in new] == [("OT", 4)], new  # one series of the overlays
     mr = pydicom.dcmread(case["files"]["MR"][0], stop_before_pixels=True)
     held = {}
-    for series in new:
-        path = scratch / f"{series['id']}.dcm"
-        path.write_bytes(orthanc.instance_file(series["instances"][0]))
+    for instance in new[0]["instances"]:
+        path = scratch / f"{instance}.dcm"
+        path.write_bytes(orthanc.instance_file(instance))
         sc = pydicom.dcmread(path)
         assert sc.SOPClassUID == "1.2.840.10008.5.1.4.1.1.7" and sc.PhotometricInterpretation == "RGB"
         for keyword in ("PatientID", "PatientName", "StudyInstanceUID", "StudyDate"):
             assert sc.get(keyword) == mr.get(keyword), keyword
         assert dciodvfy_errors(path) <= dciodvfy_errors(case["files"]["MR"][0]) | {LATERALITY_QUIRK}
-        held[sc.SeriesDescription] = sc
+        assert sc.SeriesDescription == "Registrar dsa-mra overlays"
+        held[sc.ImageComments] = sc
     assert sorted(sc.SOPInstanceUID for sc in held.values()) == sorted(export["sop_instance_uids"])
     for index in range(len(case["files"]["XA"])):
         for stem in ("virtual_dsa_overlay", "vessel_contour"):
-            sc = held.pop(f"Registrar dsa-mra {stem}_{index}")
+            sc = held.pop(f"{stem}_{index}")
             png = client.get(f"/v1/jobs/{job['id']}/artifacts/{stem}_{index}.png")
             assert png.status_code == 200
             with Image.open(io.BytesIO(png.content)) as image:

@@ -337,11 +337,24 @@ def write_pet_series_zip(
     return Path(path)
 
 
-def write_secondary_capture(*, rgb: np.ndarray, fixed_files: Sequence[Path], path: Path, description: str) -> Path:
-    """Write an RGB (rows × columns × 3, uint8) Secondary Capture in the CT's study (highdicom).
+def write_secondary_capture(
+    *,
+    rgb: np.ndarray,
+    fixed_files: Sequence[Path],
+    path: Path,
+    description: str,
+    series_uid: str | None = None,
+    sop_instance_uid: str | None = None,
+    instance_number: int = 1,
+    comment: str | None = None,
+) -> Path:
+    """Write an RGB (rows × columns × 3, uint8) Secondary Capture in the study of ``fixed_files`` (highdicom).
 
-    The image is an axial montage displayed radiologically: columns run toward patient left,
-    rows toward posterior, hence PatientOrientation ``("L", "P")``.
+    ``description`` is the SeriesDescription; several images of one series share ``series_uid``
+    and are told apart by ``instance_number`` and ``comment`` (ImageComments). UIDs not given are new.
+    PatientOrientation is ``("L", "P")``: the images are displayed radiologically, columns toward
+    patient left and rows toward posterior (the axial montage; the DSA overlays keep the detector's
+    own frame, for which no patient direction is more right).
     """
     pixels = np.ascontiguousarray(np.asarray(rgb))
     if pixels.ndim != 3 or pixels.shape[2] != 3 or pixels.dtype != np.uint8:
@@ -354,14 +367,16 @@ def write_secondary_capture(*, rgb: np.ndarray, fixed_files: Sequence[Path], pat
         photometric_interpretation="RGB",
         bits_allocated=8,
         coordinate_system="PATIENT",
-        series_instance_uid=generate_uid(),
+        series_instance_uid=series_uid or generate_uid(),
         series_number=9003,
-        sop_instance_uid=generate_uid(),
-        instance_number=1,
+        sop_instance_uid=sop_instance_uid or generate_uid(),
+        instance_number=instance_number,
         manufacturer=MANUFACTURER,
         patient_orientation=("L", "P"),
         transfer_syntax_uid=ExplicitVRLittleEndian,
     )
     sc.SeriesDescription = description
+    if comment:
+        sc.ImageComments = comment
     sc.save_as(path, enforce_file_format=True)
     return Path(path)
