@@ -43,7 +43,8 @@ import redis
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tests.integration.data import pet_ct_pair, write_nifti
-from tests.integration.stack import Stack, descendants, free_port
+from tests.integration.servers import PrivatePostgres, PrivateRedis
+from tests.integration.stack import Stack, descendants
 
 HEARTBEAT_TIMEOUT_S = 10
 CT_SHAPE = (80, 192, 192)  # z, y, x: a job resamples and fuses for a second or more, room to be killed
@@ -51,65 +52,6 @@ REQUEUE_AFTER_S = 15  # lost run and callback messages are sent again after this
 CALLBACK_WAIT_S = 300  # after the last job: restarted workers may still be warming their kernels
 NUMBA_CACHE = Path.home() / ".cache" / "registrar" / "numba-faults"  # compiled kernels, kept between runs
 FINAL = ("succeeded", "failed", "cancelled")
-
-
-def _as_postgres(cmd: list[str]) -> list[str]:
-    """PostgreSQL refuses to run as root: run its tools as the ``postgres`` user then."""
-    return ["runuser", "-u", "postgres", "--", *cmd] if os.geteuid() == 0 else cmd
-
-
-class PrivatePostgres:
-    """A throwaway cluster on 127.0.0.1:``port`` (trust auth, fsync off); its socket in its own folder."""
-
-    def __init__(self, root: Path) -> None:
-        self.dir, self.port = root / "pg", free_port()
-        root.mkdir(parents=True, exist_ok=True)
-        if os.geteuid() == 0:
-            shutil.chown(root, "postgres")
-        subprocess.run(
-            _as_postgres(["initdb", "-D", str(self.dir), "-U", "postgres", "--auth=trust", "-E", "UTF8"]),
-            check=True,
-            capture_output=True,
-        )
-        options = f"-c listen_addresses=127.0.0.1 -p {self.port} -k {self.dir} -c fsync=off -c max_connections=300"
-        start = ["pg_ctl", "-D", str(self.dir), "-o", options, "-l", str(self.dir / "log"), "-w", "start"]
-        subprocess.run(_as_postgres(start), check=True, capture_output=True)
-
-    def url(self, database: str) -> str:
-        return f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/{database}"
-
-    def create(self, database: str) -> str:
-        with psycopg.connect(f"host=127.0.0.1 port={self.port} user=postgres dbname=postgres", autocommit=True) as c:
-            c.execute(f'CREATE DATABASE "{database}"')
-        return self.url(database)
-
-    def stop(self) -> None:
-        subprocess.run(_as_postgres(["pg_ctl", "-D", str(self.dir), "-m", "fast", "stop"]), capture_output=True)
-
-
-class PrivateRedis:
-    """A throwaway Redis on 127.0.0.1:``port``, nothing persisted."""
-
-    def __init__(self, root: Path) -> None:
-        self.port = free_port()
-        args = ["--bind", "127.0.0.1", "--port", str(self.port), "--save", "", "--appendonly", "no"]
-        self.proc = subprocess.Popen(
-            ["redis-server", *args, "--dir", str(root)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-        )
-        self.url = f"redis://127.0.0.1:{self.port}/0"
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                redis.Redis.from_url(self.url).ping()
-                return
-            except redis.ConnectionError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.1)
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        self.proc.wait(timeout=10)
 
 
 class Receiver(BaseHTTPRequestHandler):
@@ -159,8 +101,7 @@ def _outbox_rows(pg: PrivatePostgres, database: str, job_ids: list[str]) -> list
     """The outbox rows and delivery attempts of ``job_ids`` (why a callback did not arrive)."""
     if not job_ids:
         return []
-    dsn = f"host=127.0.0.1 port={pg.port} user=postgres dbname={database}"
-    with psycopg.connect(dsn) as conn:
+    with psycopg.connect(pg.dsn(database)) as conn:
         rows = conn.execute(
             "SELECT job_id, state, attempts, next_at, sent_at, created_at FROM callback_outbox WHERE job_id = ANY(%s)",
             (job_ids,),
