@@ -61,6 +61,9 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
         poller = asyncio.create_task(app.state.streams.run(), name="event-streams")
         app.state.sessionmaker = make_sessionmaker(engine)
         app.state.store = ArtifactStore(settings.data_dir)
+        swept = app.state.store.sweep_staging()  # uploads a killed API process left half-received
+        if swept:
+            log.warning("removed %d staging folders of uploads whose process died", swept)
         app.state.celery = celery
         app.state.ingests = set()  # respond-async uploads being ingested
         app.state.enqueue = partial(send_run, celery)

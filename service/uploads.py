@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import shutil
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -201,18 +200,18 @@ async def receive(request: Request, *, settings: Settings, store: ArtifactStore)
         await feed_multipart(request, MultipartParser(options[b"boundary"], receiver.callbacks()))
     except ProblemError:
         receiver.close()
-        await run_in_threadpool(shutil.rmtree, staged.folder, True)
+        await run_in_threadpool(store.remove_staging, staged.folder)
         raise
     except OSError as exc:  # the disk or the descriptors ran out while staging: not the client's fault
         receiver.close()
-        await run_in_threadpool(shutil.rmtree, staged.folder, True)
+        await run_in_threadpool(store.remove_staging, staged.folder)
         raise _resource_problem(exc) from None
     except Exception as exc:
         receiver.close()
-        await run_in_threadpool(shutil.rmtree, staged.folder, True)
+        await run_in_threadpool(store.remove_staging, staged.folder)
         raise ProblemError(400, "malformed-multipart", "the multipart body could not be parsed") from exc
     if not staged.files or staged.total_bytes == 0:
-        await run_in_threadpool(shutil.rmtree, staged.folder, True)
+        await run_in_threadpool(store.remove_staging, staged.folder)
         raise ProblemError(
             422,
             "empty-upload",
@@ -324,4 +323,4 @@ async def settle_pending(
         error = problem(500, "internal-error", "the image could not be stored")
         await run_in_threadpool(image_rows.settle, factory, image_id, ready=None, error=error, store=store)
     finally:
-        await run_in_threadpool(shutil.rmtree, staged.folder, True)
+        await run_in_threadpool(store.remove_staging, staged.folder)

@@ -270,5 +270,5 @@ def _retrieve(ctx: WorkerContext, job_id: str, tenant: str, pipeline: str, pendi
                 ctx.store.delete_image(p.image_id)
         raise
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        ctx.store.remove_staging(staging)
     return len(prepared)

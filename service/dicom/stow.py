@@ -12,7 +12,6 @@ FailureReason (PS3.4 status) and an ErrorComment saying why; a failed instance l
 
 from __future__ import annotations
 
-import shutil
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -177,7 +176,3 @@ def stow_response(outcome: Outcome) -> tuple[int, dict[str, Any]]:
         )
     status = 200 if not outcome.failed else 202 if outcome.stored else 409
     return status, body
-
-
-def remove(folder: Path) -> None:
-    shutil.rmtree(folder, ignore_errors=True)

@@ -3,12 +3,19 @@
 Layout under ``root``: ``images/<id>/image.mha`` (+ ``dicom/`` originals), ``artifacts/<job id>/attempt-<n>/<name>``,
 ``staging/`` for uploads in flight, ``work/`` for job scratch directories. Writes go to a temporary
 sibling and are renamed into place, so a reader never sees half a file set.
+
+A staging folder of :meth:`ArtifactStore.new_staging_dir` is owned by the process that made it through an
+exclusive ``flock`` on the folder itself, held until :meth:`ArtifactStore.remove_staging`; the kernel drops it
+when that process dies, so :meth:`ArtifactStore.sweep_staging` (at API start) removes exactly the folders of
+dead processes, never a live upload of another API process sharing the data folder.
 """
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
+import re
 import shutil
 import uuid
 from dataclasses import dataclass
@@ -49,6 +56,11 @@ def image_sha256(digests: list[str]) -> str:
     return hashlib.sha256("".join(sorted(digests)).encode()).hexdigest()
 
 
+#: The names :meth:`ArtifactStore.new_staging_dir` gives (a UUID's hex); the rest of ``staging/`` (the storage
+#: SCP's ``dicom/`` series, ``retrieve/`` landings, an export's ``tmp*``) has owners of its own.
+STAGING_NAME = re.compile(r"[0-9a-f]{32}")
+_STAGING_TRIES = 3  # a new folder a sweep took first is given up for another name, this many times
+
 #: In a retrieval landing folder: the SCP's reason (JSON ``{status, code, detail}``) for refusing an instance.
 RETRIEVAL_REFUSAL = "refused.json"
 
@@ -64,6 +76,7 @@ class StoredFile:
 class ArtifactStore:
     def __init__(self, root: Path) -> None:
         self.root = root.resolve()
+        self._staging_locks: dict[Path, int] = {}  # this process's staging folders: their locked descriptors
 
     # -- images ---------------------------------------------------------------------------------
     def image_dir(self, image_id: str) -> Path:
@@ -77,9 +90,61 @@ class ArtifactStore:
         return tuple(sorted(folder.iterdir())) if folder.is_dir() else ()
 
     def new_staging_dir(self) -> Path:
-        path = self.root / "staging" / uuid.uuid4().hex
-        path.mkdir(parents=True)
-        return path
+        """A new empty folder in ``staging/``, locked by this process until :meth:`remove_staging`.
+
+        A sweep can lock a folder between its ``mkdir`` and this process's lock and remove it: then the folder
+        is gone (or locked) once this process holds its descriptor, and another name is tried.
+        """
+        for _ in range(_STAGING_TRIES):
+            path = self.root / "staging" / uuid.uuid4().hex
+            path.mkdir(parents=True)
+            try:
+                fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+            except FileNotFoundError:
+                continue
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                continue
+            if not path.is_dir():  # a sweep removed it before this lock
+                os.close(fd)
+                continue
+            self._staging_locks[path] = fd
+            return path
+        msg = "no staging folder could be made and locked"
+        raise OSError(msg)
+
+    def remove_staging(self, path: Path) -> None:
+        """Remove a staging folder of :meth:`new_staging_dir` with its files, then release its lock."""
+        shutil.rmtree(path, ignore_errors=True)
+        fd = self._staging_locks.pop(path, None)
+        if fd is not None:
+            os.close(fd)
+
+    def sweep_staging(self) -> int:
+        """Remove every staging folder no live process holds (its upload died with its process); returns how many.
+
+        Only folders named by :meth:`new_staging_dir`; each is removed while this sweep holds its lock.
+        """
+        staging = self.root / "staging"
+        removed = 0
+        for entry in staging.iterdir() if staging.is_dir() else ():
+            if not STAGING_NAME.fullmatch(entry.name) or not entry.is_dir():
+                continue
+            try:
+                fd = os.open(entry, os.O_RDONLY | os.O_DIRECTORY)
+            except FileNotFoundError:
+                continue
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                shutil.rmtree(entry, ignore_errors=True)
+                removed += 1
+            except BlockingIOError:
+                pass  # a live process's upload
+            finally:
+                os.close(fd)
+        return removed
 
     def retrieval_landing(self, ae_title: str, series_instance_uid: str) -> Path:
         """Where the storage SCP puts the instances of ``series_instance_uid`` that PACS ``ae_title`` sends on a

@@ -8,7 +8,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
 from service.dicom.routing import route_received
-from service.dicom.stow import DICOM_JSON, receive_instances, remove, store_instances, stow_response
+from service.dicom.stow import DICOM_JSON, receive_instances, store_instances, stow_response
 from service.schemas import Problem
 
 router = APIRouter(prefix="/v1/dicomweb", tags=["dicomweb"])
@@ -48,7 +48,7 @@ async def _stow(
             study_instance_uid=study_instance_uid,
         )
     finally:
-        await run_in_threadpool(remove, folder)
+        await run_in_threadpool(store.remove_staging, folder)
     for study in sorted(outcome.studies):  # the series of one request are complete: its studies are stable
         await run_in_threadpool(route_received, request.app.state, tenant, study, None)
     status, body = stow_response(outcome)

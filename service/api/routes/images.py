@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import shutil
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Header, Query, Request, Response
@@ -114,7 +113,7 @@ async def upload_image(
             row = pending_image(staged, tenant=tenant)
             await run_in_threadpool(image_rows.commit_new, session, row, store)
         except BaseException:
-            await run_in_threadpool(shutil.rmtree, staged.folder, True)
+            await run_in_threadpool(store.remove_staging, staged.folder)
             raise
         factory = request.app.state.sessionmaker
         task = asyncio.create_task(settle_pending(staged, row.id, factory=factory, settings=settings, store=store))
@@ -128,7 +127,7 @@ async def upload_image(
     try:
         row = await record_image(staged, tenant=tenant, session=session, settings=settings, store=store)
     finally:  # file work runs off the event loop: other requests keep being served
-        await run_in_threadpool(shutil.rmtree, staged.folder, True)
+        await run_in_threadpool(store.remove_staging, staged.folder)
     return to_public(row)
 
 
