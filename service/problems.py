@@ -9,8 +9,11 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DBAPIError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
+
+from service.store.db import database_unreachable
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 TYPE_PREFIX = "urn:registrar:problem:"
@@ -84,6 +87,9 @@ def image_problem_status(code: str) -> int:
     """The HTTP status for an image validation ``code``: 400, 413, else 422."""
     return IMAGE_PROBLEM_STATUS.get(code, 422)
 
+
+#: Seconds a client is told to wait (``Retry-After``) when the database cannot be reached.
+DATABASE_RETRY_AFTER_S = 5
 
 _PIPELINE_TAGS = frozenset({"pet-ct", "dsa-mra"})
 INPUT_UNION_TAGS = frozenset({"image-id", "pacs-series", "by-role", "by-study"})  # service.schemas' input unions
@@ -169,6 +175,14 @@ def install_handlers(app: FastAPI) -> None:
         if exc.status_code == 405:
             headers = {**(headers or {}), "Allow": allowed_methods(request)}
         return problem_response(exc.status_code, problem(exc.status_code, code, detail), request, headers)
+
+    @app.exception_handler(DBAPIError)
+    async def _database(request: Request, exc: DBAPIError) -> JSONResponse:
+        if not database_unreachable(exc):
+            return await _unexpected(request, exc)
+        log.warning("database unavailable on %s %s: %s", request.method, request.url.path, type(exc.orig).__name__)
+        body = problem(503, "database-unavailable", "the database is unavailable; try again shortly")
+        return problem_response(503, body, request, {"Retry-After": str(DATABASE_RETRY_AFTER_S)})
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

@@ -12,26 +12,31 @@ import logging
 import os
 import shutil
 import socket
+import time
 import traceback
+from collections.abc import Callable
 from datetime import timedelta
-from typing import Any
+from typing import Any, TypeVar
 
 from celery import current_app, shared_task
 from celery.exceptions import SoftTimeLimitExceeded
 from celery.signals import worker_process_init
+from sqlalchemy.exc import DBAPIError
 
 from service.broker import send_callback, send_callbacks, send_export
 from service.problems import ProblemError, image_problem_status, problem, time_limit_problem
 from service.schemas import RunJob
 from service.store import jobs as job_rows
 from service.store import outbox
-from service.store.db import session_scope
+from service.store.db import database_unreachable, session_scope
 from service.store.models import utcnow
 from worker.context import WorkerContext, context
 from worker.imaging.errors import resource_error
 from worker.retrieve import retrieve_inputs
 
 log = logging.getLogger("registrar.worker")
+OUTAGE_RETRY_S = 0.5  # seconds between tries of a running job's database write while the database is unreachable
+T = TypeVar("T")
 
 
 @worker_process_init.connect
@@ -58,12 +63,36 @@ def warm_up_kernels(**_: Any) -> None:
     (folder / f"{socket.gethostname()}-{os.getpid()}.ready").write_text(f"{seconds['total']:.3f}\n")
 
 
+def _through_outage(ctx: WorkerContext, job_id: str, write: Callable[[bool], T]) -> T:
+    """``write(retrying)``, a running job's database write, tried again every ``OUTAGE_RETRY_S`` while the database
+    is unreachable, for up to the heartbeat timeout after the first failure (then, or on any other error, it raises).
+
+    An outage shorter than that costs the job nothing: its heartbeat process beats again once the database is
+    back, before the reaper may call the attempt lost. ``retrying`` is False on the first try only.
+    """
+    give_up = time.monotonic() + ctx.settings.heartbeat_timeout_s
+    retrying = False
+    while True:
+        try:
+            return write(retrying)
+        except DBAPIError as exc:
+            if not database_unreachable(exc) or time.monotonic() > give_up:
+                raise
+            if not retrying:
+                log.warning("job %s: database unreachable (%s); trying again", job_id, type(exc.orig).__name__)
+            retrying = True
+            time.sleep(OUTAGE_RETRY_S)
+
+
 def _reporter(ctx: WorkerContext, job_id: str):
     from worker.pipelines.errors import Cancelled
 
     def report(stage: str, fraction: float) -> None:
-        with session_scope(ctx.sessionmaker) as session:
-            cancel = job_rows.set_progress(session, job_id, ctx.worker_id, stage, fraction)
+        def write(_retrying: bool) -> bool | None:
+            with session_scope(ctx.sessionmaker) as session:
+                return job_rows.set_progress(session, job_id, ctx.worker_id, stage, fraction)
+
+        cancel = _through_outage(ctx, job_id, write)
         if cancel is None or cancel:
             raise Cancelled(stage)
 
@@ -94,11 +123,19 @@ def _load_inputs(ctx: WorkerContext, job_id: str, job_inputs: dict[str, Any]):
     return inputs
 
 
-def _finish(ctx: WorkerContext, job_id: str, **values: Any) -> bool:
-    """Write the final state with its callback's outbox row (if this worker still owns the job), then send it."""
-    with session_scope(ctx.sessionmaker) as session:
-        owned = job_rows.finish(session, job_id, ctx.worker_id, **values)
-        due = outbox.pending(session, [job_id]) if owned else []
+def _finish(ctx: WorkerContext, job_id: str, attempt: int, **values: Any) -> bool:
+    """Write the final state with its callback's outbox row (if this worker's ``attempt`` still owns the job), then
+    send it. Lasts through a short database outage (:func:`_through_outage`); a try after a failed one also owns
+    the job when the failed one's commit went through unheard."""
+
+    def write(retrying: bool) -> tuple[bool, list[str]]:
+        with session_scope(ctx.sessionmaker) as session:
+            owned = job_rows.finish(session, job_id, ctx.worker_id, **values) or (
+                retrying and job_rows.finished_by(session, job_id, ctx.worker_id, attempt)
+            )
+            return owned, outbox.pending(session, [job_id]) if owned else []
+
+    owned, due = _through_outage(ctx, job_id, write)
     send_callbacks(current_app, due)
     return owned
 
@@ -148,6 +185,7 @@ def run_job(**payload: Any) -> None:
         finished = _finish(
             ctx,
             job_id,
+            attempt,
             status="succeeded",
             result=result,
             log=console.getvalue()[-200_000:],
@@ -161,28 +199,34 @@ def run_job(**payload: Any) -> None:
         if finished and export:
             send_export(current_app, job_id, None)
     except Cancelled:
-        finished = _finish(ctx, job_id, status="cancelled", log=console.getvalue()[-200_000:])
+        finished = _finish(ctx, job_id, attempt, status="cancelled", log=console.getvalue()[-200_000:])
     except SoftTimeLimitExceeded:
         log.warning("job %s failed: it reached its time limit of %d s", job_id, settings.job_time_limit_s)
         finished = _finish(
             ctx,
             job_id,
+            attempt,
             status="failed",
             error=time_limit_problem(settings.job_time_limit_s),
             log=console.getvalue()[-200_000:],
         )
     except ProblemError as exc:  # a PACS input could not be retrieved (worker.retrieve)
-        finished = _finish(ctx, job_id, status="failed", log=console.getvalue()[-200_000:], error=exc.body)
+        finished = _finish(ctx, job_id, attempt, status="failed", log=console.getvalue()[-200_000:], error=exc.body)
     except PipelineError as exc:
         errors = [{"field": exc.field, "reason": exc.detail}] if exc.field else []
         finished = _finish(
             ctx,
             job_id,
+            attempt,
             status="failed",
             log=console.getvalue()[-200_000:],
             error=problem(422, exc.code, exc.detail, errors=errors + exc.errors),
         )
     except Exception as exc:
+        if isinstance(exc, DBAPIError) and database_unreachable(exc):
+            # the outage outlasted _through_outage: no failed state is written (the job is not at fault); the
+            # reaper re-queues the attempt once the database is back and the heartbeat is stale
+            raise
         refusal = resource_error(exc) if isinstance(exc, OSError) else None
         if refusal is None:
             log.exception("job %s failed unexpectedly", job_id)
@@ -193,6 +237,7 @@ def run_job(**payload: Any) -> None:
         finished = _finish(
             ctx,
             job_id,
+            attempt,
             status="failed",
             error=error,
             log=(console.getvalue() + "\n" + traceback.format_exc())[-200_000:],

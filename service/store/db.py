@@ -14,6 +14,7 @@ from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import CursorResult, Engine, Result, create_engine, event, text
+from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 MIGRATIONS = Path(__file__).resolve().parent.parent / "migrations"
@@ -47,6 +48,13 @@ def make_engine(url: str, *, pool_size: int = 5) -> Engine:
 def changed(result: Result[Any]) -> int:
     """The rows an UPDATE or DELETE ``result`` changed (its ``rowcount``, typed)."""
     return cast("CursorResult[Any]", result).rowcount
+
+
+def database_unreachable(exc: DBAPIError) -> bool:
+    """Whether ``exc`` says the database could not be reached or dropped the connection (it is down, restarting,
+    or refusing connections), not that a statement was wrong: an ``OperationalError``, or a connection SQLAlchemy
+    invalidated."""
+    return exc.connection_invalidated or isinstance(exc, OperationalError)
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:

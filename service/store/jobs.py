@@ -260,6 +260,13 @@ def set_progress(session: Session, job_id: str, worker_id: str, stage: str, frac
     return bool(session.scalar(select(Job.cancel_requested).where(Job.id == job_id)))
 
 
+def finished_by(session: Session, job_id: str, worker_id: str, attempt: int) -> bool:
+    """Whether attempt ``attempt`` of ``worker_id`` wrote the job's final state: a finish that committed while its
+    connection dropped, so its writer never heard back."""
+    owner = (Job.id == job_id, Job.worker_id == worker_id, Job.attempts == attempt, Job.status.in_(FINAL))
+    return session.scalar(select(func.count()).select_from(Job).where(*owner)) == 1
+
+
 def finish(
     session: Session,
     job_id: str,

@@ -24,6 +24,7 @@ import pytest
 from celery.exceptions import SoftTimeLimitExceeded
 from pydantic import BaseModel
 from sqlalchemy import select, text
+from sqlalchemy.exc import OperationalError
 
 import worker.tasks as tasks
 from service import broker, reaper
@@ -357,3 +358,72 @@ def test_a_failed_delivery_is_retried_with_the_same_delivery_id(worker, receiver
     with ctx.sessionmaker() as session:
         history = job_rows.deliveries(session, job_id)
     assert [(d.attempt, d.response_status, d.delivered) for d in history] == [(1, 503, False), (2, 200, True)]
+
+
+def _database_down() -> OperationalError:
+    return OperationalError("UPDATE jobs", {}, Exception("server closed the connection unexpectedly"))
+
+
+def test_a_database_outage_mid_run_costs_the_job_nothing(worker, monkeypatch, tmp_path):
+    """The progress writes fail for a while (the database restarts): the job waits them out and succeeds on its
+    first attempt."""
+    ctx = worker[0]
+    job_id = _job(ctx)
+    monkeypatch.setattr(tasks, "OUTAGE_RETRY_S", 0.01)
+    monkeypatch.setitem(PIPELINES, "pet-ct", _StandIn(_writes(tmp_path, "only")))
+    set_progress, failures = job_rows.set_progress, []
+
+    def restarting(*args: Any, **kwargs: Any) -> bool | None:
+        if len(failures) < 5:
+            failures.append(args[3])
+            raise _database_down()
+        return set_progress(*args, **kwargs)
+
+    monkeypatch.setattr(job_rows, "set_progress", restarting)
+    tasks.run_job.run(job_id=job_id)
+    job = _row(ctx, job_id)
+    assert failures and job.status == "succeeded" and job.attempts == 1 and job.error is None
+
+
+def test_a_finish_committed_unheard_keeps_its_artifacts(worker, monkeypatch, tmp_path):
+    """The finish commits, then the connection drops before the worker hears it: the try after it finds its own
+    final state and keeps the artifact set the row names (a worker that thought it lost the job would delete it)."""
+    ctx = worker[0]
+    job_id = _job(ctx)
+    monkeypatch.setattr(tasks, "OUTAGE_RETRY_S", 0.01)
+    monkeypatch.setitem(PIPELINES, "pet-ct", _StandIn(_writes(tmp_path, "only")))
+    finish, tries = job_rows.finish, []
+
+    def commits_unheard(session: Any, *args: Any, **kwargs: Any) -> bool:
+        tries.append(args[0])
+        if len(tries) == 1:
+            with ctx.sessionmaker() as other:
+                assert finish(other, *args, **kwargs)
+                other.commit()
+            raise _database_down()
+        return finish(session, *args, **kwargs)
+
+    monkeypatch.setattr(job_rows, "finish", commits_unheard)
+    tasks.run_job.run(job_id=job_id)
+    job = _row(ctx, job_id)
+    assert len(tries) == 2 and job.status == "succeeded" and job.attempts == 1
+    assert (ctx.store.attempt_dir(job_id, 1) / "result.txt").read_text() == "only"
+
+
+def test_an_outage_longer_than_the_heartbeat_timeout_leaves_the_attempt_to_the_reaper(worker, monkeypatch, tmp_path):
+    """Past the heartbeat timeout the worker gives up without writing a failure: the job is not at fault, and
+    the reaper re-queues it once the database is back."""
+    ctx = replace(worker[0], settings=worker[0].settings.model_copy(update={"heartbeat_timeout_s": 0.1}))
+    worker[0] = ctx
+    job_id = _job(ctx)
+    monkeypatch.setattr(tasks, "OUTAGE_RETRY_S", 0.01)
+    monkeypatch.setitem(PIPELINES, "pet-ct", _StandIn(_writes(tmp_path, "only")))
+
+    def down(*args: Any, **kwargs: Any) -> bool | None:
+        raise _database_down()
+
+    monkeypatch.setattr(job_rows, "set_progress", down)
+    with pytest.raises(OperationalError):
+        tasks.run_job.run(job_id=job_id)
+    job = _row(ctx, job_id)
+    assert job.status == "running" and job.attempts == 1 and job.error is None
