@@ -70,17 +70,18 @@ def _through_outage(ctx: WorkerContext, job_id: str, write: Callable[[bool], T])
     An outage shorter than that costs the job nothing: its heartbeat process beats again once the database is
     back, before the reaper may call the attempt lost. ``retrying`` is False on the first try only.
     """
-    give_up = time.monotonic() + ctx.settings.heartbeat_timeout_s
-    retrying = False
+    give_up: float | None = None  # monotonic seconds, set at the first failure
     while True:
         try:
-            return write(retrying)
+            return write(give_up is not None)
         except DBAPIError as exc:
-            if not database_unreachable(exc) or time.monotonic() > give_up:
+            if not database_unreachable(exc):
                 raise
-            if not retrying:
+            if give_up is None:
+                give_up = time.monotonic() + ctx.settings.heartbeat_timeout_s
                 log.warning("job %s: database unreachable (%s); trying again", job_id, type(exc.orig).__name__)
-            retrying = True
+            elif time.monotonic() > give_up:
+                raise
             time.sleep(OUTAGE_RETRY_S)
 
 
