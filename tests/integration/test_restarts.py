@@ -4,6 +4,8 @@ start; the machine's shared ones are never touched."""
 
 from __future__ import annotations
 
+import json
+import re
 import shutil
 import signal
 import tempfile
@@ -97,13 +99,15 @@ def test_redis_restart_with_50_jobs_queued(servers, tmp_path):
     try:
         client = stack.client()
         job_ids = _submit(client, _landmark_job(client, tmp_path, (32, 48, 48)), 50)
-        broker = redis.Redis.from_url(rd.url)
-        assert broker.llen(QUEUE) >= 50  # every message waits in Redis (the reaper may have sent some again)
+        queued = redis.Redis.from_url(rd.url).lrange(QUEUE, 0, -1)  # the reaper may have sent some again
+        lost = {json.loads(message)["headers"]["id"] for message in queued}  # Celery task ids
+        assert len(lost) >= 50
         rd.stop()
         rd.start()
-        assert broker.llen(QUEUE) == 0  # the restart lost them all
         stack.start_worker()
-        _assert_each_succeeded_once(stack, job_ids)  # from the messages the reaper sent again
+        _assert_each_succeeded_once(stack, job_ids)
+        ran = set(re.findall(r"registrar\.run_job\[([0-9a-f-]+)\] received", stack.log("worker")))
+        assert len(ran) >= 50 and not ran & lost  # every job ran from a message the reaper sent after the restart
     finally:
         stack.stop()
 
