@@ -26,7 +26,7 @@ from service.dicom.routing import route_received
 from service.dicom.scp import StorageSCP
 from service.logs import configure_logging
 from service.problems import install_handlers
-from service.reaper import Reaper
+from service.reaper import Reaper, fail_abandoned_uploads
 from service.store.artifacts import ArtifactStore
 from service.store.db import make_engine, make_sessionmaker, upgrade
 
@@ -61,6 +61,7 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
         poller = asyncio.create_task(app.state.streams.run(), name="event-streams")
         app.state.sessionmaker = make_sessionmaker(engine)
         app.state.store = ArtifactStore(settings.data_dir)
+        fail_abandoned_uploads(app.state.sessionmaker, app.state.store)  # before the sweep takes their folders
         swept = app.state.store.sweep_staging()  # uploads a killed API process left half-received
         if swept:
             log.warning("removed %d staging folders of uploads whose process died", swept)

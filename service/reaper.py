@@ -96,6 +96,20 @@ def purge_expired(factory: sessionmaker[Session], store: ArtifactStore, settings
     return len(job_ids) + len(image_ids)
 
 
+def fail_abandoned_uploads(factory: sessionmaker[Session], store: ArtifactStore) -> list[str]:
+    """Fail the ``Prefer: respond-async`` uploads whose API process died before they settled; returns their ids.
+
+    Run when an API process starts and on every reaper pass (a replica that died may never start again).
+    """
+    error = problem(
+        503, "ingest-interrupted", "the service stopped before this upload was validated; upload the image again"
+    )
+    abandoned = image_rows.fail_abandoned(factory, store, error)
+    for image_id in abandoned:
+        log.warning("image %s failed: its upload's process died before it was validated", image_id)
+    return abandoned
+
+
 class Reaper(threading.Thread):
     """Runs :func:`reap_once` every ``reaper_interval_s`` in the API process (safe with many replicas)."""
 
@@ -110,6 +124,7 @@ class Reaper(threading.Thread):
         while not self.stopped.wait(self.interval):
             try:
                 reap_once(*self.args)
+                fail_abandoned_uploads(self.args[0], self.store)
                 purge_expired(self.args[0], self.store, self.args[1])
             except Exception:
                 log.exception("reaper pass failed")

@@ -285,9 +285,13 @@ async def record_image(
 
 
 def pending_image(staged: StagedUpload, *, tenant: str) -> Image:
-    """The row of a ``Prefer: respond-async`` upload whose files are staged but not yet validated."""
+    """The row of a ``Prefer: respond-async`` upload whose files are staged but not yet validated.
+
+    Its id is its staging folder's name as a UUID: the folder's lock (held by the receiving process until
+    the image is settled) tells whether the ingest is still alive (:func:`service.store.images.fail_abandoned`).
+    """
     return Image(
-        id=str(uuid.uuid4()),
+        id=str(uuid.UUID(hex=staged.folder.name)),
         tenant=tenant,
         status="pending",
         kind="",

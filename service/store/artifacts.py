@@ -122,6 +122,26 @@ class ArtifactStore:
         if fd is not None:
             os.close(fd)
 
+    def staging_held(self, name: str) -> bool:
+        """Whether a live process holds staging folder ``name`` (it is receiving or ingesting that upload).
+
+        A folder that is gone, or whose lock this call could take, belongs to no live process; so does a name
+        :meth:`new_staging_dir` never makes.
+        """
+        if not STAGING_NAME.fullmatch(name):
+            return False
+        try:
+            fd = os.open(self.root / "staging" / name, os.O_RDONLY | os.O_DIRECTORY)
+        except (FileNotFoundError, NotADirectoryError):
+            return False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        finally:
+            os.close(fd)  # the lock, if this call took it, goes with the descriptor
+        return False
+
     def sweep_staging(self) -> int:
         """Remove every staging folder no live process holds (its upload died with its process); returns how many.
 

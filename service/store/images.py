@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import uuid
 from datetime import datetime
 from typing import Any, cast
 
@@ -151,6 +152,30 @@ def settle(
         session.commit()
     if changed(res) != 1 and ready is not None:
         store.delete_image(image_id)
+
+
+def fail_abandoned(factory: sessionmaker[Session], store: ArtifactStore, error: dict[str, Any]) -> list[str]:
+    """Fail with ``error`` every pending image whose ingest died with its process; returns their ids.
+
+    A pending image's staging folder is named by its id and locked by the process ingesting it until the
+    image is settled (:func:`service.uploads.pending_image`), so a pending image whose folder no live process
+    holds will never settle. A live process's pending upload — this one's or another's sharing the data
+    folder — keeps its lock and is left alone.
+    """
+    with factory() as session:
+        pending = session.scalars(select(Image.id).where(Image.status == "pending")).all()
+    abandoned = [image_id for image_id in pending if not store.staging_held(_staging_name(image_id))]
+    for image_id in abandoned:
+        settle(factory, image_id, ready=None, error=error, store=store)
+    return abandoned
+
+
+def _staging_name(image_id: str) -> str:
+    """The staging folder name of a pending image (its id's 32 hex digits); ``""`` for an id that is no UUID."""
+    try:
+        return uuid.UUID(image_id).hex
+    except ValueError:
+        return ""
 
 
 def delete_failed_series_before(session: Session, cutoff: datetime) -> int:

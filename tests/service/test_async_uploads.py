@@ -4,12 +4,16 @@ upload of the same files answers (the image record, or the problem), and what a 
 from __future__ import annotations
 
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
 import SimpleITK as sitk
 
+from service.reaper import fail_abandoned_uploads
+from service.store.artifacts import ArtifactStore
 from service.store.models import Image
+from service.uploads import StagedUpload, pending_image
 from tests.service.conftest import add_image
 
 ASYNC = {"Prefer": "respond-async, wait=0"}
@@ -74,3 +78,32 @@ def test_a_pending_image_is_no_job_input_and_cannot_be_deleted(app_client):
     assert [e["field"] for e in refused.json()["errors"]] == ["inputs.fixed"]
     kept = app_client.delete(f"/v1/images/{fixed}")
     assert kept.status_code == 409 and kept.json()["type"].endswith(":image-pending")
+
+
+def test_a_pending_image_whose_process_died_fails_and_a_live_one_stays_pending(app_client):
+    state = app_client.app.state
+    live_folder = ArtifactStore(state.settings.data_dir).new_staging_dir()  # another live process's upload
+    dead_folder = state.settings.data_dir / "staging" / uuid.uuid4().hex  # its process died: nobody holds its lock
+    dead_folder.mkdir()
+    rows = {
+        name: pending_image(StagedUpload(folder=folder), tenant="alpha")
+        for name, folder in (
+            ("live", live_folder),
+            ("dead", dead_folder),
+            ("swept", state.settings.data_dir / "staging" / uuid.uuid4().hex),
+        )
+    }
+    with state.sessionmaker() as session:
+        session.add_all(rows.values())
+        session.commit()
+    assert uuid.UUID(rows["live"].id).hex == live_folder.name  # the folder a pending image is known by
+
+    assert sorted(fail_abandoned_uploads(state.sessionmaker, state.store)) == sorted(
+        [rows["dead"].id, rows["swept"].id]
+    )
+    for name in ("dead", "swept"):
+        record = app_client.get(f"/v1/images/{rows[name].id}").json()
+        assert record["status"] == "failed", record
+        assert record["error"]["status"] == 503 and record["error"]["type"].endswith(":ingest-interrupted")
+    assert app_client.get(f"/v1/images/{rows['live'].id}").json()["status"] == "pending"
+    assert fail_abandoned_uploads(state.sessionmaker, state.store) == []  # the live one again left alone
