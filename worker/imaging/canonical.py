@@ -2,7 +2,9 @@
 
 - ``Ingested``: what reading an upload gives (image, ``ImageMeta``, the sorted DICOM files).
 - ``image_meta``: an ``ImageMeta`` from an image's own geometry.
-- ``save_canonical(image, path)`` / ``load_canonical(path)``: the lossless copy (.mha) jobs read.
+- ``save_canonical(image, path)`` / ``load_canonical(path)``: the lossless copy (.mha) jobs read;
+  ``save_canonical_voxels``: the same image from an upload's own voxel bytes (a plain NIfTI's), moved
+  beside a header that names them.
 - ``select_frame(image, *, frame)``: one 2D frame of a multi-frame projection.
 - ``all_finite(array)``: the NaN/infinity check every reader applies to float pixels.
 
@@ -11,14 +13,19 @@ Geometry is ITK/LPS patient coordinates (mm) throughout.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 import SimpleITK as sitk
 
 from worker.imaging.meta import CArmTags, ImageMeta
+
+#: What geometry is read from: an image, or a reader that has read a file's information (size, spacing,
+#: origin, direction) without its voxels.
+Geometry: TypeAlias = sitk.Image | sitk.ImageFileReader
 
 
 @dataclass(frozen=True)
@@ -38,7 +45,7 @@ class Ingested:
 
 
 def image_meta(
-    image: sitk.Image,
+    image: Geometry,
     *,
     kind: str,
     modality: str,
@@ -100,6 +107,46 @@ def save_canonical(image: sitk.Image, path: Path) -> None:
         raise ValueError(msg)
     partial = path.with_name(f".{path.stem}.partial.mha")
     sitk.WriteImage(image, str(partial), useCompression=False)
+    partial.replace(path)
+
+
+#: The line that ends a MetaImage header whose voxel data follow in the same file.
+_LOCAL_DATA = b"ElementDataFile = LOCAL\n"
+#: The voxel file beside a canonical copy that keeps an upload's own bytes (:func:`save_canonical_voxels`).
+VOXEL_FILE = "image.raw"
+
+
+def save_canonical_voxels(geometry: Geometry, *, pixel_id: int, source: Path, offset: int, path: Path) -> None:
+    """Make ``source`` the voxel data of the canonical copy ``path``: moved beside it, never read or copied.
+
+    For a file whose bytes from ``offset`` on are already the voxels :func:`save_canonical` would store:
+    ``pixel_id``, little-endian, x fastest, then y, then z (a plain NIfTI's, behind its header).
+    ``source`` is renamed to :data:`VOXEL_FILE` in ``path``'s folder (same filesystem) and ``path`` is a
+    MetaImage header naming it, with ``HeaderSize = offset``: ITK reads the pair as one image. The
+    header is ITK's own, written for a one-voxel image of ``geometry`` (an image or an
+    ``ImageFileReader`` that read the information: size, spacing in mm, LPS origin and direction) and
+    ``pixel_id``, with the real size put in. Measured on a 1 GiB float32 NIfTI at load average 3.6:
+    reading it with ITK and writing the copy took 6.1–6.7 s, copying its voxels with
+    ``copy_file_range`` 1.7–2.2 s, this rename milliseconds. The header is written last, to a sibling
+    temporary file renamed into place, so a crash never leaves a copy that reads as complete.
+    """
+    size = tuple(int(s) for s in geometry.GetSize())
+    probe = sitk.Image([1] * len(size), pixel_id)
+    probe.SetSpacing(geometry.GetSpacing())
+    probe.SetOrigin(geometry.GetOrigin())
+    probe.SetDirection(geometry.GetDirection())
+    partial = path.with_name(f".{path.stem}.partial.mha")
+    sitk.WriteImage(probe, str(partial), useCompression=False)
+    one_voxel = partial.read_bytes()
+    ones = b"DimSize = " + b" ".join(b"1" for _ in size) + b"\n"
+    end = one_voxel.find(_LOCAL_DATA)
+    if end < 0 or one_voxel.count(ones) != 1 or b"HeaderSize" in one_voxel[:end]:
+        msg = "ITK's MetaImage header is not of the expected form"
+        raise RuntimeError(msg)
+    header = one_voxel[:end].replace(ones, f"DimSize = {' '.join(map(str, size))}\n".encode())
+    header += f"HeaderSize = {int(offset)}\nElementDataFile = {VOXEL_FILE}\n".encode()
+    os.replace(source, path.with_name(VOXEL_FILE))
+    partial.write_bytes(header)
     partial.replace(path)
 
 

@@ -22,7 +22,7 @@ from worker.imaging.canonical import Ingested, save_canonical
 from worker.imaging.dicom import read_dicom_series
 from worker.imaging.errors import ImageValidationError, UploadLimits
 from worker.imaging.meta import ImageMeta
-from worker.imaging.nifti import is_nifti_name, read_nifti
+from worker.imaging.nifti import is_nifti_name, nifti_to_canonical, read_nifti
 
 
 def _is_zip(path: Path) -> bool:
@@ -44,6 +44,16 @@ def ingest(paths: Sequence[Path], *, workdir: Path, limits: UploadLimits = Uploa
     ``workdir`` that is removed again if the upload is refused. Anything else raises
     :class:`ImageValidationError`; so does every limit in ``limits``.
     """
+    paths, niftis, zips = _sorted_upload(paths, limits=limits)
+    if niftis:
+        return read_nifti(niftis[0], label="file 1", workdir=workdir, limits=limits)
+    if zips:
+        return _ingest_zip(zips[0], workdir=workdir, limits=limits)
+    return read_dicom_series([(p, f"file {i + 1}") for i, p in enumerate(paths)], limits=limits)
+
+
+def _sorted_upload(paths: Sequence[Path], *, limits: UploadLimits) -> tuple[list[Path], list[Path], list[Path]]:
+    """The upload's files, its NIfTI files and its zips, once the upload's shape and size are allowed."""
     paths = [Path(p) for p in paths]
     for path in paths:
         if not path.is_file():
@@ -66,11 +76,7 @@ def ingest(paths: Sequence[Path], *, workdir: Path, limits: UploadLimits = Uploa
             "upload exactly one NIfTI, or one zip, or the DICOM files of one series; "
             f"got {len(niftis)} NIfTI, {len(zips)} zip and {len(paths) - len(niftis) - len(zips)} other files",
         )
-    if niftis:
-        return read_nifti(niftis[0], label="file 1", workdir=workdir, limits=limits)
-    if zips:
-        return _ingest_zip(zips[0], workdir=workdir, limits=limits)
-    return read_dicom_series([(p, f"file {i + 1}") for i, p in enumerate(paths)], limits=limits)
+    return paths, niftis, zips
 
 
 def _ingest_zip(zip_path: Path, *, workdir: Path, limits: UploadLimits) -> Ingested:
@@ -92,8 +98,12 @@ def ingest_to(paths: Sequence[Path], *, dest: Path, workdir: Path, limits: Uploa
 
     ``dest`` must not exist; it is created holding ``image.mha`` and, for DICOM, ``dicom/NNNNN.dcm``
     in slice order (the originals are moved there from where ``paths`` or the zip put them).
-    ``workdir`` receives extracted zip members. On a refusal ``dest`` is not created.
+    ``workdir`` receives extracted zip members. On a refusal ``dest`` is not created. A NIfTI's voxels go
+    straight into the copy where they need no decoding (:func:`worker.imaging.nifti.nifti_to_canonical`).
     """
+    _, niftis, _ = _sorted_upload(paths, limits=limits)
+    if niftis:
+        return nifti_to_canonical(niftis[0], dest=dest, label="file 1", workdir=workdir, limits=limits)
     result = ingest(paths, workdir=workdir, limits=limits)
     dest.mkdir(parents=True)
     save_canonical(result.image, dest / "image.mha")

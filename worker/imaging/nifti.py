@@ -9,15 +9,26 @@ from __future__ import annotations
 import gzip
 import math
 import struct
+import sys
 import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import SimpleITK as sitk
 
-from worker.imaging.canonical import Ingested, all_finite, image_meta
+from worker.imaging.canonical import (
+    Geometry,
+    Ingested,
+    all_finite,
+    image_meta,
+    save_canonical,
+    save_canonical_voxels,
+)
 from worker.imaging.errors import ImageValidationError, UploadLimits
+from worker.imaging.meta import ImageMeta
 
 _NIFTI2_MAGIC = b"n+2\0\r\n\x1a\n"
 _NIFTI_VECTOR_TYPES = frozenset({32, 128, 1792, 2048, 2304})  # complex64, RGB24, complex128, complex256, RGBA32
@@ -236,13 +247,88 @@ def _decompress(path: Path, *, needed: int, workdir: Path, label: str, limits: U
 
 
 def read_nifti(path: Path, *, label: str, workdir: Path, limits: UploadLimits) -> Ingested:
-    """Read one NIfTI file, refusing what ITK would read silently wrong.
+    """Read one NIfTI file, refusing what ITK would read silently wrong (see :func:`_checked`)."""
+    with _checked(path, label=label, workdir=workdir, limits=limits) as (plain, _):
+        return _read_with_itk(plain, label=label)
+
+
+def nifti_to_canonical(path: Path, *, dest: Path, label: str, workdir: Path, limits: UploadLimits) -> ImageMeta:
+    """Validate one NIfTI file as :func:`read_nifti` does, then create folder ``dest`` holding its canonical copy
+    ``image.mha`` (on a refusal ``dest`` is not created).
+
+    A 3D little-endian NIfTI of a datatype ITK reads unchanged (no scaling; see :data:`_COPIED_AS`) keeps
+    its voxel bytes: ITK reads only the header's geometry (the one RAS→LPS conversion) and the file itself
+    (or a ``.nii.gz``'s decompressed copy) is moved into ``dest`` as the copy's voxel data
+    (:func:`save_canonical_voxels`): neither decoded nor held in memory, like DICOM originals it is
+    consumed. Anything else is read by ITK and saved. The same image comes out either way
+    (``tests/imaging/test_nifti_canonical.py``).
+    """
+    with _checked(path, label=label, workdir=workdir, limits=limits) as (plain, header):
+        information = _copyable_information(plain, header)
+        if information is not None:
+            _check_geometry(information, label=label)
+            dest.mkdir(parents=True)
+            save_canonical_voxels(
+                information,
+                pixel_id=information.GetPixelID(),
+                source=plain,
+                offset=header.vox_offset,
+                path=dest / "image.mha",
+            )
+            return image_meta(information, kind="volume", modality="OT", extra={"source": "nifti"})
+        ingested = _read_with_itk(plain, label=label)
+        dest.mkdir(parents=True)
+        save_canonical(ingested.image, dest / "image.mha")
+        return ingested.meta
+
+
+#: NIfTI datatypes whose voxels ITK reads as they are stored, and the pixel type it reads them as.
+_COPIED_AS = {
+    2: sitk.sitkUInt8,
+    4: sitk.sitkInt16,
+    8: sitk.sitkInt32,
+    16: sitk.sitkFloat32,
+    256: sitk.sitkInt8,
+    512: sitk.sitkUInt16,
+    768: sitk.sitkUInt32,
+}
+
+
+def _copyable_information(plain: Path, header: _NiftiHeader) -> sitk.ImageFileReader | None:
+    """ITK's reader holding the geometry of ``plain`` when its voxel bytes are the canonical copy's, else ``None``.
+
+    They are for a 3D volume (more than one slice) stored little-endian in a :data:`_COPIED_AS` datatype that
+    ITK does not rescale: when the header's ``scl_slope``/``scl_inter`` apply, ITK reads floats instead, and
+    the pixel type it reports tells.
+    """
+    if header.endian != "<" or sys.byteorder != "little" or header.datatype not in _COPIED_AS:
+        return None
+    if len(header.dims) != 3 or header.dims[2] < 2:
+        return None
+    reader = sitk.ImageFileReader()
+    reader.SetImageIO("NiftiImageIO")
+    reader.SetFileName(str(plain))
+    try:
+        reader.ReadImageInformation()
+    except RuntimeError:
+        return None  # the full read says why
+    if reader.GetDimension() != 3 or reader.GetNumberOfComponents() != 1:
+        return None
+    if reader.GetPixelID() != _COPIED_AS[header.datatype] or tuple(reader.GetSize()) != header.dims:
+        return None
+    return reader
+
+
+@contextmanager
+def _checked(path: Path, *, label: str, workdir: Path, limits: UploadLimits) -> Iterator[tuple[Path, _NiftiHeader]]:
+    """The NIfTI file's uncompressed bytes (``path``, or a ``.nii.gz``'s decompressed copy) and its header,
+    once everything ITK would read silently wrong has been refused.
 
     ITK zero-fills truncated voxel data, sizes the data from the datatype whatever bitpix says,
     replaces zero/negative/NaN pixdim and non-finite or degenerate qform/sform, and turns NaN
     voxels into 0, so the header, the byte count and float voxels are checked here before ITK
     reads (and allocates). A ``.nii.gz`` is decompressed once — only as many bytes as its checked
-    header declares — into ``workdir``, and that copy is removed again.
+    header declares — into ``workdir``, and that copy is removed on leaving.
     """
     header = _parse_nifti_header(_head(path, label=label), label=label)
     _check_header(header, label=label, limits=limits)
@@ -256,7 +342,7 @@ def read_nifti(path: Path, *, label: str, workdir: Path, limits: UploadLimits) -
                 "not-an-image", f"{label} is truncated: {size} bytes, the header needs {header.expected_bytes}"
             )
         _check_finite_voxels(plain, header, label=label)
-        return _read_with_itk(plain, label=label)
+        yield plain, header
     finally:
         if plain != path:
             plain.unlink(missing_ok=True)
@@ -338,7 +424,7 @@ def _as_float32_if_float(image: sitk.Image, *, label: str) -> sitk.Image:
     return image
 
 
-def _check_geometry(image: sitk.Image, *, label: str) -> None:
+def _check_geometry(image: Geometry, *, label: str) -> None:
     spacing, origin, direction = image.GetSpacing(), image.GetOrigin(), image.GetDirection()
     if not all(math.isfinite(s) and s > 0 for s in spacing):
         raise ImageValidationError("bad-spacing", f"{label} has voxel spacing {spacing}; it must be positive")
