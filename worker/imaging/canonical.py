@@ -125,9 +125,10 @@ def save_canonical_voxels(geometry: Geometry, *, pixel_id: int, source: Path, of
     MetaImage header naming it, with ``HeaderSize = offset``: ITK reads the pair as one image. The
     header is ITK's own, written for a one-voxel image of ``geometry`` (an image or an
     ``ImageFileReader`` that read the information: size, spacing in mm, LPS origin and direction) and
-    ``pixel_id``, with the real size put in. Measured on a 1 GiB float32 NIfTI at load average 3.6:
-    reading it with ITK and writing the copy took 6.1–6.7 s, copying its voxels with
-    ``copy_file_range`` 1.7–2.2 s, this rename milliseconds. The header is written last, to a sibling
+    ``pixel_id``, with the real size put in. Measured on a 1 GiB float32 NIfTI (``ingest_to``, the file
+    in the page cache): read by ITK and saved 6.1–6.7 s (load average 3.6), its voxels copied with
+    ``copy_file_range`` 1.7–2.2 s, moved so 0.15–0.16 s (load 6.8; the NaN scan of
+    :func:`worker.imaging.nifti.read_nifti`'s checks is most of it). The header is written last, to a sibling
     temporary file renamed into place, so a crash never leaves a copy that reads as complete.
     """
     size = tuple(int(s) for s in geometry.GetSize())
