@@ -1,6 +1,7 @@
 """The artifact store: a local folder holding uploaded images and job outputs (content hashed).
 
-Layout under ``root``: ``images/<id>/image.mha`` (+ ``dicom/`` originals), ``artifacts/<job id>/attempt-<n>/<name>``,
+Layout under ``root``: ``images/<id>/image.mha`` (+ ``dicom/`` originals, or ``image.raw``: a plain NIfTI
+upload's own file, the voxel data ``image.mha`` names), ``artifacts/<job id>/attempt-<n>/<name>``,
 ``staging/`` for uploads in flight, ``work/`` for job scratch directories. Writes go to a temporary
 sibling and are renamed into place, so a reader never sees half a file set.
 
