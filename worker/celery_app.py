@@ -11,6 +11,7 @@ from celery import Celery
 from service.broker import QUEUE, make_celery
 from service.config import Settings, load_settings
 from service.logs import configure_logging
+from service.store import ready_markers
 from service.store.db import make_engine, wait_for_schema
 
 
@@ -33,8 +34,8 @@ def main(argv: list[str] | None = None) -> None:
     threads = str(max(1, (os.cpu_count() or 1) // concurrency))
     os.environ.setdefault("ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS", threads)
     os.environ.setdefault("NUMBA_NUM_THREADS", threads)
-    os.environ.setdefault("NUMBA_CACHE_DIR", str((settings.data_dir / "numba-cache").resolve()))
     settings.ensure_dirs()
+    ready_markers.remove_dead_markers(settings.workers_dir)  # a restarted container's host name and pids recur
     wait_for_schema(make_engine(settings.resolved_database_url))
     app = make_worker_celery(settings)
     app.worker_main(

@@ -11,7 +11,6 @@ import io
 import logging
 import os
 import shutil
-import socket
 import time
 import traceback
 from collections.abc import Callable
@@ -20,14 +19,14 @@ from typing import Any, TypeVar
 
 from celery import current_app, shared_task
 from celery.exceptions import SoftTimeLimitExceeded
-from celery.signals import worker_process_init
+from celery.signals import worker_process_init, worker_process_shutdown
 from sqlalchemy.exc import DBAPIError
 
 from service.broker import send_callback, send_callbacks, send_export
 from service.problems import ProblemError, image_problem_status, problem, time_limit_problem
 from service.schemas import RunJob
 from service.store import jobs as job_rows
-from service.store import outbox
+from service.store import outbox, ready_markers
 from service.store.db import database_unreachable, session_scope
 from service.store.models import utcnow
 from worker.context import WorkerContext, context
@@ -45,8 +44,8 @@ def warm_up_kernels(**_: Any) -> None:
 
     A first job would otherwise spend seconds (from the cache) to a minute (empty cache) compiling.
     Runs after the fork, in the child that will run the jobs (numba's threads never start before a
-    fork), and starts this child's heartbeat process. Then leaves ``<host>-<pid>.ready`` in the data folder's ``workers/``, which ``/readyz`` of
-    ``registrar serve`` waits for.
+    fork), and starts this child's heartbeat process. Then leaves ``<host>-<pid>.ready`` in the data folder's
+    ``workers/`` (:mod:`service.store.ready_markers`), which ``/readyz`` of ``registrar serve`` waits for.
     """
     from worker.kernels.warmup import warm_up
 
@@ -58,9 +57,13 @@ def warm_up_kernels(**_: Any) -> None:
     )
     settings = current_app.conf.registrar_settings
     context(settings).heartbeat.start()  # before the first job, so its first beat is not late
-    folder = settings.workers_dir
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / f"{socket.gethostname()}-{os.getpid()}.ready").write_text(f"{seconds['total']:.3f}\n")
+    ready_markers.write_marker(settings.workers_dir, seconds["total"])
+
+
+@worker_process_shutdown.connect
+def remove_ready_marker(**_: Any) -> None:
+    """This pool child exits cleanly: its readiness marker goes with it (a killed one's stops counting)."""
+    ready_markers.remove_marker(current_app.conf.registrar_settings.workers_dir)
 
 
 def _through_outage(ctx: WorkerContext, job_id: str, write: Callable[[bool], T]) -> T:

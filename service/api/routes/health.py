@@ -12,6 +12,7 @@ from starlette.concurrency import run_in_threadpool
 from service import metrics
 from service.problems import ProblemError
 from service.store.db import ping
+from service.store.ready_markers import any_warm
 
 router = APIRouter(tags=["health"])
 
@@ -60,16 +61,9 @@ def _check(state) -> dict[str, str]:
         out["broker"] = f"unreachable: {type(exc).__name__}"
     out["storage"] = "ok" if state.store.writable() else "not writable"
     if state.settings.ready_needs_worker:
-        out["worker"] = "ok" if _worker_warm(state.settings.workers_dir, state.started_at) else "warming up"
+        # a live worker process marked itself warm (kernels compiled or loaded): service.store.ready_markers
+        out["worker"] = "ok" if any_warm(state.settings.workers_dir, state.started_at) else "warming up"
     return out
-
-
-def _worker_warm(folder, since: float) -> bool:
-    """Whether a worker process marked itself warm (kernels compiled or loaded) after ``since`` (Unix s)."""
-    try:
-        return any(entry.stat().st_mtime >= since for entry in folder.glob("*.ready"))
-    except OSError:
-        return False
 
 
 @router.get(
