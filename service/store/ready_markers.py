@@ -45,8 +45,8 @@ def _parse(path: Path) -> tuple[str, int] | None:
 
 
 def _process_started(pid: int) -> float | None:
-    """Unix seconds at which process ``pid`` of this host started: None if it does not exist; 0.0 if alive
-    but its start is unknown (no ``/proc``)."""
+    """Unix seconds at which process ``pid`` of this host started: None if it does not exist or has exited
+    (a zombie: killed, not yet reaped by its new parent); 0.0 if alive but its start is unknown (no ``/proc``)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -54,11 +54,13 @@ def _process_started(pid: int) -> float | None:
     except PermissionError:
         pass  # alive, another user's
     try:
-        ticks = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19])  # field 22: starttime
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()  # from field 3, state
         boot = next(int(line.split()[1]) for line in Path("/proc/stat").read_text().splitlines() if line[:5] == "btime")
     except (OSError, IndexError, ValueError, StopIteration):
         return 0.0
-    return boot + ticks / os.sysconf("SC_CLK_TCK")
+    if fields[0] in ("Z", "X"):
+        return None
+    return boot + int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22: starttime, clock ticks after boot
 
 
 #: Seconds of slack between a process's start (``/proc``: whole seconds of boot time plus clock ticks) and

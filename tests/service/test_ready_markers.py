@@ -53,6 +53,18 @@ def test_a_dead_local_process_marker_does_not_count_and_is_removed(tmp_path):
     assert not dead.exists() and live.exists()
 
 
+def test_a_killed_but_unreaped_process_marker_does_not_count(tmp_path):
+    """A SIGKILLed pool child whose parent died too lingers as a zombie until its new parent reaps it."""
+    zombie = subprocess.Popen([sys.executable, "-c", "pass"])
+    while Path(f"/proc/{zombie.pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z":
+        time.sleep(0.01)  # exited, not waited for
+    try:
+        _marker(tmp_path, socket.gethostname(), zombie.pid)
+        assert not ready_markers.any_warm(tmp_path, since=0.0)
+    finally:
+        zombie.wait()
+
+
 def test_a_marker_older_than_its_pid_process_does_not_count(tmp_path):
     """A reused pid: the marker was written by an earlier process with this process's pid."""
     _marker(tmp_path, socket.gethostname(), os.getpid(), mtime=time.time() - 10 * 24 * 3600)
