@@ -8,7 +8,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     REGISTRAR_HOST=0.0.0.0 \
     REGISTRAR_PORT=8000 \
     REGISTRAR_DATA_DIR=/data \
-    NUMBA_CACHE_DIR=/data/numba-cache \
+    NUMBA_CACHE_DIR=/app/numba-cache \
     MPLCONFIGDIR=/tmp/matplotlib
 
 # libgomp1: OpenMP runtime of ITK/elastix wheels; libglib2.0-0: python-gdcm's runtime.
@@ -25,8 +25,11 @@ RUN pip install -c constraints.txt . \
     && python -c "import SimpleITK, sys; sys.exit(0 if hasattr(SimpleITK, 'ElastixImageFilter') else 1)"
 
 RUN useradd --system --uid 10001 --home-dir /data --shell /usr/sbin/nologin registrar \
-    && mkdir -p /data && chown registrar:registrar /data
+    && mkdir -p /data /app/numba-cache && chown registrar:registrar /data /app/numba-cache
 USER registrar
+# The numba kernels compiled into the image (not the /data volume, which starts empty): a first worker loads them.
+# numba compiles again, once, on a CPU other than the build machine's (readiness waits for it).
+RUN registrar warm-up
 VOLUME ["/data"]
 EXPOSE 8000
 

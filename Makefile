@@ -13,6 +13,9 @@ $(STAMP): pyproject.toml constraints.txt requirements.lock
 	$(VENV)/bin/pip install --quiet --disable-pip-version-check --require-hashes -r requirements.lock
 	$(VENV)/bin/pip install --quiet --disable-pip-version-check --no-deps -e .
 	$(VENV)/bin/python -c 'import SimpleITK, sys; sys.exit(0 if hasattr(SimpleITK, "ElastixImageFilter") else "SimpleITK lacks ElastixImageFilter: plain SimpleITK replaced SimpleITK-SimpleElastix")'
+# Compiled numba kernels into ~/.cache/registrar/numba (or $NUMBA_CACHE_DIR): the first job after `make run`,
+# on any data folder, loads them instead of spending a minute compiling (worker/kernels/__init__.py).
+	$(VENV)/bin/registrar warm-up
 	touch $@
 
 run: $(STAMP)

@@ -1,4 +1,4 @@
-"""``registrar serve | worker | run | openapi``."""
+"""``registrar serve | worker | run | migrate | warm-up | openapi``."""
 
 from __future__ import annotations
 
@@ -63,9 +63,6 @@ def worker(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> None:
     """Run a pipeline locally on files (NIfTI, a DICOM file, folder of a series, or zip) with a progress bar."""
-    # Compiled numba kernels are cached per user, not in a data/ folder under whatever the current directory is.
-    cache_home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    os.environ.setdefault("NUMBA_CACHE_DIR", str(cache_home / "registrar" / "numba"))
     from pydantic import ValidationError
     from tqdm import tqdm
 
@@ -141,6 +138,17 @@ def migrate(args: argparse.Namespace) -> None:
     print("registrar: database schema is current", flush=True)
 
 
+def warm_up(args: argparse.Namespace) -> None:
+    """Compile every numba kernel into the cache, or load it from there: ``make`` and the Docker build run this,
+    so the first worker of an install (on any data folder) loads compiled kernels instead of compiling them."""
+    from worker.kernels.warmup import warm_up as warm_up_kernels
+
+    seconds = warm_up_kernels()  # importing worker.kernels chose the cache folder (worker/kernels/__init__.py)
+    print(
+        f"registrar: numba kernels warm in {seconds['total']:.1f} s, cache {os.environ['NUMBA_CACHE_DIR']}", flush=True
+    )
+
+
 def openapi_document() -> str:
     from service.config import Settings
     from service.main import create_app
@@ -187,6 +195,8 @@ def main(argv: list[str] | None = None) -> None:
     p.set_defaults(func=run)
     p = sub.add_parser("migrate", help="apply pending database migrations")
     p.set_defaults(func=migrate)
+    p = sub.add_parser("warm-up", help="compile the numba kernels into their cache (once per install)")
+    p.set_defaults(func=warm_up)
     p = sub.add_parser("openapi", help="print the OpenAPI document")
     p.add_argument("--out", help="write to this file instead of stdout")
     p.set_defaults(func=openapi)

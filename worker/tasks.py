@@ -42,14 +42,18 @@ T = TypeVar("T")
 def warm_up_kernels(**_: Any) -> None:
     """Compile, or load from the cache, every numba kernel before this pool child takes its first job.
 
-    A first job would otherwise spend seconds (from the cache) to a minute (empty cache) compiling.
+    A first job would otherwise spend seconds (from the cache) to a minute (empty cache) compiling, and
+    another second importing the pipelines' modules.
     Runs after the fork, in the child that will run the jobs (numba's threads never start before a
     fork), and starts this child's heartbeat process. Then leaves ``<host>-<pid>.ready`` in the data folder's
     ``workers/`` (:mod:`service.store.ready_markers`), which ``/readyz`` of ``registrar serve`` waits for.
     """
     from worker.kernels.warmup import warm_up
+    from worker.pipelines import PIPELINES
 
     seconds = warm_up()
+    for spec in PIPELINES.values():  # their imports (SimpleITK, scipy, matplotlib …) not in the first job either
+        spec.load_run()
     log.info(
         "numba kernels warm in %.1f s (%s)",
         seconds["total"],
