@@ -105,7 +105,9 @@ def annealing_plot(*, histories: Sequence[Sequence[tuple[float, float]]], path: 
     right.set_ylabel("temperature", color="tab:red")
     for boundary in np.cumsum([len(h) for h in steps])[:-1]:
         left.axvline(boundary, color="grey", linestyle="--")
-    figure.tight_layout()
-    figure.savefig(path)
+    # Fixed margins (fit the labels at this size) and zlib level 1: tight_layout measured every tick label
+    # and level 6 packed harder, together ~0.2 s of the job's render stage.
+    figure.subplots_adjust(left=0.12, right=0.88, bottom=0.13, top=0.96)
+    figure.savefig(path, pil_kwargs={"compress_level": 1})
     plt.close(figure)
     return Path(path)
