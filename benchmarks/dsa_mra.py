@@ -63,6 +63,7 @@ from tests.phantoms.pet_ct import as_input
 from tests.phantoms.vessels import true_vessel_model, vessel_case
 from tests.phantoms.vessels_realistic import realistic_case
 from worker.imaging.carm import projection_matrix, rigid_matrix
+from worker.kernels import default_cache_dir
 from worker.pipelines.base import Progress
 from worker.pipelines.dsa_mra.annealing import AnnealingSettings
 from worker.pipelines.dsa_mra.energy import block_mean
@@ -347,18 +348,36 @@ def view_depth_coverage(corrections: list[dict], transforms: list[np.ndarray], v
 
 
 def service_jobs(case, *, jobs: int, one_view_start: np.ndarray, two_view_starts: list[np.ndarray]) -> dict:
-    """Seconds from ``created_at`` to ``finished_at`` of dsa-mra jobs through the real service (API +
-    one worker, embedded broker), one after the other: the first one-view job on an empty data
-    folder and numba cache (a deployment keeps its numba cache in the data folder), ``jobs`` warm
-    one-view and ``jobs`` two-view jobs, and the first one-view job after a worker restart."""
+    """dsa-mra jobs through the real service (API + one worker, embedded broker), one after the other, as a
+    deployment sees them: the first one-view job on an empty data folder, ``jobs`` warm one-view and ``jobs``
+    two-view jobs, and the first one-view job after the worker is killed and started again. Like an
+    orchestrator, every job after a worker start waits for ``/readyz`` (a warm worker: kernels loaded).
+
+    Returns seconds per label: ``created_at`` → ``finished_at`` per job; ``install_warm_up`` (``registrar
+    warm-up`` on the install's numba cache, what ``make`` runs; a compile only when the kernels changed);
+    ``ready_wait_empty_data`` and ``ready_wait_after_restart`` (worker start → ``/readyz`` ok, polled every
+    0.1 s against the API's 1 s answer cache); and per job ``queued`` (created → started), ``outside_stages``
+    (started → finished minus the pipeline's stages: loading inputs, storing artifacts, the job's rows) and
+    its ``stages`` (the report's ``stage_seconds``).
+    """
     plan = [("first_job_empty_data", [one_view_start])] + [("one_view", [one_view_start])] * jobs
     plan += [("two_view", two_view_starts)] * jobs + [("restart", None), ("after_worker_restart", [one_view_start])]
-    times: dict[str, list[float]] = {label: [] for label, starts in plan if starts is not None}
+    times: dict[str, list] = {label: [] for label, starts in plan if starts is not None}
+    times |= {"ready_wait_empty_data": [], "ready_wait_after_restart": [], "detail": []}
+    begin = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "service.cli", "warm-up"], check=True)
+    times["install_warm_up"] = [time.perf_counter() - begin]
     with tempfile.TemporaryDirectory() as root:
         root = Path(root)
-        stack = Stack(data_dir=root / "data", broker_url="embedded")
+        stack = Stack(
+            data_dir=root / "data",
+            broker_url="embedded",
+            numba_cache_dir=Path(os.environ.get("NUMBA_CACHE_DIR") or default_cache_dir()),  # the install's
+            extra_env={"REGISTRAR_READY_NEEDS_WORKER": "1"},  # as `registrar serve` with its worker
+        )
         stack.start_api()
         worker = stack.start_worker()
+        times["ready_wait_empty_data"].append(stack.wait_ready())
         try:
             with stack.client() as client:
                 ids = []
@@ -375,6 +394,7 @@ def service_jobs(case, *, jobs: int, one_view_start: np.ndarray, two_view_starts
                     if starts is None:
                         stack.kill_worker(worker)
                         worker = stack.start_worker()
+                        times["ready_wait_after_restart"].append(stack.wait_ready())
                         continue
                     params = job_params(case, starts, markers=True).model_dump(mode="json", exclude_none=True)
                     inputs = {"mra": ids[0], "dsa": ids[1 : 1 + len(starts)]}
@@ -384,11 +404,42 @@ def service_jobs(case, *, jobs: int, one_view_start: np.ndarray, two_view_starts
                     if job["status"] != "succeeded":
                         msg = f"service job {job['id']} ended {job['status']}: {job.get('error')}"
                         raise RuntimeError(msg)
-                    span = datetime.fromisoformat(job["finished_at"]) - datetime.fromisoformat(job["created_at"])
-                    times[label].append(span.total_seconds())
+                    at = {k: datetime.fromisoformat(job[f"{k}_at"]) for k in ("created", "started", "finished")}
+                    stages = job["result"]["report"]["stage_seconds"]
+                    times[label].append((at["finished"] - at["created"]).total_seconds())
+                    times["detail"].append(
+                        {
+                            "label": label,
+                            "queued": (at["started"] - at["created"]).total_seconds(),
+                            "outside_stages": (at["finished"] - at["started"]).total_seconds() - sum(stages.values()),
+                            "stages": stages,
+                        }
+                    )
         finally:
             stack.stop()
     return times
+
+
+def service_summary(times: dict) -> str:
+    """Mean seconds per service label and the cold/warm ratios of the first jobs to the warm one-view mean."""
+    mean = {k: float(np.mean(v)) for k, v in times.items() if k != "detail" and v}
+    lines = [", ".join(f"{k} {v:.2f} s" for k, v in mean.items())]
+    warm = mean.get("one_view")
+    if warm:
+        lines.append(
+            "ratios to warm one-view: "
+            + ", ".join(
+                f"{k} {mean[k] / warm:.2f}×"
+                for k in ("first_job_empty_data", "after_worker_restart", "two_view")
+                if k in mean
+            )
+        )
+    for row in times.get("detail", []):
+        stages = ", ".join(f"{k} {v:.2f}" for k, v in row["stages"].items())
+        lines.append(
+            f"  {row['label']}: queued {row['queued']:.2f} s, outside stages {row['outside_stages']:.2f} s, {stages}"
+        )
+    return "\n".join(lines)
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -558,7 +609,8 @@ def main() -> None:
                 one_view_start=level_start(case, 0, 2, rng),
                 two_view_starts=[level_start(case, k, 1, rng) for k in range(2)],
             )
-            print(f"{kind} service jobs (created → finished, s): {json.dumps(result['service'])}", flush=True)
+            print(f"{kind} service jobs (created → finished, s), load {os.getloadavg()[0]:.1f}:", flush=True)
+            print(service_summary(result["service"]), flush=True)
             save()
         table1(kind, args, result, save)
         result["two_view"] = two_views(kind, args)
@@ -710,17 +762,7 @@ def report(kind: str, result: dict, plot: Path | None) -> dict:
                 print(f"   case {r['case']}: " + fmt_job(r))
     service = result.get("service") or {}
     if any(service.values()):
-        warm = service["one_view"]
-        print(
-            "service (created → finished, s): "
-            + "; ".join(f"{k} {', '.join(f'{x:.2f}' for x in v)}" for k, v in service.items())
-            + (
-                f"; cold / warm one-view median: {service['first_job_empty_data'][0] / np.median(warm):.1f}× (empty data folder), "
-                f"{service['after_worker_restart'][0] / np.median(warm):.1f}× (worker restart)"
-                if warm
-                else ""
-            )
-        )
+        print("service (created → finished, s):", service_summary(service))
     if kind == "realistic":
         summary["targets"] = targets(result)
         for line in summary["targets"]:

@@ -102,12 +102,33 @@ class Stack:
             if self.api.poll() is not None:
                 raise RuntimeError(f"API exited with {self.api.returncode}: {self.log('api')[-3000:]}")
             try:
-                if httpx.get(f"{self.base_url}/readyz", timeout=2).status_code == 200:
-                    return
+                if self._not_ready(httpx.get(f"{self.base_url}/readyz", timeout=2)) <= {"worker"}:
+                    return  # up; with REGISTRAR_READY_NEEDS_WORKER perhaps still waiting for a warm worker
             except httpx.HTTPError:
                 pass
             time.sleep(0.2)
         raise RuntimeError(f"API not ready: {self.log('api')[-3000:]}")
+
+    @staticmethod
+    def _not_ready(answer: httpx.Response) -> set[str]:
+        """The checks a /readyz answer names as failing (empty when ready)."""
+        if answer.status_code == 200:
+            return set()
+        if answer.status_code == 503:
+            return {e["field"] for e in answer.json()["errors"] if e["reason"] != "ok"}
+        return {"api"}
+
+    def wait_ready(self, timeout_s: float = 900) -> float:
+        """Poll /readyz (every 0.1 s) until every check, a warm worker's too, is ok; returns the seconds waited."""
+        begin = time.monotonic()
+        while time.monotonic() - begin < timeout_s:
+            try:
+                if not self._not_ready(httpx.get(f"{self.base_url}/readyz", timeout=2)):
+                    return time.monotonic() - begin
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        raise TimeoutError(f"not ready after {timeout_s} s: {self.log('worker')[-3000:]}")
 
     def start_worker(self) -> subprocess.Popen:
         proc = subprocess.Popen(
