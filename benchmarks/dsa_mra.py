@@ -32,8 +32,9 @@ rotation, markers with 0.3 px error). Per set:
   registered projection matrices to their true MRA positions).
 - Service: jobs through the real service (``tests.integration.stack.Stack``, API + one Celery
   worker, embedded broker), ``created_at`` → ``finished_at``: the first job on an empty data
-  folder (so an empty numba cache), warm one- and two-view jobs, the first job after a worker
-  restart.
+  folder (with the install's numba cache, which ``registrar warm-up`` fills first), warm one- and
+  two-view jobs, the first job after a worker restart; each first job after ``/readyz`` says the
+  worker is warm, and the wait for that reported apart (``service_jobs``).
 
 Times are wall seconds (CPU seconds in brackets); on a shared machine read the ratios.
 """
