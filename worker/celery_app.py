@@ -34,11 +34,6 @@ def main(argv: list[str] | None = None) -> None:
     threads = str(max(1, (os.cpu_count() or 1) // concurrency))
     os.environ.setdefault("ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS", threads)
     os.environ.setdefault("NUMBA_NUM_THREADS", threads)
-    # OpenMP threads (numba's parallel kernels, elastix) sleep while waiting instead of spinning: a spinning
-    # waiter takes the core its sibling thread needs whenever the machine has other work, and the dsa-mra
-    # energy's five parallel loops per evaluation then wait a time slice each. Same results (same thread
-    # count); a warm one-view job at load 6 on 2 cores: 44.8 s spinning, 6.3 s sleeping (benchmarks/dsa_mra.py).
-    os.environ.setdefault("OMP_WAIT_POLICY", "passive")
     settings.ensure_dirs()
     ready_markers.remove_dead_markers(settings.workers_dir)  # a restarted container's host name and pids recur
     wait_for_schema(make_engine(settings.resolved_database_url))
