@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 from collections.abc import Callable
 from pathlib import Path
@@ -186,7 +187,10 @@ def dsa_mra(run: dict[str, Any]) -> str:
             rows = []
             for level, row in sorted(table.items(), key=lambda item: int(item[0])):
                 ours, base = row["ours"], row["baseline"]
-                ratio = "—" if row["time_ratio"] is None else f"{row['time_ratio']:.2f}×"
+                # None or NaN: no row of ours shares a tree and a process with the baseline's at this level
+                ratio = (
+                    "—" if row["time_ratio"] is None or math.isnan(row["time_ratio"]) else f"{row['time_ratio']:.2f}×"
+                )
                 rows.append(
                     [
                         level,
