@@ -8,7 +8,7 @@ protocol, when ``params.evaluation``), ``render`` (virtual DSA, overlays, naviga
 reconstruction from ≥ 3 views, the cine overlay of a multi-frame DSA, ``report.json``).
 
 Modules: :mod:`views` (stage ``geometry``: frames, intrinsics, initial poses), :mod:`segmentation`
-(``mip`` … ``fuzzy``), :mod:`registration` (``register``), :mod:`evaluation` (``evaluate``),
+(``mip`` … ``fuzzy``), :mod:`registration` and :mod:`mutual_geometry` (``register``), :mod:`evaluation` (``evaluate``),
 :mod:`render` (``render``). This module is the job itself: :func:`run`.
 
 Choices where the contract is silent:
@@ -16,7 +16,9 @@ Choices where the contract is silent:
 - *Several views*: view k's pose relative to view 0 is ``initial_k · initial_0⁻¹``; one rigid
   pose of the MRA is optimised over all views, then each view's pose is refined on its own
   selection, regularised towards the joint pose (:mod:`view_refinement`); the report gives the
-  inter-view correction found (``registration.inter_view``).
+  inter-view correction found (``registration.inter_view``). With ``params.mutual_geometry``
+  ``"per-view"`` each view is registered on its own instead, and ``"check"`` runs both and picks
+  (:mod:`mutual_geometry`, :func:`register_views`; ``registration.mutual_geometry``).
 - *Two registration passes* (``segmentation.refine_selection``, default on): after the first
   registration every DSA selection is re-grown around the registered projection of the MRA vessel
   (:func:`region_growing.refine_to_projection`) and the pose is refined over the finest blur
@@ -49,6 +51,7 @@ from worker.pipelines.dsa_mra.energy import binary_energy
 from worker.pipelines.dsa_mra.evaluation import evaluate, evaluation_plot
 from worker.pipelines.dsa_mra.metrics import marker_report
 from worker.pipelines.dsa_mra.multiview import relative_poses
+from worker.pipelines.dsa_mra.mutual_geometry import check, combine
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.projection import binary_projection
 from worker.pipelines.dsa_mra.reconstruction import Reconstruction
@@ -98,6 +101,7 @@ def register_selections(
     segments: list[DsaSegment],
     params: DsaMraParams,
     progress: Progress,
+    span: tuple[float, float] = (0.25, 0.6),
 ) -> tuple[list[Registration], list[np.ndarray], dict[str, Any]]:
     """Register the vessel to the DSA selections; with ``refine_selection``, re-grow every selection
     around the registered projection (:func:`region_growing.refine_to_projection`) and refine the
@@ -106,12 +110,13 @@ def register_selections(
     pass' pose; otherwise the first pass and its selections stand. Returns the passes (the last
     one is the result), the selections it was registered to and what the refinement did. The
     starts are the views' ``initial_transform``; the second pass starts from the first pass'
-    per-view transforms."""
+    per-view transforms. ``span``: the share of the job's progress (fractions) this takes."""
     growth = params.segmentation.settings()
     settings = params.optimizer.settings()
     rng = np.random.default_rng(params.optimizer.random_seed)
     first_masks = [s.region.mask for s in segments]
-    span = 0.5 if growth.refine_selection else 0.6
+    low, high = span
+    middle = low + (high - low) * (0.7 if growth.refine_selection else 1.0)
 
     def one_pass(
         starts: list[np.ndarray], masks: list[np.ndarray], pass_settings, low: float, high: float
@@ -129,7 +134,7 @@ def register_selections(
             progress=lambda f: progress("register", low + (high - low) * f),
         )
 
-    first = one_pass([v.initial_transform for v in views], first_masks, settings, 0.25, span)
+    first = one_pass([v.initial_transform for v in views], first_masks, settings, low, middle)
     if not growth.refine_selection:
         return [first], first_masks, {"applied": False}
     refined = []
@@ -146,8 +151,8 @@ def register_selections(
         first.view_transforms,
         refined,
         replace(settings, sigmas_px=settings.sigmas_px[-SELECTION_PASS_LEVELS:]),
-        span,
-        0.6,
+        middle,
+        high,
     )
     before = sum(
         binary_energy(vessel=vessel.model, mask=m, geometry=v.geometry, transform=t)
@@ -166,6 +171,48 @@ def register_selections(
     return [first], first_masks, note
 
 
+def register_views(
+    *,
+    vessel: Reconstruction,
+    views: list[DsaView],
+    segments: list[DsaSegment],
+    params: DsaMraParams,
+    progress: Progress,
+) -> tuple[list[Registration], list[np.ndarray], dict[str, Any], dict[str, Any]]:
+    """Register ``views`` jointly, each on its own or both, as ``params.mutual_geometry`` says
+    (:mod:`mutual_geometry`). Returns the passes (the last one is the result), the selections
+    registered to, what the selection refinement did (:func:`register_selections`; per view when
+    the per-view result is used) and the ``registration.mutual_geometry`` report."""
+    mode = params.mutual_geometry
+    if len(views) == 1 or mode == "trusted":
+        passes, masks, note = register_selections(
+            vessel=vessel, views=views, segments=segments, params=params, progress=progress
+        )
+        return passes, masks, note, {"setting": mode, "used": "joint"}
+    share = 0.35 / (len(views) + (mode == "check"))  # of the register stage's progress, 0.25–0.6
+    runs = [
+        register_selections(
+            vessel=vessel,
+            views=[view],
+            segments=[dsa_segment],
+            params=params,
+            progress=progress,
+            span=(0.25 + index * share, 0.25 + (index + 1) * share),
+        )
+        for index, (view, dsa_segment) in enumerate(zip(views, segments, strict=True))
+    ]
+    single = combine(runs=runs, starts=[view.initial_transform for view in views])
+    report: dict[str, Any] = {"setting": mode, "used": "per-view", "inter_view_from_starts": single[0][-1].inter_view}
+    if mode == "per-view":
+        return *single, report
+    joint = register_selections(
+        vessel=vessel, views=views, segments=segments, params=params, progress=progress, span=(0.6 - share, 0.6)
+    )
+    keep, energies = check(vessel=vessel, views=views, segments=segments, joint=joint[0][-1], single=single[0][-1])
+    report.update({"used": "joint" if keep else "per-view", **energies})
+    return *(joint if keep else single), report
+
+
 def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdir: Path) -> PipelineResult:
     """Register ``inputs["dsa"]`` (list of projection inputs) to ``inputs["mra"]`` (volume); files go to ``workdir``."""
     workdir = Path(workdir)
@@ -177,7 +224,7 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
     artifacts: list[Artifact] = []
 
     with progress.stage("register", 0.25):
-        passes, masks, refinement = register_selections(
+        passes, masks, refinement, mutual = register_views(
             vessel=vessel, views=views, segments=segments, params=params, progress=progress
         )
         registration = passes[-1]
@@ -269,6 +316,7 @@ def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdi
                     for r in passes
                 ],
                 "selection_refinement": refinement,
+                "mutual_geometry": mutual,
                 "depth_interval_mm": list(registration.depth_interval_mm),
                 "view_corrections": registration.view_corrections,
                 "inter_view": registration.inter_view,
