@@ -20,9 +20,9 @@ magnification.
   view's first DSA selection (the segmentation's, the same for both candidates) is lower than the
   joint result's by more than ``CHECK_TOLERANCE`` of the joint one in some view. A view registered
   on its own always fits its selection a little better (its depth follows the selection's vessel
-  width, 4–11 % fewer differing pixels from the true poses and the positioner readouts on the
-  realistic phantoms); a wrong mutual geometry leaves a larger residual in the views the compromise
-  fits badly (19–21 % with per-view level-1 starts; benchmarks/README.md, "mutual_geometry").
+  width, at most 11 % fewer differing pixels from the true poses and the positioner readouts on
+  the realistic phantoms); a wrong mutual geometry leaves a larger residual in the views the
+  compromise fits badly (19–29 % in 7 of 8 jobs with per-view level-1 starts; benchmarks/README.md, "mutual_geometry").
 
 The report (``registration.mutual_geometry``) gives the setting, the result used (``"joint"`` or
 ``"per-view"``), per view both candidates' energies (with ``"check"``) and, from the per-view
