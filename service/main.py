@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import fcntl
+import gc
 import logging
 import os
 import time
@@ -85,6 +86,11 @@ def create_app(settings: Settings, *, run_reaper: bool = True) -> FastAPI:
             )
             scp.start()
         app.state.dicom_scp = scp
+        # Everything imported and built so far lives as long as the process: out of the collector's sight,
+        # a full (generation 2) collection walks only what requests made since. Measured with gc.callbacks
+        # in the API under paced job reads: full collections of 60–131 ms, each a stall of every request
+        # in flight (the paced p99 of a job read 64–121 ms against a p50 of 9 ms).
+        gc.freeze()
         try:
             yield
         finally:
