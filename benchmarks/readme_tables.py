@@ -276,7 +276,8 @@ def uploads(run: dict[str, Any]) -> str:
             f"Beside them in the same run: `/healthz` (no database work) closed loop "
             f"{health['requests_per_s']:g} requests/s, so a job read ran at "
             f"{ratios['closed_loop_job_over_healthz']:.2f}× the HTTP stack's own rate; paced idle p99 of a job read "
-            f"{ratios['paced_idle_p99_job_over_healthz']:.2f}× `/healthz`'s; during the upload "
+            f"{ratios['paced_idle_phased_p99_job_over_healthz']:.2f}× `/healthz`'s with the pollers in spread phases, "
+            f"{ratios['paced_idle_p99_job_over_healthz']:.2f}× with all in phase; during the upload "
             f"{ratios['paced_p99_during_upload_over_idle']:.2f}× idle. Job read p50 {job['p50_ms']:g} ms closed loop. "
             f"Upload: streaming {upload['streaming_mb_per_s']:g} MB/s, then {upload['after_last_byte_s']:g} s of "
             f"validation after the last byte; API peak RSS {upload['api_vmhwm_mib']:g} MiB.",
