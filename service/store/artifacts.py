@@ -100,13 +100,10 @@ class ArtifactStore:
             path = self.root / "staging" / uuid.uuid4().hex
             path.mkdir(parents=True)
             try:
-                fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+                fd = _lock_folder(path)
             except FileNotFoundError:
                 continue
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                os.close(fd)
+            if fd is None:
                 continue
             if not path.is_dir():  # a sweep removed it before this lock
                 os.close(fd)
@@ -132,15 +129,12 @@ class ArtifactStore:
         if not STAGING_NAME.fullmatch(name):
             return False
         try:
-            fd = os.open(self.root / "staging" / name, os.O_RDONLY | os.O_DIRECTORY)
+            fd = _lock_folder(self.root / "staging" / name)
         except (FileNotFoundError, NotADirectoryError):
             return False
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+        if fd is None:
             return True
-        finally:
-            os.close(fd)  # the lock, if this call took it, goes with the descriptor
+        os.close(fd)  # the lock this call took goes with the descriptor
         return False
 
     def sweep_staging(self) -> int:
@@ -154,15 +148,14 @@ class ArtifactStore:
             if not STAGING_NAME.fullmatch(entry.name) or not entry.is_dir():
                 continue
             try:
-                fd = os.open(entry, os.O_RDONLY | os.O_DIRECTORY)
+                fd = _lock_folder(entry)
             except FileNotFoundError:
                 continue
+            if fd is None:
+                continue  # a live process's upload
             try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 shutil.rmtree(entry, ignore_errors=True)
                 removed += 1
-            except BlockingIOError:
-                pass  # a live process's upload
             finally:
                 os.close(fd)
         return removed
@@ -256,3 +249,18 @@ class ArtifactStore:
             return True
         except OSError:
             return False
+
+
+def _lock_folder(path: Path) -> int | None:
+    """A descriptor of folder ``path`` holding its exclusive ``flock``, or ``None`` when another holder has it.
+
+    The lock goes with the descriptor (``os.close``) or with the process. ``FileNotFoundError`` (and
+    ``NotADirectoryError``) when there is no such folder.
+    """
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    return fd

@@ -44,7 +44,11 @@ def ingest(paths: Sequence[Path], *, workdir: Path, limits: UploadLimits = Uploa
     ``workdir`` that is removed again if the upload is refused. Anything else raises
     :class:`ImageValidationError`; so does every limit in ``limits``.
     """
-    paths, niftis, zips = _sorted_upload(paths, limits=limits)
+    return _read(*_sorted_upload(paths, limits=limits), workdir=workdir, limits=limits)
+
+
+def _read(paths: list[Path], niftis: list[Path], zips: list[Path], *, workdir: Path, limits: UploadLimits) -> Ingested:
+    """:func:`ingest` of an upload :func:`_sorted_upload` allowed."""
     if niftis:
         return read_nifti(niftis[0], label="file 1", workdir=workdir, limits=limits)
     if zips:
@@ -101,10 +105,10 @@ def ingest_to(paths: Sequence[Path], *, dest: Path, workdir: Path, limits: Uploa
     ``workdir`` receives extracted zip members. On a refusal ``dest`` is not created. A NIfTI's voxels go
     straight into the copy where they need no decoding (:func:`worker.imaging.nifti.nifti_to_canonical`).
     """
-    _, niftis, _ = _sorted_upload(paths, limits=limits)
+    files, niftis, zips = _sorted_upload(paths, limits=limits)
     if niftis:
         return nifti_to_canonical(niftis[0], dest=dest, label="file 1", workdir=workdir, limits=limits)
-    result = ingest(paths, workdir=workdir, limits=limits)
+    result = _read(files, niftis, zips, workdir=workdir, limits=limits)
     dest.mkdir(parents=True)
     save_canonical(result.image, dest / "image.mha")
     if result.dicom_files:
