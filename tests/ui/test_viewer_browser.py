@@ -228,7 +228,12 @@ def test_dsa_mra_click_draws_the_epipolar_line_and_the_mra_point(tab, jobs):
 
 
 def _shown_frame(page, selector: str) -> np.ndarray:
-    """The RGB pixels an <img> shows, as the browser decoded them (drawn on a canvas at natural size)."""
+    """The RGB pixels an <img> shows, as the browser decoded them (drawn on a canvas at natural size), once the
+    source it was last given has loaded (the page sets ``data-frame`` with the source, before the browser decodes it:
+    read at once, a new frame's image was still 0 pixels wide in one run)."""
+    page.wait_for_function(
+        "(s) => { const i = document.querySelector(s); return i.complete && i.naturalWidth > 0; }", arg=selector
+    )
     width, height, encoded = page.evaluate(
         """(s) => { const img = document.querySelector(s); const c = document.createElement('canvas');
            c.width = img.naturalWidth; c.height = img.naturalHeight; const ctx = c.getContext('2d');
