@@ -82,5 +82,5 @@ def test_check_keeps_the_joint_result_when_the_starts_mutual_geometry_is_right(c
     report, rms = _job(case, starts, "check", tmp_path)
     mutual = report["registration"]["mutual_geometry"]
     assert mutual["used"] == "joint"
-    assert len(mutual["joint_energies"]) == len(mutual["per_view_energies"]) == 2
+    assert len(mutual["joint_energies"]) == len(mutual["per_view_energies"]) == len(mutual["depth_slides_mm"]) == 2
     assert rms < 1.0

@@ -108,14 +108,12 @@ def test_three_views_recover_a_moderate_perturbation_and_write_every_artifact(th
     fractions = [f for _, f in seen]
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
 
-    refinement = report["registration"]["selection_refinement"]
-    assert refinement["applied"] is True
-    assert len(report["registration"]["passes"]) == (2 if refinement["accepted"] else 1)
-    assert sum(v["energy"] for v in result.summary["views"]) == (
-        refinement["energy_refined_pose"]
-        if refinement["accepted"]
-        else sum(report["registration"]["passes"][0]["energies"])
-    )
+    # mutual_geometry "check": each view on its own (one or two passes), then the joint or the combined result
+    refinement = report["registration"]["selection_refinement"]["per_view"]
+    assert len(refinement) == 3 and all(r["applied"] for r in refinement)
+    passes = report["registration"]["passes"]
+    assert len(passes) == sum(2 if r["accepted"] else 1 for r in refinement) + 1
+    assert [v["energy"] for v in result.summary["views"]] == passes[-1]["energies"]
     assert len(result.summary["views"]) == 3
     document = {**result.summary, "artifacts": [a.name for a in result.artifacts]}
     assert PIPELINES["dsa-mra"].result_document(document) == document

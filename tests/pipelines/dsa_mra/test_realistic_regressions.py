@@ -13,8 +13,8 @@ hold 2423 of view 1's 15926 true-shadow pixels (1105) and 3656 of view 0's 14895
 registration from them ends 62.9 and 326.9 mm RMS off; on 1105 the depth scan slid the pose 45 mm
 along view 0's ray.
 Two-view case 1101 from per-view level-1 starts: the joint registration, whose mutual geometry
-comes from the disagreeing starts, ended at 0.514 mm RPD RMS; ``mutual_geometry: "check"`` uses each
-view's own registration (0.277 mm).
+comes from the disagreeing starts, ended at 0.514 mm RPD RMS; ``mutual_geometry: "check"`` (the
+default) uses each view's own registration (0.277 mm).
 Slow: building one realistic tree takes about half a minute, a registration several seconds.
 """
 
@@ -185,9 +185,9 @@ def test_two_views_from_the_positioner_readouts_register(seed, partial_view):
 def test_two_views_from_per_view_level1_starts_are_checked_and_registered_each_on_its_own():
     """Two-view case 1101 (the benchmark's rng seed), each view started off by its own Table 1 level-1
     amount: the starts' mutual geometry is 70 mm and 6° off, and the joint registration ended at
-    0.514 mm RPD RMS (over the 0.5 mm target). With ``mutual_geometry: "check"`` a view's own
-    registration fits its selection clearly better than the joint compromise, the per-view result is
-    used, and both views are within 0.5 mm."""
+    0.514 mm RPD RMS (over the 0.5 mm target). With the default ``mutual_geometry`` (``"check"``) a
+    view's own registration fits its selection clearly better than the joint compromise from where
+    the views agree, the per-view result is used, and both views are within 0.5 mm."""
     rng = np.random.default_rng(1101)
     case = realistic_case(rng=rng, n_views=2)
     starts = [
@@ -197,7 +197,6 @@ def test_two_views_from_per_view_level1_starts_are_checked_and_registered_each_o
         for view in case.views
     ]
     segmentation, params = _segmented(case)
-    params = params.model_copy(update={"mutual_geometry": "check"})
     passes, _, _, mutual = register_views(
         vessel=segmentation.vessel,
         views=[replace(v, initial_transform=s) for v, s in zip(segmentation.views, starts, strict=True)],
@@ -205,5 +204,6 @@ def test_two_views_from_per_view_level1_starts_are_checked_and_registered_each_o
         params=params,
         progress=Progress(),
     )
-    assert mutual["used"] == "per-view"
+    assert mutual["setting"] == "check" and mutual["used"] == "per-view"
+    assert mutual["per_view_energies"][1] < (1.0 - mutual["tolerance"]) * mutual["joint_energies"][1]
     assert _rms_mm(case, *passes[-1].view_transforms) < 0.5

@@ -15,17 +15,23 @@ magnification.
 
 - ``"trusted"``: the joint registration only (the starts' mutual geometry is right);
 - ``"per-view"``: every view registered on its own from its own start;
-- ``"check"``: both, and the joint result is kept unless a view's own registration fits that
-  view clearly better: its eq. (1) energy (pixels that differ, ``energy.binary_energy``) on the
-  view's first DSA selection (the segmentation's, the same for both candidates) is lower than the
-  joint result's by more than ``CHECK_TOLERANCE`` of the joint one in some view. A view registered
-  on its own always fits its selection a little better (its depth follows the selection's vessel
-  width, at most 11 % fewer differing pixels from the true poses and the positioner readouts on
-  the realistic phantoms); a wrong mutual geometry leaves a larger residual in the views the
-  compromise fits badly (19–29 % in 7 of 8 jobs with per-view level-1 starts; benchmarks/README.md, "mutual_geometry").
+- ``"check"`` (default): every view registered on its own first; then the views' own poses,
+  each slid along its own ray (the one direction a view hardly sees) to agree best with the
+  starts' mutual geometry (:func:`agreement`), give the start of a short joint registration
+  (:func:`joint_settings`) on the same selections. The joint result is kept unless a view's
+  own registration fits that view clearly better: its eq. (1) energy (pixels that differ) is lower
+  than the joint result's by more than ``CHECK_TOLERANCE`` of the joint one in some view. Both
+  candidates are judged on the same selections, and the joint one starts where the views' own
+  poses agree, so its residual is what the mutual geometry costs: 0–7 % more differing pixels than
+  the views' own poses from the true poses and the positioner readouts (16 jobs), 27–48 % in the view
+  the compromise fits worst in 8 of 8 jobs with per-view level-1 starts, on the realistic phantoms;
+  9 % on the small clean test phantom, whose views on their own end 5° apart
+  (benchmarks/README.md, "mutual_geometry"). A view on its own leaves its depth to the magnification;
+  the joint result fixes it by the other views.
 
 The report (``registration.mutual_geometry``) gives the setting, the result used (``"joint"`` or
-``"per-view"``), per view both candidates' energies (with ``"check"``) and, from the per-view
+``"per-view"``), with ``"check"`` both candidates' energies per view, the views' disagreement and
+depth slides (:class:`Agreement`), and, from the per-view
 result, how far the mutual geometry it implies is from the starts' (:func:`view_refinement.inter_view_corrections`:
 per view k ≥ 1 the translation (mm, view-k C-arm frame) and rotation (degrees) of the change of view
 k's pose relative to view 0).
@@ -33,20 +39,22 @@ k's pose relative to view 0).
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
-from worker.pipelines.dsa_mra.energy import binary_energy
-from worker.pipelines.dsa_mra.reconstruction import Reconstruction
+from worker.imaging.carm import invert_rigid
+from worker.pipelines.dsa_mra.annealing import AnnealingSettings
 from worker.pipelines.dsa_mra.registration import Registration
-from worker.pipelines.dsa_mra.segmentation import DsaSegment
 from worker.pipelines.dsa_mra.view_refinement import inter_view_corrections
-from worker.pipelines.dsa_mra.views import DsaView
 
-# "check": the joint result stands unless a view's own registration lowers that view's eq. (1)
-# energy by more than this fraction of the joint result's (benchmarks/README.md, "dsa-mra method settings")
+# "check": the joint result stands unless a view's own registration lowers that view's eq. (1) energy
+# by more than this fraction of the joint result's (benchmarks/README.md, "mutual_geometry")
 CHECK_TOLERANCE = 0.15
+# the joint registration of "check" starts at the agreed pose: depth is scanned this far (mm) along view
+# 0's ray instead of the full settings.depth_scan_mm (the views' disagreement is 0.1–4.3 mm RMS)
+JOINT_DEPTH_SCAN_MM = 10.0
 
 Selections = tuple[list[Registration], list[np.ndarray], dict[str, Any]]
 
@@ -83,24 +91,75 @@ def combine(*, runs: list[Selections], starts: list[np.ndarray]) -> Selections:
     return [*passes, final], masks, note
 
 
-def check(
-    *,
-    vessel: Reconstruction,
-    views: list[DsaView],
-    segments: list[DsaSegment],
-    joint: Registration,
-    single: Registration,
-) -> tuple[bool, dict[str, Any]]:
-    """Whether the ``joint`` result stands against the per-view one (``single``, :func:`combine`):
-    the ``"check"`` rule of the module docstring on each view's first DSA selection. Returns the
-    decision and per view both candidates' eq. (1) energies (pixels)."""
+@dataclass(frozen=True)
+class Agreement:
+    """How well the views' own poses agree with the starts' mutual geometry (:func:`agreement`).
 
-    def energies(registration: Registration) -> list[int]:
-        return [
-            binary_energy(vessel=vessel.model, mask=s.region.mask, geometry=v.geometry, transform=t)
-            for s, v, t in zip(segments, views, registration.view_transforms, strict=True)
-        ]
+    ``disagreement_mm``: RMS distance (mm) between the views' placements of the vessel points in view
+    0's C-arm frame after the depth slides; ``depths_mm``: per view the slide along its own ray
+    through its vessel centre (mm, positive away from the source); ``start``: view 0's own pose slid
+    by its depth (MRA LPS → view-0 C-arm), where the joint registration of ``"check"`` starts."""
 
-    joint_energies, single_energies = energies(joint), energies(single)
-    keep = all(s >= (1.0 - CHECK_TOLERANCE) * j for j, s in zip(joint_energies, single_energies, strict=True))
-    return keep, {"joint_energies": joint_energies, "per_view_energies": single_energies, "tolerance": CHECK_TOLERANCE}
+    disagreement_mm: float
+    depths_mm: np.ndarray
+    start: np.ndarray
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (without the start pose)."""
+        return {"disagreement_mm": self.disagreement_mm, "depth_slides_mm": self.depths_mm.tolist()}
+
+
+def agreement(
+    *, transforms: list[np.ndarray], relative: list[np.ndarray], points_mm: np.ndarray, weights: np.ndarray
+) -> Agreement:
+    """Do the per-view poses ``transforms`` (MRA LPS → view-k C-arm) agree with the mutual geometry
+    ``relative`` (view-0 C-arm → view-k C-arm, from the starts), up to a slide of each along its own ray?
+
+    View k places MRA point p at ``q_k = relative_k⁻¹ (transforms_k p + d_k u_k)`` in view 0's frame,
+    with ``u_k`` the unit ray (view-k frame) from its source through the weighted centroid of the
+    vessel ``points_mm`` (MRA LPS, ``weights`` ≥ 0). The slides d_k minimise the weighted sum over
+    points and view pairs of ``|q_k − q_l|²`` (linear least squares: the slides move every point of a
+    view alike, so only the views' weighted centroids enter); the disagreement is the RMS of
+    ``|q_k − q_l|`` at those slides, over points (weighted) and pairs. A rotation error or a shift
+    across a ray cannot be slid away; a depth error can, which is what one view leaves open."""
+    points = np.asarray(points_mm, dtype=np.float64)
+    weights = np.asarray(weights, dtype=np.float64)
+    weights = weights / weights.sum() if weights.sum() > 0 else np.full(len(points), 1.0 / len(points))
+    homogeneous = np.column_stack((points, np.ones(len(points))))
+    placed, rays = [], []
+    for transform, pose in zip(transforms, relative, strict=True):
+        back = invert_rigid(np.asarray(pose, dtype=np.float64))
+        carm = homogeneous @ np.asarray(transform, dtype=np.float64).T
+        centre = weights @ carm[:, :3]
+        placed.append((carm @ back.T)[:, :3])
+        rays.append(back[:3, :3] @ (centre / np.linalg.norm(centre)))
+    pairs = [(k, m) for k in range(len(placed)) for m in range(k + 1, len(placed))]
+    system = np.zeros((3 * len(pairs), len(placed)))
+    target = np.zeros(3 * len(pairs))
+    for row, (k, m) in enumerate(pairs):
+        system[3 * row : 3 * row + 3, k], system[3 * row : 3 * row + 3, m] = rays[k], -rays[m]
+        target[3 * row : 3 * row + 3] = weights @ (placed[m] - placed[k])
+    depths = np.linalg.lstsq(system, target, rcond=None)[0]
+    squares = [
+        weights @ np.sum((placed[k] + depths[k] * rays[k] - placed[m] - depths[m] * rays[m]) ** 2, axis=1)
+        for k, m in pairs
+    ]
+    first = np.asarray(transforms[0], dtype=np.float64)
+    carm0 = homogeneous @ first.T
+    ray0 = weights @ carm0[:, :3]
+    start = first.copy()
+    start[:3, 3] += depths[0] * ray0 / np.linalg.norm(ray0)
+    return Agreement(disagreement_mm=float(np.sqrt(np.mean(squares))), depths_mm=depths, start=start)
+
+
+def joint_settings(settings: AnnealingSettings) -> AnnealingSettings:
+    """The schedule of ``"check"``'s joint registration from the agreed pose: the finest HSA level of each
+    stage, a depth scan of ± ``JOINT_DEPTH_SCAN_MM``, no restarts (the per-view registrations
+    before it searched, restarts included)."""
+    return replace(
+        settings,
+        sigmas_px=settings.sigmas_px[-1:],
+        joint_sigmas_px=settings.joint_sigmas_px[-1:],
+        depth_scan_mm=min(settings.depth_scan_mm, JOINT_DEPTH_SCAN_MM),
+        restarts=0,
+    )

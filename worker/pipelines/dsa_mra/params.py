@@ -215,10 +215,11 @@ class DsaMraParams(_Frozen):
     tree); ``dsa_seed``: per view one pixel ``[u, v]`` or a list of pixels. ``frame``: the frame of a
     multi-frame DSA (0-based; one for all views or one per view), default the frame of maximum
     opacification. ``dsa_polarity``: ``"dark"`` (default, vessels darker than the background) or
-    ``"bright"``. ``mutual_geometry`` (several views): ``"trusted"`` (default) registers the views
-    jointly with the mutual geometry of their ``initial_transform``s, ``"per-view"`` registers each
-    view on its own from its own start, ``"check"`` runs both and keeps the joint result unless a
-    view's own registration fits that view clearly better (``mutual_geometry`` module)."""
+    ``"bright"``. ``mutual_geometry`` (several views): ``"check"`` (default) registers each view on
+    its own, then jointly (the mutual geometry of their ``initial_transform``s) from where the
+    views' own poses agree, and keeps the joint result unless a view fits clearly better on its
+    own; ``"trusted"`` registers the views jointly only, ``"per-view"`` each view on its own only
+    (``mutual_geometry`` module)."""
 
     geometry: list[GeometryParams] | None = Field(default=None, min_length=1, max_length=MAX_VIEWS)
     initial_transform: list[Matrix4] | None = Field(default=None, min_length=1, max_length=MAX_VIEWS)
@@ -229,7 +230,7 @@ class DsaMraParams(_Frozen):
     segmentation: SegmentationParams = Field(default_factory=SegmentationParams)
     reconstruction: ReconstructionParams = Field(default_factory=ReconstructionParams)
     dsa_polarity: Literal["dark", "bright"] = "dark"
-    mutual_geometry: Literal["trusted", "per-view", "check"] = "trusted"
+    mutual_geometry: Literal["trusted", "per-view", "check"] = "check"
     frame: (
         Annotated[int, Field(ge=0, le=MAX_FRAME)]
         | Annotated[list[Annotated[int, Field(ge=0, le=MAX_FRAME)]], Field(min_length=1, max_length=MAX_VIEWS)]

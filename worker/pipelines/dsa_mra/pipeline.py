@@ -13,12 +13,15 @@ Modules: :mod:`views` (stage ``geometry``: frames, intrinsics, initial poses), :
 
 Choices where the contract is silent:
 
-- *Several views*: view k's pose relative to view 0 is ``initial_k · initial_0⁻¹``; one rigid
-  pose of the MRA is optimised over all views, then each view's pose is refined on its own
-  selection, regularised towards the joint pose (:mod:`view_refinement`); the report gives the
-  inter-view correction found (``registration.inter_view``). With ``params.mutual_geometry``
-  ``"per-view"`` each view is registered on its own instead, and ``"check"`` runs both and picks
-  (:mod:`mutual_geometry`, :func:`register_views`; ``registration.mutual_geometry``).
+- *Several views* (``params.mutual_geometry``, default ``"check"``; :mod:`mutual_geometry`,
+  :func:`register_views`; ``registration.mutual_geometry``): each view is registered on its own
+  from its own start; from those poses, each slid along its own ray to agree best with the mutual
+  geometry of the starts (view k's pose relative to view 0 is ``initial_k · initial_0⁻¹``), one
+  rigid pose of the MRA is optimised over all views, then each view's pose is refined on its own
+  selection, regularised towards the joint pose (:mod:`view_refinement`; the report gives the
+  inter-view correction found, ``registration.inter_view``). The joint result is kept unless a
+  view's own pose fits that view clearly better (the mutual geometry of the starts is wrong).
+  ``"trusted"`` registers jointly only, ``"per-view"`` each view on its own only.
 - *Two registration passes* (``segmentation.refine_selection``, default on): after the first
   registration every DSA selection is re-grown around the registered projection of the MRA vessel
   (:func:`region_growing.refine_to_projection`) and the pose is refined over the finest blur
@@ -47,11 +50,12 @@ import numpy as np
 
 from worker.imaging.carm import projection_matrix
 from worker.pipelines.base import Artifact, PipelineInput, PipelineResult, Progress
+from worker.pipelines.dsa_mra.annealing import AnnealingSettings
 from worker.pipelines.dsa_mra.energy import binary_energy
 from worker.pipelines.dsa_mra.evaluation import evaluate, evaluation_plot
 from worker.pipelines.dsa_mra.metrics import marker_report
 from worker.pipelines.dsa_mra.multiview import relative_poses
-from worker.pipelines.dsa_mra.mutual_geometry import check, combine
+from worker.pipelines.dsa_mra.mutual_geometry import CHECK_TOLERANCE, agreement, combine, joint_settings
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.projection import binary_projection
 from worker.pipelines.dsa_mra.reconstruction import Reconstruction
@@ -94,6 +98,33 @@ def _view_summary(
     }
 
 
+def _register_pass(
+    *,
+    vessel: Reconstruction,
+    views: list[DsaView],
+    starts: list[np.ndarray],
+    masks: list[np.ndarray],
+    settings: AnnealingSettings,
+    rng: np.random.Generator,
+    progress: Progress,
+    span: tuple[float, float],
+) -> Registration:
+    """One :func:`registration.register` of the vessel to the selections ``masks`` from the per-view
+    ``starts`` (MRA → view-k C-arm; their mutual geometry is kept), reporting progress in ``span``."""
+    low, high = span
+    relative = relative_poses(transforms=starts)
+    return register(
+        vessel=vessel.model,
+        views=[
+            View(mask=m, geometry=v.geometry, relative_pose=r) for m, v, r in zip(masks, views, relative, strict=True)
+        ],
+        initial_transform=starts[0],
+        settings=settings,
+        rng=rng,
+        progress=lambda f: progress("register", low + (high - low) * f),
+    )
+
+
 def register_selections(
     *,
     vessel: Reconstruction,
@@ -121,17 +152,15 @@ def register_selections(
     def one_pass(
         starts: list[np.ndarray], masks: list[np.ndarray], pass_settings, low: float, high: float
     ) -> Registration:
-        relative = relative_poses(transforms=starts)
-        return register(
-            vessel=vessel.model,
-            views=[
-                View(mask=m, geometry=v.geometry, relative_pose=r)
-                for m, v, r in zip(masks, views, relative, strict=True)
-            ],
-            initial_transform=starts[0],
+        return _register_pass(
+            vessel=vessel,
+            views=views,
+            starts=starts,
+            masks=masks,
             settings=pass_settings,
             rng=rng,
-            progress=lambda f: progress("register", low + (high - low) * f),
+            progress=progress,
+            span=(low, high),
         )
 
     first = one_pass([v.initial_transform for v in views], first_masks, settings, low, middle)
@@ -179,17 +208,18 @@ def register_views(
     params: DsaMraParams,
     progress: Progress,
 ) -> tuple[list[Registration], list[np.ndarray], dict[str, Any], dict[str, Any]]:
-    """Register ``views`` jointly, each on its own or both, as ``params.mutual_geometry`` says
+    """Register ``views`` jointly, each on its own, or each on its own and then jointly from where
+    their poses agree (kept unless a view fits better on its own), as ``params.mutual_geometry`` says
     (:mod:`mutual_geometry`). Returns the passes (the last one is the result), the selections
     registered to, what the selection refinement did (:func:`register_selections`; per view when
-    the per-view result is used) and the ``registration.mutual_geometry`` report."""
+    the views were registered on their own) and the ``registration.mutual_geometry`` report."""
     mode = params.mutual_geometry
     if len(views) == 1 or mode == "trusted":
         passes, masks, note = register_selections(
             vessel=vessel, views=views, segments=segments, params=params, progress=progress
         )
         return passes, masks, note, {"setting": mode, "used": "joint"}
-    share = 0.35 / (len(views) + (mode == "check"))  # of the register stage's progress, 0.25–0.6
+    share = 0.3 / len(views)  # of the register stage's progress, 0.25–0.55; the joint pass of "check" 0.55–0.6
     runs = [
         register_selections(
             vessel=vessel,
@@ -201,16 +231,41 @@ def register_views(
         )
         for index, (view, dsa_segment) in enumerate(zip(views, segments, strict=True))
     ]
-    single = combine(runs=runs, starts=[view.initial_transform for view in views])
-    report: dict[str, Any] = {"setting": mode, "used": "per-view", "inter_view_from_starts": single[0][-1].inter_view}
+    starts = [view.initial_transform for view in views]
+    passes, masks, note = combine(runs=runs, starts=starts)
+    report: dict[str, Any] = {"setting": mode, "used": "per-view", "inter_view_from_starts": passes[-1].inter_view}
     if mode == "per-view":
-        return *single, report
-    joint = register_selections(
-        vessel=vessel, views=views, segments=segments, params=params, progress=progress, span=(0.6 - share, 0.6)
+        return passes, masks, note, report
+    relative = relative_poses(transforms=starts)
+    found = agreement(
+        transforms=passes[-1].view_transforms,
+        relative=relative,
+        points_mm=vessel.model.points_mm,
+        weights=vessel.model.membership,
     )
-    keep, energies = check(vessel=vessel, views=views, segments=segments, joint=joint[0][-1], single=single[0][-1])
-    report.update({"used": "joint" if keep else "per-view", **energies})
-    return *(joint if keep else single), report
+    report.update(found.to_dict())
+    joint = _register_pass(
+        vessel=vessel,
+        views=views,
+        starts=[pose @ found.start for pose in relative],
+        masks=masks,
+        settings=joint_settings(params.optimizer.settings()),
+        rng=np.random.default_rng(params.optimizer.random_seed),
+        progress=progress,
+        span=(0.55, 0.6),
+    )
+    own = passes[-1].energies
+    report.update(
+        {
+            "joint_energies": [int(e) for e in joint.energies],
+            "per_view_energies": [int(e) for e in own],
+            "tolerance": CHECK_TOLERANCE,
+        }
+    )
+    if any(o < (1.0 - CHECK_TOLERANCE) * j for j, o in zip(joint.energies, own, strict=True)):
+        return passes, masks, note, report
+    report["used"] = "joint"
+    return [*passes[:-1], joint], masks, note, report
 
 
 def run(inputs: dict[str, Any], params: DsaMraParams, progress: Progress, workdir: Path) -> PipelineResult:
