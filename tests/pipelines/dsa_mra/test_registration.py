@@ -305,6 +305,42 @@ def test_depth_scan_slides_along_the_view_0_ray_to_the_lowest_energy(case):
     np.testing.assert_array_equal(same, np.zeros(6))
 
 
+# parameter units of depth_interval (tx, ty, tz mm, θ, φ, ψ deg): its slide steps 0.5 mm along the ray
+SCALES = np.array([0.5, 0.5, 1.0, 0.3, 0.3, 0.3])
+
+
+class _Quadratic:
+    """``E(x) = 1 + ½ xᵀ H x`` with its gradient, rotation centre 750 mm down the C-arm's z axis."""
+
+    center = np.array([0.0, 0.0, 750.0])
+
+    def __init__(self, hessian: np.ndarray) -> None:
+        self.hessian = hessian
+
+    def __call__(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        return 1.0 + 0.5 * float(x @ self.hessian @ x), self.hessian @ x
+
+
+def test_depth_interval_follows_the_profile_where_a_rotation_undoes_depth():
+    """Depth (tz, along the ray) coupled to the rotation θ: the slide alone rises to 1.25 at
+    sqrt(0.5 / a), the profile (θ following) at sqrt(0.5 / (a − c²/b)); the interval ends there,
+    within the last bisection (half of the last doubling) outside."""
+    a, b, c = 4.0e-4, 2.0e-3, 8.0e-4
+    hessian = np.diag([1e-2, 1e-2, a, b, 5e-3, 5e-3])
+    hessian[2, 3] = hessian[3, 2] = c
+    profile_end = np.sqrt(0.5 / (a - c**2 / b))
+    behind, ahead = depth_interval(
+        energy=_Quadratic(hessian), params=np.zeros(6), scales=SCALES, rise=0.25, max_steps=80
+    )
+    for end in (-behind, ahead):
+        assert profile_end <= end <= 1.5 * profile_end
+    hessian[2, 3] = hessian[3, 2] = 0.0
+    behind, ahead = depth_interval(
+        energy=_Quadratic(hessian), params=np.zeros(6), scales=SCALES, rise=0.25, max_steps=80
+    )
+    assert ahead == -behind == pytest.approx(np.ceil(np.sqrt(0.5 / a) / 0.5) * 0.5)  # the slide's first step out
+
+
 def test_depth_interval_covers_the_true_depth_and_narrows_with_a_second_view(case):
     widths = []
     for count in (1, 2):
@@ -312,7 +348,7 @@ def test_depth_interval_covers_the_true_depth_and_narrows_with_a_second_view(cas
         energy, ray = _energy_at_truth(case, views)
         energy.set_level([blurred_mask(mask=v.mask, sigma_px=1.5) for v in views])
         off = np.r_[3.0 * ray, 0, 0, 0]  # 3 mm too far from the source along view 0's ray
-        behind, ahead = depth_interval(energy=energy, params=off, step_mm=0.5, rise=0.25, max_steps=40)
+        behind, ahead = depth_interval(energy=energy, params=off, scales=SCALES, rise=0.25, max_steps=40)
         assert behind <= -3.0 <= ahead  # the truth lies inside
         widths.append(ahead - behind)
     assert widths[1] < widths[0]

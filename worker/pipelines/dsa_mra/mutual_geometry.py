@@ -20,12 +20,14 @@ magnification.
   starts' mutual geometry (:func:`agreement`), give the start of a short joint registration
   (:func:`joint_settings`) on the same selections. The joint result is kept unless a view's
   own registration fits that view clearly better: its eq. (1) energy (pixels that differ) is lower
-  than the joint result's by more than ``CHECK_TOLERANCE`` of the joint one in some view. Both
-  candidates are judged on the same selections, and the joint one starts where the views' own
-  poses agree, so its residual is what the mutual geometry costs: 0–7 % more differing pixels than
-  the views' own poses from the true poses and the positioner readouts (16 jobs), 27–48 % in the view
-  the compromise fits worst in 8 of 8 jobs with per-view level-1 starts, on the realistic phantoms;
-  9 % on the small clean test phantom, whose views on their own end 5° apart
+  than the joint result's by more than ``CHECK_TOLERANCE`` of the joint one in some view, and the
+  views' own poses imply a plausible change of the mutual geometry (a rotation of at most
+  ``MAX_ROTATION_DEG``). Both candidates are judged on the same selections, and the joint one
+  starts where the views' own poses agree, so its residual is what the mutual geometry costs:
+  0–7 % more differing pixels than the views' own poses from the true poses and the positioner
+  readouts (16 jobs), 23–39 % in the view the compromise fits worst in 8 of 8 jobs with per-view
+  level-1 starts, on the realistic phantoms; on the small clean test phantoms 9 % (views on their
+  own 5° apart), and 23 % once, from a view registered on its own 17° off
   (benchmarks/README.md, "mutual_geometry"). A view on its own leaves its depth to the magnification;
   the joint result fixes it by the other views.
 
@@ -52,6 +54,11 @@ from worker.pipelines.dsa_mra.view_refinement import inter_view_corrections
 # "check": the joint result stands unless a view's own registration lowers that view's eq. (1) energy
 # by more than this fraction of the joint result's (benchmarks/README.md, "mutual_geometry")
 CHECK_TOLERANCE = 0.15
+# ... and the views' own poses change their mutual geometry by at most this rotation (degrees). Independent
+# Table 1 level-1 errors of two views' starts (± 4° about each axis) rotate it by at most 13.9°; a view
+# of a small tree registered on its own can fit its selection better in a wrong pose (17° off on the
+# small clean test phantom), which no energy of that view tells from a wrong mutual geometry.
+MAX_ROTATION_DEG = 15.0
 # the joint registration of "check" starts at the agreed pose: depth is scanned this far (mm) along view
 # 0's ray instead of the full settings.depth_scan_mm (the views' disagreement is 0.1–4.3 mm RMS)
 JOINT_DEPTH_SCAN_MM = 10.0

@@ -29,9 +29,9 @@ Choices where the contract is silent:
   eq. (1) energy on the re-grown selections is lower than the first pose's; the report lists the
   passes kept and that decision.
 - *Depth uncertainty* (``report.depth_uncertainty_mm``, mm along view 0's ray through the
-  registered vessel): how far the pose slides along that ray before the final smooth energy rises
-  by ``optimizer.depth_rise`` (:func:`registration.depth_interval`); one view sees depth only
-  through the magnification.
+  registered vessel): how far the pose moves along that ray, the other parameters following,
+  before the final smooth energy rises by ``optimizer.depth_rise`` (:func:`registration.depth_interval`);
+  one view sees depth only through the magnification.
 - *Evaluation* (``params.evaluation``, needs ``params.markers``): A's Table 1 protocol
   (:func:`evaluation.evaluate`) from this job's registered pose as the gold standard, on the final
   DSA selections, one registration pass per start; ``evaluation_plot.png`` is its Fig. 5 plot.
@@ -55,7 +55,13 @@ from worker.pipelines.dsa_mra.energy import binary_energy
 from worker.pipelines.dsa_mra.evaluation import evaluate, evaluation_plot
 from worker.pipelines.dsa_mra.metrics import marker_report
 from worker.pipelines.dsa_mra.multiview import relative_poses
-from worker.pipelines.dsa_mra.mutual_geometry import CHECK_TOLERANCE, agreement, combine, joint_settings
+from worker.pipelines.dsa_mra.mutual_geometry import (
+    CHECK_TOLERANCE,
+    MAX_ROTATION_DEG,
+    agreement,
+    combine,
+    joint_settings,
+)
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.projection import binary_projection
 from worker.pipelines.dsa_mra.reconstruction import Reconstruction
@@ -260,9 +266,12 @@ def register_views(
             "joint_energies": [int(e) for e in joint.energies],
             "per_view_energies": [int(e) for e in own],
             "tolerance": CHECK_TOLERANCE,
+            "max_rotation_deg": MAX_ROTATION_DEG,
         }
     )
-    if any(o < (1.0 - CHECK_TOLERANCE) * j for j, o in zip(joint.energies, own, strict=True)):
+    better = any(o < (1.0 - CHECK_TOLERANCE) * j for j, o in zip(joint.energies, own, strict=True))
+    plausible = all(change["rotation_deg"] <= MAX_ROTATION_DEG for change in passes[-1].inter_view)
+    if better and plausible:
         return passes, masks, note, report
     report["used"] = "joint"
     return [*passes[:-1], joint], masks, note, report

@@ -49,6 +49,9 @@ from worker.pipelines.dsa_mra.vessel_model import VesselModel
 from worker.pipelines.dsa_mra.view_refinement import inter_view_corrections, refine_view
 
 DEPTH_STEP = 0.5  # depth_interval's step: half the polish blur's σ in view-0 pixels of tz
+PROFILE_ITERATIONS = 8  # BFGS iterations of each profile_energy
+PROFILE_DOUBLINGS = 3  # depth_interval: a side grows at most 2³ × its slide's end
+PROFILE_BISECTIONS = 1  # ... and is placed within half of the last doubling
 DEPTH_MAX_STEPS = 40
 RESTART_KICK = (25.0, 4.0)  # a restart's start: the best pose ± up to 25 mm along z and ± 4° per axis
 
@@ -189,22 +192,54 @@ def depth_scan(
     return best, float(best_value)
 
 
+def profile_energy(
+    *, energy: SmoothEnergy, params: np.ndarray, offset_mm: float, scales: np.ndarray, iterations: int
+) -> float:
+    """The lowest ``energy`` with the pose moved ``offset_mm`` along view 0's ray through the moved
+    rotation centre of ``params``, over the other five parameters (the two translations across the
+    ray and the three rotations; BFGS from there, ``iterations`` at most, in units ``scales``: the
+    six parameters' units). The profile of the energy along the ray: where a rotation or a shift
+    across the ray partly undoes a depth error it stays low although the plain slide rises."""
+    moved_centre = energy.center + params[:3]
+    direction = moved_centre / np.linalg.norm(moved_centre)
+    across = np.linalg.qr(np.column_stack((direction, np.eye(3))))[0][:, 1:3]
+    basis = np.zeros((6, 5))
+    basis[:3, :2] = across * min(scales[0], scales[1])
+    basis[3:, 2:] = np.diag(scales[3:])
+    base = np.r_[params[:3] + offset_mm * direction, params[3:]]
+
+    def moved(y: np.ndarray) -> tuple[float, np.ndarray]:
+        value, gradient = energy(base + basis @ y)
+        return value, basis.T @ gradient
+
+    start = moved(np.zeros(5))[0]
+    found = optimize.minimize(moved, np.zeros(5), jac=True, method="BFGS", options={"maxiter": int(iterations)})
+    return float(min(found.fun, start))
+
+
 def depth_interval(
-    *, energy: SmoothEnergy, params: np.ndarray, step_mm: float, rise: float, max_steps: int
+    *, energy: SmoothEnergy, params: np.ndarray, scales: np.ndarray, rise: float, max_steps: int
 ) -> tuple[float, float]:
-    """How far (mm) the pose may slide along view 0's ray through the moved rotation centre before
+    """How far (mm) the pose may move along view 0's ray through the moved rotation centre before
     ``energy`` rises by the fraction ``rise`` of its value at ``params``: (behind ≤ 0, ahead ≥ 0).
 
     One view sees depth only through the magnification of the projection, so its energy is flat
     along the ray; the width of that flat valley is the depth uncertainty of the registered pose.
-    Each side walks outward at ``step_mm`` for at most ``max_steps`` steps; a side that never rises
-    enough ends at ``max_steps·step_mm``; a lower energy met on the way widens the threshold to
-    the new minimum's (the valley's floor is not at ``params``).
+    Each side first slides the pose outward, the other parameters fixed, at ``DEPTH_STEP ·
+    scales[2]`` (mm; ``scales``: the six parameters' units, the polish blur's σ over their pixel
+    sensitivity) for at most ``max_steps`` steps; a lower energy met on the way widens the threshold
+    to the new minimum's (the valley's floor is not at ``params``). The other parameters may follow
+    a depth error, though (a benchmark tree's pose sat 14.7 mm off along the ray at 0.44 mm RMS
+    marker error, with a slide interval of [−6, +3.5] mm): where :func:`profile_energy` at the
+    slide's end is still under the threshold the side grows by doubling while it stays under, at
+    most ``PROFILE_DOUBLINGS`` times, and ``PROFILE_BISECTIONS`` bisections then place the end
+    between the last depth inside and the first outside (the first outside is returned).
     """
     moved_centre = energy.center + params[:3]
     direction = moved_centre / np.linalg.norm(moved_centre)
+    step_mm = DEPTH_STEP * scales[2]
     floor = energy(params)[0]
-    ends = []
+    slides = []
     for sign in (-1.0, 1.0):
         reached = max_steps
         for step in range(1, max_steps + 1):
@@ -213,7 +248,30 @@ def depth_interval(
             if value > floor * (1.0 + rise):
                 reached = step
                 break
-        ends.append(sign * reached * step_mm)
+        slides.append(sign * reached * step_mm)
+
+    def inside(offset: float) -> bool:
+        profile = profile_energy(
+            energy=energy, params=params, offset_mm=offset, scales=scales, iterations=PROFILE_ITERATIONS
+        )
+        return profile <= floor * (1.0 + rise)
+
+    ends: list[float] = []
+    for slide in slides:
+        low: float | None = None  # the last depth found inside the profile's valley
+        high = slide  # the next one tried
+        for _ in range(PROFILE_DOUBLINGS + 1):
+            if not inside(high):
+                break
+            low, high = high, 2.0 * high
+        else:  # inside at 2^PROFILE_DOUBLINGS × the slide's end (high / 2): the side ends there
+            ends.append(high / 2.0)
+            continue
+        if low is not None:
+            for _ in range(PROFILE_BISECTIONS):
+                middle = 0.5 * (low + high)
+                low, high = (middle, high) if inside(middle) else (low, middle)
+        ends.append(high)
     return ends[0], ends[1]
 
 
@@ -338,7 +396,7 @@ def register(
     depth = depth_interval(
         energy=judge,
         params=params,
-        step_mm=DEPTH_STEP * settings.refine_sigma_px / stages[-1][2][2],
+        scales=settings.refine_sigma_px / stages[-1][2],
         rise=settings.depth_rise,
         max_steps=DEPTH_MAX_STEPS,
     )
@@ -360,10 +418,10 @@ def register(
                 settings=settings,
                 rng=rng,
                 polish=polish,
-                interval=lambda energy, params, unit: depth_interval(
+                interval=lambda energy, params, scales: depth_interval(
                     energy=energy,
                     params=params,
-                    step_mm=DEPTH_STEP * unit,
+                    scales=scales,
                     rise=settings.depth_rise,
                     max_steps=DEPTH_MAX_STEPS,
                 ),

@@ -49,8 +49,9 @@ class DsaMraReport(ResultModel):
     markers: DsaMraMarkers | None = None
     evaluation: DsaMraEvaluation | None = None
     depth_uncertainty_mm: float = Field(
-        description="how far the pose slides along view 0's ray through the registered vessel (the larger side) "
-        "before the final smooth energy rises by optimizer.depth_rise, mm: the depth one view leaves undetermined"
+        description="how far the pose moves along view 0's ray through the registered vessel (the larger side), "
+        "the other pose parameters following, before the final smooth energy rises by optimizer.depth_rise, mm: "
+        "the depth one view leaves undetermined"
     )
     stage_seconds: StageSeconds = Field(description="wall time per stage, s")
     parameters: dict[str, object] = Field(description="every setting the job ran with, after defaults")

@@ -93,16 +93,16 @@ def refine_view(
     settings: AnnealingSettings,
     rng: np.random.Generator,
     polish: Callable[..., tuple[np.ndarray, float]],
-    interval: Callable[[SmoothEnergy, np.ndarray, float], tuple[float, float]],
+    interval: Callable[[SmoothEnergy, np.ndarray, np.ndarray], tuple[float, float]],
 ) -> tuple[np.ndarray, ViewCorrection]:
     """Refine one view's ``transform`` (MRA LPS → this view's C-arm) on its own DSA selection.
 
     ``points_mm`` (n, 3) MRA LPS vessel points with ``weights``; ``level(σ)`` the view's blurred
     mask at σ detector pixels; ``sensitivity(points_carm, centre)`` the (6,) pixel sensitivity of
     the parameters in this view (``registration.pixel_sensitivity``); ``polish`` the BFGS polish
-    (``registration.polish``); ``interval(energy, params, depth_unit_mm)`` the depth interval
-    along the ray of ``energy``'s frame (``registration.depth_interval`` with the settings' rise;
-    ``depth_unit_mm`` the depth that moves the projection by the polish blur). Returns the refined
+    (``registration.polish``); ``interval(energy, params, scales)`` the depth interval along the
+    ray of ``energy``'s frame (``registration.depth_interval`` with the settings' rise; ``scales``
+    the six parameters' units: the polish blur over their pixel sensitivity). Returns the refined
     transform and the correction found.
     """
     matrix = np.asarray(transform, dtype=np.float64)
@@ -122,7 +122,7 @@ def refine_view(
     energy.set_level([level(settings.refine_sigma_px)])
     before = energy(np.zeros(6))[0]
     params = np.zeros(6)
-    depth_unit = settings.refine_sigma_px / units[2]
+    scales = settings.refine_sigma_px / units
     if before <= settings.restart_energy:
         # The joint pose already fits this view as well as a registered pose does: the views' mutual
         # geometry is right, and a refinement could only trade the views' consistency (their epipolar
@@ -132,7 +132,7 @@ def refine_view(
             center_mm=center,
             energy_before=float(before),
             energy_after=float(before),
-            depth_interval_mm=interval(energy, params, depth_unit),
+            depth_interval_mm=interval(energy, params, scales),
         )
     for sigma in settings.view_sigmas_px:
         energy.set_level([level(sigma)])
@@ -142,7 +142,7 @@ def refine_view(
     if regularised(params)[0] > regularised(np.zeros(6))[0]:
         params = np.zeros(6)  # never accept a correction worse than none
     if settings.refine_iterations > 0:
-        params, _ = polish(regularised, params, settings.refine_sigma_px / units, settings.refine_iterations)
+        params, _ = polish(regularised, params, scales, settings.refine_iterations)
     after = energy(params)[0]
     refined = rigid_matrix(params=params, center=center) @ matrix
     return refined, ViewCorrection(
@@ -150,7 +150,7 @@ def refine_view(
         center_mm=center,
         energy_before=float(before),
         energy_after=float(after),
-        depth_interval_mm=interval(energy, params, depth_unit),
+        depth_interval_mm=interval(energy, params, scales),
     )
 
 
