@@ -1,13 +1,15 @@
 """Private PostgreSQL and Redis servers on 127.0.0.1 at free ports, which a fault test or benchmark may stop and
-start again (the machine's shared servers on 5432 and 6379 are never touched)."""
+start again (the machine's shared servers on 5432 and 6379 are never touched), and a small tmpfs to fill up."""
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import os
 import shutil
 import subprocess
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import psycopg
@@ -104,3 +106,21 @@ class PrivateRedis:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.terminate()
             self.proc.wait(timeout=10)
+
+
+@contextlib.contextmanager
+def small_tmpfs(mount: Path, size_bytes: int) -> Iterator[Path]:
+    """A tmpfs of ``size_bytes`` mounted at ``mount`` (created) for the block, lazily unmounted after (its files
+    go with it). Raises ``PermissionError`` when not root, ``OSError`` when ``mount`` refuses."""
+    if os.geteuid() != 0:
+        raise PermissionError("mounting a tmpfs needs root")
+    mount.mkdir(parents=True, exist_ok=True)
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size_bytes}", "tmpfs", str(mount)], capture_output=True
+    )
+    if done.returncode != 0:
+        raise OSError(f"mount -t tmpfs failed: {done.stderr.decode(errors='replace').strip()}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=False)

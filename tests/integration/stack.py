@@ -8,11 +8,16 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
+import numpy as np
+
+from tests.integration.data import pet_ct_pair, write_nifti
 
 #: Every log file a Stack of this test session wrote (checked for patient data at session end: tests/privacy.py).
 LOG_FILES: set[Path] = set()
@@ -190,3 +195,86 @@ def reset_dir(path: Path) -> Path:
     shutil.rmtree(path, ignore_errors=True)
     path.mkdir(parents=True)
     return path
+
+
+def wait_past_loading(client: httpx.Client, job_id: str, *, timeout_s: float = 300) -> None:
+    """Poll (every 0.05 s) until the job runs a stage after loading its inputs: the moment to inject a fault."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if job["status"] == "running" and job["progress"]["stage"] not in ("starting", "loading"):
+            return
+        assert job["status"] in ("queued", "running") and time.monotonic() < deadline, job
+        time.sleep(0.05)
+
+
+def landmark_job(client: httpx.Client, folder: Path, ct_shape: tuple[int, int, int], *, seed: int = 3) -> dict:
+    """Upload a phantom pair (CT ``ct_shape`` voxels, z y x) from ``folder``; the body of a landmark pet-ct job on
+    it (no optimizer: the cheapest real pipeline)."""
+    pair = pet_ct_pair(np.random.default_rng(seed), ct_shape=ct_shape)
+    ids = {}
+    for role, image in (("fixed", pair.ct), ("moving", pair.pet)):
+        path = write_nifti(image, folder / f"{role}.nii.gz")
+        uploaded = client.post("/v1/images", files=[("files", (path.name, path.read_bytes()))])
+        assert uploaded.status_code == 201, uploaded.text
+        ids[role] = uploaded.json()["id"]
+    landmarks = {"fixed_mm": pair.landmarks_fixed.tolist(), "moving_mm": pair.landmarks_moving.tolist()}
+    return {"pipeline": "pet-ct", "inputs": ids, "params": {"method": "landmarks", "landmarks": landmarks}}
+
+
+def outage_answers(client: httpx.Client, job_id: str, body: dict) -> list[tuple[str, httpx.Response]]:
+    """One request to each route a database outage reaches: job read, job list, job create, readiness."""
+    return [
+        ("GET /v1/jobs/{id}", client.get(f"/v1/jobs/{job_id}")),
+        ("GET /v1/jobs", client.get("/v1/jobs")),
+        ("POST /v1/jobs", client.post("/v1/jobs", json=body)),
+        ("GET /readyz", client.get("/readyz")),
+    ]
+
+
+def outage_problem(route: str, response: httpx.Response) -> bool:
+    """Whether ``response`` is the 503 problem ``route`` owes while the database is down (``not-ready`` for
+    readiness, ``database-unavailable`` for the others)."""
+    if response.status_code != 503 or response.headers.get("content-type") != "application/problem+json":
+        return False
+    expected = "not-ready" if route == "GET /readyz" else "database-unavailable"
+    return response.json().get("type") == f"urn:registrar:problem:{expected}"
+
+
+class SlowUpload(threading.Thread):
+    """A multipart upload of ``path`` that sends ``first`` bytes of it, then waits for :attr:`go` to send the rest.
+
+    :attr:`response` is the answer, or :attr:`error` the transport error (the API died under it).
+    """
+
+    def __init__(self, base_url: str, headers: dict[str, str], path: Path, first: int) -> None:
+        super().__init__(daemon=True)
+        self.base_url, self.headers, self.data, self.first = base_url, headers, path.read_bytes(), first
+        self.go = threading.Event()
+        self.response: httpx.Response | None = None
+        self.error: Exception | None = None
+
+    def _body(self) -> Iterator[bytes]:
+        boundary = "slow-upload-boundary"
+        yield (
+            f'--{boundary}\r\nContent-Disposition: form-data; name="files"; filename="ct.nii"\r\n'
+            "Content-Type: application/octet-stream\r\n\r\n"
+        ).encode()
+        for start in range(0, self.first, 1 << 18):
+            yield self.data[start : min(start + (1 << 18), self.first)]
+        self.go.wait(timeout=120)
+        yield self.data[self.first :]
+        yield f"\r\n--{boundary}--\r\n".encode()
+
+    def run(self) -> None:
+        headers = {**self.headers, "Content-Type": "multipart/form-data; boundary=slow-upload-boundary"}
+        try:
+            self.response = httpx.post(f"{self.base_url}/v1/images", content=self._body(), headers=headers, timeout=120)
+        except httpx.HTTPError as exc:
+            self.error = exc
+
+
+def staging_folders(data_dir: Path) -> list[Path]:
+    """The upload folders in ``data_dir/staging/`` (each holds its upload's received files)."""
+    staging = data_dir / "staging"
+    return sorted(p for p in staging.iterdir() if p.is_dir() and len(p.name) == 32) if staging.is_dir() else []

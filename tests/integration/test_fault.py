@@ -13,7 +13,7 @@ from PIL import Image as PILImage
 
 from tests.integration.conftest import REDIS_FAULT_URL
 from tests.integration.data import pet_ct_pair, write_nifti
-from tests.integration.stack import Stack, reset_dir, wait_final
+from tests.integration.stack import Stack, reset_dir, wait_final, wait_past_loading
 
 pytestmark = pytest.mark.integration
 
@@ -54,13 +54,7 @@ def _submit(stack, big_pair) -> str:
 
 def _kill_while_running(stack, job_id) -> None:
     client = stack.client()
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        job = client.get(f"/v1/jobs/{job_id}").json()
-        if job["status"] == "running" and job["progress"]["stage"] not in ("starting", "loading"):
-            break
-        assert job["status"] in ("queued", "running"), job
-        time.sleep(0.05)
+    wait_past_loading(client, job_id, timeout_s=120)
     killed = stack.kill_worker(stack.workers[-1])
     assert len(killed) >= 2, "main process and at least one pool child"
     assert client.get(f"/v1/jobs/{job_id}").json()["status"] == "running"

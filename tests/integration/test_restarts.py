@@ -9,7 +9,6 @@ import re
 import shutil
 import signal
 import tempfile
-import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -23,7 +22,17 @@ import redis
 from service.broker import QUEUE
 from tests.integration.data import pet_ct_pair, write_nifti
 from tests.integration.servers import PrivatePostgres, PrivateRedis
-from tests.integration.stack import Stack, reset_dir, wait_final
+from tests.integration.stack import (
+    SlowUpload,
+    Stack,
+    landmark_job,
+    outage_answers,
+    outage_problem,
+    reset_dir,
+    staging_folders,
+    wait_final,
+    wait_past_loading,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -56,19 +65,6 @@ def _stack(tmp_path: Path, pg: PrivatePostgres, rd: PrivateRedis, **env: str) ->
     return stack
 
 
-def _landmark_job(client: httpx.Client, folder: Path, ct_shape: tuple[int, int, int]) -> dict:
-    """Upload a phantom pair; the body of a landmark pet-ct job on it (no optimizer: the cheapest real pipeline)."""
-    pair = pet_ct_pair(np.random.default_rng(3), ct_shape=ct_shape)
-    ids = {}
-    for role, image in (("fixed", pair.ct), ("moving", pair.pet)):
-        path = write_nifti(image, folder / f"{role}.nii.gz")
-        uploaded = client.post("/v1/images", files=[("files", (path.name, path.read_bytes()))])
-        assert uploaded.status_code == 201, uploaded.text
-        ids[role] = uploaded.json()["id"]
-    landmarks = {"fixed_mm": pair.landmarks_fixed.tolist(), "moving_mm": pair.landmarks_moving.tolist()}
-    return {"pipeline": "pet-ct", "inputs": ids, "params": {"method": "landmarks", "landmarks": landmarks}}
-
-
 def _submit(client: httpx.Client, body: dict, n: int) -> list[str]:
     ids = []
     for _ in range(n):
@@ -98,7 +94,7 @@ def test_redis_restart_with_50_jobs_queued(servers, tmp_path):
     stack = _stack(tmp_path, pg, rd, **FAST_RESEND)
     try:
         client = stack.client()
-        job_ids = _submit(client, _landmark_job(client, tmp_path, (32, 48, 48)), 50)
+        job_ids = _submit(client, landmark_job(client, tmp_path, (32, 48, 48)), 50)
         queued = redis.Redis.from_url(rd.url).lrange(QUEUE, 0, -1)  # the reaper may have sent some again
         lost = {json.loads(message)["headers"]["id"] for message in queued}  # Celery task ids
         assert len(lost) >= 50
@@ -112,16 +108,6 @@ def test_redis_restart_with_50_jobs_queued(servers, tmp_path):
         stack.stop()
 
 
-def _outage_answers(client: httpx.Client, job_id: str, body: dict) -> list[tuple[str, httpx.Response]]:
-    """One request to each route while the database is down: job read, job list, job create, readiness."""
-    return [
-        ("GET /v1/jobs/{id}", client.get(f"/v1/jobs/{job_id}")),
-        ("GET /v1/jobs", client.get("/v1/jobs")),
-        ("POST /v1/jobs", client.post("/v1/jobs", json=body)),
-        ("GET /readyz", client.get("/readyz")),
-    ]
-
-
 def test_postgres_restart_mid_run(servers, tmp_path):
     """PostgreSQL stops (``pg_ctl stop -m fast``) while a job runs and others wait: every route answers a 503
     problem meanwhile (liveness stays 200), and once it is back every job succeeds on its first attempt (the
@@ -131,29 +117,20 @@ def test_postgres_restart_mid_run(servers, tmp_path):
     try:
         client = stack.client()
         stack.start_worker()
-        body = _landmark_job(client, tmp_path, (80, 160, 160))  # a job resamples and fuses for a second or more
+        body = landmark_job(client, tmp_path, (80, 160, 160))  # a job resamples and fuses for a second or more
         job_ids = _submit(client, body, 4)
-        deadline = time.monotonic() + 300
-        while True:  # until the first job is past loading its inputs
-            job = client.get(f"/v1/jobs/{job_ids[0]}").json()
-            if job["status"] == "running" and job["progress"]["stage"] not in ("starting", "loading"):
-                break
-            assert job["status"] in ("queued", "running") and time.monotonic() < deadline, job
-            time.sleep(0.05)
+        wait_past_loading(client, job_ids[0])
         pg.stop()
         try:
             answers = []
             for _ in range(6):  # about 3 s down: several of the running job's heartbeats and progress writes
-                answers += _outage_answers(client, job_ids[-1], body)
+                answers += outage_answers(client, job_ids[-1], body)
                 time.sleep(0.5)
             assert client.get("/healthz").status_code == 200
         finally:
             pg.start()
         for route, response in answers:
-            assert response.status_code == 503, (route, response.status_code, response.text)
-            assert response.headers["content-type"] == "application/problem+json", route
-            expected = "not-ready" if route == "GET /readyz" else "database-unavailable"
-            assert response.json()["type"] == f"urn:registrar:problem:{expected}", (route, response.text)
+            assert outage_problem(route, response), (route, response.status_code, response.text)
         deadline = time.monotonic() + 60
         while client.get("/readyz").status_code != 200:
             assert time.monotonic() < deadline, "API not ready after the restart"
@@ -163,41 +140,6 @@ def test_postgres_restart_mid_run(servers, tmp_path):
         assert "database unreachable" in stack.log("worker"), "the outage reached the running job's writes"
     finally:
         stack.stop()
-
-
-class _SlowUpload(threading.Thread):
-    """A multipart upload of ``path`` that sends ``first`` bytes of it, then waits for :attr:`go` to send the rest."""
-
-    def __init__(self, base_url: str, headers: dict[str, str], path: Path, first: int) -> None:
-        super().__init__(daemon=True)
-        self.base_url, self.headers, self.data, self.first = base_url, headers, path.read_bytes(), first
-        self.go = threading.Event()
-        self.response: httpx.Response | None = None
-        self.error: Exception | None = None
-
-    def _body(self) -> Iterator[bytes]:
-        boundary = "restarts-boundary"
-        yield (
-            f'--{boundary}\r\nContent-Disposition: form-data; name="files"; filename="ct.nii"\r\n'
-            "Content-Type: application/octet-stream\r\n\r\n"
-        ).encode()
-        for start in range(0, self.first, 1 << 18):
-            yield self.data[start : min(start + (1 << 18), self.first)]
-        self.go.wait(timeout=120)
-        yield self.data[self.first :]
-        yield f"\r\n--{boundary}--\r\n".encode()
-
-    def run(self) -> None:
-        headers = {**self.headers, "Content-Type": "multipart/form-data; boundary=restarts-boundary"}
-        try:
-            self.response = httpx.post(f"{self.base_url}/v1/images", content=self._body(), headers=headers, timeout=120)
-        except httpx.HTTPError as exc:
-            self.error = exc
-
-
-def _staging(stack: Stack) -> list[Path]:
-    """The upload folders in ``staging/`` (each with its received files)."""
-    return sorted(p for p in (stack.data_dir / "staging").iterdir() if p.is_dir() and len(p.name) == 32)
 
 
 def _wait(condition, what: str, timeout_s: float = 60) -> None:
@@ -220,21 +162,24 @@ def test_api_sigkill_mid_upload_sweeps_staging_at_start(tmp_path):
     survivor.start_api()
     try:
         headers = dict(victim.client().headers)
-        doomed = _SlowUpload(victim.base_url, headers, path, first)
-        live = _SlowUpload(survivor.base_url, headers, path, first)
+        doomed = SlowUpload(victim.base_url, headers, path, first)
+        live = SlowUpload(survivor.base_url, headers, path, first)
         doomed.start()
         live.start()
-        _wait(lambda: len(_staging(victim)) == 2 and all(any(p.iterdir()) for p in _staging(victim)), "both staged")
-        before = _staging(victim)
+        _wait(
+            lambda: len(staging_folders(data)) == 2 and all(any(p.iterdir()) for p in staging_folders(data)),
+            "both staged",
+        )
+        before = staging_folders(data)
         assert victim.api is not None
         victim.api.send_signal(signal.SIGKILL)
         victim.api.wait(timeout=10)
         doomed.go.set()  # the rest of its body meets a closed connection
         doomed.join(timeout=30)
         assert doomed.response is None and doomed.error is not None  # the connection died with the process
-        assert _staging(victim) == before  # a killed process removes nothing
+        assert staging_folders(data) == before  # a killed process removes nothing
         victim.start_api()
-        (kept,) = _staging(victim)  # the dead upload's folder went, the live one stayed
+        (kept,) = staging_folders(data)  # the dead upload's folder went, the live one stayed
         assert kept in before
         assert victim.client().get("/v1/images").json()["data"] == []
         live.go.set()
@@ -244,7 +189,7 @@ def test_api_sigkill_mid_upload_sweeps_staging_at_start(tmp_path):
         assert fresh.status_code == 201, fresh.text
         listed = {image["id"] for image in victim.client().get("/v1/images").json()["data"]}
         assert listed == {live.response.json()["id"], fresh.json()["id"]}
-        assert _staging(victim) == []
+        assert staging_folders(data) == []
         assert "removed 1 staging folders" in victim.log("api")
     finally:
         victim.stop()

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -12,25 +12,18 @@ import SimpleITK as sitk
 from fastapi.testclient import TestClient
 
 from service.main import create_app
+from tests.integration.servers import small_tmpfs
 from tests.service.conftest import KEYS, make_settings
 
 
 @pytest.fixture
-def small_disk(tmp_path: Path):
-    mount = tmp_path / "disk"
-    mount.mkdir()
-    if (
-        os.geteuid() != 0
-        or subprocess.run(
-            ["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mount)], capture_output=True
-        ).returncode
-        != 0
-    ):
-        pytest.skip("needs root to mount a small tmpfs")
-    try:
+def small_disk(tmp_path: Path) -> Iterator[Path]:
+    with contextlib.ExitStack() as mounted:
+        try:
+            mount = mounted.enter_context(small_tmpfs(tmp_path / "disk", 4 << 20))
+        except OSError as exc:
+            pytest.skip(f"needs root to mount a small tmpfs ({exc})")
         yield mount
-    finally:
-        subprocess.run(["umount", "-l", str(mount)], check=False)
 
 
 def _nifti(path: Path, side: int) -> Path:
