@@ -310,8 +310,8 @@ def viewer(run: dict[str, Any]) -> str:
 
 
 def faults(run: dict[str, Any]) -> str:
-    """``benchmarks/faults.py``: jobs lost, duplicated and re-run under each fault, beside the no-fault row."""
-    base = next(r["time_s"] for r in run["rows"] if r["fault"] == "none")
+    """``benchmarks/faults.py``: jobs lost, duplicated and re-run under each fault, beside the no-fault row, with
+    each fault's own counts (503 answers, staging left, 507 answers, half-written leftovers)."""
     rows = [
         [
             r["fault"],
@@ -321,12 +321,24 @@ def faults(run: dict[str, Any]) -> str:
             r["callbacks_lost"],
             r["max_attempts"],
             "–" if r["recovery_s"] is None else f"{r['recovery_s']:.1f} s",
-            f"{r['time_s']:.1f} s ({r['time_s'] / base:.2f}×)",
+            f"{r['time_s']:.1f} s" + ("" if r.get("vs_baseline") is None else f" ({r['vs_baseline']:.2f}×)"),
+            r.get("fault_specific") or "–",
         ]
         for r in run["rows"]
     ]
-    header = ["fault", "jobs", "lost", "duplicated", "callbacks lost", "max attempts", "recovery", "time (vs none)"]
-    return "\n".join([_table(header, rows), "", f"Load average at the start: {run['load']}."])
+    header = [
+        "fault",
+        "jobs",
+        "lost",
+        "duplicated",
+        "callbacks lost",
+        "max attempts",
+        "recovery",
+        "time (vs none)",
+        "fault-specific",
+    ]
+    load = f"{run['load']} → {run['load_end']}" if "load_end" in run else run["load"]
+    return "\n".join([_table(header, rows), "", f"Load average at the start → end: {load} (a shared machine)."])
 
 
 def pacs(run: dict[str, Any]) -> str:
