@@ -327,17 +327,21 @@ def whole_job(case, starts: list[np.ndarray]) -> dict:
             for i in range(len(case.markers_mm))
         ]
         row["marker_3d_error_mm"] = float(np.mean(np.linalg.norm(np.array(points) - case.markers_mm, axis=1)))
-        if report["registration"]["view_corrections"]:  # the per-view refinement ran
-            row["view_depth_errors_mm"], row["view_depth_covered"] = view_depth_coverage(
-                report["registration"]["view_corrections"], transforms, views
-            )
+        mutual = report["registration"]["mutual_geometry"]
+        # each view's own depth interval: of the per-view refinement after the joint stage, or of the
+        # view's own registration when the per-view result is used
+        own = mutual["per_view_depth"] if mutual["used"] == "per-view" else report["registration"]["view_corrections"]
+        if own:
+            row["view_depth_errors_mm"], row["view_depth_covered"] = view_depth_coverage(own, transforms, views)
+        row["mutual_geometry"] = mutual["used"]
     return row
 
 
 def view_depth_coverage(corrections: list[dict], transforms: list[np.ndarray], views) -> tuple[list[float], list[bool]]:
-    """Per view: the true depth error (mm along the view's own ray through its refined vessel centre,
+    """Per view: the true depth error (mm along the view's own ray through its registered vessel centre,
     from the registered to the true position of that MRA point) and whether the view's own
-    ``depth_interval_mm`` of the report's ``view_corrections`` covers it."""
+    ``depth_interval_mm`` (the report's ``view_corrections`` or ``mutual_geometry.per_view_depth``, each
+    with the ``params`` that moved ``center_mm``) covers it."""
     errors, covered = [], []
     for correction, transform, view in zip(corrections, transforms, views, strict=True):
         moved = np.asarray(correction["center_mm"]) + np.asarray(correction["params"][:3])

@@ -393,8 +393,9 @@ def pacs(run: dict[str, Any]) -> str:
 
 
 def dsa_mra_two_view(run: dict[str, Any]) -> str:
-    """Two-view whole jobs of a ``benchmarks/dsa_mra.py --json`` run per start: re-projection RMS, marker TRE and
-    whether each view's own depth interval covers its depth error."""
+    """Two-view whole jobs of a ``benchmarks/dsa_mra.py --json`` run per start: which result ``mutual_geometry``
+    used, re-projection RMS, marker TRE, triangulation error, whether each view's own depth interval covers its
+    depth error, and the job's wall time."""
     labels = {
         "truth": "the true poses",
         "positioner": "the positioner readouts",
@@ -413,13 +414,17 @@ def dsa_mra_two_view(run: dict[str, Any]) -> str:
             rms = np.array([r["rms"] for r in chosen])
             tre = np.array([r.get("pose_error_mm", np.inf) for r in chosen])
             covered = [c for r in chosen for c in r.get("view_depth_covered", [])]
+            used = [r.get("mutual_geometry", "joint") for r in chosen]
             table.append(
                 [
                     label,
+                    f"{used.count('joint')} / {used.count('per-view')}",
                     f"{int((rms <= 0.5).sum())}/{len(chosen)}",
                     f"{rms.mean():.3f} / {rms.max():.3f} mm",
                     f"{tre.mean():.2f} / {tre.max():.2f} mm",
+                    f"{np.mean([r.get('marker_3d_error_mm', np.inf) for r in chosen]):.2f} mm",
                     f"{sum(covered)}/{len(covered)}",
+                    f"{np.mean([r['seconds'] for r in chosen]):.1f} s",
                 ]
             )
         cases = sorted({r["case"] for r in rows})
@@ -428,10 +433,13 @@ def dsa_mra_two_view(run: dict[str, Any]) -> str:
             + _table(
                 [
                     "start",
+                    "result joint / per-view",
                     "RPD RMS ≤ 0.5 mm",
                     "RPD RMS mean / max",
                     "marker TRE mean / max",
+                    "triangulation error mean",
                     "own depth interval covers",
+                    "job time mean",
                 ],
                 table,
             )

@@ -70,6 +70,9 @@ def test_per_view_registers_each_view_from_its_own_start(case, tmp_path):
     assert rms < 1.0  # pixels of 0.6 mm
     (inter_view,) = mutual["inter_view_from_starts"]
     assert inter_view["rotation_deg"] > 2.0  # the starts' relative rotation was off by about 6°
+    for own in mutual["per_view_depth"]:  # each view's own depth interval, about its own registered pose
+        behind, ahead = own["depth_interval_mm"]
+        assert behind < 0 < ahead and len(own["params"]) == len(own["center_mm"]) + 3 == 6
     assert len(report["registration"]["selection_refinement"]["per_view"]) == 2
 
 

@@ -239,7 +239,20 @@ def register_views(
     ]
     starts = [view.initial_transform for view in views]
     passes, masks, note = combine(runs=runs, starts=starts)
-    report: dict[str, Any] = {"setting": mode, "used": "per-view", "inter_view_from_starts": passes[-1].inter_view}
+    own = [view_passes[-1] for view_passes, _, _ in runs]
+    report: dict[str, Any] = {
+        "setting": mode,
+        "used": "per-view",
+        "inter_view_from_starts": passes[-1].inter_view,
+        "per_view_depth": [
+            {
+                "params": r.params.tolist(),
+                "center_mm": r.center.tolist(),
+                "depth_interval_mm": list(r.depth_interval_mm),
+            }
+            for r in own
+        ],
+    }
     if mode == "per-view":
         return passes, masks, note, report
     relative = relative_poses(transforms=starts)
@@ -260,16 +273,15 @@ def register_views(
         progress=progress,
         span=(0.55, 0.6),
     )
-    own = passes[-1].energies
     report.update(
         {
             "joint_energies": [int(e) for e in joint.energies],
-            "per_view_energies": [int(e) for e in own],
+            "per_view_energies": [int(e) for e in passes[-1].energies],
             "tolerance": CHECK_TOLERANCE,
             "max_rotation_deg": MAX_ROTATION_DEG,
         }
     )
-    better = any(o < (1.0 - CHECK_TOLERANCE) * j for j, o in zip(joint.energies, own, strict=True))
+    better = any(o < (1.0 - CHECK_TOLERANCE) * j for j, o in zip(joint.energies, passes[-1].energies, strict=True))
     plausible = all(change["rotation_deg"] <= MAX_ROTATION_DEG for change in passes[-1].inter_view)
     if better and plausible:
         return passes, masks, note, report
