@@ -47,6 +47,13 @@ class Problem(BaseModel):
     errors: list[dict[str, Any]] | None = None
 
 
+def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """A route's OpenAPI ``responses``: a :class:`Problem` document for each of ``statuses``, and for 503,
+    which every route that reads or writes the database answers while it is unreachable
+    (``database-unavailable``, with ``Retry-After``)."""
+    return {code: {"model": Problem, "content": {"application/problem+json": {}}} for code in sorted({*statuses, 503})}
+
+
 class ImagePublic(BaseModel):
     """An uploaded image. ``size``/``spacing``/``origin`` in (x, y[, z]) order; mm; LPS as ITK reads it.
 

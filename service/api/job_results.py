@@ -18,7 +18,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.problems import ProblemError
-from service.schemas import Problem
+from service.schemas import problem_responses
 from service.store import images as image_rows
 from service.store import jobs as job_rows
 from service.store.artifacts import ArtifactStore
@@ -28,9 +28,7 @@ from service.store.models import Image, Job, JobInput
 CACHE_BYTES = 1 << 30
 T = TypeVar("T")
 #: OpenAPI answers of the viewer endpoints besides 200.
-PROBLEMS: dict[int | str, dict[str, Any]] = {
-    code: {"model": Problem, "content": {"application/problem+json": {}}} for code in (401, 404, 409, 410, 422)
-}
+PROBLEMS = problem_responses(401, 404, 409, 410, 422)
 
 
 def succeeded_job(session: Session, tenant: str, job_id: str, pipeline: str) -> Job:

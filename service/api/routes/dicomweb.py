@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
@@ -9,17 +11,17 @@ from starlette.concurrency import run_in_threadpool
 from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
 from service.dicom.routing import route_received
 from service.dicom.stow import DICOM_JSON, receive_instances, store_instances, stow_response
-from service.schemas import Problem
+from service.schemas import problem_responses
 
 router = APIRouter(prefix="/v1/dicomweb", tags=["dicomweb"])
-PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}} for code in (400, 401, 413, 415)}
+PROBLEMS = problem_responses(400, 401, 413, 415, 507)
 STOW_BODY = {
     "requestBody": {
         "required": True,
         "content": {'multipart/related; type="application/dicom"': {"schema": {"type": "string", "format": "binary"}}},
     }
 }
-STOW_ANSWERS = {
+STOW_ANSWERS: dict[int | str, dict[str, Any]] = {
     **PROBLEMS,
     **{
         code: {"description": text, "content": {DICOM_JSON: {}}}

@@ -11,6 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service import metrics
 from service.problems import ProblemError
+from service.schemas import problem_responses
 from service.store.db import ping
 from service.store.ready_markers import any_warm
 
@@ -28,7 +29,7 @@ async def healthz() -> dict[str, str]:  # async: answered on the event loop, no 
 READY_CACHE_S = 1.0
 
 
-@router.get("/readyz", operation_id="readyz", responses={503: {"description": "a dependency is unreachable"}})
+@router.get("/readyz", operation_id="readyz", responses=problem_responses())
 async def readyz(request: Request) -> dict[str, dict[str, str]]:
     """Ready when the database answers, the broker accepts a connection and the store is writable."""
     state = request.app.state

@@ -3,23 +3,20 @@
 from __future__ import annotations
 
 import asyncio
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import SessionDep, SettingsDep, StoreDep, TenantDep
 from service.problems import ProblemError
-from service.schemas import ImagePublic, ImagesPublic, Problem
+from service.schemas import ImagePublic, ImagesPublic, problem_responses
 from service.store import images as image_rows
 from service.store.models import Image
 from service.uploads import UPLOAD_MEDIA_TYPES, pending_image, receive, record_image, settle_pending
 
 router = APIRouter(prefix="/v1/images", tags=["images"])
-PROBLEMS: dict[int | str, dict[str, Any]] = {
-    code: {"model": Problem, "content": {"application/problem+json": {}}}
-    for code in (400, 401, 404, 409, 413, 415, 422)
-}
+PROBLEMS = problem_responses(400, 401, 404, 409, 413, 415, 422, 507)
 
 UPLOAD_BODY = {
     "requestBody": {

@@ -32,8 +32,8 @@ from service.schemas import (
     JobPublic,
     JobsPublic,
     JobStatus,
-    Problem,
     StudyInputs,
+    problem_responses,
 )
 from service.store import exports as export_rows
 from service.store import images as image_rows
@@ -45,10 +45,7 @@ from worker.pipelines import PIPELINES
 
 router = APIRouter(prefix="/v1", tags=["jobs"])
 log = logging.getLogger("registrar.jobs")
-PROBLEMS: dict[int | str, dict[str, Any]] = {
-    code: {"model": Problem, "content": {"application/problem+json": {}}}
-    for code in (400, 401, 404, 409, 413, 422, 429, 502, 504)
-}
+PROBLEMS = problem_responses(400, 401, 404, 409, 413, 422, 429, 502, 504)
 #: Seconds a client told ``429 too-many-jobs`` waits before trying again.
 RETRY_AFTER_S = 30
 
