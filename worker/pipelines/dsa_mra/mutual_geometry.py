@@ -24,8 +24,8 @@ magnification.
   views' own poses imply a plausible change of the mutual geometry (a rotation of at most
   ``MAX_ROTATION_DEG``). Both candidates are judged on the same selections, and the joint one
   starts where the views' own poses agree, so its residual is what the mutual geometry costs:
-  0–7 % more differing pixels than the views' own poses from the true poses and the positioner
-  readouts (16 jobs), 23–39 % in the view the compromise fits worst in 8 of 8 jobs with per-view
+  at most 11.7 % more differing pixels than the views' own poses from the true poses and the
+  positioner readouts (16 jobs), 23–39 % in the view the compromise fits worst in 8 of 8 jobs with per-view
   level-1 starts, on the realistic phantoms; on the small clean test phantoms 9 % (views on their
   own 5° apart), and 23 % once, from a view registered on its own 17° off
   (benchmarks/README.md, "mutual_geometry"). A view on its own leaves its depth to the magnification;
