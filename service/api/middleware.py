@@ -48,12 +48,30 @@ class _BodyTooLarge(Exception):
     pass
 
 
+async def _drain(receive: Receive, limit: int) -> None:
+    """Read and drop the request body's remaining chunks, stopping after ``limit`` bytes or at its end."""
+    dropped = 0
+    while dropped <= limit:
+        message = await receive()
+        if message["type"] != "http.request" or not message.get("more_body", False):
+            return
+        dropped += len(message.get("body", b""))
+
+
+# a refused body of up to this many bytes is read and dropped before the 413 goes out: a client still
+# sending it then reads the answer, where closing on unread data resets the connection under it (seen
+# once in a full test run: ConnectionResetError instead of the 413 of a 2 MiB JSON body)
+DRAIN_BYTES = 8 * 2**20
+
+
 class BodyLimit:
     """Refuses a request body over ``max_bytes`` with ``413``, unless it is an upload (``multipart/*``).
 
     Uploads stream to disk under their own limits (``REGISTRAR_MAX_UPLOAD_BYTES``). The declared
     ``Content-Length`` is checked first; a body without one is counted as it arrives, so no route ever
-    holds more than ``max_bytes`` of a JSON body in memory.
+    holds more than ``max_bytes`` of a JSON body in memory. Before the 413, the rest of a refused body is
+    read and dropped chunk by chunk up to ``DRAIN_BYTES`` in all (a body declared longer is refused
+    unread), and the connection is closed.
     """
 
     def __init__(self, app: ASGIApp, *, max_bytes: int) -> None:
@@ -66,6 +84,8 @@ class BodyLimit:
             return
         declared = dict(scope.get("headers", [])).get(b"content-length")
         if declared is not None and (not declared.isdigit() or int(declared) > self.max_bytes):
+            if declared.isdigit() and int(declared) <= DRAIN_BYTES:
+                await _drain(receive, DRAIN_BYTES)
             await self._refuse(send)
             return
         received = 0
@@ -89,6 +109,7 @@ class BodyLimit:
             await self.app(scope, counting_receive, tracking_send)
         except _BodyTooLarge:
             if not started:
+                await _drain(receive, DRAIN_BYTES - received)
                 await self._refuse(send)
 
     @staticmethod
