@@ -133,13 +133,14 @@ def agreement(
     weights = np.asarray(weights, dtype=np.float64)
     weights = weights / weights.sum() if weights.sum() > 0 else np.full(len(points), 1.0 / len(points))
     homogeneous = np.column_stack((points, np.ones(len(points))))
-    placed, rays = [], []
+    placed, units, rays = [], [], []  # per view: the points in view 0's frame, u_k, u_k in view 0's frame
     for transform, pose in zip(transforms, relative, strict=True):
         back = invert_rigid(np.asarray(pose, dtype=np.float64))
         carm = homogeneous @ np.asarray(transform, dtype=np.float64).T
         centre = weights @ carm[:, :3]
         placed.append((carm @ back.T)[:, :3])
-        rays.append(back[:3, :3] @ (centre / np.linalg.norm(centre)))
+        units.append(centre / np.linalg.norm(centre))
+        rays.append(back[:3, :3] @ units[-1])
     pairs = [(k, m) for k in range(len(placed)) for m in range(k + 1, len(placed))]
     system = np.zeros((3 * len(pairs), len(placed)))
     target = np.zeros(3 * len(pairs))
@@ -151,11 +152,8 @@ def agreement(
         weights @ np.sum((placed[k] + depths[k] * rays[k] - placed[m] - depths[m] * rays[m]) ** 2, axis=1)
         for k, m in pairs
     ]
-    first = np.asarray(transforms[0], dtype=np.float64)
-    carm0 = homogeneous @ first.T
-    ray0 = weights @ carm0[:, :3]
-    start = first.copy()
-    start[:3, 3] += depths[0] * ray0 / np.linalg.norm(ray0)
+    start = np.array(transforms[0], dtype=np.float64)
+    start[:3, 3] += depths[0] * units[0]
     return Agreement(disagreement_mm=float(np.sqrt(np.mean(squares))), depths_mm=depths, start=start)
 
 
