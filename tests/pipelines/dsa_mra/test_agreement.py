@@ -3,7 +3,7 @@
 import numpy as np
 
 from worker.imaging.carm import rigid_matrix
-from worker.pipelines.dsa_mra.mutual_geometry import agreement
+from worker.pipelines.dsa_mra.mutual_geometry import agreement, own_poses_win
 
 
 def _along_ray(transform: np.ndarray, points: np.ndarray, distance_mm: float) -> np.ndarray:
@@ -41,3 +41,27 @@ def test_a_wrong_mutual_geometry_is_not_slid_away():
         wrong = rigid_matrix(params=np.array(error), center=np.array([0.0, 0.0, 750.0])) @ relative[1]
         found = agreement(transforms=truth, relative=[np.eye(4), wrong], points_mm=points, weights=np.ones(len(points)))
         assert found.disagreement_mm > 2.0, error
+
+
+# (joint energies, own energies, disagreement mm, rotation deg, own poses win): the energies and
+# disagreements of jobs measured on the benchmark's and the tests' phantoms (benchmarks/README.md,
+# "mutual_geometry"); the rotations as measured on the clean and test phantoms, and values under the
+# bound for the realistic ones; the last row is made up from the clean one with view 1's own pose worse
+DECISIONS = [
+    ([542, 315], [529, 278], 0.36, 1.0, False),  # realistic 1101 from the true poses: 11.7 %, views agree
+    ([795, 370], [567, 273], 2.52, 6.0, True),  # realistic 1101, per-view level-1 starts: 28.7 %
+    ([1889, 741], [1379, 717], 0.60, 5.0, True),  # realistic 1100, per-view level-1 starts, views close: 27 %
+    ([961, 1336], [907, 1175], 3.26, 7.7, True),  # clean 1100, per-view level-1 starts: 12 %, 3.3 mm apart
+    ([1292, 1304], [1129, 1316], 2.76, 7.2, True),  # clean 1105: 12.6 % in view 0, 0.9 % worse in view 1
+    ([582, 213], [530, 216], 1.77, 5.2, False),  # small clean test phantom, one shared offset: 9 %
+    ([71, 203], [74, 156], 4.56, 16.9, False),  # service tests' phantom: view 1 alone 17° off, 23 % better
+    ([961, 1336], [907, 1575], 3.26, 7.7, False),  # a view whose own registration failed (18 % worse)
+]
+
+
+def test_own_poses_win_where_the_mutual_geometry_is_wrong():
+    for joint, own, disagreement, rotation, expected in DECISIONS:
+        decided = own_poses_win(
+            joint_energies=joint, own_energies=own, disagreement_mm=disagreement, rotations_deg=[rotation]
+        )
+        assert decided is expected, (joint, own, disagreement, rotation)

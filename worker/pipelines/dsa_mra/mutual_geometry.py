@@ -19,10 +19,11 @@ magnification.
   each slid along its own ray (the one direction a view hardly sees) to agree best with the
   starts' mutual geometry (:func:`agreement`), give the start of a short joint registration
   (:func:`joint_settings`) on the same selections. The joint result is kept unless a view's
-  own registration fits that view clearly better: its eq. (1) energy (pixels that differ) is lower
-  than the joint result's by more than ``CHECK_TOLERANCE`` of the joint one in some view, and the
-  views' own poses imply a plausible change of the mutual geometry (a rotation of at most
-  ``MAX_ROTATION_DEG``). Both candidates are judged on the same selections, and the joint one
+  own registration fits that view clearly better (:func:`own_poses_win`): its eq. (1) energy
+  (pixels that differ) is lower than the joint result's by more than ``CHECK_TOLERANCE`` of the
+  joint one in some view — or by more than ``NEAR_TOLERANCE`` where the views' own poses disagree
+  by more than ``DISAGREEMENT_MM`` after the slides — and the views' own poses imply a plausible
+  change of the mutual geometry (a rotation of at most ``MAX_ROTATION_DEG``). Both candidates are judged on the same selections, and the joint one
   starts where the views' own poses agree, so its residual is what the mutual geometry costs:
   at most 11.7 % more differing pixels than the views' own poses from the true poses and the
   positioner readouts (16 jobs), 23–39 % in the view the compromise fits worst in 8 of 8 jobs with per-view
@@ -59,6 +60,14 @@ CHECK_TOLERANCE = 0.15
 # of a small tree registered on its own can fit its selection better in a wrong pose (17° off on the
 # small clean test phantom), which no energy of that view tells from a wrong mutual geometry.
 MAX_ROTATION_DEG = 15.0
+# ... or, where the views' own poses disagree by more than DISAGREEMENT_MM after the slides (a joint pose
+# then leaves about half of that in each view: more than the 0.5 mm the target allows), by more than
+# NEAR_TOLERANCE, provided no view's own pose fits more than NEAR_TOLERANCE worse than the joint result
+# (a view whose own registration failed). The realistic phantoms' right mutual geometries disagree by
+# 0.06–0.99 mm; the clean set's per-view level-1 starts by 0.33–3.70 mm, three of them with gaps of only
+# 8.8–12.6 % and joint results 0.57–0.72 mm RPD RMS (benchmarks/README.md, "mutual_geometry").
+DISAGREEMENT_MM = 2.5
+NEAR_TOLERANCE = 0.05
 # the joint registration of "check" starts at the agreed pose: depth is scanned this far (mm) along view
 # 0's ray instead of the full settings.depth_scan_mm (the views' disagreement is 0.1–4.3 mm RMS)
 JOINT_DEPTH_SCAN_MM = 10.0
@@ -155,6 +164,24 @@ def agreement(
     start = np.array(transforms[0], dtype=np.float64)
     start[:3, 3] += depths[0] * units[0]
     return Agreement(disagreement_mm=float(np.sqrt(np.mean(squares))), depths_mm=depths, start=start)
+
+
+def own_poses_win(
+    *, joint_energies: list[int], own_energies: list[int], disagreement_mm: float, rotations_deg: list[float]
+) -> bool:
+    """The ``"check"`` decision: whether the views' own poses (eq. (1) energies ``own_energies``, pixels
+    that differ per view) replace the joint result (``joint_energies``, the same selections). Yes when
+    the mutual geometry they imply turns by at most ``MAX_ROTATION_DEG`` (``rotations_deg``: per view
+    k ≥ 1, :func:`view_refinement.inter_view_corrections`) and some view's own pose fits better by more
+    than ``CHECK_TOLERANCE`` of the joint energy, or, with the views ``disagreement_mm`` apart after the
+    depth slides (:func:`agreement`) beyond ``DISAGREEMENT_MM``, by more than ``NEAR_TOLERANCE`` while no
+    view's own pose fits worse than the joint result by more than ``NEAR_TOLERANCE``."""
+    if any(rotation > MAX_ROTATION_DEG for rotation in rotations_deg):
+        return False
+    gains = [1.0 - own / joint if joint > 0 else 0.0 for joint, own in zip(joint_energies, own_energies, strict=True)]
+    if max(gains) > CHECK_TOLERANCE:
+        return True
+    return disagreement_mm > DISAGREEMENT_MM and max(gains) > NEAR_TOLERANCE and min(gains) >= -NEAR_TOLERANCE
 
 
 def joint_settings(settings: AnnealingSettings) -> AnnealingSettings:

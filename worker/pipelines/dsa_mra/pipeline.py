@@ -57,10 +57,13 @@ from worker.pipelines.dsa_mra.metrics import marker_report
 from worker.pipelines.dsa_mra.multiview import relative_poses
 from worker.pipelines.dsa_mra.mutual_geometry import (
     CHECK_TOLERANCE,
+    DISAGREEMENT_MM,
     MAX_ROTATION_DEG,
+    NEAR_TOLERANCE,
     agreement,
     combine,
     joint_settings,
+    own_poses_win,
 )
 from worker.pipelines.dsa_mra.params import DsaMraParams
 from worker.pipelines.dsa_mra.projection import binary_projection
@@ -278,12 +281,17 @@ def register_views(
             "joint_energies": [int(e) for e in joint.energies],
             "per_view_energies": [int(e) for e in passes[-1].energies],
             "tolerance": CHECK_TOLERANCE,
+            "near_tolerance": NEAR_TOLERANCE,
+            "disagreement_limit_mm": DISAGREEMENT_MM,
             "max_rotation_deg": MAX_ROTATION_DEG,
         }
     )
-    better = any(o < (1.0 - CHECK_TOLERANCE) * j for j, o in zip(joint.energies, passes[-1].energies, strict=True))
-    plausible = all(change["rotation_deg"] <= MAX_ROTATION_DEG for change in passes[-1].inter_view)
-    if better and plausible:
+    if own_poses_win(
+        joint_energies=list(joint.energies),
+        own_energies=list(passes[-1].energies),
+        disagreement_mm=found.disagreement_mm,
+        rotations_deg=[change["rotation_deg"] for change in passes[-1].inter_view],
+    ):
         return passes, masks, note, report
     report["used"] = "joint"
     return [*passes[:-1], joint], masks, note, report
