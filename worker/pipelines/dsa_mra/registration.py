@@ -230,10 +230,11 @@ def depth_interval(
     sensitivity) for at most ``max_steps`` steps; a lower energy met on the way widens the threshold
     to the new minimum's (the valley's floor is not at ``params``). The other parameters may follow
     a depth error, though (benchmark tree 300's pose sat 14.1 mm off along the ray at 0.45 mm RMS
-    marker error, with a slide half-width of 6.1 mm; the profile's is 24.3 mm): where :func:`profile_energy` at the
-    slide's end is still under the threshold the side grows by doubling while it stays under, at
-    most ``PROFILE_DOUBLINGS`` times, and ``PROFILE_BISECTIONS`` bisections then place the end
-    between the last depth inside and the first outside (the first outside is returned).
+    marker error, with a slide half-width of 6.1 mm; the profile's is 24.3 mm): where
+    :func:`profile_energy` at the slide's end is still under the threshold, the side grows by
+    doubling while it stays under, at most ``PROFILE_DOUBLINGS`` times, and ``PROFILE_BISECTIONS``
+    bisections then place the end between the last depth inside and the first outside (the first
+    outside is returned).
     """
     moved_centre = energy.center + params[:3]
     direction = moved_centre / np.linalg.norm(moved_centre)
