@@ -17,6 +17,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from service.store.artifacts import STAGING_NAME
 from tests.integration.data import pet_ct_pair, write_nifti
 
 #: Every log file a Stack of this test session wrote (checked for patient data at session end: tests/privacy.py).
@@ -277,4 +278,8 @@ class SlowUpload(threading.Thread):
 def staging_folders(data_dir: Path) -> list[Path]:
     """The upload folders in ``data_dir/staging/`` (each holds its upload's received files)."""
     staging = data_dir / "staging"
-    return sorted(p for p in staging.iterdir() if p.is_dir() and len(p.name) == 32) if staging.is_dir() else []
+    return (
+        sorted(p for p in staging.iterdir() if p.is_dir() and STAGING_NAME.fullmatch(p.name))
+        if staging.is_dir()
+        else []
+    )

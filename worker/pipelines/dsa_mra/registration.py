@@ -165,6 +165,14 @@ def polish(
     return params, float(start_value)
 
 
+def view0_ray(*, energy: SmoothEnergy, params: np.ndarray) -> np.ndarray:
+    """(3,) unit direction (view-0 C-arm frame) of view 0's ray from its source, the C-arm origin, through
+    the rotation centre of ``energy`` moved by the translation of ``params``: the depth direction that
+    :func:`depth_scan`, :func:`profile_energy` and :func:`depth_interval` move the pose along."""
+    moved_centre = energy.center + params[:3]
+    return moved_centre / np.linalg.norm(moved_centre)
+
+
 def depth_scan(
     *, energy: SmoothEnergy, params: np.ndarray, step_mm: float, range_mm: float, source_detector_mm: float
 ) -> tuple[np.ndarray, float]:
@@ -179,7 +187,7 @@ def depth_scan(
     the start is kept unless a scanned pose is lower.
     """
     moved_centre = energy.center + params[:3]
-    direction = moved_centre / np.linalg.norm(moved_centre)
+    direction = view0_ray(energy=energy, params=params)
     best, best_value = np.asarray(params, dtype=np.float64), energy(params)[0]
     offsets = np.arange(-range_mm, range_mm + 0.5 * step_mm, step_mm)
     depths = moved_centre[2] + offsets * direction[2]
@@ -200,8 +208,7 @@ def profile_energy(
     ray and the three rotations; BFGS from there, ``iterations`` at most, in units ``scales``: the
     six parameters' units). The profile of the energy along the ray: where a rotation or a shift
     across the ray partly undoes a depth error it stays low although the plain slide rises."""
-    moved_centre = energy.center + params[:3]
-    direction = moved_centre / np.linalg.norm(moved_centre)
+    direction = view0_ray(energy=energy, params=params)
     across = np.linalg.qr(np.column_stack((direction, np.eye(3))))[0][:, 1:3]
     basis = np.zeros((6, 5))
     basis[:3, :2] = across * min(scales[0], scales[1])
@@ -236,8 +243,7 @@ def depth_interval(
     bisections then place the end between the last depth inside and the first outside (the first
     outside is returned).
     """
-    moved_centre = energy.center + params[:3]
-    direction = moved_centre / np.linalg.norm(moved_centre)
+    direction = view0_ray(energy=energy, params=params)
     step_mm = DEPTH_STEP * scales[2]
     floor = energy(params)[0]
     slides = []
